@@ -1,0 +1,26 @@
+# The README's two commands are `make demo` and `make test`; both run `setup` first, which is idempotent.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+export MS_SKIP_ASSET_DOWNLOAD_PROMPT ?= 1
+export HF_HUB_OFFLINE ?= 1
+export WANDB_MODE ?= offline
+RUN_DIR ?= runs/demo
+DEMO_EPISODES ?= 20
+
+.PHONY: setup demo test lint typecheck
+
+setup:
+	@VENV=$(VENV) bash scripts/setup.sh
+
+demo: setup
+	$(VENV)/bin/tdagger oracle --all --episodes $(DEMO_EPISODES) --run-dir $(RUN_DIR)
+
+test: setup
+	WANDB_MODE=disabled $(PY) -m pytest -q --timeout=900 $(PYTEST_ARGS)
+
+lint: setup
+	$(PY) -m ruff check tdagger_dist tests benchmarks
+	$(PY) -m ruff format --check tdagger_dist tests benchmarks
+
+typecheck: setup
+	$(PY) -m mypy tdagger_dist/core

@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# Idempotent set-up for a fresh Debian 12 machine (and a best effort elsewhere):
+#   1. a Vulkan device for SAPIEN (mesa-vulkan-drivers from bookworm-backports when none is usable),
+#   2. a virtual environment in $VENV (default .venv),
+#   3. torch first ($TORCH_SPEC, default torch==2.13.0, a CPU build), so the package's range installs nothing more,
+#   4. the package itself, editable, with the `dev` extras.
+# Each step is skipped when already done. Override: TORCH_SPEC="torch==2.5.1" make setup, or TORCH_SPEC=skip
+# to keep a torch you installed yourself.
+set -euo pipefail
+
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-python3.11}
+TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
+EXTRAS=${EXTRAS:-dev}
+log() { printf '[setup] %s\n' "$*"; }
+
+as_root() { if [ "$(id -u)" = 0 ]; then "$@"; elif command -v sudo >/dev/null; then sudo "$@"; else return 1; fi; }
+
+vulkan_usable() {
+  # SAPIEN needs a device with descriptorBindingPartiallyBound (Debian 12's stock Mesa 22.3 lacks it).
+  command -v vulkaninfo >/dev/null 2>&1 || return 1
+  local info
+  info=$(vulkaninfo 2>/dev/null || true)  # captured first: grep -q would SIGPIPE vulkaninfo under pipefail
+  grep -q "descriptorBindingPartiallyBound *= *true" <<<"$info"
+}
+
+setup_system() {
+  if vulkan_usable; then log "vulkan: a usable device is present"; return 0; fi
+  if ! grep -q '^ID=debian' /etc/os-release 2>/dev/null || ! grep -q 'VERSION_CODENAME=bookworm' /etc/os-release; then
+    log "vulkan: no usable device and this is not Debian 12; install a Vulkan driver (Mesa >= 25) yourself"
+    return 0
+  fi
+  if ! as_root true 2>/dev/null; then
+    log "vulkan: no usable device and no root; run as root once to install mesa-vulkan-drivers"; return 0
+  fi
+  local src=/etc/apt/sources.list.d/bookworm-backports.sources
+  if [ ! -f "$src" ]; then
+    log "apt: adding bookworm-backports"
+    as_root tee "$src" >/dev/null <<'SRC'
+Types: deb
+URIs: http://deb.debian.org/debian
+Suites: bookworm-backports
+Components: main
+Signed-By: /usr/share/keyrings/debian-archive-keyring.gpg
+SRC
+  fi
+  log "apt: installing mesa-vulkan-drivers (bookworm-backports), libvulkan1, vulkan-tools"
+  as_root apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq -t bookworm-backports \
+    mesa-vulkan-drivers libvulkan1 vulkan-tools >/dev/null
+  vulkan_usable && log "vulkan: ok" || log "vulkan: still no usable device; simulation tests will fail"
+}
+
+pip_install() {
+  # Hide pip's warnings about configured-but-absent local index folders; keep pip's exit status.
+  "$VENV/bin/python" -m pip --disable-pip-version-check -q install "$@" 2> >(grep -v "^WARNING: Location" >&2)
+}
+
+setup_venv() {
+  if [ ! -x "$VENV/bin/python" ]; then
+    command -v "$PYTHON" >/dev/null || PYTHON=python3
+    log "venv: creating $VENV with $($PYTHON --version)"
+    "$PYTHON" -m venv "$VENV"
+  fi
+  if [ "$TORCH_SPEC" != skip ]; then
+    local want=${TORCH_SPEC#torch==}
+    local have
+    have=$("$VENV/bin/python" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null || true)
+    if [ "$have" != "$want" ]; then log "torch: installing $TORCH_SPEC"; pip_install "$TORCH_SPEC"; fi
+  fi
+  local stamp="$VENV/.tdagger-installed"
+  if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+    log "package: installing tdagger_dist[$EXTRAS] (editable)"
+    pip_install -e ".[$EXTRAS]"
+    touch "$stamp"
+  fi
+  log "ready: $VENV"
+  "$VENV/bin/python" - <<'PY'
+from importlib.metadata import version
+print("[setup] " + ", ".join(f"{p} {version(p)}" for p in ("torch", "mani_skill", "ray", "zarr", "numpy")))
+PY
+}
+
+setup_system
+setup_venv
