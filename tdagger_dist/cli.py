@@ -1,0 +1,119 @@
+"""The ``tdagger`` command: the only place that prints and exits."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("WANDB_MODE", "offline")
+
+
+def _console():  # rich is imported lazily so `tdagger --help` stays fast
+    from rich.console import Console
+
+    return Console(width=None if sys.stdout.isatty() else 140)
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    """List the suite."""
+    from rich.table import Table
+
+    from tdagger_dist.sim import get_task, task_names
+
+    table = Table(title="ID -> OOD task suite")
+    for col in ("task", "kind", "OOD change", "affected phases", "horizon"):
+        table.add_column(col)
+    for name in task_names():
+        spec = get_task(name)
+        table.add_row(name, spec.kind, spec.change, ", ".join(spec.affected_phases), str(spec.max_episode_steps))
+    _console().print(table)
+    return 0
+
+
+def cmd_oracle(args: argparse.Namespace) -> int:
+    """Run the scripted oracle and print success rate and episode lengths."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from tdagger_dist.sim import task_names
+    from tdagger_dist.sim.factory import evaluate_oracle
+
+    from tdagger_dist.sim import get_task
+
+    tasks = task_names() if args.all else [get_task(args.task).name]
+    if args.episodes < 1:
+        raise ValueError(f"--episodes={args.episodes} must be >= 1")
+    conditions = ["id", "ood"] if args.all or args.condition == "both" else [args.condition]
+    jobs = [(t, c) for t in tasks for c in conditions]
+    results = []
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=_console()) as progress:
+        overall = progress.add_task("all", total=len(jobs) * args.episodes) if len(jobs) > 1 else None
+        for task, condition in jobs:
+            bar = progress.add_task(f"{task} [{condition}]", total=args.episodes)
+
+            def tick(_ep: object, bar: int = bar) -> None:
+                progress.advance(bar)
+                if overall is not None:
+                    progress.advance(overall)
+
+            results.append(evaluate_oracle(task, condition, args.episodes, seed=args.seed,
+                                           random_prefix=args.random_prefix, on_episode=tick))
+    table = Table(title=f"Oracle success ({args.episodes} seeds from {args.seed}"
+                        + (f", {args.random_prefix} random actions first" if args.random_prefix else "") + ")")
+    for col in ("task", "condition", "success", "length mean", "length max", "steps/s"):
+        table.add_column(col, justify="right" if col not in ("task", "condition") else "left")
+    for r in results:
+        d = r.as_dict()
+        table.add_row(r.task, r.condition, f"{r.successes}/{r.episodes} ({100 * r.success_rate:.0f}%)",
+                      f"{d['length_mean']:.1f}", str(d["length_max"]), f"{sum(r.lengths) / r.seconds:.0f}")
+    _console().print(table)
+    if args.run_dir:
+        out = Path(args.run_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "oracle.json").write_text(json.dumps([r.as_dict() for r in results], indent=2))
+        _console().print(f"wrote {out / 'oracle.json'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every sub-command."""
+    parser = argparse.ArgumentParser(prog="tdagger", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("tasks", help="list the ID->OOD task suite").set_defaults(func=cmd_tasks)
+    p = sub.add_parser("oracle", help="run the scripted oracle expert")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--task", help="task name (see `tdagger tasks`)")
+    which.add_argument("--all", action="store_true", help="every task, ID and OOD")
+    p.add_argument("--condition", choices=["id", "ood", "both"], default="both")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--random-prefix", type=int, default=0, help="random actions before a fresh oracle takes over")
+    p.add_argument("--run-dir", help="write oracle.json here")
+    p.set_defaults(func=cmd_oracle)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: parse, run, and turn library errors into a message and exit code 2."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,220 @@
+"""Env factory, a numpy-facing task env, snapshot/restore, and the oracle episode runner."""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from tdagger_dist.sim.registry import TaskSpec, check_condition, get_task
+
+#: ManiSkill settings every suite env uses (DESIGN §5): CPU physics, state observations, no renderer.
+SIM_KWARGS = {"obs_mode": "state", "control_mode": "pd_ee_delta_pose", "sim_backend": "cpu", "render_backend": "none"}
+
+
+def _quiet_imports() -> None:
+    os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
+    import torch
+
+    torch.set_num_threads(1)  # single-env CPU sim: more threads only add overhead
+    from mani_skill.utils.logging_utils import logger as ms_logger
+
+    ms_logger.setLevel(logging.ERROR)  # its "no initial pose set for articulation builder" warning is harmless
+
+
+@dataclass
+class Snapshot:
+    """A restorable copy of the env's full state (simulator, controller, task trigger and ``elapsed_steps``)."""
+
+    state: dict[str, Any]
+
+
+class TaskEnv:
+    """One suite variant in one condition: numpy observations (obs_dim,) float32 and actions (7,) float32.
+
+    ``step`` returns ``(obs, success)``; the episode ends at success or at ``spec.max_episode_steps``.
+    """
+
+    def __init__(self, task: str, condition: str) -> None:
+        _quiet_imports()
+        import gymnasium as gym
+
+        import tdagger_dist.sim.envs  # noqa: F401  (registers the suite with ManiSkill)
+
+        self.spec: TaskSpec = get_task(task)
+        self.condition = check_condition(condition)
+        self._env = gym.make(self.spec.env_id, condition=condition, **SIM_KWARGS)
+        self.raw = self._env.unwrapped
+        self.obs_dim = int(self._env.observation_space.shape[-1])
+        self.act_dim = int(self._env.action_space.shape[-1])
+        self.steps = 0
+
+    def reset(self, seed: int) -> np.ndarray:
+        """Reset with an integer seed (deterministic); returns the first observation."""
+        obs, _ = self._env.reset(seed=int(seed))
+        self.steps = 0
+        return self._obs(obs)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Apply one action (7,) in [-1, 1]; returns (observation, success)."""
+        a = np.asarray(action, dtype=np.float32).reshape(self.act_dim)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        obs, _, _, _, info = self._env.step(a)
+        self.steps += 1
+        return self._obs(obs), bool(info["success"][0])
+
+    @property
+    def horizon(self) -> int:
+        """The task's episode limit in env steps."""
+        return self.spec.max_episode_steps
+
+    def observation(self) -> np.ndarray:
+        """The current observation without stepping."""
+        return self._obs(self.raw.get_obs())
+
+    def success(self) -> bool:
+        """Whether the task is solved in the current state."""
+        return bool(self.raw.evaluate()["success"][0])
+
+    def tcp_position(self) -> np.ndarray:
+        """TCP position (3,) in the world frame, metres."""
+        return self.raw.agent.tcp.pose.p.detach().numpy().reshape(3).astype(np.float64)
+
+    def flat_state(self) -> np.ndarray:
+        """The full state as a flat float32 vector (for the store; ``restore_flat`` reads it back)."""
+        return self.raw.get_state().detach().numpy().reshape(-1).astype(np.float32)
+
+    def snapshot(self) -> Snapshot:
+        """Copy of the full state, ``elapsed_steps`` and the stage trigger included."""
+        import torch
+
+        def clone(x: Any) -> Any:
+            return {k: clone(v) for k, v in x.items()} if isinstance(x, dict) else torch.clone(x)
+
+        return Snapshot(state={"sim": clone(self.raw.get_state_dict()), "steps": self.steps})
+
+    def restore(self, snap: Snapshot) -> None:
+        """Return to a :meth:`snapshot`; the same actions then give the identical trajectory."""
+        self.raw.set_state_dict(snap.state["sim"])
+        self.steps = int(snap.state["steps"])
+
+    def close(self) -> None:
+        """Release the simulator."""
+        self._env.close()
+
+    @staticmethod
+    def _obs(obs: Any) -> np.ndarray:
+        return obs.detach().numpy().reshape(-1).astype(np.float32)
+
+
+def make_env(task: str, condition: str) -> TaskEnv:
+    """Build the env of a registered task in a condition (``id`` or ``ood``)."""
+    return TaskEnv(task, condition)
+
+
+@dataclass
+class OracleEpisode:
+    """An oracle-run episode: time-first arrays (T, ...) and the outcome."""
+
+    obs: np.ndarray  # (T, obs_dim) float32, observation before each action
+    action: np.ndarray  # (T, 7) float32
+    phase: list[str] = field(default_factory=list)  # (T,) oracle phase names
+    success: bool = False
+    shift_step: int = -1  # stage-triggered change step (-1: none)
+
+    @property
+    def length(self) -> int:
+        """Number of actions taken."""
+        return int(self.action.shape[0])
+
+
+def run_oracle_episode(env: TaskEnv, seed: int, *, random_prefix: int = 0, rng_seed: int | None = None) -> OracleEpisode:
+    """Reset with ``seed``, optionally take ``random_prefix`` uniform random actions, then let a fresh oracle finish.
+
+    The random prefix is not part of the returned arrays; the oracle stops at success or the episode limit.
+    """
+    from tdagger_dist.sim.oracle import make_oracle
+
+    obs = env.reset(seed)
+    rng = np.random.default_rng(seed if rng_seed is None else rng_seed)
+    success = False
+    for _ in range(random_prefix):
+        obs, success = env.step(rng.uniform(-1, 1, size=env.act_dim).astype(np.float32))
+    oracle = make_oracle(env.spec.family, env.raw)
+    observations, actions, phases = [], [], []
+    while not success and env.steps < env.horizon:
+        action = oracle.act()
+        observations.append(obs)
+        actions.append(action)
+        phases.append(oracle.phase)
+        obs, success = env.step(action)
+    return OracleEpisode(
+        obs=np.asarray(observations, dtype=np.float32).reshape(-1, env.obs_dim),
+        action=np.asarray(actions, dtype=np.float32).reshape(-1, env.act_dim),
+        phase=phases,
+        success=success,
+        shift_step=int(getattr(env.raw, "shift_step", -1)),
+    )
+
+
+@dataclass(frozen=True)
+class OracleSummary:
+    """Oracle success over a block of seeds in one task and condition."""
+
+    task: str
+    condition: str
+    episodes: int
+    successes: int
+    lengths: tuple[int, ...]
+    random_prefix: int
+    seconds: float
+
+    @property
+    def success_rate(self) -> float:
+        """Fraction of successful episodes."""
+        return self.successes / self.episodes
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        lengths = np.asarray(self.lengths)
+        return {
+            "task": self.task, "condition": self.condition, "episodes": self.episodes,
+            "successes": self.successes, "success_rate": self.success_rate, "random_prefix": self.random_prefix,
+            "length_mean": float(lengths.mean()), "length_max": int(lengths.max()), "seconds": self.seconds,
+        }
+
+
+def evaluate_oracle(
+    task: str,
+    condition: str,
+    episodes: int,
+    *,
+    seed: int = 0,
+    random_prefix: int = 0,
+    on_episode: Any = None,
+) -> OracleSummary:
+    """Run the oracle for ``episodes`` seeds ``seed, seed+1, ...``; ``on_episode(ep)`` is called after each one."""
+    import time
+
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    if random_prefix < 0:
+        raise ValueError(f"random_prefix={random_prefix} must be >= 0")
+    env = make_env(task, condition)
+    start = time.perf_counter()
+    successes, lengths = 0, []
+    try:
+        for i in range(episodes):
+            ep = run_oracle_episode(env, seed + i, random_prefix=random_prefix)
+            successes += ep.success
+            lengths.append(ep.length)
+            if on_episode is not None:
+                on_episode(ep)
+    finally:
+        env.close()
+    return OracleSummary(task, condition, episodes, successes, tuple(lengths), random_prefix,
+                         time.perf_counter() - start)

@@ -1,0 +1,200 @@
+"""The ID->OOD suite: registry, disjoint conditions, stage triggers, determinism and snapshots."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tdagger_dist.sim import TASKS, get_task, task_names
+from tdagger_dist.sim.envs import ID_YAW, OOD_YAW
+from tdagger_dist.sim.factory import make_env, run_oracle_episode
+from tdagger_dist.sim.oracle import make_oracle
+from tdagger_dist.sim.registry import check_condition
+
+STATIC = [n for n in task_names() if get_task(n).kind == "static"]
+TRIGGERED = [n for n in task_names() if get_task(n).kind == "stage_triggered"]
+
+
+def test_suite_has_the_eleven_variants():
+    assert len(task_names()) == 11
+    assert len(STATIC) == 8 and len(TRIGGERED) == 3
+    for spec in TASKS.values():
+        assert spec.instruction and spec.affected_phases and spec.max_episode_steps >= 80
+        oracle_phases = {"stack_cube": make_oracle.__globals__["StackCubeOracle"].phases,
+                         "pick_cube": make_oracle.__globals__["PickCubeOracle"].phases,
+                         "stack_pyramid": make_oracle.__globals__["StackPyramidOracle"].phases}[spec.family]
+        assert set(spec.affected_phases) <= set(oracle_phases), spec.name
+
+
+def test_registry_errors_name_the_choices():
+    with pytest.raises(ValueError, match=r"unknown task 'Nope'; choose one of \[.*'StackCube-Red'"):
+        get_task("Nope")
+    with pytest.raises(ValueError, match=r"condition='test' must be one of \('id', 'ood'\)"):
+        check_condition("test")
+    with pytest.raises(ValueError, match="no oracle for family 'x'"):
+        make_oracle("x", None)
+
+
+def _objects(env):
+    raw = env.raw
+    names = [n for n in ("cubeA", "cubeB", "cubeC", "cube", "goal_site") if hasattr(raw, n)]
+    return {n: getattr(raw, n).pose for n in names}
+
+
+def _yaw(q):
+    w, z = float(q[0, 0]), float(q[0, 3])
+    return 2 * math.atan2(z, w)
+
+
+def _initial_descriptor(env):
+    """Everything a static shift may change: object xy, yaw (mod 90 deg), picked-cube size."""
+    out = {}
+    for name, pose in _objects(env).items():
+        out[f"{name}.x"] = float(pose.p[0, 0])
+        out[f"{name}.y"] = float(pose.p[0, 1])
+        if name != "goal_site":
+            out[f"{name}.yaw"] = (_yaw(pose.q) + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    if hasattr(env.raw, "half_a"):
+        out["cubeA.half"] = env.raw.half_a
+    return out
+
+
+def _range(samples, key):
+    vals = [s[key] for s in samples]
+    return min(vals), max(vals)
+
+
+@pytest.mark.parametrize("task", STATIC)
+def test_static_variant_id_and_ood_initial_states_are_disjoint(task, env_cache):
+    samples = {}
+    for condition in ("id", "ood"):
+        env = env_cache(task, condition)
+        samples[condition] = []
+        for seed in range(40):
+            env.reset(seed)
+            samples[condition].append(_initial_descriptor(env))
+    separated = []
+    for key in samples["id"][0]:
+        (ilo, ihi), (olo, ohi) = _range(samples["id"], key), _range(samples["ood"], key)
+        if ihi < olo or ohi < ilo:
+            separated.append(key)
+        # every sample of each condition must lie in the box declared for that condition
+    assert separated, f"{task}: no quantity separates ID from OOD over 40 seeds"
+    env = env_cache(task, "id")
+    for cond in ("id", "ood"):
+        env_c = env_cache(task, cond)
+        for s in samples[cond]:
+            for obj in ("cubeA", "cubeB", "cubeC", "cube", "goal_site"):
+                if f"{obj}.x" in s and obj in env_c.raw.regions:
+                    (x0, y0), (x1, y1) = env_c.raw.region(obj)
+                    assert x0 <= s[f"{obj}.x"] <= x1 and y0 <= s[f"{obj}.y"] <= y1, (task, cond, obj, s)
+    del env
+
+
+def test_yaw_ranges_are_disjoint_modulo_cube_symmetry():
+    # ID [-15, 15] deg and OOD [30, 60] deg stay apart even after folding by 90 deg (60 == -30).
+    def fold(a):
+        return (a + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+    ood = [fold(a) for a in np.linspace(*OOD_YAW, 101)]
+    assert min(abs(a) for a in ood) > ID_YAW[1]
+
+
+def _stage_active(env):
+    raw = env.raw
+    if env.spec.family == "stack_pyramid":
+        return raw.pair_stacked()
+    obj = raw.cubeA if env.spec.family == "stack_cube" else raw.cube
+    return bool(raw.agent.is_grasping(obj)[0])
+
+
+@pytest.mark.parametrize("task", TRIGGERED)
+@pytest.mark.parametrize("condition", ["id", "ood"])
+def test_stage_triggered_change_happens_exactly_when_the_stage_begins(task, condition, env_cache):
+    env = env_cache(task, condition)
+    raw = env.raw
+    for seed in range(2):
+        env.reset(seed)
+        oracle = make_oracle(env.spec.family, raw)
+        moved = getattr(raw, raw.shift_object)
+        first_active, fired_at, jump = None, None, None
+        success = False
+        while not success and env.steps < env.horizon:
+            before = moved.pose.p.clone()
+            _, success = env.step(oracle.act())
+            if first_active is None and _stage_active(env):
+                first_active = env.steps
+            if fired_at is None and raw.shift_fired:
+                fired_at = raw.shift_step
+                jump = (moved.pose.p - before).numpy().reshape(3)
+        assert first_active is not None, "the oracle never reached the affected stage"
+        if condition == "id":
+            assert fired_at is None and raw.shift_step == -1
+        else:
+            assert fired_at == first_active, (fired_at, first_active)
+            np.testing.assert_allclose(jump, raw.shift_offset, atol=0.01)
+        assert success, f"oracle failed {task}/{condition} seed {seed}"
+
+
+def test_reset_with_the_same_seed_is_deterministic(env_cache):
+    env = env_cache("StackPyramid-Red", "id")
+    a = env.reset(123)
+    env.reset(7)
+    b = env.reset(123)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, env.reset(124))
+
+
+@pytest.mark.parametrize("task", ["StackCube-Green-Late", "PickCube-Goal-Late", "StackPyramid-Blue-Late"])
+def test_snapshot_restore_gives_the_identical_trajectory(task, env_cache):
+    env = env_cache(task, "ood")
+    env.reset(5)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+    snap = env.snapshot()
+    steps_at_snap = int(env.raw.elapsed_steps[0])
+    oracle = make_oracle(env.spec.family, env.raw)
+
+    def branch():
+        obs, actions = [], []
+        for _ in range(40):  # long enough to cross the stage trigger
+            a = oracle.act()
+            o, _ = env.step(a)
+            obs.append(o)
+            actions.append(a)
+        return np.array(obs), np.array(actions), env.raw.shift_step
+
+    first = branch()
+    env.restore(snap)
+    assert int(env.raw.elapsed_steps[0]) == steps_at_snap and env.steps == steps_at_snap
+    assert not env.raw.shift_fired
+    second_obs = []
+    for a in first[1]:
+        o, _ = env.step(a)
+        second_obs.append(o)
+    np.testing.assert_array_equal(first[0], np.array(second_obs))
+    assert env.raw.shift_step == first[2]
+
+
+def test_env_rejects_non_finite_actions(env_cache):
+    env = env_cache("PickCube-Goal", "id")
+    env.reset(0)
+    with pytest.raises(ValueError, match="action must be finite"):
+        env.step(np.array([np.nan] * 7, dtype=np.float32))
+
+
+def test_horizon_leaves_room_for_a_late_takeover():
+    # The slowest oracle episode seen (StackPyramid, ~75 steps) must fit after half the horizon has passed.
+    for spec in TASKS.values():
+        worst = {"stack_cube": 40, "pick_cube": 42, "stack_pyramid": 76}[spec.family]
+        assert spec.max_episode_steps >= 2 * worst, spec.name
+
+
+def test_make_env_builds_fresh_envs():
+    env = make_env("PickCube-Yaw", "ood")
+    try:
+        ep = run_oracle_episode(env, 0)
+        assert ep.success and ep.obs.shape == (ep.length, env.obs_dim) and len(ep.phase) == ep.length
+    finally:
+        env.close()

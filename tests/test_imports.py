@@ -1,0 +1,33 @@
+"""The pure packages must not pull in ray (and core not torch or mani_skill): checked in a fresh interpreter."""
+
+import subprocess
+import sys
+
+import pytest
+
+CHECK = """
+import sys, importlib
+for m in {modules!r}:
+    importlib.import_module(m)
+bad = sorted(f for f in {forbidden!r} if f in sys.modules)
+print(",".join(bad))
+"""
+
+
+@pytest.mark.parametrize(
+    ("modules", "forbidden"),
+    [
+        (["tdagger_dist.core"], ["ray", "torch", "mani_skill", "zarr"]),
+        (["tdagger_dist.sim", "tdagger_dist.sim.envs", "tdagger_dist.sim.oracle", "tdagger_dist.sim.factory"], ["ray"]),
+    ],
+)
+def test_pure_packages_do_not_import_forbidden(modules, forbidden):
+    out = subprocess.run([sys.executable, "-c", CHECK.format(modules=modules, forbidden=forbidden)],
+                         capture_output=True, text=True, check=True, timeout=300)
+    assert out.stdout.strip().splitlines()[-1:] in ([], [""]), f"{modules} imported {out.stdout.strip()}"
+
+
+def test_the_check_itself_detects_an_import():
+    out = subprocess.run([sys.executable, "-c", CHECK.format(modules=["json"], forbidden=["json"])],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "json"
