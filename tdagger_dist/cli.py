@@ -41,10 +41,8 @@ def cmd_oracle(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from tdagger_dist.sim import task_names
+    from tdagger_dist.sim import get_task, task_names
     from tdagger_dist.sim.factory import evaluate_oracle
-
-    from tdagger_dist.sim import get_task
 
     tasks = task_names() if args.all else [get_task(args.task).name]
     if args.episodes < 1:
@@ -52,8 +50,13 @@ def cmd_oracle(args: argparse.Namespace) -> int:
     conditions = ["id", "ood"] if args.all or args.condition == "both" else [args.condition]
     jobs = [(t, c) for t in tasks for c in conditions]
     results = []
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=_console()) as progress:
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=_console(),
+    ) as progress:
         overall = progress.add_task("all", total=len(jobs) * args.episodes) if len(jobs) > 1 else None
         for task, condition in jobs:
             bar = progress.add_task(f"{task} [{condition}]", total=args.episodes)
@@ -63,16 +66,33 @@ def cmd_oracle(args: argparse.Namespace) -> int:
                 if overall is not None:
                     progress.advance(overall)
 
-            results.append(evaluate_oracle(task, condition, args.episodes, seed=args.seed,
-                                           random_prefix=args.random_prefix, on_episode=tick))
-    table = Table(title=f"Oracle success ({args.episodes} seeds from {args.seed}"
-                        + (f", {args.random_prefix} random actions first" if args.random_prefix else "") + ")")
+            results.append(
+                evaluate_oracle(
+                    task,
+                    condition,
+                    args.episodes,
+                    seed=args.seed,
+                    random_prefix=args.random_prefix,
+                    on_episode=tick,
+                )
+            )
+    table = Table(
+        title=f"Oracle success ({args.episodes} seeds from {args.seed}"
+        + (f", {args.random_prefix} random actions first" if args.random_prefix else "")
+        + ")"
+    )
     for col in ("task", "condition", "success", "length mean", "length max", "steps/s"):
         table.add_column(col, justify="right" if col not in ("task", "condition") else "left")
     for r in results:
         d = r.as_dict()
-        table.add_row(r.task, r.condition, f"{r.successes}/{r.episodes} ({100 * r.success_rate:.0f}%)",
-                      f"{d['length_mean']:.1f}", str(d["length_max"]), f"{sum(r.lengths) / r.seconds:.0f}")
+        table.add_row(
+            r.task,
+            r.condition,
+            f"{r.successes}/{r.episodes} ({100 * r.success_rate:.0f}%)",
+            f"{d['length_mean']:.1f}",
+            str(d["length_max"]),
+            f"{sum(r.lengths) / r.seconds:.0f}",
+        )
     _console().print(table)
     if args.run_dir:
         out = Path(args.run_dir)
@@ -104,7 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: parse, run, and turn library errors into a message and exit code 2."""
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     try:
         return int(args.func(args))
     except ValueError as err:

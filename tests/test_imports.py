@@ -18,16 +18,33 @@ print(",".join(bad))
     ("modules", "forbidden"),
     [
         (["tdagger_dist.core"], ["ray", "torch", "mani_skill", "zarr"]),
-        (["tdagger_dist.sim", "tdagger_dist.sim.envs", "tdagger_dist.sim.oracle", "tdagger_dist.sim.factory"], ["ray"]),
+        (
+            [
+                "tdagger_dist.sim",
+                "tdagger_dist.sim.envs",
+                "tdagger_dist.sim.oracle",
+                "tdagger_dist.sim.factory",
+            ],
+            ["ray"],
+        ),
     ],
 )
 def test_pure_packages_do_not_import_forbidden(modules, forbidden):
-    out = subprocess.run([sys.executable, "-c", CHECK.format(modules=modules, forbidden=forbidden)],
-                         capture_output=True, text=True, check=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", CHECK.format(modules=modules, forbidden=forbidden)],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
     assert out.stdout.strip().splitlines()[-1:] in ([], [""]), f"{modules} imported {out.stdout.strip()}"
 
 
 def test_the_check_itself_detects_an_import():
-    out = subprocess.run([sys.executable, "-c", CHECK.format(modules=["json"], forbidden=["json"])],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CHECK.format(modules=["json"], forbidden=["json"])],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert out.stdout.strip() == "json"

@@ -58,7 +58,7 @@ class BridgePCA:
     @property
     def dim(self) -> int:
         """Feature dimension d of the fitted subspace."""
-        return self._fitted()[0].shape[0]
+        return int(self._fitted()[0].shape[0])
 
     def _fitted(self) -> tuple[FloatArray, FloatArray]:
         if self.mean_ is None or self.components_ is None:

@@ -186,7 +186,11 @@ class SuiteStackCubeEnv(SuiteEnvMixin, StackCubeEnv):
         self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
         self.cubeA = actors.build_cube(
-            self.scene, half_size=self.half_a, color=[1, 0, 0, 1], name="cubeA", initial_pose=sapien.Pose(p=[0, 0, 0.1])
+            self.scene,
+            half_size=self.half_a,
+            color=[1, 0, 0, 1],
+            name="cubeA",
+            initial_pose=sapien.Pose(p=[0, 0, 0.1]),
         )
         self.cubeB = actors.build_cube(
             self.scene,
@@ -230,9 +234,16 @@ _SC_INSTR = "pick up the red cube and stack it on the green cube"
 
 
 @suite_variant(
-    TaskSpec("StackCube-Red", "stack_cube", "TD-StackCube-Red-v1", _SC_INSTR, "static",
-             "red (picked) cube spawns 14 cm nearer the robot (x shifted by -0.14 m)",
-             _SC_PHASES_EARLY, 100)
+    TaskSpec(
+        "StackCube-Red",
+        "stack_cube",
+        "TD-StackCube-Red-v1",
+        _SC_INSTR,
+        "static",
+        "red (picked) cube spawns 14 cm nearer the robot (x shifted by -0.14 m)",
+        _SC_PHASES_EARLY,
+        100,
+    )
 )
 class StackCubeRedEnv(SuiteStackCubeEnv):
     """StackCube, OOD: the picked cube's spawn region shifted (affects reach/grasp)."""
@@ -244,8 +255,16 @@ class StackCubeRedEnv(SuiteStackCubeEnv):
 
 
 @suite_variant(
-    TaskSpec("StackCube-Green", "stack_cube", "TD-StackCube-Green-v1", _SC_INSTR, "static",
-             "green (target) cube spawns 15 cm further out (y shifted by +0.15 m)", _SC_PHASES_LATE, 100)
+    TaskSpec(
+        "StackCube-Green",
+        "stack_cube",
+        "TD-StackCube-Green-v1",
+        _SC_INSTR,
+        "static",
+        "green (target) cube spawns 15 cm further out (y shifted by +0.15 m)",
+        _SC_PHASES_LATE,
+        100,
+    )
 )
 class StackCubeGreenEnv(SuiteStackCubeEnv):
     """StackCube, OOD: the target cube's spawn region shifted (affects transport/place)."""
@@ -257,8 +276,16 @@ class StackCubeGreenEnv(SuiteStackCubeEnv):
 
 
 @suite_variant(
-    TaskSpec("StackCube-Size", "stack_cube", "TD-StackCube-Size-v1", _SC_INSTR, "static",
-             "red cube is 2.8 cm instead of 4 cm wide (identity)", ("descend", "grasp", "lower", "release"), 100)
+    TaskSpec(
+        "StackCube-Size",
+        "stack_cube",
+        "TD-StackCube-Size-v1",
+        _SC_INSTR,
+        "static",
+        "red cube is 2.8 cm instead of 4 cm wide (identity)",
+        ("descend", "grasp", "lower", "release"),
+        100,
+    )
 )
 class StackCubeSizeEnv(SuiteStackCubeEnv):
     """StackCube, OOD: the picked cube's size changed (affects grasp and placement height)."""
@@ -267,8 +294,16 @@ class StackCubeSizeEnv(SuiteStackCubeEnv):
 
 
 @suite_variant(
-    TaskSpec("StackCube-Green-Late", "stack_cube", "TD-StackCube-Green-Late-v1", _SC_INSTR, "stage_triggered",
-             "green cube moves 12 cm (y +0.12 m) the moment the red cube is first grasped", _SC_PHASES_LATE, 100)
+    TaskSpec(
+        "StackCube-Green-Late",
+        "stack_cube",
+        "TD-StackCube-Green-Late-v1",
+        _SC_INSTR,
+        "stage_triggered",
+        "green cube moves 12 cm (y +0.12 m) the moment the red cube is first grasped",
+        _SC_PHASES_LATE,
+        100,
+    )
 )
 class StackCubeGreenLateEnv(SuiteStackCubeEnv):
     """StackCube, OOD: the target cube moves when the picked cube is first grasped (affects place)."""
@@ -316,8 +351,16 @@ _PC_INSTR = "pick up the red cube and move it to the green goal"
 
 
 @suite_variant(
-    TaskSpec("PickCube-Goal", "pick_cube", "TD-PickCube-Goal-v1", _PC_INSTR, "static",
-             "goal region shifted 20 cm (y +0.20 m)", ("transport",), 80)
+    TaskSpec(
+        "PickCube-Goal",
+        "pick_cube",
+        "TD-PickCube-Goal-v1",
+        _PC_INSTR,
+        "static",
+        "goal region shifted 20 cm (y +0.20 m)",
+        ("transport",),
+        80,
+    )
 )
 class PickCubeGoalEnv(SuitePickCubeEnv):
     """PickCube, OOD: the goal region shifted (affects transport)."""
@@ -329,8 +372,16 @@ class PickCubeGoalEnv(SuitePickCubeEnv):
 
 
 @suite_variant(
-    TaskSpec("PickCube-Yaw", "pick_cube", "TD-PickCube-Yaw-v1", _PC_INSTR, "static",
-             "cube yaw in [30, 60] deg instead of [-15, 15] deg (pose)", ("reach", "descend", "grasp"), 80)
+    TaskSpec(
+        "PickCube-Yaw",
+        "pick_cube",
+        "TD-PickCube-Yaw-v1",
+        _PC_INSTR,
+        "static",
+        "cube yaw in [30, 60] deg instead of [-15, 15] deg (pose)",
+        ("reach", "descend", "grasp"),
+        80,
+    )
 )
 class PickCubeYawEnv(SuitePickCubeEnv):
     """PickCube, OOD: the cube's yaw outside the ID range (affects grasp)."""
@@ -339,8 +390,16 @@ class PickCubeYawEnv(SuitePickCubeEnv):
 
 
 @suite_variant(
-    TaskSpec("PickCube-Goal-Late", "pick_cube", "TD-PickCube-Goal-Late-v1", _PC_INSTR, "stage_triggered",
-             "goal moves 20 cm (y +0.20 m) the moment the cube is first grasped", ("transport",), 80)
+    TaskSpec(
+        "PickCube-Goal-Late",
+        "pick_cube",
+        "TD-PickCube-Goal-Late-v1",
+        _PC_INSTR,
+        "stage_triggered",
+        "goal moves 20 cm (y +0.20 m) the moment the cube is first grasped",
+        ("transport",),
+        80,
+    )
 )
 class PickCubeGoalLateEnv(SuitePickCubeEnv):
     """PickCube, OOD: the goal moves when the cube is first grasped (affects transport)."""
@@ -398,8 +457,16 @@ _SP_INSTR = "put the red cube next to the green cube and stack the blue cube on 
 
 
 @suite_variant(
-    TaskSpec("StackPyramid-Red", "stack_pyramid", "TD-StackPyramid-Red-v1", _SP_INSTR, "static",
-             "red cube spawns 17 cm nearer the robot (x -0.17 m)", ("reach_a", "grasp_a"), 200)
+    TaskSpec(
+        "StackPyramid-Red",
+        "stack_pyramid",
+        "TD-StackPyramid-Red-v1",
+        _SP_INSTR,
+        "static",
+        "red cube spawns 17 cm nearer the robot (x -0.17 m)",
+        ("reach_a", "grasp_a"),
+        200,
+    )
 )
 class StackPyramidRedEnv(SuiteStackPyramidEnv):
     """StackPyramid, OOD: red cube region shifted (stage 1)."""
@@ -411,8 +478,16 @@ class StackPyramidRedEnv(SuiteStackPyramidEnv):
 
 
 @suite_variant(
-    TaskSpec("StackPyramid-Green", "stack_pyramid", "TD-StackPyramid-Green-v1", _SP_INSTR, "static",
-             "green cube spawns 12 cm towards the blue one (y +0.12 m)", ("place_a",), 200)
+    TaskSpec(
+        "StackPyramid-Green",
+        "stack_pyramid",
+        "TD-StackPyramid-Green-v1",
+        _SP_INSTR,
+        "static",
+        "green cube spawns 12 cm towards the blue one (y +0.12 m)",
+        ("place_a",),
+        200,
+    )
 )
 class StackPyramidGreenEnv(SuiteStackPyramidEnv):
     """StackPyramid, OOD: green cube region shifted (stage 2)."""
@@ -424,8 +499,16 @@ class StackPyramidGreenEnv(SuiteStackPyramidEnv):
 
 
 @suite_variant(
-    TaskSpec("StackPyramid-Blue", "stack_pyramid", "TD-StackPyramid-Blue-v1", _SP_INSTR, "static",
-             "blue cube spawns 17 cm nearer the robot (x -0.17 m)", ("reach_c", "grasp_c", "place_c"), 200)
+    TaskSpec(
+        "StackPyramid-Blue",
+        "stack_pyramid",
+        "TD-StackPyramid-Blue-v1",
+        _SP_INSTR,
+        "static",
+        "blue cube spawns 17 cm nearer the robot (x -0.17 m)",
+        ("reach_c", "grasp_c", "place_c"),
+        200,
+    )
 )
 class StackPyramidBlueEnv(SuiteStackPyramidEnv):
     """StackPyramid, OOD: blue cube region shifted (stage 3)."""
@@ -437,9 +520,16 @@ class StackPyramidBlueEnv(SuiteStackPyramidEnv):
 
 
 @suite_variant(
-    TaskSpec("StackPyramid-Blue-Late", "stack_pyramid", "TD-StackPyramid-Blue-Late-v1", _SP_INSTR,
-             "stage_triggered", "blue cube moves 15 cm (x -0.15 m) when the red-green pair completes",
-             ("reach_c", "grasp_c", "place_c"), 200)
+    TaskSpec(
+        "StackPyramid-Blue-Late",
+        "stack_pyramid",
+        "TD-StackPyramid-Blue-Late-v1",
+        _SP_INSTR,
+        "stage_triggered",
+        "blue cube moves 15 cm (x -0.15 m) when the red-green pair completes",
+        ("reach_c", "grasp_c", "place_c"),
+        200,
+    )
 )
 class StackPyramidBlueLateEnv(SuiteStackPyramidEnv):
     """StackPyramid, OOD: the last cube moves when the second stage completes (stage 3)."""

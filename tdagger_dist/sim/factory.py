@@ -12,7 +12,12 @@ import numpy as np
 from tdagger_dist.sim.registry import TaskSpec, check_condition, get_task
 
 #: ManiSkill settings every suite env uses (DESIGN §5): CPU physics, state observations, no renderer.
-SIM_KWARGS = {"obs_mode": "state", "control_mode": "pd_ee_delta_pose", "sim_backend": "cpu", "render_backend": "none"}
+SIM_KWARGS = {
+    "obs_mode": "state",
+    "control_mode": "pd_ee_delta_pose",
+    "sim_backend": "cpu",
+    "render_backend": "none",
+}
 
 
 def _quiet_imports() -> None:
@@ -36,9 +41,18 @@ class TaskEnv:
     """One suite variant in one condition: numpy observations (obs_dim,) float32 and actions (7,) float32.
 
     ``step`` returns ``(obs, success)``; the episode ends at success or at ``spec.max_episode_steps``.
+
+    Determinism: a reset with the same seed gives the identical initial state, and an episode is bit-identical
+    for the same seed, actions *and* episode history (a fresh env, or the same sequence of episodes). PhysX keeps
+    contact-pair data across resets that no state dict holds, so after a different history the same seed diverged
+    at the first grasp (measured: 1e-2 in observations). ``fresh_scene_each_reset=True`` rebuilds the scene on every
+    reset (about 0.25 s here instead of 4 ms) and makes every episode history-independent. Branches restored from
+    one snapshot one after another are bit-identical; with a different episode run in between, or against the
+    live branch that continued from the snapshot point, they match only until the first new contact (measured:
+    the grasp step), for the same reason.
     """
 
-    def __init__(self, task: str, condition: str) -> None:
+    def __init__(self, task: str, condition: str, *, fresh_scene_each_reset: bool = False) -> None:
         _quiet_imports()
         import gymnasium as gym
 
@@ -51,12 +65,14 @@ class TaskEnv:
         self.obs_dim = int(self._env.observation_space.shape[-1])
         self.act_dim = int(self._env.action_space.shape[-1])
         self.steps = 0
+        self.fresh_scene_each_reset = fresh_scene_each_reset
 
     def reset(self, seed: int) -> np.ndarray:
         """Reset with an integer seed (deterministic); returns the first observation."""
-        obs, _ = self._env.reset(seed=int(seed))
+        options = {"reconfigure": True} if self.fresh_scene_each_reset else None
+        self._env.reset(seed=int(seed), options=options)
         self.steps = 0
-        return self._obs(obs)
+        return self.observation()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
         """Apply one action (7,) in [-1, 1]; returns (observation, success)."""
@@ -98,7 +114,7 @@ class TaskEnv:
         return Snapshot(state={"sim": clone(self.raw.get_state_dict()), "steps": self.steps})
 
     def restore(self, snap: Snapshot) -> None:
-        """Return to a :meth:`snapshot`; the same actions then give the identical trajectory."""
+        """Return to a :meth:`snapshot`; every restore followed by the same actions gives the same trajectory."""
         self.raw.set_state_dict(snap.state["sim"])
         self.steps = int(snap.state["steps"])
 
@@ -111,9 +127,9 @@ class TaskEnv:
         return obs.detach().numpy().reshape(-1).astype(np.float32)
 
 
-def make_env(task: str, condition: str) -> TaskEnv:
-    """Build the env of a registered task in a condition (``id`` or ``ood``)."""
-    return TaskEnv(task, condition)
+def make_env(task: str, condition: str, *, fresh_scene_each_reset: bool = False) -> TaskEnv:
+    """Build the env of a registered task in a condition (``id`` or ``ood``); see :class:`TaskEnv`."""
+    return TaskEnv(task, condition, fresh_scene_each_reset=fresh_scene_each_reset)
 
 
 @dataclass
@@ -132,7 +148,9 @@ class OracleEpisode:
         return int(self.action.shape[0])
 
 
-def run_oracle_episode(env: TaskEnv, seed: int, *, random_prefix: int = 0, rng_seed: int | None = None) -> OracleEpisode:
+def run_oracle_episode(
+    env: TaskEnv, seed: int, *, random_prefix: int = 0, rng_seed: int | None = None
+) -> OracleEpisode:
     """Reset with ``seed``, optionally take ``random_prefix`` uniform random actions, then let a fresh oracle finish.
 
     The random prefix is not part of the returned arrays; the oracle stops at success or the episode limit.
@@ -182,9 +200,15 @@ class OracleSummary:
         """JSON-ready summary."""
         lengths = np.asarray(self.lengths)
         return {
-            "task": self.task, "condition": self.condition, "episodes": self.episodes,
-            "successes": self.successes, "success_rate": self.success_rate, "random_prefix": self.random_prefix,
-            "length_mean": float(lengths.mean()), "length_max": int(lengths.max()), "seconds": self.seconds,
+            "task": self.task,
+            "condition": self.condition,
+            "episodes": self.episodes,
+            "successes": self.successes,
+            "success_rate": self.success_rate,
+            "random_prefix": self.random_prefix,
+            "length_mean": float(lengths.mean()),
+            "length_max": int(lengths.max()),
+            "seconds": self.seconds,
         }
 
 
@@ -216,5 +240,6 @@ def evaluate_oracle(
                 on_episode(ep)
     finally:
         env.close()
-    return OracleSummary(task, condition, episodes, successes, tuple(lengths), random_prefix,
-                         time.perf_counter() - start)
+    return OracleSummary(
+        task, condition, episodes, successes, tuple(lengths), random_prefix, time.perf_counter() - start
+    )

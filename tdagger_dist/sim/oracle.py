@@ -140,8 +140,9 @@ class Oracle:
         tcp, tcp_yaw, finger_q = self._common()
         grasped = bool(self.env.agent.is_grasping(obj)[0])
         place_yaw = None if align_to is None else _yaw(align_to.pose.q)
-        return PickPlaceState(tcp, tcp_yaw, finger_q, _np(obj.pose.p), _yaw(obj.pose.q), grasped, place, release,
-                              place_yaw)
+        return PickPlaceState(
+            tcp, tcp_yaw, finger_q, _np(obj.pose.p), _yaw(obj.pose.q), grasped, place, release, place_yaw
+        )
 
     def act(self) -> np.ndarray:
         """The oracle's action (7,) float32 at the current state; sets :attr:`phase`."""
@@ -184,8 +185,13 @@ class StackPyramidOracle(Oracle):
 
     phases = ("reach_a", "grasp_a", "place_a", "reach_c", "grasp_c", "place_c", "retreat")
     _stage_names = {
-        "reach": "reach", "descend": "grasp", "grasp": "grasp", "lift": "place", "transport": "place",
-        "lower": "place", "release": "place",
+        "reach": "reach",
+        "descend": "grasp",
+        "grasp": "grasp",
+        "lift": "place",
+        "transport": "place",
+        "lower": "place",
+        "release": "place",
     }
 
     def _act(self) -> tuple[np.ndarray, str]:
@@ -193,9 +199,7 @@ class StackPyramidOracle(Oracle):
         a, b = _np(env.cubeA.pose.p), _np(env.cubeB.pose.p)
         slot = np.array([b[0] + PYRAMID_SLOT_OFFSET[0], b[1] + PYRAMID_SLOT_OFFSET[1], 0.02])
         holding_a = bool(env.agent.is_grasping(env.cubeA)[0])
-        pair_done = (
-            float(np.linalg.norm(a[:2] - slot[:2])) <= 0.015 and abs(a[2] - 0.02) <= 0.01 and not holding_a
-        )
+        pair_done = float(np.linalg.norm(a[:2] - slot[:2])) <= 0.015 and abs(a[2] - 0.02) <= 0.01 and not holding_a
         if not pair_done:
             action, phase = pick_place_action(self._skill(env.cubeA, slot, release=True, align_to=env.cubeB))
             return action, f"{self._stage_names.get(phase, 'reach')}_a" if phase != "retreat" else "place_a"

@@ -80,7 +80,10 @@ def test_score_invariant_to_translation_and_rotation(z, shift, seed):
 
 
 @settings(max_examples=40, deadline=None)
-@given(z=arrays(np.float64, (10, 4), elements=st.floats(-1e3, 1e3)), q=arrays(np.float64, (3, 4), elements=st.floats(-1e3, 1e3)))
+@given(
+    z=arrays(np.float64, (10, 4), elements=st.floats(-1e3, 1e3)),
+    q=arrays(np.float64, (3, 4), elements=st.floats(-1e3, 1e3)),
+)
 def test_batch_and_single_scores_agree(z, q):
     gate = BridgePCA(rank=1).fit(z)
     batch = gate.score_batch(q)
@@ -90,8 +93,12 @@ def test_batch_and_single_scores_agree(z, q):
 
 @pytest.mark.parametrize(
     ("rank", "shape", "match"),
-    [(0, (5, 3), r"rank=0 must be an integer >= 1"), (3, (5, 3), r"rank=3 must be < min\(N=5, d=3\)"),
-     (4, (4, 10), r"rank=4 must be < min\(N=4, d=10\)"), (1.5, (5, 3), r"rank=1.5")],
+    [
+        (0, (5, 3), r"rank=0 must be an integer >= 1"),
+        (3, (5, 3), r"rank=3 must be < min\(N=5, d=3\)"),
+        (4, (4, 10), r"rank=4 must be < min\(N=4, d=10\)"),
+        (1.5, (5, 3), r"rank=1.5"),
+    ],
 )
 def test_rank_errors(rank, shape, match):
     with pytest.raises(ValueError, match=match):

@@ -76,7 +76,10 @@ def test_update_is_multiplicative_exponential():
 
 def test_timing_cue_table():
     assert [timing_cue(c, u) for c, u in [(True, True), (True, False), (False, True), (False, False)]] == [
-        1, 1, -1, 0,
+        1,
+        1,
+        -1,
+        0,
     ]
 
 

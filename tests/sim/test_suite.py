@@ -20,9 +20,11 @@ def test_suite_has_the_eleven_variants():
     assert len(STATIC) == 8 and len(TRIGGERED) == 3
     for spec in TASKS.values():
         assert spec.instruction and spec.affected_phases and spec.max_episode_steps >= 80
-        oracle_phases = {"stack_cube": make_oracle.__globals__["StackCubeOracle"].phases,
-                         "pick_cube": make_oracle.__globals__["PickCubeOracle"].phases,
-                         "stack_pyramid": make_oracle.__globals__["StackPyramidOracle"].phases}[spec.family]
+        oracle_phases = {
+            "stack_cube": make_oracle.__globals__["StackCubeOracle"].phases,
+            "pick_cube": make_oracle.__globals__["PickCubeOracle"].phases,
+            "stack_pyramid": make_oracle.__globals__["StackPyramidOracle"].phases,
+        }[spec.family]
         assert set(spec.affected_phases) <= set(oracle_phases), spec.name
 
 
@@ -53,7 +55,8 @@ def _initial_descriptor(env):
         out[f"{name}.x"] = float(pose.p[0, 0])
         out[f"{name}.y"] = float(pose.p[0, 1])
         if name != "goal_site":
-            out[f"{name}.yaw"] = (_yaw(pose.q) + math.pi / 4) % (math.pi / 2) - math.pi / 4
+            # distance from the nearest cube-symmetric yaw (90 deg period), in [0, 45] deg
+            out[f"{name}.yaw"] = abs((_yaw(pose.q) + math.pi / 4) % (math.pi / 2) - math.pi / 4)
     if hasattr(env.raw, "half_a"):
         out["cubeA.half"] = env.raw.half_a
     return out
@@ -155,26 +158,41 @@ def test_snapshot_restore_gives_the_identical_trajectory(task, env_cache):
     snap = env.snapshot()
     steps_at_snap = int(env.raw.elapsed_steps[0])
     oracle = make_oracle(env.spec.family, env.raw)
+    actions = []
+    for _ in range(45):  # long enough to cross the stage trigger
+        actions.append(oracle.act())
+        env.step(actions[-1])
+    assert int(env.raw.elapsed_steps[0]) == steps_at_snap + 45
 
     def branch():
-        obs, actions = [], []
-        for _ in range(40):  # long enough to cross the stage trigger
-            a = oracle.act()
-            o, _ = env.step(a)
-            obs.append(o)
-            actions.append(a)
-        return np.array(obs), np.array(actions), env.raw.shift_step
+        env.restore(snap)
+        assert int(env.raw.elapsed_steps[0]) == steps_at_snap and env.steps == steps_at_snap
+        assert not env.raw.shift_fired
+        return np.array([env.step(a)[0] for a in actions]), env.raw.shift_step
 
-    first = branch()
-    env.restore(snap)
-    assert int(env.raw.elapsed_steps[0]) == steps_at_snap and env.steps == steps_at_snap
-    assert not env.raw.shift_fired
-    second_obs = []
-    for a in first[1]:
-        o, _ = env.step(a)
-        second_obs.append(o)
-    np.testing.assert_array_equal(first[0], np.array(second_obs))
-    assert env.raw.shift_step == first[2]
+    first, fired_at = branch()
+    second, fired_again = branch()
+    np.testing.assert_array_equal(first, second)
+    assert fired_at == fired_again and fired_at > steps_at_snap  # the trigger state is part of the snapshot
+
+
+@pytest.mark.parametrize("fresh", [False, True])
+def test_same_seed_same_trajectory(fresh):
+    """Same seed and history: identical. With a fresh scene per reset: identical after any history too."""
+    env = make_env("StackCube-Red", "id", fresh_scene_each_reset=fresh)
+    other = make_env("StackCube-Red", "id", fresh_scene_each_reset=fresh)
+    try:
+        a = run_oracle_episode(env, 5)
+        b = run_oracle_episode(other, 5)
+        np.testing.assert_array_equal(a.obs, b.obs)  # fresh envs, same history
+        if fresh:
+            run_oracle_episode(env, 6)
+            c = run_oracle_episode(env, 5)
+            np.testing.assert_array_equal(a.obs, c.obs)
+            np.testing.assert_array_equal(a.action, c.action)
+    finally:
+        env.close()
+        other.close()
 
 
 def test_env_rejects_non_finite_actions(env_cache):
@@ -184,11 +202,21 @@ def test_env_rejects_non_finite_actions(env_cache):
         env.step(np.array([np.nan] * 7, dtype=np.float32))
 
 
-def test_horizon_leaves_room_for_a_late_takeover():
-    # The slowest oracle episode seen (StackPyramid, ~75 steps) must fit after half the horizon has passed.
-    for spec in TASKS.values():
-        worst = {"stack_cube": 40, "pick_cube": 42, "stack_pyramid": 76}[spec.family]
-        assert spec.max_episode_steps >= 2 * worst, spec.name
+@pytest.mark.parametrize("task", ["StackCube-Green-Late", "PickCube-Goal-Late", "StackPyramid-Blue-Late"])
+def test_horizon_leaves_room_for_a_late_takeover(task, env_cache):
+    """A fresh oracle taking over halfway through the horizon (after small random actions) still finishes."""
+    env = env_cache(task, "ood")
+    ok = 0
+    for seed in range(3000, 3003):
+        env.reset(seed)
+        rng = np.random.default_rng(seed)
+        for _ in range(env.horizon // 2):
+            env.step((0.3 * rng.uniform(-1, 1, 7)).astype(np.float32))
+        oracle, success = make_oracle(env.spec.family, env.raw), False
+        while not success and env.steps < env.horizon:
+            _, success = env.step(oracle.act())
+        ok += success
+    assert ok >= 2, f"{task}: {ok}/3 late takeovers finished within the horizon"
 
 
 def test_make_env_builds_fresh_envs():
