@@ -102,6 +102,57 @@ def cmd_oracle(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demos(args: argparse.Namespace) -> int:
+    """Collect oracle ID demonstrations into a store (created when absent)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from tdagger_dist.sim import get_task
+    from tdagger_dist.sim.demos import DEMO_SEED_BASE, collect_oracle_demos
+    from tdagger_dist.sim.factory import make_env
+    from tdagger_dist.storage import EpisodeStore
+
+    spec = get_task(args.task)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes={args.episodes} must be >= 1")
+    out = Path(args.out)
+    if (out / "zarr.json").exists():
+        store = EpisodeStore.open(out, mode="a")
+    else:
+        probe = make_env(spec.name, args.condition)
+        probe.reset(0)
+        dims = {"obs_dim": probe.obs_dim, "act_dim": probe.act_dim, "state_dim": int(probe.flat_state().shape[0])}
+        probe.close()
+        store = EpisodeStore.create(out, **dims)
+    source = "id_demo" if args.condition == "id" else "offline_bc"
+    stored = duplicates = 0
+    with (
+        store,
+        Progress(
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=_console()
+        ) as progress,
+    ):
+        bar = progress.add_task(f"{spec.name} [{args.condition}] demos", total=args.episodes)
+        demos = collect_oracle_demos(
+            spec.name,
+            args.condition,
+            args.episodes,
+            campaign_id=f"demos-{args.condition}",
+            seed=DEMO_SEED_BASE + args.seed,
+            source=source,
+        )
+        for episode in demos:
+            result = store.add_episode(episode)
+            stored += result.stored
+            duplicates += result.status == "duplicate"
+            progress.advance(bar)
+        n_steps, n_episodes = store.n_steps, store.n_episodes
+    _console().print(
+        f"{stored} new {source} episodes ({duplicates} already stored) -> {out}: "
+        f"{n_episodes} episodes, {n_steps} steps in the store"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="tdagger", description=__doc__)
@@ -118,6 +169,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--random-prefix", type=int, default=0, help="random actions before a fresh oracle takes over")
     p.add_argument("--run-dir", help="write oracle.json here")
     p.set_defaults(func=cmd_oracle)
+    p = sub.add_parser("demos", help="collect oracle demonstrations into an episode store")
+    p.add_argument("--task", required=True, help="task name (see `tdagger tasks`)")
+    p.add_argument(
+        "--condition",
+        choices=["id", "ood"],
+        default="id",
+        help="id: ID demos for behaviour cloning; ood: full OOD demos (the Offline BC baseline)",
+    )
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0, help="seed offset (demo seeds start at 1,000,000)")
+    p.add_argument("--out", required=True, help="store directory (created when absent)")
+    p.set_defaults(func=cmd_demos)
     return parser
 
 

@@ -141,6 +141,8 @@ class OracleEpisode:
     phase: list[str] = field(default_factory=list)  # (T,) oracle phase names
     success: bool = False
     shift_step: int = -1  # stage-triggered change step (-1: none)
+    env_state: np.ndarray | None = None  # (T, state_dim) float32 flat state before each action, if recorded
+    phase_id: np.ndarray | None = None  # (T,) int8 index of each phase in the oracle's ``phases``
 
     @property
     def length(self) -> int:
@@ -149,11 +151,12 @@ class OracleEpisode:
 
 
 def run_oracle_episode(
-    env: TaskEnv, seed: int, *, random_prefix: int = 0, rng_seed: int | None = None
+    env: TaskEnv, seed: int, *, random_prefix: int = 0, rng_seed: int | None = None, record_state: bool = False
 ) -> OracleEpisode:
     """Reset with ``seed``, optionally take ``random_prefix`` uniform random actions, then let a fresh oracle finish.
 
     The random prefix is not part of the returned arrays; the oracle stops at success or the episode limit.
+    ``record_state`` also records the flat simulator state before each action (for the store).
     """
     from tdagger_dist.sim.oracle import make_oracle
 
@@ -163,8 +166,10 @@ def run_oracle_episode(
     for _ in range(random_prefix):
         obs, success = env.step(rng.uniform(-1, 1, size=env.act_dim).astype(np.float32))
     oracle = make_oracle(env.spec.family, env.raw)
-    observations, actions, phases = [], [], []
+    observations, actions, phases, states = [], [], [], []
     while not success and env.steps < env.horizon:
+        if record_state:
+            states.append(env.flat_state())
         action = oracle.act()
         observations.append(obs)
         actions.append(action)
@@ -176,6 +181,8 @@ def run_oracle_episode(
         phase=phases,
         success=success,
         shift_step=int(getattr(env.raw, "shift_step", -1)),
+        env_state=np.asarray(states, dtype=np.float32) if record_state else None,
+        phase_id=np.array([oracle.phases.index(p) for p in phases], dtype=np.int8),
     )
 
 

@@ -1,0 +1,11 @@
+"""Zarr storage: the crash-safe ``EpisodeStore`` (the only code knowing the layout), sampler and exports."""
+
+from tdagger_dist.storage.store import (
+    SCHEMA_VERSION,
+    CommitResult,
+    EpisodeStore,
+    StoreLockedError,
+    StoreReadOnlyError,
+)
+
+__all__ = ["SCHEMA_VERSION", "CommitResult", "EpisodeStore", "StoreLockedError", "StoreReadOnlyError"]

@@ -1,0 +1,771 @@
+"""The crash-safe Zarr episode store with exact expert-action budget accounting (DESIGN §4).
+
+``EpisodeStore`` is the only code that knows the on-disk layout; everything else reads and writes episodes
+through it. See the class docstring for the tree and the crash-safety argument.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import copy
+import fcntl
+import json
+import logging
+import math
+import os
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, Literal
+
+import numpy as np
+import zarr
+from numpy.typing import NDArray
+from zarr.core.sync import sync
+from zarr.storage import LocalStore
+
+from tdagger_dist.core.budget import BudgetDecision, BudgetLedger, BudgetPolicy, DecisionStatus, WasteReason
+from tdagger_dist.core.episode import DATA_DTYPES, DATA_KEYS, DATA_WIDTHS, SOURCES, Episode, EpisodeId
+
+logger = logging.getLogger(__name__)
+
+SCHEMA_VERSION: Final = 1
+FORMAT_NAME: Final = "tdagger_dist.EpisodeStore"
+DEFAULT_TIME_CHUNK: Final = 1024
+DEFAULT_BUDGETED_SOURCES: Final = ("correction",)
+_INDEX_CHUNK: Final = 4096
+_RECORDS_FILE: Final = "meta/records.jsonl"
+_LOCK_FILE: Final = "writer.lock"
+# Record fields copied from (and back into) an ``Episode``'s metadata.
+_EPISODE_FIELDS: Final = (
+    "source",
+    "task",
+    "condition",
+    "seed",
+    "takeover_step",
+    "policy_version",
+    "success",
+    "threshold",
+    "threshold_version",
+    "instruction",
+)
+
+
+class StoreReadOnlyError(PermissionError):
+    """A write was attempted through a read-only ``EpisodeStore`` handle."""
+
+
+class StoreLockedError(RuntimeError):
+    """Another process holds the store's single-writer lock."""
+
+
+@dataclass(frozen=True)
+class CommitResult:
+    """What a commit did with one episode.
+
+    ``retained`` counts expert actions kept; for a budgeted source it is what the round's budget was charged.
+    ``episode_index`` is the index of the stored episode (for :meth:`EpisodeStore.episode`), None when nothing
+    was stored (rejected or duplicate).
+    """
+
+    episode_key: str
+    status: DecisionStatus
+    budgeted: bool
+    n_expert_actions: int
+    retained: int
+    wasted: int
+    waste_reason: WasteReason | None
+    n_steps_stored: int
+    episode_index: int | None
+
+    @property
+    def stored(self) -> bool:
+        """True when rows of the episode were written."""
+        return self.n_steps_stored > 0
+
+
+@dataclass
+class _Scan:
+    """The valid prefix of a store as found on disk, and what lies past it (a torn tail)."""
+
+    records: list[dict[str, Any]]
+    records_bytes: int  # byte length of the valid record lines
+    disk_index_len: int
+    disk_record_bytes: int
+    disk_data_len: dict[str, int]
+    partial_files: list[Path] = field(default_factory=list)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.records[-1]["end"]) if self.records else 0
+
+    def torn(self) -> dict[str, Any]:
+        """Describe what a repair drops (empty dict when the store is clean)."""
+        out: dict[str, Any] = {}
+        if self.disk_index_len > len(self.records):
+            out["index_entries"] = self.disk_index_len - len(self.records)
+        if self.disk_record_bytes > self.records_bytes:
+            out["record_bytes"] = self.disk_record_bytes - self.records_bytes
+        rows = {k: n - self.n_steps for k, n in self.disk_data_len.items() if n > self.n_steps}
+        if rows:
+            out["data_rows"] = rows
+        if self.partial_files:
+            out["partial_files"] = len(self.partial_files)
+        return out
+
+
+class EpisodeStore:
+    """A single-writer, append-only episode store on Zarr 3 (local filesystem).
+
+    Layout (``T_total`` stored rows, ``R`` records)::
+
+        <root>/
+          zarr.json                  root attributes: format, schema_version, obs_dim, act_dim, state_dim,
+                                     time_chunk, budgeted_sources, round_budgets {round: {budget, policy}}
+          writer.lock                flock held by the one writer (mode "a")
+          data/
+            obs         (T_total, obs_dim)   float32   } time-first, every stored episode's rows
+            action      (T_total, act_dim)   float32   } concatenated in record order;
+            expert      (T_total,)           bool      } chunks of ``time_chunk`` rows along time
+            gate_score  (T_total,)           float32   }
+            phase       (T_total,)           int8      }
+            env_state   (T_total, state_dim) float32   }
+          meta/
+            episode_ends  (R,) int64       cumulative end row of each record; fill value -1
+            records.jsonl                  one JSON record per line: episode id and metadata, the budget
+                                           decision, n_steps stored, start/end rows
+
+    Every commit decision is a record, including rejected ones (a failed suffix, a suffix past a full
+    budget): they store no rows (``n_steps == 0``, the end repeats the previous one) but keep the expert
+    actions they spent, so ``expert_actions_wasted`` is never lost and each round's :class:`BudgetLedger` is
+    recomputed from the store on open (and checked against the ``expert`` rows actually stored). A correction
+    whose suffix is truncated to fill the budget is stored as its policy prefix plus the first
+    ``retain_steps`` expert steps; the dropped tail is only counted. Unbudgeted sources are stored whole.
+
+    Crash safety (against a killed process; power loss is not claimed: Zarr's ``LocalStore`` does not fsync).
+    An append writes the data rows first, then the record lines, then the ``episode_ends`` entries. Zarr's
+    ``LocalStore`` writes every chunk and metadata file to a temporary file and renames it, so a kill leaves
+    each file either old or new, never half-written; an append therefore never damages rows already indexed.
+    On open, index entry ``i`` is valid only if it is >= the previous end, its data rows exist in every
+    data array, and record line ``i`` exists, parses, and names the same end; the first invalid entry and
+    everything after it is a torn tail (a fill value -1, a stale value left past a shrink, or a record whose
+    index entry was never written). Mode ``"a"`` repairs it: drops those entries and record bytes, truncates
+    data past the last valid end and removes leftover temporary files. Mode ``"r"`` never writes: it presents
+    the same repaired view.
+    """
+
+    # ---------------------------------------------------------------- construction
+    def __init__(self, root: Path, group: zarr.Group, mode: Literal["r", "a"], lock_fd: int | None) -> None:
+        self._root = root
+        self._group = group
+        self._mode = mode
+        self._lock_fd = lock_fd
+        self._closed = False
+        attrs: dict[str, Any] = dict(group.attrs)
+        self._dims = {name: int(attrs[name]) for name in ("obs_dim", "act_dim", "state_dim")}
+        self._time_chunk = int(attrs["time_chunk"])
+        self._budgeted = tuple(str(s) for s in attrs["budgeted_sources"])
+        self._round_budgets: dict[int, tuple[int, BudgetPolicy]] = {
+            int(r): (int(v["budget"]), BudgetPolicy(v["policy"])) for r, v in attrs["round_budgets"].items()
+        }
+        self._data = {key: _array(group, f"data/{key}") for key in DATA_KEYS}
+        self._ends_arr = _array(group, "meta/episode_ends")
+        self._check_arrays()
+        self._records: list[dict[str, Any]] = []
+        self._records_bytes = 0
+        self._stored: list[int] = []  # record index of each stored episode
+        self._keys: dict[str, int] = {}
+        self._ledgers: dict[int, BudgetLedger] = {}
+        self.repaired: dict[str, Any] = {}
+
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        obs_dim: int,
+        act_dim: int,
+        state_dim: int,
+        budgeted_sources: Sequence[str] = DEFAULT_BUDGETED_SOURCES,
+        time_chunk: int = DEFAULT_TIME_CHUNK,
+    ) -> EpisodeStore:
+        """Create an empty store at ``path`` (which must not exist) and return it open for appending."""
+        root = Path(path)
+        if root.exists():
+            raise ValueError(f"path={str(root)!r} already exists; use EpisodeStore.open(path, mode='a')")
+        dims = {"obs_dim": obs_dim, "act_dim": act_dim, "state_dim": state_dim, "time_chunk": time_chunk}
+        for name, value in dims.items():
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} must be an integer >= 1")
+        unknown = [s for s in budgeted_sources if s not in SOURCES]
+        if unknown:
+            raise ValueError(f"budgeted_sources={list(budgeted_sources)!r}: {unknown} not in {list(SOURCES)}")
+        attrs: dict[str, Any] = {
+            **dims,
+            "budgeted_sources": list(dict.fromkeys(budgeted_sources)),
+            "round_budgets": {},
+        }
+        group = zarr.open_group(store=LocalStore(root), mode="w-", attributes=attrs)
+        widths = {"obs_dim": obs_dim, "act_dim": act_dim, "state_dim": state_dim}
+        for key in DATA_KEYS:
+            width = DATA_WIDTHS[key]
+            tail = () if width is None else (widths[width],)
+            group.create_array(
+                f"data/{key}",
+                shape=(0, *tail),
+                chunks=(time_chunk, *tail),
+                dtype=DATA_DTYPES[key],
+                fill_value=DATA_DTYPES[key].type(0),
+            )
+        group.create_array(
+            "meta/episode_ends", shape=(0,), chunks=(_INDEX_CHUNK,), dtype=np.int64, fill_value=-1
+        )
+        (root / _RECORDS_FILE).touch()
+        # The format marker goes last: a create killed half-way leaves a directory that is not a store.
+        group.update_attributes({"format": FORMAT_NAME, "schema_version": SCHEMA_VERSION})
+        logger.info("created episode store at %s (schema %d, dims %s)", root, SCHEMA_VERSION, widths)
+        return cls.open(root, mode="a")
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str], mode: Literal["r", "a"] = "r") -> EpisodeStore:
+        """Open a store: ``"a"`` takes the writer lock and repairs a torn tail; ``"r"`` never writes."""
+        if mode not in ("r", "a"):
+            raise ValueError(f"mode={mode!r} must be 'r' (read-only) or 'a' (append)")
+        root = Path(path)
+        if not (root / "zarr.json").is_file():
+            raise ValueError(f"path={str(root)!r} is not an episode store (no zarr.json)")
+        group = zarr.open_group(store=LocalStore(root, read_only=True), mode="r")
+        _check_schema(root, dict(group.attrs))  # before taking the lock: never touch a foreign directory
+        lock_fd = _take_lock(root) if mode == "a" else None
+        try:
+            if mode == "a":
+                group = zarr.open_group(store=LocalStore(root), mode="r+")
+            store = cls(root, group, mode, lock_fd)
+            store._load()
+        except BaseException:
+            if lock_fd is not None:
+                os.close(lock_fd)
+            raise
+        return store
+
+    def close(self) -> None:
+        """Release the writer lock; the handle can still read but no longer write."""
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+        self._closed = True
+
+    def __enter__(self) -> EpisodeStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if getattr(self, "_lock_fd", None) is not None:
+            self.close()
+
+    # ---------------------------------------------------------------- open: scan, repair, rebuild
+    def _check_arrays(self) -> None:
+        """Check every array's dtype and width against the root attributes."""
+        for key, arr in self._data.items():
+            width = DATA_WIDTHS[key]
+            want = (0,) if width is None else (0, self._dims[width])
+            if arr.dtype != DATA_DTYPES[key] or arr.ndim != len(want) or arr.shape[1:] != want[1:]:
+                raise ValueError(
+                    f"data/{key} has dtype {arr.dtype} shape {arr.shape}; expected dtype {DATA_DTYPES[key]} "
+                    f"and trailing shape {want[1:]}"
+                )
+        if self._ends_arr.dtype != np.int64 or self._ends_arr.ndim != 1:
+            raise ValueError(f"meta/episode_ends has dtype {self._ends_arr.dtype}; expected int64, 1-D")
+
+    def _scan(self) -> _Scan:
+        """Find the valid prefix of index entries and records (reads only)."""
+        raw = (self._root / _RECORDS_FILE).read_bytes()
+        ends = np.asarray(self._ends_arr[:], dtype=np.int64)
+        data_len = {key: int(arr.shape[0]) for key, arr in self._data.items()}
+        max_end = min(data_len.values())
+        records: list[dict[str, Any]] = []
+        offset, prev = 0, 0
+        for i, end in enumerate(ends.tolist()):
+            newline = raw.find(b"\n", offset)
+            if newline < 0:
+                break
+            try:
+                rec = json.loads(raw[offset:newline])
+            except ValueError:
+                break
+            ok = isinstance(rec, dict) and rec.get("index") == i and rec.get("end") == end
+            if (
+                not ok
+                or not prev <= end <= max_end
+                or rec.get("start") != prev
+                or rec.get("n_steps") != end - prev
+            ):
+                break
+            records.append(rec)
+            offset, prev = newline + 1, end
+        partial = [p for p in self._root.rglob("*.partial") if p.is_file()]
+        return _Scan(records, offset, len(ends), len(raw), data_len, partial)
+
+    def _load(self) -> None:
+        """Scan, repair (mode ``"a"``) and rebuild the in-memory index and ledgers."""
+        scan = self._scan()
+        self.repaired = scan.torn()
+        if self.repaired:
+            if self._mode == "a":
+                self._repair(scan)
+                logger.warning("repaired a torn tail of %s: dropped %s", self._root, self.repaired)
+            else:
+                logger.info("read-only view of %s ignores a torn tail: %s", self._root, self.repaired)
+        self._records = scan.records
+        self._records_bytes = scan.records_bytes
+        self._stored = [i for i, rec in enumerate(self._records) if rec["n_steps"] > 0]
+        self._keys = {rec["key"]: i for i, rec in enumerate(self._records)}
+        if len(self._keys) != len(self._records):
+            raise ValueError(f"store {self._root} holds a repeated episode key; the store is corrupt")
+        self._ledgers = self._rebuild_ledgers()
+
+    def _repair(self, scan: _Scan) -> None:
+        """Drop the torn tail found by ``scan``; each step is idempotent, so a kill during repair is safe."""
+        n, n_steps = len(scan.records), scan.n_steps
+        with open(self._root / _RECORDS_FILE, "r+b") as f:
+            f.truncate(scan.records_bytes)
+        if scan.disk_index_len > n:
+            # Overwrite dropped entries with the fill value first: Zarr keeps stale values in a chunk that is
+            # only partly cut by a shrink, and they would reappear when the array grows again.
+            self._ends_arr[n:] = -1
+            self._ends_arr.resize((n,))
+        for arr in self._data.values():
+            if arr.shape[0] > n_steps:
+                arr.resize((n_steps, *arr.shape[1:]))
+        for p in scan.partial_files:
+            p.unlink(missing_ok=True)
+
+    def _rebuild_ledgers(self) -> dict[int, BudgetLedger]:
+        """Recompute every round's ledger from the records and check it against the stored ``expert`` rows."""
+        by_round: dict[int, list[BudgetDecision]] = {}
+        for rec in self._records:
+            if rec["budgeted"]:
+                by_round.setdefault(int(rec["round"]), []).append(BudgetDecision.from_dict(rec["decision"]))
+        ledgers: dict[int, BudgetLedger] = {}
+        for rnd, decisions in by_round.items():
+            if rnd not in self._round_budgets:
+                raise ValueError(
+                    f"store {self._root} has budgeted records of round {rnd} but no budget for it"
+                )
+            budget, policy = self._round_budgets[rnd]
+            ledgers[rnd] = BudgetLedger.from_decisions(budget, policy, decisions)
+        for rnd, (budget, policy) in self._round_budgets.items():
+            ledgers.setdefault(rnd, BudgetLedger(budget, policy))
+        budgeted_stored = [i for i in self._stored if self._records[i]["budgeted"]]
+        if budgeted_stored:
+            expert = np.asarray(self._data["expert"][: self.n_steps])
+            for i in budgeted_stored:
+                rec = self._records[i]
+                kept = int(np.count_nonzero(expert[rec["start"] : rec["end"]]))
+                if kept != rec["decision"]["retain_steps"]:
+                    raise ValueError(
+                        f"record {rec['key']!r} retains {rec['decision']['retain_steps']} expert actions but "
+                        f"{kept} are stored; the store is corrupt"
+                    )
+        return ledgers
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def path(self) -> Path:
+        """Root directory of the store."""
+        return self._root
+
+    @property
+    def mode(self) -> str:
+        """``"r"`` or ``"a"``."""
+        return self._mode
+
+    @property
+    def dims(self) -> dict[str, int]:
+        """``{"obs_dim", "act_dim", "state_dim"}``."""
+        return dict(self._dims)
+
+    @property
+    def budgeted_sources(self) -> tuple[str, ...]:
+        """Sources whose commits are charged to the round budget."""
+        return self._budgeted
+
+    @property
+    def n_records(self) -> int:
+        """Number of commit decisions recorded, rejected ones included."""
+        return len(self._records)
+
+    @property
+    def n_episodes(self) -> int:
+        """Number of stored episodes (records with rows)."""
+        return len(self._stored)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of stored rows over all episodes."""
+        return int(self._records[-1]["end"]) if self._records else 0
+
+    def __len__(self) -> int:
+        return self.n_episodes
+
+    def __contains__(self, episode_id: object) -> bool:
+        key = episode_id.key if isinstance(episode_id, EpisodeId) else episode_id
+        return key in self._keys
+
+    # ---------------------------------------------------------------- budgets
+    def set_round_budget(
+        self, round: int, budget: int, policy: BudgetPolicy | str = BudgetPolicy.TRUNCATE
+    ) -> None:
+        """Set round ``round``'s retained expert-action budget; fixed once the round has a budgeted record."""
+        self._require_writable()
+        if isinstance(round, bool) or not isinstance(round, int) or round < 0:
+            raise ValueError(f"round={round!r} must be an integer >= 0")
+        fresh = BudgetLedger(budget, policy)  # validates budget and policy
+        current = self._round_budgets.get(round)
+        if current == (fresh.budget, fresh.policy):
+            return
+        ledger = self._ledgers.get(round)
+        if current is not None and ledger is not None and ledger.spent > 0:
+            raise ValueError(
+                f"round {round} already has budget={current[0]} policy={current[1].value!r} and committed "
+                f"decisions; cannot change it to budget={budget} policy={fresh.policy.value!r}"
+            )
+        current_attrs: dict[str, Any] = self._group.attrs.asdict()
+        budgets: dict[str, Any] = dict(current_attrs["round_budgets"])
+        budgets[str(round)] = {"budget": fresh.budget, "policy": fresh.policy.value}
+        self._group.update_attributes({"round_budgets": budgets})
+        self._round_budgets[round] = (fresh.budget, fresh.policy)
+        self._ledgers[round] = fresh
+
+    def round_budget(self, round: int) -> tuple[int, BudgetPolicy] | None:
+        """Return ``(budget, policy)`` of a round, None when unset."""
+        return self._round_budgets.get(round)
+
+    def ledger(self, round: int) -> BudgetLedger:
+        """Return a copy of round ``round``'s ledger (rebuilt from the records on open, kept up to date)."""
+        if round not in self._ledgers:
+            raise ValueError(f"round={round!r} has no budget; rounds with one: {sorted(self._ledgers)}")
+        return self._ledgers[round].copy()
+
+    def ledgers(self) -> dict[int, BudgetLedger]:
+        """Return a copy of every round's ledger."""
+        return {rnd: self.ledger(rnd) for rnd in sorted(self._ledgers)}
+
+    # ---------------------------------------------------------------- writing
+    def add_episode(self, episode: Episode) -> CommitResult:
+        """Store a whole episode of an unbudgeted source (a duplicate id is a no-op reporting ``duplicate``).
+
+        Budgeted sources (``budgeted_sources``, default ``correction``) must go through :meth:`commit`.
+        """
+        self._check_episode(episode)
+        if episode.source in self._budgeted:
+            raise ValueError(
+                f"source={episode.source!r} is budgeted in this store; use commit() so the budget decides"
+            )
+        return self.commit(episode)
+
+    def commit(self, episode: Episode) -> CommitResult:
+        """Decide and store one episode: the single entry point of the store writer."""
+        return self.commit_many([episode])[0]
+
+    def commit_many(self, episodes: Iterable[Episode]) -> list[CommitResult]:
+        """Decide and store episodes in order with one write per array (the results are in the same order).
+
+        Each episode is decided as if committed alone and in sequence; all are durable when this returns.
+        Validation errors raise before anything is written.
+        """
+        self._require_writable()
+        batch = list(episodes)
+        for ep in batch:
+            self._check_episode(ep)
+        plans, results = self._plan(batch)
+        if plans:
+            self._append(plans)
+        return results
+
+    def _plan(
+        self, batch: list[Episode]
+    ) -> tuple[list[tuple[Episode | None, dict[str, Any]]], list[CommitResult]]:
+        """Decide a batch against scratch ledgers; return what to write and the results."""
+        scratch: dict[int, BudgetLedger] = {}
+        seen: set[str] = set()
+        plans: list[tuple[Episode | None, dict[str, Any]]] = []
+        results: list[CommitResult] = []
+        start, index, n_stored = self.n_steps, self.n_records, self.n_episodes
+        for ep in batch:
+            key = ep.episode_id.key
+            budgeted = ep.source in self._budgeted
+            if key in self._keys or key in seen:
+                results.append(
+                    CommitResult(
+                        key, DecisionStatus.DUPLICATE, budgeted, ep.n_expert_actions, 0, 0, None, 0, None
+                    )
+                )
+                continue
+            seen.add(key)
+            decision = self._decide(ep, scratch) if budgeted else None
+            rows = _rows_to_store(ep, decision)
+            n_rows = 0 if rows is None else rows.length
+            plans.append((rows, _record(ep, decision, index=index, start=start, n_steps=n_rows)))
+            kept = ep.n_expert_actions if decision is None else decision.retain_steps
+            results.append(
+                CommitResult(
+                    key,
+                    DecisionStatus.COMMITTED if decision is None else decision.status,
+                    budgeted,
+                    ep.n_expert_actions,
+                    kept,
+                    0 if decision is None else decision.wasted,
+                    None if decision is None else decision.waste_reason,
+                    n_rows,
+                    n_stored if n_rows else None,
+                )
+            )
+            index, start, n_stored = index + 1, start + n_rows, n_stored + (1 if n_rows else 0)
+        return plans, results
+
+    def _decide(self, ep: Episode, scratch: dict[int, BudgetLedger]) -> BudgetDecision:
+        """Decide one budgeted episode against a scratch copy of its round's ledger (applied there)."""
+        rnd = ep.episode_id.round
+        if rnd not in scratch:
+            if rnd not in self._round_budgets:
+                raise ValueError(
+                    f"round={rnd} of {ep.episode_id.key!r} has no budget; "
+                    f"call set_round_budget({rnd}, B) first"
+                )
+            scratch[rnd] = self.ledger(rnd)
+        return scratch[rnd].decide(ep.episode_id.key, ep.n_expert_actions, ep.success)
+
+    def _append(self, plans: list[tuple[Episode | None, dict[str, Any]]]) -> None:
+        """Write rows, then record lines, then index entries; on a failure roll the disk back to the index."""
+        n_records, n_steps = self.n_records, self.n_steps
+        rows = [ep for ep, _ in plans if ep is not None]
+        records = [rec for _, rec in plans]
+        lines = b"".join(json.dumps(rec, allow_nan=False).encode() + b"\n" for rec in records)
+        try:
+            if rows:
+                values = {key: np.concatenate([getattr(ep, key) for ep in rows]) for key in DATA_KEYS}
+                sync(_write_rows([(self._data[k], values[k]) for k in DATA_KEYS], n_steps))
+            _append_bytes(self._root / _RECORDS_FILE, lines)
+            ends = np.asarray([rec["end"] for rec in records], dtype=np.int64)
+            sync(_write_rows([(self._ends_arr, ends)], n_records))
+        except BaseException:
+            logger.exception("append to %s failed; rolling back to the last indexed episode", self._root)
+            with contextlib.suppress(Exception):
+                self._repair(self._scan())
+            raise
+        self._records_bytes += len(lines)
+        for rec in records:
+            self._keys[rec["key"]] = rec["index"]
+            self._records.append(rec)
+            if rec["n_steps"] > 0:
+                self._stored.append(rec["index"])
+            if rec["budgeted"]:
+                self._ledgers[int(rec["round"])].apply(BudgetDecision.from_dict(rec["decision"]))
+
+    # ---------------------------------------------------------------- reading
+    def records(self) -> list[dict[str, Any]]:
+        """Return every record (rejected decisions included) as plain dicts, in commit order."""
+        return [copy.deepcopy(rec) for rec in self._records]
+
+    def metadata(
+        self, source: str | Sequence[str] | None = None, round: int | Sequence[int] | None = None
+    ) -> list[dict[str, Any]]:
+        """Return the records of stored episodes, optionally filtered by source(s) and round(s)."""
+        return [copy.deepcopy(self._records[self._stored[i]]) for i in self.episode_indices(source, round)]
+
+    def episode_indices(
+        self, source: str | Sequence[str] | None = None, round: int | Sequence[int] | None = None
+    ) -> list[int]:
+        """Return indices of stored episodes matching the source(s) and round(s) (None: all)."""
+        sources = _as_set("source", source, str)
+        rounds = _as_set("round", round, int)
+        if sources is not None and not sources <= set(SOURCES):
+            raise ValueError(f"source={source!r} must be drawn from {list(SOURCES)}")
+        out = []
+        for i, r in enumerate(self._stored):
+            rec = self._records[r]
+            if (sources is None or rec["source"] in sources) and (rounds is None or rec["round"] in rounds):
+                out.append(i)
+        return out
+
+    def episode(self, i: int) -> Episode:
+        """Return stored episode ``i`` (0 <= i < n_episodes) as it was stored."""
+        if (
+            isinstance(i, bool)
+            or not isinstance(i, int | np.integer)
+            or not -self.n_episodes <= i < self.n_episodes
+        ):
+            raise IndexError(f"episode index {i!r} out of range for {self.n_episodes} stored episodes")
+        rec = self._records[self._stored[int(i)]]
+        sl = slice(rec["start"], rec["end"])
+        arrays = {key: np.asarray(self._data[key][sl]) for key in DATA_KEYS}
+        return _episode_from(rec, arrays)
+
+    def episodes(
+        self, source: str | Sequence[str] | None = None, round: int | Sequence[int] | None = None
+    ) -> Iterator[Episode]:
+        """Iterate over stored episodes matching the source(s) and round(s) (one bulk read when several)."""
+        chosen = self.episode_indices(source, round)
+        if len(chosen) <= 1:
+            yield from (self.episode(i) for i in chosen)
+            return
+        data = self.load_data()
+        for i in chosen:
+            rec = self._records[self._stored[i]]
+            sl = slice(rec["start"], rec["end"])
+            yield _episode_from(rec, {key: data[key][sl].copy() for key in DATA_KEYS})
+
+    def episode_bounds(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Return ``(starts, ends)`` rows of each stored episode, shape (n_episodes,) each."""
+        starts = np.asarray([self._records[r]["start"] for r in self._stored], dtype=np.int64)
+        ends = np.asarray([self._records[r]["end"] for r in self._stored], dtype=np.int64)
+        return starts, ends
+
+    def load_data(self, keys: Sequence[str] = DATA_KEYS) -> dict[str, NDArray[Any]]:
+        """Read the stored rows of the given data arrays into memory, shape (n_steps, ...) each."""
+        unknown = [k for k in keys if k not in DATA_KEYS]
+        if unknown:
+            raise ValueError(f"keys={list(keys)!r}: {unknown} not in {list(DATA_KEYS)}")
+        return {key: np.asarray(self._data[key][: self.n_steps]) for key in keys}
+
+    # ---------------------------------------------------------------- checks
+    def _require_writable(self) -> None:
+        if self._closed:
+            raise ValueError(f"the store handle for {self._root} is closed")
+        if self._mode != "a":
+            raise StoreReadOnlyError(
+                f"store {self._root} is open read-only (mode='r'); "
+                "reopen it with EpisodeStore.open(path, mode='a') to write"
+            )
+
+    def _check_episode(self, episode: Episode) -> None:
+        """Re-validate an episode (its arrays may have been mutated) and check it fits the store's widths."""
+        if not isinstance(episode, Episode):
+            raise ValueError(f"expected an Episode, got {type(episode).__name__}")
+        episode.validate()
+        if episode.dims != self._dims:
+            raise ValueError(
+                f"episode {episode.episode_id.key!r} has dims {episode.dims}; the store has {self._dims}"
+            )
+
+
+# -------------------------------------------------------------------- helpers (layout-private)
+def _array(group: zarr.Group, name: str) -> zarr.Array[Any]:
+    """Return the array ``name`` of ``group``, raising ``ValueError`` when it is missing."""
+    try:
+        node = group[name]
+    except KeyError:
+        raise ValueError(f"store {group.store} is missing the array {name!r}") from None
+    if not isinstance(node, zarr.Array):
+        raise ValueError(f"store node {name!r} is a {type(node).__name__}, expected an array")
+    return node
+
+
+def _check_schema(root: Path, attrs: dict[str, Any]) -> None:
+    """Raise ``ValueError`` unless the root attributes name this format and schema version."""
+    if attrs.get("format") != FORMAT_NAME:
+        raise ValueError(f"path={str(root)!r} has format={attrs.get('format')!r}; expected {FORMAT_NAME!r}")
+    if attrs.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(
+            f"store {root} has schema_version={attrs.get('schema_version')!r}; this code reads "
+            f"schema_version={SCHEMA_VERSION}"
+        )
+    missing = [
+        k
+        for k in ("obs_dim", "act_dim", "state_dim", "time_chunk", "budgeted_sources", "round_budgets")
+        if k not in attrs
+    ]
+    if missing:
+        raise ValueError(f"store {root} root attributes lack {missing}")
+
+
+def _take_lock(root: Path) -> int:
+    """Take the single-writer lock (released by the OS if the process dies)."""
+    fd = os.open(root / _LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise StoreLockedError(f"store {root} is open for appending by another handle or process") from None
+    return fd
+
+
+async def _write_rows(targets: list[tuple[Any, NDArray[Any]]], start: int) -> None:
+    """Grow each array to ``start + len(values)`` rows and write ``values`` at ``start``, concurrently."""
+
+    async def one(arr: zarr.Array[Any], values: NDArray[Any]) -> None:
+        aa = arr.async_array
+        stop = start + values.shape[0]
+        await aa.resize((stop, *aa.shape[1:]))
+        await aa.setitem(slice(start, stop), values)  # resize updated the shared metadata in place
+
+    await asyncio.gather(*(one(arr, values) for arr, values in targets))
+
+
+def _append_bytes(path: Path, data: bytes) -> None:
+    """Append ``data`` to ``path`` with one ``write`` on an O_APPEND descriptor."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+    finally:
+        os.close(fd)
+
+
+def _rows_to_store(ep: Episode, decision: BudgetDecision | None) -> Episode | None:
+    """Return the rows to store: the whole episode, its prefix plus retained expert steps, or None."""
+    if decision is None:
+        return ep
+    if decision.retain_steps == 0:
+        return None
+    if decision.retain_steps == ep.n_expert_actions:
+        return ep
+    if ep.takeover_step is None:  # unreachable: a budgeted decision needs n_expert_actions >= 1
+        raise ValueError(f"episode {ep.episode_id.key!r} has no expert step to truncate to")
+    return ep.truncated(ep.takeover_step + decision.retain_steps)
+
+
+def _record(
+    ep: Episode, decision: BudgetDecision | None, *, index: int, start: int, n_steps: int
+) -> dict[str, Any]:
+    """Build the JSON record of one decision."""
+    meta = ep.metadata()
+    if meta["threshold"] is not None:
+        meta["threshold"] = float(meta["threshold"])
+        if not math.isfinite(meta["threshold"]):
+            raise ValueError(f"threshold={meta['threshold']} must be finite")
+    return {
+        "index": index,
+        **meta,
+        "length": ep.length,
+        "n_expert_actions": ep.n_expert_actions,
+        "budgeted": decision is not None,
+        "status": DecisionStatus.COMMITTED.value if decision is None else decision.status.value,
+        "decision": None if decision is None else decision.to_dict(),
+        "start": start,
+        "end": start + n_steps,
+        "n_steps": n_steps,
+    }
+
+
+def _episode_from(rec: dict[str, Any], arrays: dict[str, Any]) -> Episode:
+    """Rebuild a stored episode from its record and rows."""
+    eid = EpisodeId(rec["campaign_id"], rec["round"], rec["actor_id"], rec["incarnation"], rec["episode_seq"])
+    fields = {name: rec[name] for name in _EPISODE_FIELDS}
+    return Episode(episode_id=eid, **fields, **arrays)
+
+
+def _as_set(name: str, value: Any, kind: type) -> set[Any] | None:
+    """Normalise a filter argument (None, one value, or a sequence) to a set."""
+    if value is None:
+        return None
+    values = [value] if isinstance(value, kind) else list(value)
+    bad = [v for v in values if not isinstance(v, kind) or isinstance(v, bool)]
+    if bad:
+        raise ValueError(f"{name}={value!r} must be a {kind.__name__} or a sequence of them; bad: {bad}")
+    return set(values)
