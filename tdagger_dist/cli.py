@@ -153,6 +153,102 @@ def cmd_demos(args: argparse.Namespace) -> int:
     return 0
 
 
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[info]}"),
+        console=_console(),
+    )
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Behaviour cloning on the store's ID demos (or fine-tuning with corrections) -> a checkpoint."""
+    from tdagger_dist.learner import TrainConfig, train_policy
+    from tdagger_dist.policy import PolicyConfig, load_checkpoint, save_checkpoint
+    from tdagger_dist.storage import EpisodeStore
+
+    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
+    with EpisodeStore.open(args.store, mode="r") as store:
+        init, normalizer, version = None, None, 0
+        if args.init:
+            base, policy_config, normalizer, meta = load_checkpoint(args.init, obs_dim=store.dims["obs_dim"])
+            init, version = base.state_dict(), int(meta["version"]) + 1
+        else:
+            policy_config = PolicyConfig(obs_dim=store.dims["obs_dim"], act_dim=store.dims["act_dim"])
+        ratio = (1, 1) if args.init and args.with_corrections else (1, 0)
+        with _progress() as progress:
+            bar = progress.add_task("train", total=config.steps, info="")
+
+            def tick(step: int, loss: float) -> None:
+                progress.update(bar, advance=1, info=f"loss {loss:.4f}")
+
+            result = train_policy(
+                store, policy_config, config, ratio=ratio, init_weights=init, normalizer=normalizer, on_step=tick
+            )
+    out = save_checkpoint(
+        args.out,
+        result.policy,
+        policy_config,
+        result.normalizer,
+        version=version,
+        extra={
+            "task": args.task,
+            "store": str(args.store),
+            "steps": config.steps,
+            "ratio": list(ratio),
+            "final_loss": result.losses[-1],
+        },
+    )
+    _console().print(
+        f"trained {config.steps} steps ({result.samples_per_s:.0f} samples/s, {result.seconds:.0f} s), "
+        f"final loss {result.losses[-1]:.4f} -> {out}"
+    )
+    return 0
+
+
+def cmd_rollout(args: argparse.Namespace) -> int:
+    """Autonomous success of a checkpoint on held-out seeds."""
+    from tdagger_dist.evaluation import evaluate_success
+    from tdagger_dist.policy import load_runner
+    from tdagger_dist.sim import get_task
+
+    spec = get_task(args.task)
+    runner, meta = load_runner(args.ckpt, spec.instruction)
+    conditions = ["id", "ood"] if args.condition == "both" else [args.condition]
+    results = []
+    with _progress() as progress:
+        for condition in conditions:
+            bar = progress.add_task(f"{spec.name} [{condition}]", total=args.episodes, info="")
+            wins = [0]
+
+            def tick(r, bar: int = bar, wins: list[int] = wins) -> None:  # noqa: ANN001
+                wins[0] += r.success
+                progress.update(bar, advance=1, info=f"{wins[0]} successes")
+
+            results.append(
+                evaluate_success(
+                    runner,
+                    spec.name,
+                    condition,
+                    args.episodes,
+                    execute=runner.config.execute,
+                    seed=args.seed,
+                    on_episode=tick,
+                )
+            )
+    for r in results:
+        _console().print(
+            f"{r.task} [{r.condition}]: {r.successes}/{r.episodes} = {100 * r.success_rate:.0f}% success "
+            f"(policy version {meta['version']}, mean length {r.mean_length:.1f}, {r.seconds:.0f} s)"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="tdagger", description=__doc__)
@@ -181,6 +277,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed offset (demo seeds start at 1,000,000)")
     p.add_argument("--out", required=True, help="store directory (created when absent)")
     p.set_defaults(func=cmd_demos)
+    p = sub.add_parser("train", help="behaviour cloning (or fine-tuning) from a store -> checkpoint")
+    p.add_argument("--store", required=True)
+    p.add_argument("--task", required=True, help="recorded in the checkpoint")
+    p.add_argument("--out", required=True, help="checkpoint directory")
+    p.add_argument("--init", help="checkpoint to fine-tune from (fresh optimiser)")
+    p.add_argument("--with-corrections", action="store_true", help="with --init: mix corrections 1:1")
+    p.add_argument("--steps", type=int, default=4000)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_train)
+    p = sub.add_parser("rollout", help="autonomous success of a checkpoint")
+    p.add_argument("--ckpt", required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--condition", choices=["id", "ood", "both"], default="both")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0, help="first evaluation seed")
+    p.set_defaults(func=cmd_rollout)
     return parser
 
 

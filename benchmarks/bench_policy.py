@@ -1,0 +1,114 @@
+"""Benchmark the default policy on this CPU: per-query latency, training throughput, gate cost vs. a query.
+
+Prints, per batch-1 query of the numpy runner (what a collector calls before each block of Δ actions): median and
+p99 latency of a deterministic and a sampled chunk; learner throughput (forward + backward + Adam step of the flow
+loss at batch 256, samples/s); and the Bridge-PCA score (rank 16, fitted on 2000 random 128-d features) as a
+fraction of a deterministic query. Single-threaded by default (collectors share cores). Writes nothing.
+
+    python benchmarks/bench_policy.py [--obs-dim 48] [--queries 200] [--train-steps 20] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from tdagger_dist.core import BridgePCA
+from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, VLAFlowPolicy
+
+ENV_STEPS_PER_S_PER_CORE = 450.0  # DESIGN §5
+
+
+def timed(fn, n: int, warmup: int = 20) -> np.ndarray:
+    for _ in range(warmup):
+        fn()
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        fn()
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+def describe(name: str, seconds: np.ndarray) -> float:
+    med = float(np.median(seconds))
+    print(f"  {name:<28s} median {med * 1e3:7.3f} ms   p99 {np.quantile(seconds, 0.99) * 1e3:7.3f} ms")
+    return med
+
+
+def bench_queries(runner: PolicyRunner, obs: np.ndarray, n: int) -> float:
+    print(f"policy query, batch 1 ({n} queries):")
+    det = describe("deterministic act_chunk", timed(lambda: runner.act_chunk(obs), n))
+    seeds = iter(range(10**9))
+    describe("sampled act_chunk (seeded)", timed(lambda: runner.act_chunk(obs, False, next(seeds)), n))
+    describe("bridge only", timed(lambda: runner.bridge(obs), n))
+    return det
+
+
+def bench_training(config: PolicyConfig, steps: int, batch: int = 256) -> None:
+    policy = VLAFlowPolicy(config).train()
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(batch, config.obs_dim, generator=g)
+    instr = torch.randn(1, config.instruction_dim, generator=g)
+    chunk = torch.randn(batch, config.chunk, config.act_dim, generator=g)
+    mask = torch.ones(batch, config.chunk, dtype=torch.bool)
+
+    def step() -> None:
+        loss = policy.flow_loss(obs, instr, chunk, mask, generator=g).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    seconds = timed(step, steps, warmup=3)
+    med = float(np.median(seconds))
+    print(f"training, batch {batch} ({steps} steps): median step {med * 1e3:.1f} ms = {batch / med:,.0f} samples/s")
+
+
+def bench_gate(det_query_s: float, n: int, d: int = 128) -> None:
+    rng = np.random.default_rng(0)
+    gate = BridgePCA(rank=16).fit(rng.standard_normal((2000, d)))
+    z = rng.standard_normal(d).astype(np.float32)
+    med = float(np.median(timed(lambda: gate.score(z), n)))
+    print(
+        f"Bridge-PCA score (rank 16, d={d}): median {med * 1e6:.1f} us = {med / det_query_s:.1%} of a deterministic "
+        "query"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--obs-dim", type=int, default=48)
+    parser.add_argument("--queries", type=int, default=200)
+    parser.add_argument("--train-steps", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    config = PolicyConfig(obs_dim=args.obs_dim)
+    policy = VLAFlowPolicy(config)
+    n_params = sum(p.numel() for p in policy.parameters())
+    print(
+        f"VLAFlowPolicy {config.model_dump()}  ({n_params:,} parameters, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} thread(s))"
+    )
+    rng = np.random.default_rng(0)
+    normalizer = Normalizer().fit(rng.standard_normal((1000, config.obs_dim)), rng.uniform(-1, 1, (1000, 7)))
+    runner = PolicyRunner(policy, normalizer, "pick up the red cube and stack it on the green cube")
+    obs = rng.standard_normal(config.obs_dim).astype(np.float32)
+    det = bench_queries(runner, obs, args.queries)
+    per_step_ms = det / config.execute * 1e3
+    env_ms = 1e3 / ENV_STEPS_PER_S_PER_CORE
+    print(
+        f"  -> {per_step_ms:.2f} ms of policy time per executed action (Δ={config.execute}) "
+        f"vs {env_ms:.2f} ms per env step"
+    )
+    bench_training(config, args.train_steps)
+    bench_gate(det, args.queries)
+
+
+if __name__ == "__main__":
+    main()

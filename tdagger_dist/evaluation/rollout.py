@@ -1,0 +1,116 @@
+"""Autonomous policy rollouts: query a chunk every Δ steps, execute Δ of its H actions (DESIGN §3, §5)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from tdagger_dist.sim.factory import TaskEnv, make_env
+
+#: Evaluation seeds start here; demonstrations use seeds from 1,000,000 (sim.demos), so they never overlap.
+EVAL_SEED_BASE = 0
+
+
+class ChunkPolicy(Protocol):
+    """What a rollout needs of a policy: a raw action chunk (H, A) and bridge feature (d,) per observation."""
+
+    def act_chunk(self, obs: Any, deterministic: bool = True, rng_seed: int | None = None) -> tuple[Any, Any]:
+        """Return (actions (H, A), bridge (d,))."""
+        ...
+
+
+@dataclass
+class Rollout:
+    """One autonomous episode: per-step arrays (T, ...) and per-query bridge features (Q, d)."""
+
+    seed: int
+    obs: np.ndarray  # (T, obs_dim)
+    action: np.ndarray  # (T, A)
+    bridge: np.ndarray  # (Q, d), one per policy query
+    query_steps: np.ndarray  # (Q,) env step of each query
+    success: bool
+    success_step: int  # first step at which the task was solved, -1 if never
+
+    @property
+    def length(self) -> int:
+        """Number of actions executed."""
+        return int(self.action.shape[0])
+
+
+def run_rollout(env: TaskEnv, policy: ChunkPolicy, seed: int, *, execute: int, full_horizon: bool = False) -> Rollout:
+    """Run ``policy`` from ``env.reset(seed)``; stops at success unless ``full_horizon`` (then runs to the limit)."""
+    if execute < 1:
+        raise ValueError(f"execute={execute} must be >= 1")
+    obs = env.reset(seed)
+    observations, actions, bridges, queries = [], [], [], []
+    success_step = -1
+    while env.steps < env.horizon and (full_horizon or success_step < 0):
+        chunk, z = policy.act_chunk(obs)
+        bridges.append(z)
+        queries.append(env.steps)
+        for a in np.asarray(chunk)[:execute]:
+            observations.append(obs)
+            actions.append(a)
+            obs, success = env.step(a)
+            if success and success_step < 0:
+                success_step = env.steps
+            if env.steps >= env.horizon or (success_step >= 0 and not full_horizon):
+                break
+    return Rollout(
+        seed=seed,
+        obs=np.asarray(observations, dtype=np.float32),
+        action=np.asarray(actions, dtype=np.float32),
+        bridge=np.asarray(bridges, dtype=np.float32),
+        query_steps=np.asarray(queries, dtype=np.int64),
+        success=success_step >= 0,
+        success_step=success_step,
+    )
+
+
+@dataclass(frozen=True)
+class SuccessSummary:
+    """Autonomous success over a block of held-out seeds."""
+
+    task: str
+    condition: str
+    episodes: int
+    successes: int
+    mean_length: float
+    seconds: float
+
+    @property
+    def success_rate(self) -> float:
+        """Fraction of successful episodes."""
+        return self.successes / self.episodes
+
+
+def evaluate_success(
+    policy: ChunkPolicy,
+    task: str,
+    condition: str,
+    episodes: int,
+    *,
+    execute: int,
+    seed: int = EVAL_SEED_BASE,
+    on_episode: Callable[[Rollout], None] | None = None,
+) -> SuccessSummary:
+    """Success rate of ``policy`` without assistance on seeds ``seed .. seed + episodes - 1``."""
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    env = make_env(task, condition)
+    start = time.perf_counter()
+    successes, lengths = 0, []
+    try:
+        for i in range(episodes):
+            r = run_rollout(env, policy, seed + i, execute=execute)
+            successes += r.success
+            lengths.append(r.length)
+            if on_episode is not None:
+                on_episode(r)
+    finally:
+        env.close()
+    return SuccessSummary(task, condition, episodes, successes, float(np.mean(lengths)), time.perf_counter() - start)

@@ -1,0 +1,171 @@
+"""Behaviour cloning and mixed ID/correction fine-tuning of a flow-matching policy from an episode store.
+
+One loop serves both (TimelyDAgger, Method, "Policy Update"): each mini-batch draws ID demos and corrections at a
+fixed ratio from :class:`~tdagger_dist.storage.sampler.MixedChunkSampler`; behaviour cloning is the ratio (1, 0).
+Fine-tuning starts from the given weights with a *fresh* optimiser, as in the paper's protocol, and keeps the
+normaliser fitted on ID demos (so the gate and the policy see the same input scaling in every round).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from torch import nn
+
+from tdagger_dist.policy import Normalizer, PolicyConfig, embed_instruction, make_policy
+from tdagger_dist.storage import EpisodeStore
+from tdagger_dist.storage.sampler import MixedChunkSampler
+
+logger = logging.getLogger(__name__)
+
+
+class TrainConfig(BaseModel):
+    """Optimisation settings (this project's defaults, not the paper's: the paper does not report them)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    steps: int = Field(default=4000, ge=1)
+    batch_size: int = Field(default=256, ge=1)
+    lr: float = Field(default=1e-3, gt=0)
+    weight_decay: float = Field(default=1e-4, ge=0)
+    grad_clip: float = Field(default=1.0, gt=0)
+    warmup_steps: int = Field(default=100, ge=0)
+    seed: int = 0
+    #: ID : correction samples per batch when fine-tuning (the paper: a fixed ratio; 1:1 is this default).
+    ratio: tuple[int, int] = (1, 1)
+
+    @model_validator(mode="after")
+    def _check(self) -> TrainConfig:
+        if min(self.ratio) < 0 or sum(self.ratio) == 0:
+            raise ValueError(f"ratio={self.ratio} must be two non-negative integers, not both 0")
+        return self
+
+
+@dataclass
+class TrainResult:
+    """A trained policy, its normaliser and the loss curve (mean flow loss per step)."""
+
+    policy: nn.Module
+    normalizer: Normalizer
+    losses: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    samples: int = 0
+
+    @property
+    def samples_per_s(self) -> float:
+        """Training throughput."""
+        return self.samples / self.seconds if self.seconds > 0 else float("nan")
+
+
+def fit_normalizer(store: EpisodeStore, *, sources: tuple[str, ...] = ("id_demo",)) -> Normalizer:
+    """Observation/action statistics of the stored episodes of ``sources`` (ID demos by default)."""
+    index = store.episode_indices(source=list(sources))
+    if len(index) == 0:
+        raise ValueError(f"the store at {store.path} holds no episodes of sources {sources}: nothing to fit on")
+    episodes = [store.episode(int(i)) for i in index]
+    obs = np.concatenate([e.obs for e in episodes])
+    actions = np.concatenate([e.action for e in episodes])
+    return Normalizer().fit(obs, actions)
+
+
+def _instruction_table(store: EpisodeStore, dim: int) -> dict[int, np.ndarray]:
+    """Instruction embedding per stored episode index (one embedding per distinct string)."""
+    cache: dict[str, np.ndarray] = {}
+    table = {}
+    for i, rec in enumerate(store.metadata()):
+        text = rec["instruction"]
+        if text not in cache:
+            cache[text] = embed_instruction(text, dim)
+        table[i] = cache[text]
+    return table
+
+
+def train_policy(
+    store: EpisodeStore,
+    policy_config: PolicyConfig,
+    config: TrainConfig,
+    *,
+    ratio: tuple[int, int] | None = None,
+    init_weights: Mapping[str, Any] | None = None,
+    normalizer: Normalizer | None = None,
+    rounds: list[int] | None = None,
+    correction_sources: tuple[str, ...] = ("correction",),
+    on_step: Callable[[int, float], None] | None = None,
+) -> TrainResult:
+    """Train from ``init_weights`` (a torch state dict; None: from scratch) with a fresh AdamW optimiser.
+
+    ``ratio`` overrides ``config.ratio`` ((1, 0) is behaviour cloning on ID demos alone). ``on_step(step, loss)``
+    is called after every optimiser step (progress bars, logging).
+    """
+    ratio = config.ratio if ratio is None else ratio
+    torch.manual_seed(config.seed)
+    normalizer = normalizer if normalizer is not None else fit_normalizer(store)
+    policy = make_policy("vla_flow", policy_config)
+    if init_weights is not None:
+        policy.load_state_dict(dict(init_weights))
+    sampler = MixedChunkSampler(
+        store,
+        config.batch_size,
+        chunk=policy_config.chunk,
+        ratio=ratio,
+        rounds=rounds,
+        correction_sources=correction_sources,
+        seed=config.seed,
+    )
+    instr_of = _instruction_table(store, policy_config.instruction_dim)
+    optimiser = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, _cosine_with_warmup(config.warmup_steps, config.steps))
+    generator = torch.Generator().manual_seed(config.seed)
+    result = TrainResult(policy=policy, normalizer=normalizer)
+    start = time.perf_counter()
+    policy.train()
+    for step in range(config.steps):
+        loss = _train_step(policy, sampler.sample(), normalizer, instr_of, optimiser, generator, config.grad_clip)
+        schedule.step()
+        result.losses.append(loss)
+        if on_step is not None:
+            on_step(step, loss)
+    policy.eval()
+    result.seconds = time.perf_counter() - start
+    result.samples = config.steps * config.batch_size
+    logger.info("trained %d steps in %.1fs (final loss %.4f)", config.steps, result.seconds, result.losses[-1])
+    return result
+
+
+def _train_step(
+    policy: nn.Module,
+    batch: dict[str, np.ndarray],
+    normalizer: Normalizer,
+    instr_of: dict[int, np.ndarray],
+    optimiser: torch.optim.Optimizer,
+    generator: torch.Generator,
+    grad_clip: float,
+) -> float:
+    b, h, a = batch["action"].shape
+    obs_n = torch.from_numpy(normalizer.normalize_obs(batch["obs"]))  # (B, D)
+    chunk_n = torch.from_numpy(normalizer.normalize_action(batch["action"].reshape(b * h, a)).reshape(b, h, a))
+    mask = torch.from_numpy(batch["action_mask"])  # (B, H) bool
+    instr = torch.from_numpy(np.stack([instr_of[int(i)] for i in batch["episode_index"]]))  # (B, I)
+    loss = policy.flow_loss(obs_n, instr, chunk_n, mask, generator=generator).mean()
+    optimiser.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
+    optimiser.step()
+    return float(loss.detach())
+
+
+def _cosine_with_warmup(warmup: int, total: int) -> Callable[[int], float]:
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = (step - warmup) / max(1, total - warmup)
+        return 0.1 + 0.9 * 0.5 * (1.0 + float(np.cos(np.pi * min(1.0, progress))))
+
+    return factor

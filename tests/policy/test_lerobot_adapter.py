@@ -1,0 +1,111 @@
+import importlib.util
+import subprocess
+import sys
+
+import pytest
+import torch
+from torch import nn
+
+from tdagger_dist.policy import BridgeTap, MethodTap, lerobot_adapter
+from tdagger_dist.policy.lerobot_adapter import INSTALL_HINT, lerobot_bridge_tap
+
+HAS_LEROBOT = importlib.util.find_spec("lerobot") is not None
+
+
+@pytest.mark.skipif(HAS_LEROBOT, reason="lerobot is installed")
+def test_absent_lerobot_raises_with_install_hint():
+    with pytest.raises(ImportError, match=r"pip install 'tdagger_dist\[lerobot\]'"):
+        lerobot_bridge_tap(object())
+    assert INSTALL_HINT == "pip install 'tdagger_dist[lerobot]'"
+
+
+class FakeACTEncoder(nn.Module):  # sequence-first like lerobot's ACTEncoder: (S, B, d) -> (S, B, d)
+    def forward(self, x):
+        return x * 2
+
+
+class FakeACT(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.encoder = FakeACTEncoder()
+
+    def forward(self, tokens):
+        return self.encoder(tokens)
+
+
+class FakeACTPolicy(nn.Module):
+    name = "act"
+
+    def __init__(self):
+        super().__init__()
+        self.model = FakeACT()
+
+
+class FakeDiffusionModel(nn.Module):
+    def _prepare_global_conditioning(self, batch):
+        return batch["observation.state"].flatten(1)
+
+
+class FakeDiffusionPolicy(nn.Module):
+    name = "diffusion"
+
+    def __init__(self):
+        super().__init__()
+        self.diffusion = FakeDiffusionModel()
+
+
+def test_selection_logic_with_stand_ins(monkeypatch):
+    monkeypatch.setattr(lerobot_adapter, "require_lerobot", lambda: None)
+    act = FakeACTPolicy()
+    tap = lerobot_bridge_tap(act)
+    assert isinstance(tap, BridgeTap)
+    tokens = torch.randn(6, 2, 8)  # (S, B, d)
+    act.model(tokens)
+    assert torch.equal(tap.last, (2 * tokens).mean(dim=0))  # (B, d)
+    diffusion = FakeDiffusionPolicy()
+    tap = lerobot_bridge_tap(diffusion)
+    assert isinstance(tap, MethodTap)
+    state = torch.randn(2, 2, 3)  # (B, n_obs_steps, state_dim)
+    out = diffusion.diffusion._prepare_global_conditioning({"observation.state": state})
+    assert torch.equal(tap.last, out) and out.shape == (2, 6)
+    with pytest.raises(ValueError, match=r"no documented bridge for lerobot policy 'pi0'.*\['act', 'diffusion'\]"):
+        lerobot_bridge_tap(type("P", (), {"name": "pi0"})())
+
+
+def test_act_tap_on_real_lerobot():
+    pytest.importorskip("lerobot")
+    # lerobot moved its modules between releases; try the current layout, then the older one.
+    try:
+        from lerobot.configs.types import FeatureType, PolicyFeature
+        from lerobot.policies.act.configuration_act import ACTConfig
+        from lerobot.policies.act.modeling_act import ACTPolicy
+    except ImportError:
+        from lerobot.common.policies.act.configuration_act import ACTConfig
+        from lerobot.common.policies.act.modeling_act import ACTPolicy
+        from lerobot.configs.types import FeatureType, PolicyFeature
+    config = ACTConfig(
+        input_features={
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(6,)),
+            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(10,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(7,))},
+        chunk_size=10,
+        n_action_steps=5,
+        dim_model=32,
+        n_heads=2,
+        dim_feedforward=64,
+        n_encoder_layers=1,
+        n_decoder_layers=1,
+        use_vae=False,
+    )
+    policy = ACTPolicy(config).eval()
+    batch = {"observation.state": torch.randn(3, 6), "observation.environment_state": torch.randn(3, 10)}
+    with lerobot_bridge_tap(policy) as tap, torch.no_grad():
+        policy.model(batch)
+    assert tap.last.shape == (3, 32)
+
+
+def test_policy_package_does_not_import_ray():
+    code = "import sys, tdagger_dist.policy, tdagger_dist.policy.lerobot_adapter; print('ray' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
+    assert out.stdout.strip() == "False"
