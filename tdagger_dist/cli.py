@@ -59,7 +59,7 @@ def cmd_oracle(args: argparse.Namespace) -> int:
     ) as progress:
         overall = progress.add_task("all", total=len(jobs) * args.episodes) if len(jobs) > 1 else None
         for task, condition in jobs:
-            bar = progress.add_task(f"{task} [{condition}]", total=args.episodes)
+            bar = progress.add_task(f"{task} ({condition})", total=args.episodes)
 
             def tick(_ep: object, bar: int = bar) -> None:
                 progress.advance(bar)
@@ -131,7 +131,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
             TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=_console()
         ) as progress,
     ):
-        bar = progress.add_task(f"{spec.name} [{args.condition}] demos", total=args.episodes)
+        bar = progress.add_task(f"{spec.name} ({args.condition}) demos", total=args.episodes)
         demos = collect_oracle_demos(
             spec.name,
             args.condition,
@@ -223,10 +223,10 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     results = []
     with _progress() as progress:
         for condition in conditions:
-            bar = progress.add_task(f"{spec.name} [{condition}]", total=args.episodes, info="")
+            bar = progress.add_task(f"{spec.name} ({condition})", total=args.episodes, info="")
             wins = [0]
 
-            def tick(r, bar: int = bar, wins: list[int] = wins) -> None:  # noqa: ANN001
+            def tick(r, bar: int = bar, wins: list[int] = wins) -> None:
                 wins[0] += r.success
                 progress.update(bar, advance=1, info=f"{wins[0]} successes")
 
@@ -243,7 +243,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
             )
     for r in results:
         _console().print(
-            f"{r.task} [{r.condition}]: {r.successes}/{r.episodes} = {100 * r.success_rate:.0f}% success "
+            f"{r.task} ({r.condition}): {r.successes}/{r.episodes} = {100 * r.success_rate:.0f}% success "
             f"(policy version {meta['version']}, mean length {r.mean_length:.1f}, {r.seconds:.0f} s)"
         )
     return 0

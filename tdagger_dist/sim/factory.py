@@ -46,10 +46,9 @@ class TaskEnv:
     for the same seed, actions *and* episode history (a fresh env, or the same sequence of episodes). PhysX keeps
     contact-pair data across resets that no state dict holds, so after a different history the same seed diverged
     at the first grasp (measured: 1e-2 in observations). ``fresh_scene_each_reset=True`` rebuilds the scene on every
-    reset (about 0.25 s here instead of 4 ms) and makes every episode history-independent. Branches restored from
-    one snapshot one after another are bit-identical; with a different episode run in between, or against the
-    live branch that continued from the snapshot point, they match only until the first new contact (measured:
-    the grasp step), for the same reason.
+    reset (about 0.25 s here instead of 4 ms) and makes every episode history-independent. ``restore`` rebuilds the
+    scene too by default, so branches restored from one snapshot are bit-identical whatever ran in between; they
+    match the live branch that continued from the snapshot point only until its first new contact.
     """
 
     def __init__(self, task: str, condition: str, *, fresh_scene_each_reset: bool = False) -> None:
@@ -113,8 +112,15 @@ class TaskEnv:
 
         return Snapshot(state={"sim": clone(self.raw.get_state_dict()), "steps": self.steps})
 
-    def restore(self, snap: Snapshot) -> None:
-        """Return to a :meth:`snapshot`; every restore followed by the same actions gives the same trajectory."""
+    def restore(self, snap: Snapshot, *, exact: bool = True) -> None:
+        """Return to a :meth:`snapshot`.
+
+        ``exact`` (default) first rebuilds the scene (about 0.25 s), so every restore followed by the same actions
+        gives the bit-identical trajectory whatever ran before; ``exact=False`` only sets the state (about 0.1 ms)
+        and is identical only until the first new contact when the history differs (see the class docstring).
+        """
+        if exact:
+            self._env.reset(seed=0, options={"reconfigure": True})
         self.raw.set_state_dict(snap.state["sim"])
         self.steps = int(snap.state["steps"])
 

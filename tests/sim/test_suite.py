@@ -174,6 +174,11 @@ def test_snapshot_restore_gives_the_identical_trajectory(task, env_cache):
     second, fired_again = branch()
     np.testing.assert_array_equal(first, second)
     assert fired_at == fired_again and fired_at > steps_at_snap  # the trigger state is part of the snapshot
+    env.reset(11)  # unrelated episodes in between do not change a restored branch
+    for _ in range(20):
+        env.step(np.ones(7, dtype=np.float32))
+    third, _ = branch()
+    np.testing.assert_array_equal(first, third)
 
 
 @pytest.mark.parametrize("fresh", [False, True])

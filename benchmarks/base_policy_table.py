@@ -1,0 +1,68 @@
+"""Base-policy table: for each suite variant, oracle ID demos -> behaviour cloning -> ID/OOD autonomous success.
+
+    .venv/bin/python benchmarks/base_policy_table.py --out runs/base_table [--tasks A B ...] [--demos 200]
+
+Writes one store and checkpoint per task under --out and prints (and saves) the table as JSON lines. Not run in CI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from tdagger_dist.evaluation import evaluate_success
+from tdagger_dist.learner import TrainConfig, train_policy
+from tdagger_dist.policy import PolicyConfig, PolicyRunner, save_checkpoint
+from tdagger_dist.sim import get_task, task_names
+from tdagger_dist.sim.demos import collect_oracle_demos
+from tdagger_dist.sim.factory import make_env
+from tdagger_dist.storage import EpisodeStore
+
+
+def run_task(task: str, out: Path, demos: int, steps: int, episodes: int) -> dict:
+    spec = get_task(task)
+    t0 = time.perf_counter()
+    store_dir = out / task / "store"
+    if not (store_dir / "zarr.json").exists():
+        probe = make_env(task, "id")
+        probe.reset(0)
+        dims = {"obs_dim": probe.obs_dim, "act_dim": probe.act_dim, "state_dim": int(probe.flat_state().shape[0])}
+        probe.close()
+        with EpisodeStore.create(store_dir, **dims) as store:
+            store.commit_many(collect_oracle_demos(task, "id", demos))
+    t_demos = time.perf_counter() - t0
+    with EpisodeStore.open(store_dir) as store:
+        n_steps = store.n_steps
+        pc = PolicyConfig(obs_dim=store.dims["obs_dim"], act_dim=store.dims["act_dim"])
+        result = train_policy(store, pc, TrainConfig(steps=steps), ratio=(1, 0))
+    save_checkpoint(out / task / "ckpt", result.policy, pc, result.normalizer, version=0, extra={"task": task})
+    runner = PolicyRunner(result.policy, result.normalizer, spec.instruction)
+    row = {"task": task, "demos": demos, "demo_steps": n_steps, "demo_s": round(t_demos, 1),
+           "train_steps": steps, "train_s": round(result.seconds, 1), "final_loss": round(result.losses[-1], 4)}
+    for condition in ("id", "ood"):
+        s = evaluate_success(runner, task, condition, episodes, execute=pc.execute)
+        row[f"{condition}_success"] = s.success_rate
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--tasks", nargs="*", default=None)
+    parser.add_argument("--demos", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--episodes", type=int, default=50)
+    args = parser.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for task in args.tasks or task_names():
+        row = run_task(task, out, args.demos, args.steps, args.episodes)
+        print(json.dumps(row), flush=True)
+        with (out / "table.jsonl").open("a") as f:
+            f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
