@@ -39,8 +39,15 @@ def run_task(task: str, out: Path, demos: int, steps: int, episodes: int) -> dic
         result = train_policy(store, pc, TrainConfig(steps=steps), ratio=(1, 0))
     save_checkpoint(out / task / "ckpt", result.policy, pc, result.normalizer, version=0, extra={"task": task})
     runner = PolicyRunner(result.policy, result.normalizer, spec.instruction)
-    row = {"task": task, "demos": demos, "demo_steps": n_steps, "demo_s": round(t_demos, 1),
-           "train_steps": steps, "train_s": round(result.seconds, 1), "final_loss": round(result.losses[-1], 4)}
+    row = {
+        "task": task,
+        "demos": demos,
+        "demo_steps": n_steps,
+        "demo_s": round(t_demos, 1),
+        "train_steps": steps,
+        "train_s": round(result.seconds, 1),
+        "final_loss": round(result.losses[-1], 4),
+    }
     for condition in ("id", "ood"):
         s = evaluate_success(runner, task, condition, episodes, execute=pc.execute)
         row[f"{condition}_success"] = s.success_rate

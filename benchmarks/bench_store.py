@@ -23,9 +23,7 @@ from tdagger_dist.storage.store import DEFAULT_TIME_CHUNK
 ENV_STEPS_PER_S_PER_CORE = 450.0
 
 
-def make(
-    seq: int, *, length: int, dims: tuple[int, int, int], source: str, rng: np.random.Generator
-) -> Episode:
+def make(seq: int, *, length: int, dims: tuple[int, int, int], source: str, rng: np.random.Generator) -> Episode:
     obs_dim, act_dim, state_dim = dims
     return Episode(
         episode_id=EpisodeId("bench", 0, seq % 16, 0, seq),
@@ -106,13 +104,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)
     dims = tuple(args.dims)
-    corr = [
-        make(i, length=args.length, dims=dims, source="correction", rng=rng) for i in range(args.episodes)
-    ]
-    demos = [
-        make(10**6 + i, length=args.length, dims=dims, source="id_demo", rng=rng)
-        for i in range(args.episodes)
-    ]
+    corr = [make(i, length=args.length, dims=dims, source="correction", rng=rng) for i in range(args.episodes)]
+    demos = [make(10**6 + i, length=args.length, dims=dims, source="id_demo", rng=rng) for i in range(args.episodes)]
     print(f"store benchmark: {args.episodes} episodes x {args.length} steps, dims (obs, act, state) = {dims}")
     print(f"output under {out}")
     for time_chunk, batch in [(c, b) for c in args.time_chunks for b in (1, 8)]:

@@ -10,11 +10,15 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 
-def finite_array(name: str, value: ArrayLike, *, ndim: int, width: int | None = None) -> FloatArray:
-    """Return ``value`` as a float64 array of ``ndim`` dimensions, all finite, last axis ``width`` if given."""
+def finite_array(
+    name: str, value: ArrayLike, *, ndim: int | None = None, min_ndim: int | None = None, width: int | None = None
+) -> FloatArray:
+    """Return ``value`` as an all-finite float64 array, checking ``ndim``, ``min_ndim`` and ``width`` when given."""
     arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim != ndim:
+    if ndim is not None and arr.ndim != ndim:
         raise ValueError(f"{name} must have {ndim} dimension(s), got shape {arr.shape}")
+    if min_ndim is not None and arr.ndim < min_ndim:
+        raise ValueError(f"{name} must have at least {min_ndim} dimension(s), got shape {arr.shape}")
     if width is not None and arr.shape[-1] != width:
         raise ValueError(f"{name} must have last dimension {width}, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):

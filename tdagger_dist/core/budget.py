@@ -184,15 +184,11 @@ class BudgetLedger:
             return BudgetDecision(episode_key, DecisionStatus.REJECTED_FAILED, n, 0, n, WasteReason.FAILED)
         left = self.remaining
         if left == 0:
-            return BudgetDecision(
-                episode_key, DecisionStatus.REJECTED_BUDGET_FULL, n, 0, n, WasteReason.BUDGET_FULL
-            )
+            return BudgetDecision(episode_key, DecisionStatus.REJECTED_BUDGET_FULL, n, 0, n, WasteReason.BUDGET_FULL)
         if n <= left:
             return BudgetDecision(episode_key, DecisionStatus.COMMITTED, n, n, 0, None)
         if self.policy is BudgetPolicy.TRUNCATE:
-            return BudgetDecision(
-                episode_key, DecisionStatus.TRUNCATED, n, left, n - left, WasteReason.TRUNCATED_TAIL
-            )
+            return BudgetDecision(episode_key, DecisionStatus.TRUNCATED, n, left, n - left, WasteReason.TRUNCATED_TAIL)
         return BudgetDecision(episode_key, DecisionStatus.REJECTED_BUDGET_FULL, n, 0, n, WasteReason.DROPPED)
 
     def apply(self, decision: BudgetDecision) -> None:

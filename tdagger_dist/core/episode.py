@@ -87,8 +87,7 @@ class EpisodeId:
     def __post_init__(self) -> None:
         if not isinstance(self.campaign_id, str) or not _CAMPAIGN_RE.fullmatch(self.campaign_id):
             raise ValueError(
-                f"campaign_id={self.campaign_id!r} must be a non-empty string of letters, digits, "
-                "'_', '.', '-'"
+                f"campaign_id={self.campaign_id!r} must be a non-empty string of letters, digits, '_', '.', '-'"
             )
         for name in ("round", "actor_id", "incarnation", "episode_seq"):
             _non_negative_int(name, getattr(self, name))
@@ -173,9 +172,7 @@ class Episode:
                 raise ValueError(f"{key} must be a numpy array, got {type(arr).__name__}")
             want_ndim = 1 if DATA_WIDTHS[key] is None else 2
             if arr.ndim != want_ndim:
-                raise ValueError(
-                    f"{key} must have {want_ndim} dimension(s) (time first), got shape {arr.shape}"
-                )
+                raise ValueError(f"{key} must have {want_ndim} dimension(s) (time first), got shape {arr.shape}")
             if arr.dtype != DATA_DTYPES[key]:
                 raise ValueError(f"{key} must have dtype {DATA_DTYPES[key]}, got {arr.dtype}")
             if want_ndim == 2 and arr.shape[1] < 1:
@@ -227,14 +224,10 @@ class Episode:
                 raise ValueError(f"takeover_step={ts} must be < T={n}")
         first = _first(self.expert)
         if first != ts:
-            raise ValueError(
-                f"takeover_step={ts} must be the index of the first expert action, which is {first}"
-            )
+            raise ValueError(f"takeover_step={ts} must be the index of the first expert action, which is {first}")
         if ts is not None and not bool(np.all(self.expert[ts:])):
             back = ts + int(np.flatnonzero(~self.expert[ts:])[0])
-            raise ValueError(
-                f"expert control must be a suffix: expert[{back}] is False after takeover_step={ts}"
-            )
+            raise ValueError(f"expert control must be a suffix: expert[{back}] is False after takeover_step={ts}")
         if self.source == "correction" and ts is None:
             raise ValueError("a 'correction' episode must have an expert suffix, got takeover_step=None")
         if self.source in ("id_demo", "offline_bc") and ts != 0:
@@ -304,10 +297,7 @@ class Episode:
         """Return True when metadata and every array (NaN equal to NaN) are identical."""
         if self.metadata() != other.metadata():
             return False
-        return all(
-            np.array_equal(getattr(self, k), getattr(other, k), equal_nan=k == "gate_score")
-            for k in DATA_KEYS
-        )
+        return all(np.array_equal(getattr(self, k), getattr(other, k), equal_nan=k == "gate_score") for k in DATA_KEYS)
 
 
 def _convert(key: str, value: Any) -> NDArray[Any]:

@@ -19,22 +19,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from tdagger_dist.core._validate import finite_array
+
 OBS_STD_FLOOR = 1e-3
 ACTION_STD_FLOOR = 1e-2
 
 FloatArray = NDArray[np.float64]
-
-
-def _finite(name: str, value: ArrayLike, *, min_ndim: int, width: int | None = None) -> FloatArray:
-    arr = np.asarray(value, dtype=np.float64)
-    if arr.ndim < min_ndim:
-        raise ValueError(f"{name} must have at least {min_ndim} dimension(s), got shape {arr.shape}")
-    if width is not None and arr.shape[-1] != width:
-        raise ValueError(f"{name} must have last dimension {width}, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        bad = np.argwhere(~np.isfinite(arr))[0].tolist()
-        raise ValueError(f"{name} must be finite, found {arr[tuple(bad)]} at index {bad}")
-    return arr
 
 
 class Normalizer:
@@ -59,8 +49,8 @@ class Normalizer:
     # -- fitting ---------------------------------------------------------------------------------------
     def fit(self, obs: ArrayLike, actions: ArrayLike) -> Normalizer:
         """Fit to ID observations (N, D) and actions (M, A) (usually N = M, one per step); returns ``self``."""
-        o = _finite("obs", obs, min_ndim=2)
-        a = _finite("actions", actions, min_ndim=2)
+        o = finite_array("obs", obs, min_ndim=2)
+        a = finite_array("actions", actions, min_ndim=2)
         if o.ndim != 2 or a.ndim != 2:
             raise ValueError(f"fit needs obs (N, D) and actions (N, A), got shapes {o.shape} and {a.shape}")
         if o.shape[0] < 2 or a.shape[0] < 2:
@@ -95,25 +85,25 @@ class Normalizer:
     def normalize_obs(self, obs: ArrayLike) -> NDArray[np.float32]:
         """Raw observations (..., D) -> normalised (..., D) float32."""
         mean, std = self._obs()
-        o = _finite("obs", obs, min_ndim=1, width=mean.shape[0])
+        o = finite_array("obs", obs, min_ndim=1, width=mean.shape[0])
         return ((o - mean) / std).astype(np.float32)
 
     def unnormalize_obs(self, obs_n: ArrayLike) -> NDArray[np.float32]:
         """Normalised observations (..., D) -> raw (..., D) float32."""
         mean, std = self._obs()
-        o = _finite("obs_n", obs_n, min_ndim=1, width=mean.shape[0])
+        o = finite_array("obs_n", obs_n, min_ndim=1, width=mean.shape[0])
         return (o * std + mean).astype(np.float32)
 
     def normalize_action(self, actions: ArrayLike) -> NDArray[np.float32]:
         """Raw actions (..., A) -> normalised (..., A) float32."""
         mean, std = self._act()
-        a = _finite("actions", actions, min_ndim=1, width=mean.shape[0])
+        a = finite_array("actions", actions, min_ndim=1, width=mean.shape[0])
         return ((a - mean) / std).astype(np.float32)
 
     def unnormalize_action(self, actions_n: ArrayLike) -> NDArray[np.float32]:
         """Normalised actions (..., A) -> raw (..., A) float32 (not clipped: the caller clips to the bounds)."""
         mean, std = self._act()
-        a = _finite("actions_n", actions_n, min_ndim=1, width=mean.shape[0])
+        a = finite_array("actions_n", actions_n, min_ndim=1, width=mean.shape[0])
         return (a * std + mean).astype(np.float32)
 
     # -- persistence -----------------------------------------------------------------------------------
@@ -141,8 +131,8 @@ class Normalizer:
             action_std_floor=state.get("action_std_floor", ACTION_STD_FLOOR),
         )
         for prefix, floor in (("obs", norm.obs_std_floor), ("act", norm.action_std_floor)):
-            mean = _finite(f"{prefix}_mean", state[f"{prefix}_mean"], min_ndim=1)
-            std = _finite(f"{prefix}_std", state[f"{prefix}_std"], min_ndim=1, width=mean.shape[-1])
+            mean = finite_array(f"{prefix}_mean", state[f"{prefix}_mean"], min_ndim=1)
+            std = finite_array(f"{prefix}_std", state[f"{prefix}_std"], min_ndim=1, width=mean.shape[-1])
             if mean.ndim != 1 or std.shape != mean.shape:
                 raise ValueError(
                     f"{prefix}_mean and {prefix}_std must be 1-D of one length, got {mean.shape}, {std.shape}"

@@ -82,9 +82,7 @@ class MixedChunkSampler:
         self._action: NDArray[np.float32] = data["action"]  # (N, act_dim)
         starts, ends = store.episode_bounds()
         self._id_pool = _pool(store, starts, ends, data["expert"], id_sources, rounds, expert_only=False)
-        self._corr_pool = _pool(
-            store, starts, ends, data["expert"], correction_sources, rounds, expert_only=True
-        )
+        self._corr_pool = _pool(store, starts, ends, data["expert"], correction_sources, rounds, expert_only=True)
         for name, pool, n in (
             ("ID", self._id_pool, self.n_id),
             ("correction", self._corr_pool, self.n_correction),

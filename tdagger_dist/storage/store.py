@@ -218,9 +218,7 @@ class EpisodeStore:
                 dtype=DATA_DTYPES[key],
                 fill_value=DATA_DTYPES[key].type(0),
             )
-        group.create_array(
-            "meta/episode_ends", shape=(0,), chunks=(_INDEX_CHUNK,), dtype=np.int64, fill_value=-1
-        )
+        group.create_array("meta/episode_ends", shape=(0,), chunks=(_INDEX_CHUNK,), dtype=np.int64, fill_value=-1)
         (root / _RECORDS_FILE).touch()
         # The format marker goes last: a create killed half-way leaves a directory that is not a store.
         group.update_attributes({"format": FORMAT_NAME, "schema_version": SCHEMA_VERSION})
@@ -297,12 +295,7 @@ class EpisodeStore:
             except ValueError:
                 break
             ok = isinstance(rec, dict) and rec.get("index") == i and rec.get("end") == end
-            if (
-                not ok
-                or not prev <= end <= max_end
-                or rec.get("start") != prev
-                or rec.get("n_steps") != end - prev
-            ):
+            if not ok or not prev <= end <= max_end or rec.get("start") != prev or rec.get("n_steps") != end - prev:
                 break
             records.append(rec)
             offset, prev = newline + 1, end
@@ -352,9 +345,7 @@ class EpisodeStore:
         ledgers: dict[int, BudgetLedger] = {}
         for rnd, decisions in by_round.items():
             if rnd not in self._round_budgets:
-                raise ValueError(
-                    f"store {self._root} has budgeted records of round {rnd} but no budget for it"
-                )
+                raise ValueError(f"store {self._root} has budgeted records of round {rnd} but no budget for it")
             budget, policy = self._round_budgets[rnd]
             ledgers[rnd] = BudgetLedger.from_decisions(budget, policy, decisions)
         for rnd, (budget, policy) in self._round_budgets.items():
@@ -416,9 +407,7 @@ class EpisodeStore:
         return key in self._keys
 
     # ---------------------------------------------------------------- budgets
-    def set_round_budget(
-        self, round: int, budget: int, policy: BudgetPolicy | str = BudgetPolicy.TRUNCATE
-    ) -> None:
+    def set_round_budget(self, round: int, budget: int, policy: BudgetPolicy | str = BudgetPolicy.TRUNCATE) -> None:
         """Set round ``round``'s retained expert-action budget; fixed once the round has a budgeted record."""
         self._require_writable()
         if isinstance(round, bool) or not isinstance(round, int) or round < 0:
@@ -462,9 +451,7 @@ class EpisodeStore:
         """
         self._check_episode(episode)
         if episode.source in self._budgeted:
-            raise ValueError(
-                f"source={episode.source!r} is budgeted in this store; use commit() so the budget decides"
-            )
+            raise ValueError(f"source={episode.source!r} is budgeted in this store; use commit() so the budget decides")
         return self.commit(episode)
 
     def commit(self, episode: Episode) -> CommitResult:
@@ -486,9 +473,7 @@ class EpisodeStore:
             self._append(plans)
         return results
 
-    def _plan(
-        self, batch: list[Episode]
-    ) -> tuple[list[tuple[Episode | None, dict[str, Any]]], list[CommitResult]]:
+    def _plan(self, batch: list[Episode]) -> tuple[list[tuple[Episode | None, dict[str, Any]]], list[CommitResult]]:
         """Decide a batch against scratch ledgers; return what to write and the results."""
         scratch: dict[int, BudgetLedger] = {}
         seen: set[str] = set()
@@ -500,9 +485,7 @@ class EpisodeStore:
             budgeted = ep.source in self._budgeted
             if key in self._keys or key in seen:
                 results.append(
-                    CommitResult(
-                        key, DecisionStatus.DUPLICATE, budgeted, ep.n_expert_actions, 0, 0, None, 0, None
-                    )
+                    CommitResult(key, DecisionStatus.DUPLICATE, budgeted, ep.n_expert_actions, 0, 0, None, 0, None)
                 )
                 continue
             seen.add(key)
@@ -533,8 +516,7 @@ class EpisodeStore:
         if rnd not in scratch:
             if rnd not in self._round_budgets:
                 raise ValueError(
-                    f"round={rnd} of {ep.episode_id.key!r} has no budget; "
-                    f"call set_round_budget({rnd}, B) first"
+                    f"round={rnd} of {ep.episode_id.key!r} has no budget; call set_round_budget({rnd}, B) first"
                 )
             scratch[rnd] = self.ledger(rnd)
         return scratch[rnd].decide(ep.episode_id.key, ep.n_expert_actions, ep.success)
@@ -594,11 +576,7 @@ class EpisodeStore:
 
     def episode(self, i: int) -> Episode:
         """Return stored episode ``i`` (0 <= i < n_episodes) as it was stored."""
-        if (
-            isinstance(i, bool)
-            or not isinstance(i, int | np.integer)
-            or not -self.n_episodes <= i < self.n_episodes
-        ):
+        if isinstance(i, bool) or not isinstance(i, int | np.integer) or not -self.n_episodes <= i < self.n_episodes:
             raise IndexError(f"episode index {i!r} out of range for {self.n_episodes} stored episodes")
         rec = self._records[self._stored[int(i)]]
         sl = slice(rec["start"], rec["end"])
@@ -648,9 +626,7 @@ class EpisodeStore:
             raise ValueError(f"expected an Episode, got {type(episode).__name__}")
         episode.validate()
         if episode.dims != self._dims:
-            raise ValueError(
-                f"episode {episode.episode_id.key!r} has dims {episode.dims}; the store has {self._dims}"
-            )
+            raise ValueError(f"episode {episode.episode_id.key!r} has dims {episode.dims}; the store has {self._dims}")
 
 
 # -------------------------------------------------------------------- helpers (layout-private)
@@ -730,9 +706,7 @@ def _rows_to_store(ep: Episode, decision: BudgetDecision | None) -> Episode | No
     return ep.truncated(ep.takeover_step + decision.retain_steps)
 
 
-def _record(
-    ep: Episode, decision: BudgetDecision | None, *, index: int, start: int, n_steps: int
-) -> dict[str, Any]:
+def _record(ep: Episode, decision: BudgetDecision | None, *, index: int, start: int, n_steps: int) -> dict[str, Any]:
     """Build the JSON record of one decision."""
     meta = ep.metadata()
     if meta["threshold"] is not None:

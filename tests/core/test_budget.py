@@ -85,12 +85,8 @@ def test_propose_does_not_record():
 
 def test_rebuild_from_decisions_equals_original():
     led = BudgetLedger(9, "truncate")
-    decisions = [
-        led.decide(f"e{i}", n, ok) for i, (n, ok) in enumerate([(4, True), (2, False), (7, True), (1, True)])
-    ]
-    rebuilt = BudgetLedger.from_decisions(
-        9, "truncate", [BudgetDecision.from_dict(d.to_dict()) for d in decisions]
-    )
+    decisions = [led.decide(f"e{i}", n, ok) for i, (n, ok) in enumerate([(4, True), (2, False), (7, True), (1, True)])]
+    rebuilt = BudgetLedger.from_decisions(9, "truncate", [BudgetDecision.from_dict(d.to_dict()) for d in decisions])
     assert rebuilt == led
     assert rebuilt.summary() == led.summary()
     copy = led.copy()

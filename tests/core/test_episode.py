@@ -40,9 +40,7 @@ def test_episode_id_key_round_trip():
     assert str(eid) == eid.key
 
 
-@pytest.mark.parametrize(
-    "key", ["camp/r0/a1/i0", "camp/r-1/a1/i0/e1", "ca/mp/r0/a1/i0/e1", "", "camp/r0/a1/i0/e1x"]
-)
+@pytest.mark.parametrize("key", ["camp/r0/a1/i0", "camp/r-1/a1/i0/e1", "ca/mp/r0/a1/i0/e1", "", "camp/r0/a1/i0/e1x"])
 def test_episode_id_parse_rejects(key):
     with pytest.raises(ValueError, match="episode key"):
         EpisodeId.parse(key)
@@ -140,9 +138,7 @@ def test_nan_action_rejected_with_index():
 def test_expert_consistency():
     expert = np.zeros(6, bool)
     expert[2:] = True
-    with pytest.raises(
-        ValueError, match="takeover_step=3 must be the index of the first expert action, which is 2"
-    ):
+    with pytest.raises(ValueError, match="takeover_step=3 must be the index of the first expert action, which is 2"):
         _episode(expert=expert, takeover_step=3)
     hole = expert.copy()
     hole[4] = False

@@ -38,9 +38,7 @@ def test_ratio_over_many_batches_and_uniform_starts(store):
     flags = np.concatenate([sampler.sample()["is_correction"] for _ in range(200)])
     assert abs(flags.mean() - 0.6) < 1e-9  # exact: the counts are fixed per batch
     # within the ID pool, starts are uniform over steps: an episode's share tracks its length
-    picks = np.concatenate(
-        [b["episode_index"][~b["is_correction"]] for b in (sampler.sample() for _ in range(400))]
-    )
+    picks = np.concatenate([b["episode_index"][~b["is_correction"]] for b in (sampler.sample() for _ in range(400))])
     share = np.bincount(picks, minlength=4)[:4] / picks.size
     np.testing.assert_allclose(share, np.array([3, 7, 11, 20]) / 41, atol=0.03)
 

@@ -87,10 +87,7 @@ def test_layout_round_trip(tmp_path):
     assert ro.records()[3]["status"] == "rejected_failed" and ro.records()[3]["n_steps"] == 0
     led = ro.ledger(0)
     assert (led.retained, led.spent, led.wasted) == (20, 8 + 15 + 8, 3 + 8)
-    assert (
-        led.wasted_by_reason[WasteReason.TRUNCATED_TAIL] == 3
-        and led.wasted_by_reason[WasteReason.FAILED] == 8
-    )
+    assert led.wasted_by_reason[WasteReason.TRUNCATED_TAIL] == 3 and led.wasted_by_reason[WasteReason.FAILED] == 8
     assert corr.episode_id in ro and failed.episode_id.key in ro and "nope" not in ro
     starts, ends = ro.episode_bounds()
     np.testing.assert_array_equal(starts, [0, 7, 19, 36])
@@ -171,10 +168,7 @@ def test_rounds_have_separate_budgets_and_ledger_survives_reopen(tmp_path):
     store = _create(tmp_path)
     store.set_round_budget(0, 6)
     store.set_round_budget(1, 4, "drop")
-    eps = [
-        make_episode(i, round=i % 2, length=3 + (i % 4) + 1, takeover_step=3, success=i % 5 != 2)
-        for i in range(12)
-    ]
+    eps = [make_episode(i, round=i % 2, length=3 + (i % 4) + 1, takeover_step=3, success=i % 5 != 2) for i in range(12)]
     store.commit_many(eps[:5])
     for ep in eps[5:]:
         store.commit(ep)
