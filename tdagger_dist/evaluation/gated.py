@@ -1,0 +1,209 @@
+"""One robot-gated episode (TimelyDAgger, Algorithm 1, inner loop), without Ray.
+
+The policy runs in blocks of Δ actions; before each block the *acquisition rule* sees the bridge feature and the
+step and decides whether the expert takes over. After a takeover a fresh oracle controls the rest of the episode,
+while the frozen policy also predicts actions at the expert's first Δ observations (never executed) for FTA's
+agreement signal. The rule is the only thing the baselines change (DESIGN §1, §6): Bridge-PCA with a threshold
+(TimelyDAgger, with or without FTA), a fixed takeover step (the timing study), or never (autonomous rollouts).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation, TimingFeedback
+from tdagger_dist.core.episode import Episode, EpisodeId
+from tdagger_dist.evaluation.rollout import ChunkPolicy
+from tdagger_dist.sim.factory import TaskEnv
+from tdagger_dist.sim.oracle import make_oracle
+
+#: ``rule(step, bridge_feature) -> (takeover?, score)``; ``score`` is stored per step (NaN when not scored).
+AcquisitionRule = Callable[[int, np.ndarray], tuple[bool, float]]
+
+
+def bridge_pca_rule(gate: BridgePCA, threshold: float) -> AcquisitionRule:
+    """Take over when ``score(z) > threshold`` (strict), the Bridge-PCA gate."""
+
+    def rule(step: int, z: np.ndarray) -> tuple[bool, float]:
+        score = gate.score(z)
+        return score > threshold, score
+
+    return rule
+
+
+def fixed_step_rule(takeover_step: int) -> AcquisitionRule:
+    """Take over at the first query at or after ``takeover_step`` (the timing study's fixed takeover steps)."""
+    return lambda step, z: (step >= takeover_step, float("nan"))
+
+
+def never_rule() -> AcquisitionRule:
+    """Never take over (autonomous rollouts)."""
+    return lambda step, z: (False, float("nan"))
+
+
+@dataclass
+class GatedEpisode:
+    """Per-step arrays (T, ...) of one gated episode, the takeover and the FTA signals."""
+
+    seed: int
+    obs: np.ndarray  # (T, obs_dim) float32
+    action: np.ndarray  # (T, A) executed actions
+    expert: np.ndarray  # (T,) bool, True from the takeover on
+    gate_score: np.ndarray  # (T,) float32, the rule's score at query steps, NaN elsewhere
+    phase: np.ndarray  # (T,) int8 oracle phase id on expert steps, -1 on policy steps
+    env_state: np.ndarray  # (T, state_dim) float32
+    takeover_step: int | None
+    success: bool
+    # FTA inputs (metres, world frame) and the frozen policy's predictions at the first expert observations
+    previous_robot_motion: np.ndarray | None = None  # (3,) TCP displacement over the last policy block
+    initial_expert_motion: np.ndarray | None = None  # (3,) TCP displacement over the first expert block
+    policy_actions: np.ndarray | None = None  # (k, A), k <= Δ
+    expert_actions: np.ndarray | None = None  # (k, A)
+
+    @property
+    def length(self) -> int:
+        """Executed actions."""
+        return int(self.action.shape[0])
+
+    def timing_feedback(
+        self, fta: FeedbackGuidedThresholdAdaptation, scale: np.ndarray | None = None
+    ) -> TimingFeedback:
+        """FTA's ``(cue, c, u)``.
+
+        Agreement is measured in normalised action units: by default ManiSkill's own normalised action space
+        ([-1, 1] per dimension, i.e. 0.1 m / 0.1 rad per unit); ``scale`` (A,) divides both action sets first to
+        use another normalisation (e.g. the policy's action std).
+        """
+        if self.takeover_step is None or self.initial_expert_motion is None:
+            raise ValueError(f"episode seed={self.seed} had no takeover: it carries no timing feedback")
+        pol, exp = self.policy_actions, self.expert_actions
+        if scale is not None:
+            pol, exp = pol / scale, exp / scale
+        return fta.timing_feedback(self.previous_robot_motion, self.initial_expert_motion, pol, exp)
+
+
+def to_episode(
+    ep: GatedEpisode,
+    *,
+    episode_id: EpisodeId,
+    task: str,
+    condition: str,
+    instruction: str,
+    policy_version: int,
+    threshold: float | None = None,
+    threshold_version: int | None = None,
+) -> Episode:
+    """The store's :class:`Episode` for a gated episode: ``correction`` if the expert took over, else ``rollout``."""
+    return Episode.from_arrays(
+        episode_id=episode_id,
+        source="rollout" if ep.takeover_step is None else "correction",
+        task=task,
+        condition=condition,
+        seed=ep.seed,
+        obs=ep.obs,
+        action=ep.action,
+        expert=ep.expert,
+        gate_score=ep.gate_score,
+        phase=ep.phase,
+        env_state=ep.env_state,
+        takeover_step=ep.takeover_step,
+        policy_version=policy_version,
+        success=ep.success,
+        threshold=threshold,
+        threshold_version=threshold_version,
+        instruction=instruction,
+    )
+
+
+def run_gated_episode(
+    env: TaskEnv, policy: ChunkPolicy, rule: AcquisitionRule, seed: int, *, execute: int
+) -> GatedEpisode:
+    """Reset with ``seed``, run the policy in blocks of ``execute`` until the rule fires, then the oracle finishes."""
+    if execute < 1:
+        raise ValueError(f"execute={execute} must be >= 1")
+    obs = env.reset(seed)
+    rows: dict[str, list] = {k: [] for k in ("obs", "action", "expert", "gate_score", "phase", "env_state")}
+    success, takeover, block_start_tcp, prev_motion = False, None, env.tcp_position(), None
+    while not success and env.steps < env.horizon:
+        chunk, z = policy.act_chunk(obs)
+        fire, score = rule(env.steps, np.asarray(z))
+        if fire:
+            takeover = env.steps
+            break
+        block_start_tcp = env.tcp_position()
+        for i, a in enumerate(np.asarray(chunk)[:execute]):
+            _record(rows, env, obs, a, expert=False, score=score if i == 0 else np.nan, phase=-1)
+            obs, success = env.step(a)
+            if success or env.steps >= env.horizon:
+                break
+        prev_motion = env.tcp_position() - block_start_tcp
+    episode = GatedEpisode(
+        seed=seed,
+        obs=np.empty(0),
+        action=np.empty(0),
+        expert=np.empty(0),
+        gate_score=np.empty(0),
+        phase=np.empty(0),
+        env_state=np.empty(0),
+        takeover_step=takeover,
+        success=success,
+    )
+    if takeover is not None:
+        episode.previous_robot_motion = None if takeover == 0 else prev_motion
+        success = _expert_suffix(env, policy, obs, rows, episode, execute, score)
+    episode.success = success
+    for key, dtype in (
+        ("obs", np.float32),
+        ("action", np.float32),
+        ("expert", bool),
+        ("gate_score", np.float32),
+        ("phase", np.int8),
+        ("env_state", np.float32),
+    ):
+        setattr(episode, key, np.asarray(rows[key], dtype=dtype))
+    return episode
+
+
+def _record(
+    rows: dict[str, list], env: TaskEnv, obs: np.ndarray, a: np.ndarray, *, expert: bool, score: float, phase: int
+) -> None:
+    rows["obs"].append(obs)
+    rows["action"].append(a)
+    rows["expert"].append(expert)
+    rows["gate_score"].append(score)
+    rows["phase"].append(phase)
+    rows["env_state"].append(env.flat_state())
+
+
+def _expert_suffix(
+    env: TaskEnv,
+    policy: ChunkPolicy,
+    obs: np.ndarray,
+    rows: dict[str, list],
+    episode: GatedEpisode,
+    execute: int,
+    score: float,
+) -> bool:
+    """The oracle finishes the episode; the frozen policy predicts at its first ``execute`` observations."""
+    oracle = make_oracle(env.spec.family, env.raw)
+    start_tcp, policy_preds, expert_acts, success = env.tcp_position(), [], [], False
+    while not success and env.steps < env.horizon:
+        a = oracle.act()
+        if len(expert_acts) < execute:
+            policy_preds.append(np.asarray(policy.act_chunk(obs)[0])[0])  # the policy's next action at this obs
+            expert_acts.append(a)
+        first = len(rows["obs"]) == 0 or not rows["expert"][-1]
+        _record(
+            rows, env, obs, a, expert=True, score=score if first else np.nan, phase=oracle.phases.index(oracle.phase)
+        )
+        obs, success = env.step(a)
+        if len(expert_acts) == execute and episode.initial_expert_motion is None:
+            episode.initial_expert_motion = env.tcp_position() - start_tcp
+    if expert_acts and episode.initial_expert_motion is None:  # episode ended within the first block
+        episode.initial_expert_motion = env.tcp_position() - start_tcp
+    episode.policy_actions = np.asarray(policy_preds, dtype=np.float32).reshape(-1, env.act_dim)
+    episode.expert_actions = np.asarray(expert_acts, dtype=np.float32).reshape(-1, env.act_dim)
+    return success
