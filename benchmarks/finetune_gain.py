@@ -16,69 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation
-from tdagger_dist.core.episode import EpisodeId
-from tdagger_dist.evaluation import evaluate_success, run_rollout
-from tdagger_dist.evaluation.gated import bridge_pca_rule, run_gated_episode, to_episode
+from tdagger_dist.campaign.sequential import calibrate_threshold, collect_corrections, fit_gate
+from tdagger_dist.core import FeedbackGuidedThresholdAdaptation
+from tdagger_dist.evaluation import evaluate_success
 from tdagger_dist.learner import TrainConfig, train_policy
 from tdagger_dist.policy import PolicyRunner, load_checkpoint, save_checkpoint
 from tdagger_dist.sim import get_task
-from tdagger_dist.sim.factory import make_env
 from tdagger_dist.storage import EpisodeStore
 
-CAL_SEED, COLLECT_SEED, EVAL_SEED = 500_000, 600_000, 0
-
-
-def fit_gate(runner: PolicyRunner, store: EpisodeStore, rank: int) -> BridgePCA:
-    obs = np.concatenate([store.episode(int(i)).obs for i in store.episode_indices(source=["id_demo"])])
-    return BridgePCA(rank).fit(runner.bridge(obs))
-
-
-def calibrate(gate: BridgePCA, runner: PolicyRunner, task: str, n: int, alpha: float) -> tuple[float, int]:
-    env = make_env(task, "id")
-    feats = []
-    for i in range(n):
-        r = run_rollout(env, runner, CAL_SEED + i, execute=runner.config.execute)
-        if r.success:
-            feats.append(r.bridge)
-    env.close()
-    return gate.calibrate(feats, alpha=alpha), len(feats)
-
-
-def collect(runner, gate, threshold, task, store, budget, fta_on, beta):
-    spec = get_task(task)
-    env = make_env(task, "ood")
-    fta = FeedbackGuidedThresholdAdaptation(threshold, runner.config.execute, beta=beta)
-    store.set_round_budget(1, budget, "truncate")
-    gammas, takeovers, seq = [threshold], [], 0
-    while not store.ledger(1).is_full and seq < 400:
-        ep = run_gated_episode(
-            env, runner, bridge_pca_rule(gate, fta.threshold), COLLECT_SEED + seq, execute=runner.config.execute
-        )
-        episode = to_episode(
-            ep,
-            episode_id=EpisodeId("ft", 1, 0, 0, seq),
-            task=task,
-            condition="ood",
-            instruction=spec.instruction,
-            policy_version=0,
-            threshold=fta.threshold,
-            threshold_version=len(gammas) - 1,
-        )
-        if ep.takeover_step is not None:
-            takeovers.append(ep.takeover_step)
-            store.commit(episode)
-            if fta_on:
-                gammas.append(fta.update(ep.timing_feedback(fta)))
-        seq += 1
-    env.close()
-    return {
-        "episodes": seq,
-        "takeovers": len(takeovers),
-        "mean_takeover_step": float(np.mean(takeovers)),
-        "gamma_final": fta.threshold,
-        "ledger": store.ledger(1).summary(),
-    }
+EVAL_SEED = 0
 
 
 def main() -> None:
@@ -109,9 +55,20 @@ def main() -> None:
     row = {"task": args.task, "budget": args.budget, "fta": not args.no_fta}
     with EpisodeStore.open(store_dir, mode="a") as store:
         gate = fit_gate(runner, store, args.rank)
-        threshold, n_cal = calibrate(gate, runner, args.task, args.cal_rollouts, args.alpha)
+        threshold, n_cal = calibrate_threshold(gate, runner, args.task, args.cal_rollouts, alpha=args.alpha)
         row.update(threshold=threshold, calibration_rollouts=n_cal)
-        row["collect"] = collect(runner, gate, threshold, args.task, store, args.budget, not args.no_fta, args.beta)
+        store.set_round_budget(1, args.budget, "truncate")
+        fta = FeedbackGuidedThresholdAdaptation(threshold, pc.execute, beta=args.beta)
+        log = collect_corrections(
+            runner, gate, fta, store, task=args.task, round=1, campaign_id="ft", use_fta=not args.no_fta
+        )
+        row["collect"] = {
+            "episodes": log.episodes,
+            "takeovers": len(log.takeover_steps),
+            "mean_takeover_step": float(np.mean(log.takeover_steps)),
+            "gamma_final": fta.threshold,
+            "ledger": store.ledger(1).summary(),
+        }
         result = train_policy(
             store,
             pc,
