@@ -300,7 +300,7 @@ class StackCubeSizeEnv(SuiteStackCubeEnv):
         "TD-StackCube-Green-Late-v1",
         _SC_INSTR,
         "stage_triggered",
-        "green cube moves 12 cm (y +0.12 m) the moment the red cube is first grasped",
+        "green cube moves 20 cm (y +0.20 m) the moment the red cube is first grasped",
         _SC_PHASES_LATE,
         100,
     )
@@ -309,7 +309,7 @@ class StackCubeGreenLateEnv(SuiteStackCubeEnv):
     """StackCube, OOD: the target cube moves when the picked cube is first grasped (affects place)."""
 
     shift_object = "cubeB"
-    shift_offset = (0.0, 0.12, 0.0)
+    shift_offset = (0.0, 0.20, 0.0)
 
 
 # ----------------------------------------------------------------------------------------------------------
