@@ -1,0 +1,160 @@
+"""The threshold server: the single owner of the takeover threshold gamma, one value per task (DESIGN §4).
+
+A plain class (the Ray wrapper is applied by the actor factory), so it also runs in-process. Feedback from completed
+interventions is applied one at a time, in arrival order, with FTA's rule ``gamma <- gamma * exp(-beta * y)``; feedback
+for an episode id already applied is ignored. Every change is appended to a JSON-lines log under the run directory
+*before* it takes effect in memory::
+
+    {"seq": 0, "kind": "reset",    "task": ..., "round": 0, "gamma_after": 6.42}
+    {"seq": 1, "kind": "feedback", "task": ..., "round": 0, "actor_id": 1, "episode_id": "camp/r0/a1/i0/e3",
+     "c": true, "u": false, "cue": 1, "gamma_before": 6.42, "gamma_after": 6.107}
+
+so a restarted server restores gamma, its version and the seen episode ids from the log, and :func:`replay` of the
+log reproduces gamma exactly. A torn last line (a kill mid-write) is ignored on load: its update was never
+acknowledged. The version of a task's gamma is the ``seq`` of the log entry that set it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from tdagger_dist.core.fta import DEFAULT_BETA, TimingFeedback
+
+logger = logging.getLogger(__name__)
+
+LOG_NAME = "threshold_log.jsonl"
+
+
+class ThresholdReading(NamedTuple):
+    """gamma of a task and the log ``seq`` (version) that set it; ``applied`` is False for ignored duplicates."""
+
+    gamma: float
+    version: int
+    applied: bool = True
+
+
+def _check_gamma(name: str, value: float) -> float:
+    v = float(value)
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"{name}={value!r} must be finite and > 0")
+    return v
+
+
+class ThresholdServer:
+    """Owns gamma per task; sequential FTA updates; persisted append-only log under ``run_dir``."""
+
+    def __init__(self, run_dir: str | os.PathLike[str], *, beta: float = DEFAULT_BETA) -> None:
+        self.beta = _check_gamma("beta", beta)
+        self.path = Path(run_dir) / LOG_NAME
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._gamma: dict[str, ThresholdReading] = {}
+        self._seen: set[str] = set()
+        self._seq = 0
+        for entry in read_log(self.path):
+            self._apply(entry)
+        if self._seq:
+            logger.info("threshold server restored %d log entries from %s", self._seq, self.path)
+
+    # -- commands ------------------------------------------------------------------------------------
+    def reset(self, task: str, gamma: float, *, round: int) -> ThresholdReading:
+        """Start a round for ``task`` at gamma_B (the calibrated threshold)."""
+        entry = {
+            "seq": self._seq,
+            "kind": "reset",
+            "task": task,
+            "round": int(round),
+            "gamma_after": _check_gamma("gamma", gamma),
+        }
+        return self._commit(entry)
+
+    def report(
+        self, task: str, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback
+    ) -> ThresholdReading:
+        """Apply one completed intervention's feedback (ignored if ``episode_id`` was already applied)."""
+        current = self.get(task)
+        if episode_id in self._seen:
+            return ThresholdReading(current.gamma, current.version, applied=False)
+        after = current.gamma * math.exp(-self.beta * feedback.cue)
+        entry = {
+            "seq": self._seq,
+            "kind": "feedback",
+            "task": task,
+            "round": int(round),
+            "actor_id": int(actor_id),
+            "episode_id": episode_id,
+            "c": feedback.corrective_reversal,
+            "u": feedback.policy_expert_agreement,
+            "cue": feedback.cue,
+            "gamma_before": current.gamma,
+            "gamma_after": after,
+        }
+        return self._commit(entry)
+
+    # -- queries -------------------------------------------------------------------------------------
+    def get(self, task: str) -> ThresholdReading:
+        """Current (gamma, version) of ``task``; collectors read it at every episode start."""
+        try:
+            return self._gamma[task]
+        except KeyError:
+            raise ValueError(
+                f"no threshold for task {task!r}: reset(task, gamma_B, round=...) first; "
+                f"known tasks: {sorted(self._gamma)}"
+            ) from None
+
+    def log(self) -> list[dict[str, Any]]:
+        """Every log entry, in order."""
+        return read_log(self.path)
+
+    # -- internals -----------------------------------------------------------------------------------
+    def _commit(self, entry: dict[str, Any]) -> ThresholdReading:
+        with self.path.open("a", encoding="utf-8") as f:  # log first, then memory
+            f.write(json.dumps(entry) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        return self._apply(entry)
+
+    def _apply(self, entry: dict[str, Any]) -> ThresholdReading:
+        if entry["seq"] != self._seq:
+            raise ValueError(f"{self.path}: log entry seq={entry['seq']} where {self._seq} was expected")
+        if entry["kind"] == "feedback":
+            self._seen.add(entry["episode_id"])
+        reading = ThresholdReading(float(entry["gamma_after"]), int(entry["seq"]))
+        self._gamma[entry["task"]] = reading
+        self._seq += 1
+        return reading
+
+
+def read_log(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Log entries of ``path`` (empty if absent); a torn final line is dropped, a corrupt earlier one raises."""
+    p = Path(path)
+    if not p.exists():
+        return []
+    lines = p.read_text(encoding="utf-8").split("\n")
+    entries = []
+    for i, line in enumerate(lines):
+        if not line:
+            continue
+        try:
+            entries.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:  # no newline after it: the write was cut by a kill
+                logger.warning("%s: ignoring a torn last line", p)
+                continue
+            raise ValueError(f"{p}: line {i + 1} is not valid JSON: {line[:80]!r}") from None
+    return entries
+
+
+def replay(entries: list[dict[str, Any]], *, beta: float = DEFAULT_BETA) -> dict[str, float]:
+    """Recompute every task's gamma from a log with FTA's rule (a check that the log explains the state)."""
+    gamma: dict[str, float] = {}
+    for e in entries:
+        if e["kind"] == "reset":
+            gamma[e["task"]] = float(e["gamma_after"])
+        else:
+            gamma[e["task"]] = gamma[e["task"]] * math.exp(-beta * int(e["cue"]))
+    return gamma

@@ -1,0 +1,67 @@
+import math
+
+import pytest
+
+from tdagger_dist.actors.threshold_server import LOG_NAME, ThresholdServer, read_log, replay
+from tdagger_dist.core import FeedbackGuidedThresholdAdaptation, TimingFeedback
+
+ADV = TimingFeedback(1, True, False)
+POST = TimingFeedback(-1, False, True)
+KEEP = TimingFeedback(0, False, False)
+
+
+def test_sequential_updates_equal_fta(tmp_path):
+    server = ThresholdServer(tmp_path, beta=0.1)
+    fta = FeedbackGuidedThresholdAdaptation(2.0, 5, beta=0.1)
+    assert server.reset("T", 2.0, round=0) == (2.0, 0, True)
+    for i, fb in enumerate([ADV, POST, POST, KEEP, ADV, ADV]):
+        reading = server.report("T", round=0, actor_id=i % 2, episode_id=f"c/r0/a{i % 2}/i0/e{i}", feedback=fb)
+        assert reading.gamma == pytest.approx(fta.update(fb), rel=1e-15) and reading.version == i + 1
+    assert server.get("T").gamma == pytest.approx(2.0 * math.exp(-0.1 * 1))  # cues sum to +1
+
+
+def test_duplicate_feedback_is_ignored(tmp_path):
+    server = ThresholdServer(tmp_path)
+    server.reset("T", 1.0, round=0)
+    first = server.report("T", round=0, actor_id=0, episode_id="c/r0/a0/i0/e0", feedback=ADV)
+    again = server.report("T", round=0, actor_id=0, episode_id="c/r0/a0/i0/e0", feedback=ADV)
+    assert again == (first.gamma, first.version, False)
+    assert len(server.log()) == 2
+
+
+def test_restart_restores_gamma_and_seen_ids_and_replay_reproduces(tmp_path):
+    server = ThresholdServer(tmp_path, beta=0.05)
+    server.reset("A", 3.0, round=0)
+    server.reset("B", 5.0, round=0)
+    for i, fb in enumerate([ADV, POST, ADV]):
+        server.report("A", round=0, actor_id=0, episode_id=f"e{i}", feedback=fb)
+    server.report("B", round=0, actor_id=1, episode_id="b0", feedback=POST)
+    restarted = ThresholdServer(tmp_path, beta=0.05)
+    assert restarted.get("A") == server.get("A") and restarted.get("B") == server.get("B")
+    assert not restarted.report("A", round=0, actor_id=0, episode_id="e1", feedback=ADV).applied
+    gammas = replay(read_log(tmp_path / LOG_NAME), beta=0.05)
+    assert gammas == {"A": server.get("A").gamma, "B": server.get("B").gamma}
+
+
+def test_torn_last_line_is_ignored_but_corruption_raises(tmp_path):
+    server = ThresholdServer(tmp_path)
+    server.reset("T", 1.0, round=0)
+    server.report("T", round=0, actor_id=0, episode_id="e0", feedback=ADV)
+    log = tmp_path / LOG_NAME
+    with log.open("a") as f:
+        f.write('{"seq": 2, "kind": "feedb')  # killed mid-write
+    assert ThresholdServer(tmp_path).get("T") == server.get("T")
+    log.write_text("not json\n" + log.read_text())
+    with pytest.raises(ValueError, match="line 1 is not valid JSON"):
+        ThresholdServer(tmp_path)
+
+
+def test_bad_input_errors(tmp_path):
+    server = ThresholdServer(tmp_path)
+    with pytest.raises(ValueError, match=r"no threshold for task 'T'"):
+        server.get("T")
+    with pytest.raises(ValueError, match=r"gamma=nan must be finite and > 0"):
+        server.reset("T", float("nan"), round=0)
+    with pytest.raises(ValueError, match=r"beta=0 must be finite and > 0"):
+        ThresholdServer(tmp_path, beta=0)
+    assert server.log() == []  # nothing was written by the failed calls
