@@ -216,9 +216,13 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     from tdagger_dist.evaluation import evaluate_success
     from tdagger_dist.policy import load_runner
     from tdagger_dist.sim import get_task
+    from tdagger_dist.sim.factory import make_env
 
     spec = get_task(args.task)
-    runner, meta = load_runner(args.ckpt, spec.instruction)
+    probe = make_env(spec.name, "id")
+    obs_dim, act_dim = probe.obs_dim, probe.act_dim
+    probe.close()
+    runner, meta = load_runner(args.ckpt, spec.instruction, obs_dim=obs_dim, act_dim=act_dim)
     conditions = ["id", "ood"] if args.condition == "both" else [args.condition]
     results = []
     with _progress() as progress:

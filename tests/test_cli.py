@@ -42,3 +42,58 @@ def test_demos_fill_a_store_and_a_rerun_adds_nothing(capsys, tmp_path):
         assert ep.source == "id_demo" and ep.success and ep.expert.all() and ep.takeover_step == 0
         assert ep.instruction.startswith("pick up the red cube")
         assert ep.env_state.shape[0] == ep.length
+
+
+def test_train_then_rollout_then_fine_tune_init(capsys, tmp_path):
+    store_dir, ckpt = tmp_path / "store", tmp_path / "ckpt"
+    assert main(["demos", "--task", "PickCube-Goal", "--episodes", "3", "--out", str(store_dir)]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--store",
+                str(store_dir),
+                "--task",
+                "PickCube-Goal",
+                "--out",
+                str(ckpt),
+                "--steps",
+                "5",
+                "--batch-size",
+                "16",
+            ]
+        )
+        == 0
+    )
+    assert "trained 5 steps" in capsys.readouterr().out
+    meta = json.loads((ckpt / "meta.json").read_text())
+    assert meta["version"] == 0 and meta["extra"]["ratio"] == [1, 0]
+    assert (
+        main(["rollout", "--ckpt", str(ckpt), "--task", "PickCube-Goal", "--condition", "id", "--episodes", "1"]) == 0
+    )
+    assert "PickCube-Goal (id): " in capsys.readouterr().out
+    tuned = tmp_path / "tuned"
+    assert (
+        main(
+            [
+                "train",
+                "--store",
+                str(store_dir),
+                "--task",
+                "PickCube-Goal",
+                "--out",
+                str(tuned),
+                "--steps",
+                "2",
+                "--batch-size",
+                "8",
+                "--init",
+                str(ckpt),
+            ]
+        )
+        == 0
+    )
+    assert json.loads((tuned / "meta.json").read_text())["version"] == 1
+    # a checkpoint for other observations is refused with both shapes named
+    assert main(["rollout", "--ckpt", str(ckpt), "--task", "StackCube-Red", "--episodes", "1"]) == 2
+    assert "obs_dim" in capsys.readouterr().err
