@@ -17,7 +17,7 @@ from tdagger_dist.learner import TrainConfig, train_policy
 from tdagger_dist.policy import PolicyConfig, PolicyRunner, save_checkpoint
 from tdagger_dist.sim import get_task, task_names
 from tdagger_dist.sim.demos import collect_oracle_demos
-from tdagger_dist.sim.factory import make_env
+from tdagger_dist.sim.factory import task_dims
 from tdagger_dist.storage import EpisodeStore
 
 
@@ -26,11 +26,7 @@ def run_task(task: str, out: Path, demos: int, steps: int, episodes: int) -> dic
     t0 = time.perf_counter()
     store_dir = out / task / "store"
     if not (store_dir / "zarr.json").exists():
-        probe = make_env(task, "id")
-        probe.reset(0)
-        dims = {"obs_dim": probe.obs_dim, "act_dim": probe.act_dim, "state_dim": int(probe.flat_state().shape[0])}
-        probe.close()
-        with EpisodeStore.create(store_dir, **dims) as store:
+        with EpisodeStore.create(store_dir, **task_dims(task)) as store:
             store.commit_many(collect_oracle_demos(task, "id", demos))
     t_demos = time.perf_counter() - t0
     with EpisodeStore.open(store_dir) as store:

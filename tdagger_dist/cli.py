@@ -108,7 +108,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
 
     from tdagger_dist.sim import get_task
     from tdagger_dist.sim.demos import DEMO_SEED_BASE, collect_oracle_demos
-    from tdagger_dist.sim.factory import make_env
+    from tdagger_dist.sim.factory import task_dims
     from tdagger_dist.storage import EpisodeStore
 
     spec = get_task(args.task)
@@ -118,11 +118,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
     if (out / "zarr.json").exists():
         store = EpisodeStore.open(out, mode="a")
     else:
-        probe = make_env(spec.name, args.condition)
-        probe.reset(0)
-        dims = {"obs_dim": probe.obs_dim, "act_dim": probe.act_dim, "state_dim": int(probe.flat_state().shape[0])}
-        probe.close()
-        store = EpisodeStore.create(out, **dims)
+        store = EpisodeStore.create(out, **task_dims(spec.name, args.condition))
     source = "id_demo" if args.condition == "id" else "offline_bc"
     stored = duplicates = 0
     with (
@@ -216,13 +212,11 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     from tdagger_dist.evaluation import evaluate_success
     from tdagger_dist.policy import load_runner
     from tdagger_dist.sim import get_task
-    from tdagger_dist.sim.factory import make_env
+    from tdagger_dist.sim.factory import task_dims
 
     spec = get_task(args.task)
-    probe = make_env(spec.name, "id")
-    obs_dim, act_dim = probe.obs_dim, probe.act_dim
-    probe.close()
-    runner, meta = load_runner(args.ckpt, spec.instruction, obs_dim=obs_dim, act_dim=act_dim)
+    dims = task_dims(spec.name)
+    runner, meta = load_runner(args.ckpt, spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"])
     conditions = ["id", "ood"] if args.condition == "both" else [args.condition]
     results = []
     with _progress() as progress:

@@ -133,6 +133,16 @@ class TaskEnv:
         return obs.detach().numpy().reshape(-1).astype(np.float32)
 
 
+def task_dims(task: str, condition: str = "id") -> dict[str, int]:
+    """``obs_dim``, ``act_dim`` and ``state_dim`` (flat simulator state) of a task: the store's and policy's shapes."""
+    env = make_env(task, condition)
+    try:
+        env.reset(0)
+        return {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "state_dim": int(env.flat_state().shape[0])}
+    finally:
+        env.close()
+
+
 def make_env(task: str, condition: str, *, fresh_scene_each_reset: bool = False) -> TaskEnv:
     """Build the env of a registered task in a condition (``id`` or ``ood``); see :class:`TaskEnv`."""
     return TaskEnv(task, condition, fresh_scene_each_reset=fresh_scene_each_reset)

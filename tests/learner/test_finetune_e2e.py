@@ -10,7 +10,7 @@ from tdagger_dist.learner import TrainConfig, train_policy
 from tdagger_dist.policy import PolicyConfig, PolicyRunner
 from tdagger_dist.sim import get_task
 from tdagger_dist.sim.demos import collect_oracle_demos
-from tdagger_dist.sim.factory import make_env
+from tdagger_dist.sim.factory import task_dims
 from tdagger_dist.storage import EpisodeStore
 
 TASK = "StackCube-Green"
@@ -20,10 +20,7 @@ BUDGET = 1000
 @pytest.mark.slow
 def test_corrections_collected_on_ood_improve_ood_success(tmp_path):
     spec = get_task(TASK)
-    probe = make_env(TASK, "id")
-    probe.reset(0)
-    dims = {"obs_dim": probe.obs_dim, "act_dim": probe.act_dim, "state_dim": int(probe.flat_state().shape[0])}
-    probe.close()
+    dims = task_dims(TASK)
     store = EpisodeStore.create(tmp_path / "store", **dims)
     store.commit_many(collect_oracle_demos(TASK, "id", 80))
     pc = PolicyConfig(obs_dim=dims["obs_dim"])
