@@ -76,11 +76,15 @@ def collect_corrections(
     campaign_id: str,
     use_fta: bool = True,
     policy_version: int = 0,
-    seed: int = COLLECTION_SEED_BASE,
+    seed: int | Callable[[int], int] = COLLECTION_SEED_BASE,
     max_episodes: int = 1000,
     on_episode: Callable[[GatedEpisode], None] | None = None,
 ) -> CollectionLog:
-    """Gated OOD episodes until the store's round-``round`` budget is full; FTA updates gamma after each takeover."""
+    """Gated OOD episodes until the store's round-``round`` budget is full; FTA updates gamma after each takeover.
+
+    ``seed`` is the first seed (episode ``k`` gets ``seed + k``) or a function of the episode index ``k``.
+    """
+    seed_of = seed if callable(seed) else (lambda k, base=seed: base + k)
     if store.round_budget(round) is None:
         raise ValueError(f"round {round} has no budget in the store: call store.set_round_budget first")
     spec = get_task(task)
@@ -92,7 +96,9 @@ def collect_corrections(
                 raise RuntimeError(f"budget of round {round} not filled after {max_episodes} episodes")
             seq = log.episodes
             gamma, version = fta.threshold, len(log.gammas) - 1
-            ep = run_gated_episode(env, runner, bridge_pca_rule(gate, gamma), seed + seq, execute=runner.config.execute)
+            ep = run_gated_episode(
+                env, runner, bridge_pca_rule(gate, gamma), seed_of(seq), execute=runner.config.execute
+            )
             log.episodes += 1
             if on_episode is not None:
                 on_episode(ep)

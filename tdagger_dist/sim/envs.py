@@ -396,7 +396,7 @@ class PickCubeYawEnv(SuitePickCubeEnv):
         "TD-PickCube-Goal-Late-v1",
         _PC_INSTR,
         "stage_triggered",
-        "goal moves 20 cm (y +0.20 m) the moment the cube is first grasped",
+        "goal moves 30 cm (y +0.30 m) the moment the cube is first grasped",
         ("transport",),
         80,
     )
@@ -405,7 +405,7 @@ class PickCubeGoalLateEnv(SuitePickCubeEnv):
     """PickCube, OOD: the goal moves when the cube is first grasped (affects transport)."""
 
     shift_object = "goal_site"
-    shift_offset = (0.0, 0.20, 0.0)
+    shift_offset = (0.0, 0.30, 0.0)
 
 
 # ----------------------------------------------------------------------------------------------------------

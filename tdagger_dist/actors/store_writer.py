@@ -1,0 +1,39 @@
+"""The store writer: the single writer of the episode store and the only place that decides retention."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from tdagger_dist.core.episode import Episode
+from tdagger_dist.storage import EpisodeStore
+
+
+class StoreWriter:
+    """Owns an :class:`EpisodeStore` opened for appending; commits whole episodes under the round budgets."""
+
+    def __init__(self, path: str | os.PathLike[str], *, dims: dict[str, int] | None = None) -> None:
+        exists = os.path.exists(os.path.join(path, "zarr.json"))
+        if not exists and dims is None:
+            raise ValueError(f"no store at {path} and no dims given to create one")
+        self.store = EpisodeStore.open(path, mode="a") if exists else EpisodeStore.create(path, **dims)
+
+    def set_round_budget(self, round: int, budget: int, policy: str = "truncate") -> None:
+        """Fix round ``round``'s retained expert-action budget B."""
+        self.store.set_round_budget(round, budget, policy)
+
+    def commit(self, episodes: list[Episode]) -> list[dict[str, Any]]:
+        """Commit in order (budget decision, idempotent by episode id); returns one summary per episode."""
+        results = self.store.commit_many(episodes)
+        return [
+            {"episode_id": e.episode_id.key, "status": str(r.status), "retained": r.retained, "wasted": r.wasted}
+            for e, r in zip(episodes, results, strict=True)
+        ]
+
+    def ledger(self, round: int) -> dict[str, Any]:
+        """The round's ledger summary (retained, spent, wasted by reason, is_full, ...)."""
+        return self.store.ledger(round).summary()
+
+    def close(self) -> None:
+        """Close the store (release the writer lock)."""
+        self.store.close()
