@@ -27,6 +27,16 @@ print(",".join(bad))
             ],
             ["ray"],
         ),
+        (["tdagger_dist.storage", "tdagger_dist.storage.sampler", "tdagger_dist.storage.export"], ["ray", "torch"]),
+        (["tdagger_dist.learner", "tdagger_dist.evaluation", "tdagger_dist.evaluation.gated"], ["ray"]),
+        (
+            [
+                "tdagger_dist.campaign.sequential",
+                "tdagger_dist.actors.collector",
+                "tdagger_dist.actors.threshold_server",
+            ],
+            ["ray"],
+        ),
     ],
 )
 def test_pure_packages_do_not_import_forbidden(modules, forbidden):
