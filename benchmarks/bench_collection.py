@@ -85,12 +85,8 @@ def main() -> None:
     two, per_ep_2 = collection_rate(args.task, 2, args.budget, msg, gate.state_dict(), gamma, dims, root)
     ray.shutdown()
     print(f"raw ManiSkill stepping (1 process): {raw:8.0f} env steps/s")
-    print(
-        f"collection, 1 collector:            {one:8.0f} env steps/s  ({one / raw:.2f} of raw), {per_ep_1:.3f} s/episode"
-    )
-    print(
-        f"collection, 2 collectors:           {two:8.0f} env steps/s  ({two / raw:.2f} of raw), {per_ep_2:.3f} s/episode"
-    )
+    print(f"collection, 1 collector:            {one:8.0f} env steps/s  ({one / raw:.2f} of raw), {per_ep_1:.3f} s/ep")
+    print(f"collection, 2 collectors:           {two:8.0f} env steps/s  ({two / raw:.2f} of raw), {per_ep_2:.3f} s/ep")
     print(f"2 vs 1 collectors: {two / one:.2f}x (target >= 1.7); 1 collector vs raw: {one / raw:.2f} (target >= 0.7)")
 
 
