@@ -100,7 +100,7 @@ class TaskEnv:
         return self.raw.agent.tcp.pose.p.detach().numpy().reshape(3).astype(np.float64)
 
     def flat_state(self) -> np.ndarray:
-        """The full state as a flat float32 vector (for the store; ``restore_flat`` reads it back)."""
+        """The full state as a flat float32 vector (stored per step for replay and TASR alignment)."""
         return self.raw.get_state().detach().numpy().reshape(-1).astype(np.float32)
 
     def snapshot(self) -> Snapshot:
