@@ -8,7 +8,7 @@ import pytest
 from tdagger_dist.sim import TASKS, get_task, task_names
 from tdagger_dist.sim.envs import ID_YAW, OOD_YAW
 from tdagger_dist.sim.factory import make_env, run_oracle_episode
-from tdagger_dist.sim.oracle import make_oracle
+from tdagger_dist.sim.oracle import ORACLES, make_oracle
 from tdagger_dist.sim.registry import check_condition
 
 STATIC = [n for n in task_names() if get_task(n).kind == "static"]
@@ -20,11 +20,7 @@ def test_suite_has_the_eleven_variants():
     assert len(STATIC) == 8 and len(TRIGGERED) == 3
     for spec in TASKS.values():
         assert spec.instruction and spec.affected_phases and spec.max_episode_steps >= 80
-        oracle_phases = {
-            "stack_cube": make_oracle.__globals__["StackCubeOracle"].phases,
-            "pick_cube": make_oracle.__globals__["PickCubeOracle"].phases,
-            "stack_pyramid": make_oracle.__globals__["StackPyramidOracle"].phases,
-        }[spec.family]
+        oracle_phases = ORACLES[spec.family].phases
         assert set(spec.affected_phases) <= set(oracle_phases), spec.name
 
 
@@ -81,9 +77,8 @@ def test_static_variant_id_and_ood_initial_states_are_disjoint(task, env_cache):
         (ilo, ihi), (olo, ohi) = _range(samples["id"], key), _range(samples["ood"], key)
         if ihi < olo or ohi < ilo:
             separated.append(key)
-        # every sample of each condition must lie in the box declared for that condition
     assert separated, f"{task}: no quantity separates ID from OOD over 40 seeds"
-    env = env_cache(task, "id")
+    # every sample of each condition lies in the box declared for that condition
     for cond in ("id", "ood"):
         env_c = env_cache(task, cond)
         for s in samples[cond]:
@@ -91,7 +86,6 @@ def test_static_variant_id_and_ood_initial_states_are_disjoint(task, env_cache):
                 if f"{obj}.x" in s and obj in env_c.raw.regions:
                     (x0, y0), (x1, y1) = env_c.raw.region(obj)
                     assert x0 <= s[f"{obj}.x"] <= x1 and y0 <= s[f"{obj}.y"] <= y1, (task, cond, obj, s)
-    del env
 
 
 def test_yaw_ranges_are_disjoint_modulo_cube_symmetry():
