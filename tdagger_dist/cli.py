@@ -20,6 +20,19 @@ def _console():  # rich is imported lazily so `tdagger --help` stays fast
     return Console(width=None if sys.stdout.isatty() else 140)
 
 
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[info]}"),
+        console=_console(),
+    )
+
+
 def cmd_tasks(args: argparse.Namespace) -> int:
     """List the suite."""
     from rich.table import Table
@@ -38,7 +51,6 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 def cmd_oracle(args: argparse.Namespace) -> int:
     """Run the scripted oracle and print success rate and episode lengths."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from tdagger_dist.sim import get_task, task_names
@@ -50,16 +62,10 @@ def cmd_oracle(args: argparse.Namespace) -> int:
     conditions = ["id", "ood"] if args.all or args.condition == "both" else [args.condition]
     jobs = [(t, c) for t in tasks for c in conditions]
     results = []
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=_console(),
-    ) as progress:
-        overall = progress.add_task("all", total=len(jobs) * args.episodes) if len(jobs) > 1 else None
+    with _progress() as progress:
+        overall = progress.add_task("all", total=len(jobs) * args.episodes, info="") if len(jobs) > 1 else None
         for task, condition in jobs:
-            bar = progress.add_task(f"{task} ({condition})", total=args.episodes)
+            bar = progress.add_task(f"{task} ({condition})", total=args.episodes, info="")
 
             def tick(_ep: object, bar: int = bar) -> None:
                 progress.advance(bar)
@@ -104,8 +110,6 @@ def cmd_oracle(args: argparse.Namespace) -> int:
 
 def cmd_demos(args: argparse.Namespace) -> int:
     """Collect oracle ID demonstrations into a store (created when absent)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from tdagger_dist.sim import get_task
     from tdagger_dist.sim.demos import DEMO_SEED_BASE, collect_oracle_demos
     from tdagger_dist.sim.factory import task_dims
@@ -121,13 +125,8 @@ def cmd_demos(args: argparse.Namespace) -> int:
         store = EpisodeStore.create(out, **task_dims(spec.name, args.condition))
     source = "id_demo" if args.condition == "id" else "offline_bc"
     stored = duplicates = 0
-    with (
-        store,
-        Progress(
-            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=_console()
-        ) as progress,
-    ):
-        bar = progress.add_task(f"{spec.name} ({args.condition}) demos", total=args.episodes)
+    with store, _progress() as progress:
+        bar = progress.add_task(f"{spec.name} ({args.condition}) demos", total=args.episodes, info="")
         demos = collect_oracle_demos(
             spec.name,
             args.condition,
@@ -147,19 +146,6 @@ def cmd_demos(args: argparse.Namespace) -> int:
         f"{n_episodes} episodes, {n_steps} steps in the store"
     )
     return 0
-
-
-def _progress():
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[info]}"),
-        console=_console(),
-    )
 
 
 def cmd_train(args: argparse.Namespace) -> int:

@@ -118,6 +118,16 @@ def to_episode(
     )
 
 
+_ROW_DTYPES = {
+    "obs": np.float32,
+    "action": np.float32,
+    "expert": bool,
+    "gate_score": np.float32,
+    "phase": np.int8,
+    "env_state": np.float32,
+}
+
+
 def run_gated_episode(
     env: TaskEnv, policy: ChunkPolicy, rule: AcquisitionRule, seed: int, *, execute: int
 ) -> GatedEpisode:
@@ -125,8 +135,8 @@ def run_gated_episode(
     if execute < 1:
         raise ValueError(f"execute={execute} must be >= 1")
     obs = env.reset(seed)
-    rows: dict[str, list] = {k: [] for k in ("obs", "action", "expert", "gate_score", "phase", "env_state")}
-    success, takeover, block_start_tcp, prev_motion = False, None, env.tcp_position(), None
+    rows: dict[str, list] = {k: [] for k in _ROW_DTYPES}
+    success, takeover, prev_motion, score = False, None, None, float("nan")
     while not success and env.steps < env.horizon:
         chunk, z = policy.act_chunk(obs)
         fire, score = rule(env.steps, np.asarray(z))
@@ -140,31 +150,12 @@ def run_gated_episode(
             if success or env.steps >= env.horizon:
                 break
         prev_motion = env.tcp_position() - block_start_tcp
-    episode = GatedEpisode(
-        seed=seed,
-        obs=np.empty(0),
-        action=np.empty(0),
-        expert=np.empty(0),
-        gate_score=np.empty(0),
-        phase=np.empty(0),
-        env_state=np.empty(0),
-        takeover_step=takeover,
-        success=success,
-    )
+    fta_inputs: dict[str, np.ndarray | None] = {}
     if takeover is not None:
-        episode.previous_robot_motion = None if takeover == 0 else prev_motion
-        success = _expert_suffix(env, policy, obs, rows, episode, execute, score)
-    episode.success = success
-    for key, dtype in (
-        ("obs", np.float32),
-        ("action", np.float32),
-        ("expert", bool),
-        ("gate_score", np.float32),
-        ("phase", np.int8),
-        ("env_state", np.float32),
-    ):
-        setattr(episode, key, np.asarray(rows[key], dtype=dtype))
-    return episode
+        success, fta_inputs = _expert_suffix(env, policy, obs, rows, execute, score)
+        fta_inputs["previous_robot_motion"] = None if takeover == 0 else prev_motion
+    arrays = {k: np.asarray(v, dtype=_ROW_DTYPES[k]) for k, v in rows.items()}
+    return GatedEpisode(seed=seed, **arrays, takeover_step=takeover, success=success, **fta_inputs)
 
 
 def _record(
@@ -179,31 +170,33 @@ def _record(
 
 
 def _expert_suffix(
-    env: TaskEnv,
-    policy: ChunkPolicy,
-    obs: np.ndarray,
-    rows: dict[str, list],
-    episode: GatedEpisode,
-    execute: int,
-    score: float,
-) -> bool:
-    """The oracle finishes the episode; the frozen policy predicts at its first ``execute`` observations."""
+    env: TaskEnv, policy: ChunkPolicy, obs: np.ndarray, rows: dict[str, list], execute: int, score: float
+) -> tuple[bool, dict[str, np.ndarray | None]]:
+    """The oracle finishes the episode; the frozen policy predicts at its first ``execute`` observations.
+
+    Returns (success, FTA inputs): the expert's TCP displacement over its first block (or until the episode
+    ended, if sooner) and the paired (policy, expert) actions of that block. The takeover step's score is stamped
+    on the first expert row.
+    """
     oracle = make_oracle(env.spec.family, env.raw)
     start_tcp, policy_preds, expert_acts, success = env.tcp_position(), [], [], False
+    initial_motion = None
     while not success and env.steps < env.horizon:
         a = oracle.act()
+        first = len(expert_acts) == 0
         if len(expert_acts) < execute:
             policy_preds.append(np.asarray(policy.act_chunk(obs)[0])[0])  # the policy's next action at this obs
             expert_acts.append(a)
-        first = len(rows["obs"]) == 0 or not rows["expert"][-1]
         _record(
             rows, env, obs, a, expert=True, score=score if first else np.nan, phase=oracle.phases.index(oracle.phase)
         )
         obs, success = env.step(a)
-        if len(expert_acts) == execute and episode.initial_expert_motion is None:
-            episode.initial_expert_motion = env.tcp_position() - start_tcp
-    if expert_acts and episode.initial_expert_motion is None:  # episode ended within the first block
-        episode.initial_expert_motion = env.tcp_position() - start_tcp
-    episode.policy_actions = np.asarray(policy_preds, dtype=np.float32).reshape(-1, env.act_dim)
-    episode.expert_actions = np.asarray(expert_acts, dtype=np.float32).reshape(-1, env.act_dim)
-    return success
+        if len(expert_acts) == execute and initial_motion is None:
+            initial_motion = env.tcp_position() - start_tcp
+    if expert_acts and initial_motion is None:  # the episode ended within the first block
+        initial_motion = env.tcp_position() - start_tcp
+    return success, {
+        "initial_expert_motion": initial_motion,
+        "policy_actions": np.asarray(policy_preds, dtype=np.float32).reshape(-1, env.act_dim),
+        "expert_actions": np.asarray(expert_acts, dtype=np.float32).reshape(-1, env.act_dim),
+    }

@@ -81,6 +81,7 @@ class SuiteEnvMixin:
     yaw_range: ClassVar[dict[str, tuple[float, float]]] = {"id": ID_YAW, "ood": ID_YAW}
     shift_object: ClassVar[str | None] = None
     shift_offset: ClassVar[tuple[float, float, float]] = (0.0, 0.0, 0.0)
+    shift_is_kinematic: ClassVar[bool] = False  # kinematic actors (PickCube's goal marker) have no velocity to zero
 
     def _init_condition(self, condition: str) -> None:
         self.condition = check_condition(condition)
@@ -124,7 +125,7 @@ class SuiteEnvMixin:
             actor = getattr(self, self.shift_object)  # type: ignore[arg-type]
             pose = actor.pose
             actor.set_pose(Pose.create_from_pq(p=pose.p + torch.tensor([self.shift_offset]), q=pose.q))
-            if hasattr(actor, "set_linear_velocity") and not getattr(self, "_shift_is_kinematic", False):
+            if not self.shift_is_kinematic:
                 actor.set_linear_velocity(torch.zeros(1, 3))
             self._shift_fired[:] = True
             self._shift_step[:] = int(self.elapsed_steps[0])
@@ -330,7 +331,7 @@ class SuitePickCubeEnv(SuiteEnvMixin, PickCubeEnv):
         "goal_site": {"id": ((-0.05, 0.0), (0.05, 0.10))},
     }
     goal_height = (0.08, 0.20)
-    _shift_is_kinematic = True
+    shift_is_kinematic = True
 
     def __init__(self, *args: Any, condition: str = "id", **kwargs: Any) -> None:
         self._init_condition(condition)
