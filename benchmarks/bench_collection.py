@@ -19,7 +19,7 @@ import numpy as np
 import ray
 import torch
 
-from tdagger_dist.actors.factory import collector_actor, store_writer_actor, threshold_server_actor
+from tdagger_dist.actors.factory import collector_actor, server_name, store_writer_actor, threshold_server_actor
 from tdagger_dist.campaign.collect import collect_distributed
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, make_policy, weights_to_numpy
@@ -48,7 +48,7 @@ def collection_rate(task, n, budget, policy_msg, gate_state, gamma, dims, root: 
     writer = store_writer_actor(str(root / f"store{n}"), dims=dims)
     ray.get([server.reset.remote(task, gamma, round=0), writer.set_round_budget.remote(0, budget, "truncate")])
     kw = {"task": task, "condition": "ood", "incarnation": 0, "campaign_id": "bench", "campaign_seed": 0}
-    collectors = [collector_actor(server, actor_id=i, **kw) for i in range(n)]
+    collectors = [collector_actor(server_name(str(root / f"run{n}")), actor_id=i, **kw) for i in range(n)]
     ray.get(
         [c.set_policy.remote(*policy_msg) for c in collectors] + [c.set_gate.remote(gate_state) for c in collectors]
     )

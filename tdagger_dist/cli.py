@@ -233,6 +233,83 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+class _RichProgress:
+    """The campaign's progress on a rich console: one bar per phase, one line per resumed phase and round."""
+
+    def __init__(self, console) -> None:
+        self.console = console
+
+    def phase(self, name: str, round: int | None, total: int | None):
+        from contextlib import contextmanager
+
+        label = f"{'base' if round is None else f'round {round}'} {name}"
+
+        @contextmanager
+        def running():
+            with _progress() as bars:
+                bar = bars.add_task(label, total=total, info="")
+
+                def advance(n: int = 1, **fields) -> None:
+                    info = "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
+                    bars.update(bar, advance=n, info=info)
+
+                yield advance
+                if total is None:
+                    bars.update(bar, total=1, completed=1)
+
+        return running()
+
+    def skipped(self, name: str, round: int | None, record: dict) -> None:
+        where = "base" if round is None else f"round {round}"
+        self.console.print(f"[dim]{where} {name}: done at {record.get('at', '?')} (resumed)[/dim]")
+
+    def round_done(self, s: dict) -> None:
+        success = s["success"] or {}
+        base = s["base_success"] or {}
+        cells = "  ".join(
+            f"{c.upper()} {100 * base.get(c, float('nan')):.0f}% -> {100 * v:.0f}%" for c, v in success.items()
+        )
+        self.console.print(
+            f"[bold]round {s['round']}[/bold]: gamma_B {s['gamma_B']:.3g} -> {s['gamma_final']:.3g}, "
+            f"{s['takeovers']} takeovers in {s['episodes']} episodes, retained {s['retained']}/{s['budget']} "
+            f"(wasted {s['wasted']}); success (base -> now) {cells}"
+        )
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    """Run (or resume) a multi-round campaign on Ray and write its report."""
+    import ray
+
+    from tdagger_dist.campaign.config import load_config
+    from tdagger_dist.campaign.driver import Campaign
+    from tdagger_dist.evaluation.report import write_report
+
+    config = load_config(args.config, args.set or [])
+    run_dir = Path(args.run_dir or Path("runs") / config.name).resolve()
+    console = _console()
+    address = args.address or os.environ.get("RAY_ADDRESS")
+    runtime_env = {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
+    if address:
+        context = ray.init(address=address, runtime_env=runtime_env, log_to_driver=args.verbose)
+    else:  # an embedded local instance; the dashboard only on this machine
+        context = ray.init(
+            runtime_env=runtime_env, include_dashboard=True, dashboard_host="127.0.0.1", log_to_driver=args.verbose
+        )
+    console.print(f"campaign {config.name!r} on {config.task}, {config.rounds} rounds, run dir {run_dir}")
+    if context.dashboard_url:
+        console.print(f"Ray dashboard: http://{context.dashboard_url}")
+    try:
+        Campaign(config, run_dir, progress=_RichProgress(console)).run()
+    finally:
+        ray.shutdown()
+    report = write_report(run_dir)
+    console.print(f"report: {report}")
+    return 0
+
+
+_FORWARDED_ENV = ("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "HF_HUB_OFFLINE", "WANDB_MODE", "WANDB_API_KEY", "VK_ICD_FILENAMES")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="tdagger", description=__doc__)
@@ -279,6 +356,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0, help="first evaluation seed")
     p.set_defaults(func=cmd_rollout)
+    p = sub.add_parser("campaign", help="run or resume a multi-round TimelyDAgger campaign on Ray")
+    p.add_argument("--config", help="campaign YAML (configs/quickstart.yaml); omitted: all defaults")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. rounds=3")
+    p.add_argument("--run-dir", help="where everything is written (default runs/<name>); rerun to resume")
+    p.add_argument("--address", help="Ray cluster address (default $RAY_ADDRESS, else an embedded local instance)")
+    p.set_defaults(func=cmd_campaign)
     return parser
 
 
@@ -293,6 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except RuntimeError as err:  # a campaign that cannot go on (e.g. no successful calibration rollout)
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -28,12 +28,23 @@ print(",".join(bad))
             ["ray"],
         ),
         (["tdagger_dist.storage", "tdagger_dist.storage.sampler", "tdagger_dist.storage.export"], ["ray", "torch"]),
-        (["tdagger_dist.learner", "tdagger_dist.evaluation", "tdagger_dist.evaluation.gated"], ["ray"]),
+        (
+            [
+                "tdagger_dist.learner",
+                "tdagger_dist.evaluation",
+                "tdagger_dist.evaluation.gated",
+                "tdagger_dist.evaluation.report",
+            ],
+            ["ray"],
+        ),
         (
             [
                 "tdagger_dist.campaign.sequential",
                 "tdagger_dist.actors.collector",
                 "tdagger_dist.actors.threshold_server",
+                "tdagger_dist.actors.learner",
+                "tdagger_dist.actors.logger",
+                "tdagger_dist.campaign.config",
             ],
             ["ray"],
         ),

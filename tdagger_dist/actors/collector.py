@@ -8,17 +8,21 @@ paper's sequential loop. The episode is returned to the caller (who hands it to 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
+from tdagger_dist.actors.metrics import gauge
 from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation, TimingFeedback
 from tdagger_dist.core.episode import Episode, EpisodeId
 from tdagger_dist.core.seeds import episode_seed
 from tdagger_dist.evaluation.gated import bridge_pca_rule, run_gated_episode, to_episode
+from tdagger_dist.evaluation.rollout import run_rollout
 from tdagger_dist.sim import get_task
-from tdagger_dist.sim.factory import make_env
+from tdagger_dist.sim.demos import oracle_to_episode
+from tdagger_dist.sim.factory import TaskEnv, make_env, run_oracle_episode
 
 
 class ThresholdClient(Protocol):
@@ -70,6 +74,10 @@ class Collector:
         self.runner: Any = None
         self.policy_version = -1
         self.gate: BridgePCA | None = None
+        # Rollouts (calibration, evaluation) and demos run on their own envs that rebuild the scene at every reset,
+        # so their outcome depends on the seed alone, not on which collector ran what before (see TaskEnv).
+        self._fresh_envs: dict[str, TaskEnv] = {}
+        self._steps_per_s = gauge("tdagger_collector_env_steps_per_s", "env steps/s of a collector", ("actor_id",))
 
     def set_policy(self, version: int, weights: dict[str, np.ndarray], config: dict, normalizer: dict) -> int:
         """Install versioned policy weights (plain arrays); returns the version."""
@@ -81,6 +89,24 @@ class Collector:
         self.policy_version = int(version)
         return self.policy_version
 
+    def set_policy_message(self, message: dict[str, Any]) -> int:
+        """:meth:`set_policy` from the learner's ``policy_message`` (one object-store value shared by all)."""
+        return self.set_policy(message["version"], message["weights"], message["config"], message["normalizer"])
+
+    def set_incarnation(self, incarnation: int) -> None:
+        """A restarted collector is a new incarnation: its episode ids never collide with the old one's."""
+        self.incarnation = int(incarnation)
+
+    def dims(self) -> dict[str, int]:
+        """``obs_dim``, ``act_dim``, ``state_dim`` of this collector's env (the store's shapes)."""
+        env = self._fresh_env("id")  # not the collection env: its physics history must not change
+        env.reset(0)
+        return {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "state_dim": int(env.flat_state().size)}
+
+    def ready(self) -> tuple[int, int]:
+        """(actor_id, policy version installed): a cheap call to see the actor is up and what it holds."""
+        return self.actor_id, self.policy_version
+
     def set_gate(self, state: dict[str, Any]) -> None:
         """Install the round's fitted Bridge-PCA (its ``state_dict``)."""
         self.gate = BridgePCA.from_state_dict(state)
@@ -91,9 +117,11 @@ class Collector:
             raise RuntimeError(f"collector {self.actor_id}: set_policy and set_gate before run_episode")
         gamma, version = self.server.get(self.spec.name)[:2]
         seed = episode_seed(self.campaign_seed, round, self.actor_id, episode_seq)
+        start = time.perf_counter()
         ep = run_gated_episode(
             self.env, self.runner, bridge_pca_rule(self.gate, gamma), seed, execute=self.runner.config.execute
         )
+        self._steps_per_s.set(ep.length / max(time.perf_counter() - start, 1e-9), {"actor_id": str(self.actor_id)})
         eid = EpisodeId(self.campaign_id, round, self.actor_id, self.incarnation, episode_seq)
         feedback = None
         if ep.takeover_step is not None and self.use_fta:
@@ -112,3 +140,34 @@ class Collector:
             threshold_version=version,
         )
         return CollectedEpisode(episode, feedback, ep.length)
+
+    # -- autonomous rollouts and demos (calibration, evaluation, D_ID) -------------------------------------
+    def _fresh_env(self, condition: str) -> TaskEnv:
+        if condition not in self._fresh_envs:
+            self._fresh_envs[condition] = make_env(self.spec.name, condition, fresh_scene_each_reset=True)
+        return self._fresh_envs[condition]
+
+    def rollout(self, condition: str, seed: int, *, with_bridge: bool = False) -> dict[str, Any]:
+        """One autonomous rollout of the installed policy: success, length and (optionally) its bridge features."""
+        if self.runner is None:
+            raise RuntimeError(f"collector {self.actor_id}: set_policy before rollout")
+        r = run_rollout(self._fresh_env(condition), self.runner, seed, execute=self.runner.config.execute)
+        out: dict[str, Any] = {"seed": seed, "success": r.success, "length": r.length, "version": self.policy_version}
+        if with_bridge:
+            out["bridge"] = r.bridge
+        return out
+
+    def demo(self, seed: int, episode_id: EpisodeId) -> Episode | None:
+        """One ID oracle demonstration with ``seed`` as a store episode (None if the oracle failed)."""
+        run = run_oracle_episode(self._fresh_env("id"), seed, record_state=True)
+        if not run.success:
+            return None
+        return oracle_to_episode(
+            run,
+            episode_id=episode_id,
+            task=self.spec.name,
+            condition="id",
+            source="id_demo",
+            seed=seed,
+            instruction=self.spec.instruction,
+        )

@@ -2,21 +2,40 @@
 
 from __future__ import annotations
 
+import hashlib
+import os
 from typing import Any
 
 import ray
 
 from tdagger_dist.actors.collector import Collector
+from tdagger_dist.actors.learner import Learner
+from tdagger_dist.actors.logger import CampaignLogger
 from tdagger_dist.actors.store_writer import StoreWriter
 from tdagger_dist.actors.threshold_server import ThresholdServer
 from tdagger_dist.core.fta import TimingFeedback
 
 
 class RemoteThresholdClient:
-    """A collector's view of the threshold-server actor: blocking ``get``/``report`` through its handle."""
+    """A collector's view of the threshold-server actor, found by name: blocking ``get``/``report`` calls.
 
-    def __init__(self, handle: Any) -> None:
-        self.handle = handle
+    Only the name is pickled into the collector's constructor arguments (no actor handle, so nothing of them lives
+    in the object store and a restarted collector finds the server again; ray#53727).
+    """
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self._handle: Any = None
+
+    @property
+    def handle(self) -> Any:
+        """The server's actor handle, looked up on first use."""
+        if self._handle is None:
+            self._handle = ray.get_actor(self.name)
+        return self._handle
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"name": self.name, "_handle": None}
 
     def get(self, task: str) -> Any:
         """(gamma, version) of ``task``."""
@@ -29,9 +48,19 @@ class RemoteThresholdClient:
         )
 
 
-def threshold_server_actor(run_dir: str, *, beta: float) -> Any:
-    """The threshold server as a Ray actor (no CPU reserved: it only does arithmetic and appends a log line)."""
-    return ray.remote(num_cpus=0, max_restarts=-1)(ThresholdServer).remote(run_dir, beta=beta)
+def threshold_server_actor(run_dir: str, *, beta: float, name: str | None = None) -> Any:
+    """The threshold server as a named Ray actor (no CPU reserved: it does arithmetic and appends a log line).
+
+    ``name`` defaults to one derived from ``run_dir``, so two campaigns on one cluster never share a server.
+    """
+    name = name or server_name(run_dir)
+    return ray.remote(num_cpus=0, max_restarts=-1)(ThresholdServer).options(name=name).remote(run_dir, beta=beta)
+
+
+def server_name(run_dir: str) -> str:
+    """The threshold server's actor name for a run directory."""
+    digest = hashlib.sha1(os.path.abspath(run_dir).encode()).hexdigest()[:12]
+    return f"tdagger-threshold-{digest}"
 
 
 def store_writer_actor(path: str, *, dims: dict[str, int] | None = None) -> Any:
@@ -39,7 +68,22 @@ def store_writer_actor(path: str, *, dims: dict[str, int] | None = None) -> Any:
     return ray.remote(num_cpus=0)(StoreWriter).remote(path, dims=dims)
 
 
-def collector_actor(server: Any, *, max_restarts: int = 2, **kwargs: Any) -> Any:
-    """A collector as a Ray actor holding one CPU; ``kwargs`` go to :class:`Collector`."""
-    cls = ray.remote(num_cpus=1, max_restarts=max_restarts)(Collector)
-    return cls.remote(threshold_client=RemoteThresholdClient(server), **kwargs)
+def collector_actor(server_name: str, *, max_restarts: int = 2, num_cpus: float = 1.0, **kwargs: Any) -> Any:
+    """A collector as a Ray actor holding one CPU; ``kwargs`` go to :class:`Collector`.
+
+    After a crash Ray restarts it (up to ``max_restarts``) with the same constructor arguments: env, oracle and the
+    threshold-server handle come back, the policy and gate do not; the driver reinstalls them and a new incarnation
+    (see ``campaign.collect``). The constructor arguments are plain values, not object refs (ray#53727).
+    """
+    cls = ray.remote(num_cpus=num_cpus, max_restarts=max_restarts)(Collector)
+    return cls.remote(threshold_client=RemoteThresholdClient(server_name), **kwargs)
+
+
+def learner_actor(run_dir: str, store_path: str, task: str, *, num_cpus: float = 0.0, threads: int = 0) -> Any:
+    """The learner as a Ray actor; by default it reserves no CPU (it trains while the collectors idle)."""
+    return ray.remote(num_cpus=num_cpus)(Learner).remote(run_dir, store_path, task, threads=threads)
+
+
+def logger_actor(run_dir: str, **kwargs: Any) -> Any:
+    """The campaign logger as a Ray actor (owns the W&B run); ``kwargs`` go to :class:`CampaignLogger`."""
+    return ray.remote(num_cpus=0)(CampaignLogger).remote(run_dir, **kwargs)

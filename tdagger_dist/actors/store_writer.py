@@ -34,6 +34,14 @@ class StoreWriter:
         """The round's ledger summary (retained, spent, wasted by reason, is_full, ...)."""
         return self.store.ledger(round).summary()
 
+    def last_seqs(self, round: int) -> dict[int, int]:
+        """Highest episode_seq per actor among round ``round``'s records (a resumed round continues after them)."""
+        out: dict[int, int] = {}
+        for r in self.store.records():
+            if r["round"] == round and r["source"] != "id_demo":
+                out[r["actor_id"]] = max(out.get(r["actor_id"], -1), r["episode_seq"])
+        return out
+
     def close(self) -> None:
         """Close the store (release the writer lock)."""
         self.store.close()

@@ -8,11 +8,14 @@ interventions), so gamma may take a few more steps than the committed suffixes e
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import ray
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -23,6 +26,8 @@ class CollectionStats:
     takeovers: int = 0
     env_steps: int = 0
     commits: list[dict[str, Any]] = field(default_factory=list)
+    lost: int = 0  # episodes lost with a crashed collector
+    next_seq: list[int] = field(default_factory=list)
 
 
 def collect_distributed(
@@ -32,18 +37,37 @@ def collect_distributed(
     round: int,
     max_in_flight: int = 2,
     max_episodes: int = 1000,
-    on_result: Callable[[Any], None] | None = None,
+    start_seq: list[int] | None = None,
+    on_result: Callable[[Any, dict[str, Any]], None] | None = None,
+    on_restart: Callable[[int], None] | None = None,
 ) -> CollectionStats:
-    """Run gated episodes on every collector until the writer reports the round's budget full."""
+    """Run gated episodes on every collector until the writer reports the round's budget full.
+
+    ``start_seq[i]`` is collector ``i``'s first episode sequence number (a resumed round continues after the last one
+    used, so no seed is run twice). ``on_result(result, ledger)`` sees every finished episode with the ledger after
+    its commit. When a collector dies mid-episode, that episode is lost (nothing of it was committed),
+    ``on_restart(i)`` reinstalls its state, and collection goes on; a collector Ray cannot restart is dropped.
+    """
     if not 1 <= max_in_flight <= 2:
         raise ValueError(f"max_in_flight={max_in_flight} must be 1 or 2 (DESIGN §4)")
-    next_seq = [0] * len(collectors)
-    in_flight: dict[Any, int] = {}
+    if not collectors:
+        raise ValueError("collect_distributed needs at least one collector")
+    next_seq = list(start_seq) if start_seq is not None else [0] * len(collectors)
+    if len(next_seq) != len(collectors):
+        raise ValueError(f"start_seq has {len(next_seq)} entries for {len(collectors)} collectors")
     stats = CollectionStats()
+    ledger = ray.get(writer.ledger.remote(round))
+    if ledger["is_full"]:
+        return stats
+    in_flight: dict[Any, int] = {}
+    alive = set(range(len(collectors)))
+    submitted = 0
 
     def submit(i: int) -> None:
+        nonlocal submitted
         in_flight[collectors[i].run_episode.remote(round, next_seq[i])] = i
         next_seq[i] += 1
+        submitted += 1
 
     for i in range(len(collectors)):
         for _ in range(max_in_flight):
@@ -52,17 +76,42 @@ def collect_distributed(
     while in_flight:
         [ref], _ = ray.wait(list(in_flight), num_returns=1)
         i = in_flight.pop(ref)
-        result = ray.get(ref)
+        try:
+            result = ray.get(ref)
+        except ray.exceptions.RayActorError as err:
+            stats.lost += 1
+            if i in alive and not _restart(collectors[i], i, on_restart, err):
+                alive.discard(i)
+            if not alive:
+                raise RuntimeError(f"round {round}: every collector died; last error: {err}") from err
+            if i in alive and not full and submitted < max_episodes:
+                submit(i)
+            continue
         stats.episodes += 1
         stats.env_steps += result.env_steps
         if result.episode.takeover_step is not None:
             stats.takeovers += 1
             stats.commits += ray.get(writer.commit.remote([result.episode]))
-            full = ray.get(writer.ledger.remote(round))["is_full"]
+            ledger = ray.get(writer.ledger.remote(round))
+            full = ledger["is_full"]
         if on_result is not None:
-            on_result(result)
-        if not full and sum(next_seq) < max_episodes:
+            on_result(result, ledger)
+        if not full and submitted < max_episodes:
             submit(i)
     if not full:
         raise RuntimeError(f"round {round}: budget not filled after {stats.episodes} episodes (max {max_episodes})")
+    stats.next_seq = next_seq
     return stats
+
+
+def _restart(collector: Any, i: int, on_restart: Callable[[int], None] | None, err: Exception) -> bool:
+    """Bring a crashed collector back (Ray restarts it; we reinstall its state); False if it is gone for good."""
+    logger.warning("collector %d died mid-episode (%s); reinstalling its state", i, type(err).__name__)
+    try:
+        if on_restart is not None:
+            on_restart(i)
+        ray.get(collector.ready.remote())
+    except ray.exceptions.RayActorError:
+        logger.warning("collector %d cannot be restarted: dropped", i)
+        return False
+    return True

@@ -10,7 +10,12 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from tdagger_dist.actors.collector import Collector  # noqa: E402
-from tdagger_dist.actors.factory import collector_actor, store_writer_actor, threshold_server_actor  # noqa: E402
+from tdagger_dist.actors.factory import (  # noqa: E402
+    collector_actor,
+    server_name,
+    store_writer_actor,
+    threshold_server_actor,
+)
 from tdagger_dist.actors.store_writer import StoreWriter  # noqa: E402
 from tdagger_dist.actors.threshold_server import ThresholdServer, read_log, replay  # noqa: E402
 from tdagger_dist.campaign.collect import collect_distributed  # noqa: E402
@@ -67,7 +72,7 @@ def test_two_collectors_fill_the_budget_exactly(ray_cluster, setup, tmp_path):
     writer = store_writer_actor(str(tmp_path / "store"), dims=dims)
     ray.get(server.reset.remote(TASK, gamma, round=0))
     ray.get(writer.set_round_budget.remote(0, BUDGET, "truncate"))
-    collectors = [collector_actor(server, **_kwargs(i)) for i in range(2)]
+    collectors = [collector_actor(server_name(str(tmp_path / "run")), **_kwargs(i)) for i in range(2)]
     ray.get(
         [c.set_policy.remote(*policy_msg) for c in collectors] + [c.set_gate.remote(gate_state) for c in collectors]
     )
@@ -93,7 +98,7 @@ def test_one_collector_equals_the_in_process_loop(ray_cluster, setup, tmp_path):
     server = threshold_server_actor(str(tmp_path / "ray_run"), beta=BETA)
     writer = store_writer_actor(str(tmp_path / "ray_store"), dims=dims)
     ray.get([server.reset.remote(TASK, gamma, round=0), writer.set_round_budget.remote(0, BUDGET, "truncate")])
-    collector = collector_actor(server, **_kwargs(0))
+    collector = collector_actor(server_name(str(tmp_path / "ray_run")), **_kwargs(0))
     ray.get([collector.set_policy.remote(*policy_msg), collector.set_gate.remote(gate_state)])
     collect_distributed([collector], writer, round=0, max_in_flight=2)
     ray.get(writer.close.remote())

@@ -1,0 +1,101 @@
+"""The campaign logger: owns the one W&B run and the campaign-level dashboard metrics; the others feed it.
+
+Every logged dict is also appended to ``run_dir/metrics.jsonl`` (the W&B-independent record). W&B's mode is the
+config's, else ``$WANDB_MODE``, else ``offline`` (files under ``run_dir/wandb``; ``wandb sync`` uploads them later);
+tests run with ``WANDB_MODE=disabled``. A rerun of the same campaign resumes the same W&B run id.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from tdagger_dist.actors.metrics import counter, gauge
+
+logger = logging.getLogger(__name__)
+
+METRICS_NAME = "metrics.jsonl"
+
+
+class CampaignLogger:
+    """One W&B run per campaign (id = the campaign name + run-dir hash), plus ``metrics.jsonl`` and Ray gauges."""
+
+    def __init__(
+        self,
+        run_dir: str | os.PathLike[str],
+        *,
+        name: str,
+        config: dict[str, Any],
+        project: str = "tdagger_dist",
+        mode: str | None = None,
+        entity: str | None = None,
+    ) -> None:
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.run_dir / METRICS_NAME
+        self.mode = mode or os.environ.get("WANDB_MODE") or "offline"
+        if self.mode not in ("online", "offline", "disabled"):
+            raise ValueError(f"wandb mode={self.mode!r} must be one of online, offline, disabled")
+        self._run: Any = None
+        if self.mode != "disabled":
+            import wandb
+
+            run_id = f"{name}-{hashlib.sha1(str(self.run_dir.resolve()).encode()).hexdigest()[:8]}"
+            self._run = wandb.init(
+                project=project,
+                entity=entity,
+                name=name,
+                id=run_id,
+                resume="allow",
+                dir=str(self.run_dir),
+                mode=self.mode,  # type: ignore[arg-type]
+                config=config,
+            )
+        self._gamma = gauge("tdagger_gamma", "current takeover threshold gamma", ("task",))
+        self._budget = gauge("tdagger_budget_actions", "expert actions of the round's budget", ("round", "kind"))
+        self._interventions = counter("tdagger_interventions", "expert takeovers", ("task",))
+        self._episodes = counter("tdagger_episodes", "gated episodes finished", ("task",))
+
+    def log(self, metrics: dict[str, Any]) -> None:
+        """Record one flat dict (JSON numbers/strings) in metrics.jsonl and W&B."""
+        line = json.dumps(metrics, allow_nan=True, default=float)
+        with self.path.open("a", encoding="utf-8") as f:
+            f.write(line + "\n")
+        if self._run is not None:
+            self._run.log({k: v for k, v in metrics.items() if isinstance(v, int | float | bool)})
+
+    def episode(self, task: str, round: int, gamma: float | None, takeover: bool, ledger: dict[str, Any]) -> None:
+        """One finished gated episode: gamma, intervention count and the budget for the dashboard and W&B."""
+        tags = {"task": task}
+        self._episodes.inc(1.0, tags)
+        if takeover:
+            self._interventions.inc(1.0, tags)
+        if gamma is not None and math.isfinite(gamma):
+            self._gamma.set(gamma, tags)
+        for kind in ("retained", "spent", "wasted"):
+            self._budget.set(float(ledger.get(kind, 0)), {"round": str(round), "kind": kind})
+        self.log(
+            {
+                "event": "episode",
+                "round": round,
+                "gamma": gamma,
+                "takeover": takeover,
+                **{f"budget/{k}": ledger.get(k, 0) for k in ("retained", "spent", "wasted")},
+            }
+        )
+
+    def summary(self, values: dict[str, Any]) -> None:
+        """Values for the W&B run summary (e.g. the last round's success rates)."""
+        if self._run is not None:
+            self._run.summary.update(values)
+
+    def finish(self) -> None:
+        """Close the W&B run (files flushed)."""
+        if self._run is not None:
+            self._run.finish()
+            self._run = None

@@ -1,0 +1,216 @@
+"""The campaign's one frozen config tree: YAML file + dotted ``--set`` overrides, resolved once, saved in the run dir.
+
+::
+
+    cfg = load_config("configs/quickstart.yaml", ["collection.budget=800", "rounds=3"])
+    save_config(cfg, run_dir)            # run_dir/config.yaml, the resolved tree
+
+Every field has a default, so an empty file is a valid (full-size) campaign on StackCube-Green. Unknown keys are
+errors (a typo must not silently run the default). Values from ``--set`` are parsed as YAML scalars
+(``rounds=3`` is an int, ``fta.enabled=false`` a bool, ``finetune.ratio=[1,2]`` a list).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from tdagger_dist.core.episode import EpisodeId
+from tdagger_dist.core.fta import DEFAULT_BETA
+from tdagger_dist.sim import task_names
+
+CONFIG_NAME = "config.yaml"
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class DemoConfig(_Frozen):
+    """The ID demonstrations D_ID (oracle, successful only), collected once before round 0."""
+
+    episodes: int = Field(default=150, ge=1)
+
+
+class TrainingConfig(_Frozen):
+    """One training call (base behaviour cloning or a round's fine-tune); see ``learner.TrainConfig``."""
+
+    steps: int = Field(default=1500, ge=1)
+    batch_size: int = Field(default=256, ge=1)
+    lr: float = Field(default=1e-3, gt=0)
+    #: ID : correction samples per batch (fine-tuning only; base BC uses ID demos alone).
+    ratio: tuple[int, int] = (1, 1)
+
+
+class GateConfig(_Frozen):
+    """Bridge-PCA gate construction and calibration (DESIGN §3)."""
+
+    rank: int = Field(default=16, ge=1)
+    #: gamma_B is the (1 - alpha) quantile of the per-rollout max score over successful ID rollouts.
+    alpha: float = Field(default=0.05, gt=0, lt=1)
+    calibration_rollouts: int = Field(default=30, ge=1)
+
+
+class FTAConfig(_Frozen):
+    """Feedback-guided Threshold Adaptation (``enabled: false`` is the "TimelyDAgger without FTA" baseline)."""
+
+    enabled: bool = True
+    beta: float = Field(default=DEFAULT_BETA, gt=0)
+    #: Delta, the number of expert steps compared with the frozen policy's predictions.
+    block_length: int = Field(default=5, ge=1)
+
+
+class CollectionConfig(_Frozen):
+    """Gated collection: the retained expert-action budget B per round and the collectors' behaviour."""
+
+    budget: int = Field(default=1500, ge=1)
+    budget_policy: Literal["truncate", "drop"] = "truncate"
+    condition: Literal["id", "ood"] = "ood"
+    max_in_flight: int = Field(default=2, ge=1, le=2)
+    #: Stop with an error if the budget is still not full after this many episodes in one round.
+    max_episodes: int = Field(default=2000, ge=1)
+
+
+class EvalConfig(_Frozen):
+    """Autonomous success of every policy version on held-out seeds (the same seeds for every version)."""
+
+    episodes: int = Field(default=30, ge=1)
+    conditions: tuple[Literal["id", "ood"], ...] = ("id", "ood")
+
+
+class ResourcesConfig(_Frozen):
+    """Ray resources: collectors hold a CPU each; the learner trains while collectors idle (phases alternate)."""
+
+    collectors: int = Field(default=2, ge=1)
+    collector_cpus: float = Field(default=1.0, ge=0)
+    learner_cpus: float = Field(default=0.0, ge=0)
+    #: Torch threads in the learner (0: all the node's cores).
+    learner_threads: int = Field(default=0, ge=0)
+    #: Restarts of a crashed collector (a new incarnation; its in-flight episode is lost, nothing partial is kept).
+    collector_max_restarts: int = Field(default=2, ge=0)
+
+
+class WandbConfig(_Frozen):
+    """The W&B run owned by the logger actor; ``mode`` None means ``$WANDB_MODE`` (offline when unset)."""
+
+    project: str = "tdagger_dist"
+    mode: Literal["online", "offline", "disabled"] | None = None
+    entity: str | None = None
+
+
+class CampaignConfig(_Frozen):
+    """A multi-round TimelyDAgger campaign on one task."""
+
+    name: str = "campaign"
+    task: str = "StackCube-Green"
+    seed: int = Field(default=0, ge=0)
+    rounds: int = Field(default=2, ge=1)
+    demos: DemoConfig = DemoConfig()
+    base: TrainingConfig = TrainingConfig()
+    finetune: TrainingConfig = TrainingConfig()
+    gate: GateConfig = GateConfig()
+    fta: FTAConfig = FTAConfig()
+    collection: CollectionConfig = CollectionConfig()
+    evaluation: EvalConfig = EvalConfig()
+    resources: ResourcesConfig = ResourcesConfig()
+    wandb: WandbConfig = WandbConfig()
+
+    @field_validator("task")
+    @classmethod
+    def _known_task(cls, task: str) -> str:
+        if task not in task_names():
+            raise ValueError(f"task={task!r} is not a registered task; known: {', '.join(task_names())}")
+        return task
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, name: str) -> str:
+        try:
+            EpisodeId(name, 0, 0, 0, 0)  # the name prefixes every episode id
+        except ValueError:
+            raise ValueError(f"name={name!r} must be a non-empty string of letters, digits, '_', '.', '-'") from None
+        return name
+
+    @model_validator(mode="after")
+    def _check(self) -> CampaignConfig:
+        if self.finetune.ratio[1] == 0:
+            raise ValueError(f"finetune.ratio={self.finetune.ratio} must give corrections a share (second entry > 0)")
+        return self
+
+
+def _set_dotted(tree: dict[str, Any], assignment: str) -> None:
+    key, sep, raw = assignment.partition("=")
+    if not sep or not key:
+        raise ValueError(f"--set {assignment!r} must look like key.sub=value")
+    parts = key.strip().split(".")
+    node = tree
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ValueError(f"--set {assignment!r}: {part!r} is a value, not a section")
+        node = child
+    node[parts[-1]] = yaml.safe_load(raw) if raw.strip() else ""
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None, overrides: list[str] | tuple[str, ...] = ()
+) -> CampaignConfig:
+    """Read ``path`` (YAML; None: all defaults), apply ``key.sub=value`` overrides in order, validate."""
+    tree: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ValueError(f"config={str(p)!r} does not exist")
+        loaded = yaml.safe_load(p.read_text(encoding="utf-8"))
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ValueError(f"config={str(p)!r} must be a YAML mapping, got {type(loaded).__name__}")
+        tree = loaded or {}
+    for assignment in overrides:
+        _set_dotted(tree, assignment)
+    try:
+        return CampaignConfig.model_validate(tree)
+    except ValidationError as err:
+        raise ValueError(f"invalid campaign config ({path or 'defaults'}): {err}") from None
+
+
+def config_to_yaml(config: CampaignConfig) -> str:
+    """The resolved tree as YAML (every field, defaults included)."""
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
+
+
+def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str]) -> Path:
+    """Write the resolved tree to ``run_dir/config.yaml``; a different tree already there is an error.
+
+    Resuming a campaign with another config would mix two experiments in one store, so the saved tree must match.
+    """
+    out = Path(run_dir) / CONFIG_NAME
+    text = config_to_yaml(config)
+    if out.is_file():
+        saved = CampaignConfig.model_validate(yaml.safe_load(out.read_text(encoding="utf-8")))
+        if saved != config:
+            diff = _diff(saved.model_dump(mode="json"), config.model_dump(mode="json"))
+            raise ValueError(
+                f"run dir {str(out.parent)!r} holds a campaign with another config ({'; '.join(diff)}): "
+                "resume with the same config or use a new --run-dir"
+            )
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(out)
+    return out
+
+
+def _diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _diff(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            out.append(f"{prefix}{key}: saved {va!r}, given {vb!r}")
+    return out

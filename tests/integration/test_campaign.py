@@ -1,0 +1,150 @@
+"""Multi-round campaigns on Ray end to end: exact budgets, unique ids, replayable gamma, resume after interruption.
+
+All use ``configs/tiny.yaml`` (PickCube-Goal, 2 rounds, B = 60): the numbers are bookkeeping, not quality.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from tdagger_dist.actors.threshold_server import read_log, replay  # noqa: E402
+from tdagger_dist.campaign.config import load_config  # noqa: E402
+from tdagger_dist.campaign.driver import Campaign, PhaseLog, Progress  # noqa: E402
+from tdagger_dist.core.budget import DecisionStatus  # noqa: E402
+from tdagger_dist.storage import EpisodeStore  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ROOT / "configs" / "tiny.yaml"
+OVERRIDES = ["demos.episodes=20"]
+
+
+@pytest.fixture
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+def check_campaign(run_dir: Path, config) -> None:
+    """What every finished campaign must satisfy, however it got there."""
+    phases = PhaseLog(run_dir / "phases.jsonl").entries
+    kinds = Counter((e["phase"], e["round"]) for e in phases)
+    expected = {("demos", None), ("base", None), ("evaluate", None)}
+    for r in range(config.rounds):
+        expected |= {("gate", r), ("collect", r), ("finetune", r), ("evaluate", r)}
+    assert set(kinds) == expected and set(kinds.values()) == {1}, kinds  # every phase exactly once
+    b = config.collection.budget
+    with EpisodeStore.open(run_dir / "store") as store:
+        for r in range(config.rounds):
+            ledger = store.ledger(r)
+            assert ledger.retained == b and ledger.is_full  # exactly B retained expert actions per round
+            corrections = store.episode_indices(source=["correction"], round=r)
+            assert sum(store.episode(int(i)).n_expert_actions for i in corrections) == b
+            versions = {store.episode(int(i)).policy_version for i in corrections}
+            assert versions == {r}  # round r collected with pi_r: round 1 ran on the second policy version
+        records = [x for x in store.records() if x["status"] != DecisionStatus.DUPLICATE.value]
+        keys = [x["key"] for x in records]
+        assert len(keys) == len(set(keys))  # every episode id once
+        demos = store.episode_indices(source=["id_demo"])
+        assert len(demos) == config.demos.episodes
+    log = read_log(run_dir / "threshold_log.jsonl")
+    final = replay(log, beta=config.fta.beta)[config.task]
+    assert final == pytest.approx(log[-1]["gamma_after"], rel=1e-12)
+    last_collect = next(e for e in phases if e["phase"] == "collect" and e["round"] == config.rounds - 1)
+    assert last_collect["gamma_final"] == pytest.approx(final, rel=1e-12)
+    resets = [e for e in log if e["kind"] == "reset"]
+    assert [e["round"] for e in resets] == list(range(config.rounds))  # one reset per round, never repeated
+    feedback_ids = [e["episode_id"] for e in log if e["kind"] == "feedback"]
+    assert len(feedback_ids) == len(set(feedback_ids))
+    for v in range(config.rounds + 1):
+        assert (run_dir / "checkpoints" / f"v{v}" / "meta.json").is_file()
+
+
+@pytest.mark.timeout(600)
+def test_two_round_campaign_has_exact_budgets_unique_ids_and_a_replayable_gamma(local_ray, tmp_path):
+    """Integration: 2 collectors, 2 rounds, tiny budget."""
+    config = load_config(TINY, OVERRIDES)
+    Campaign(config, tmp_path / "run").run()
+    check_campaign(tmp_path / "run", config)
+    log = read_log(tmp_path / "run" / "threshold_log.jsonl")
+    actors = {e["actor_id"] for e in log if e["kind"] == "feedback"}
+    assert actors == {0, 1}  # both collectors intervened
+
+
+class _StopAt(Progress):
+    """Raises when a given phase starts: an interruption between two phases."""
+
+    def __init__(self, name: str, round: int) -> None:
+        self.at = (name, round)
+        self.skips: list[tuple[str, int | None]] = []
+
+    def phase(self, name, round, total):
+        if (name, round) == self.at:
+            raise KeyboardInterrupt(f"stop before {name} of round {round}")
+        return super().phase(name, round, total)
+
+    def skipped(self, name, round, record):
+        self.skips.append((name, round))
+
+
+@pytest.mark.timeout(600)
+def test_campaign_interrupted_between_phases_resumes_to_the_same_result(local_ray, tmp_path):
+    """Stop before round 0's fine-tune, rerun: the recorded phases are skipped, the rest runs once."""
+    config = load_config(TINY, OVERRIDES)
+    with pytest.raises(KeyboardInterrupt):
+        Campaign(config, tmp_path / "run", progress=_StopAt("finetune", 0)).run()
+    before = PhaseLog(tmp_path / "run" / "phases.jsonl").entries
+    assert [(e["phase"], e["round"]) for e in before][-2:] == [("gate", 0), ("collect", 0)]
+    resumed = _StopAt("never", -1)
+    Campaign(config, tmp_path / "run", progress=resumed).run()
+    assert resumed.skips[:5] == [("demos", None), ("base", None), ("evaluate", None), ("gate", 0), ("collect", 0)]
+    check_campaign(tmp_path / "run", config)
+    with pytest.raises(ValueError, match="another config"):  # the run dir belongs to this config
+        Campaign(load_config(TINY, [*OVERRIDES, "collection.budget=61"]), tmp_path / "run").run()
+
+
+def _feedback_lines(run_dir: Path, round: int) -> int:
+    path = run_dir / "threshold_log.jsonl"
+    if not path.exists():
+        return 0
+    return sum(1 for e in read_log(path) if e["kind"] == "feedback" and e["round"] == round)
+
+
+@pytest.mark.timeout(900)
+def test_campaign_killed_mid_collection_resumes_with_exact_budgets(tmp_path):
+    """SIGKILL the whole `tdagger campaign` process group during round 1's collection, rerun the same command."""
+    run_dir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "tdagger_dist.cli", "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
+    for o in OVERRIDES:
+        cmd += ["--set", o]
+    env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": ""}
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 600
+        while _feedback_lines(run_dir, 1) < 2:  # round 1's collection is under way
+            assert proc.poll() is None, "the campaign ended before it could be killed"
+            assert time.monotonic() < deadline, "round 1's collection never started"
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    phases = [(e["phase"], e["round"]) for e in PhaseLog(run_dir / "phases.jsonl").entries]
+    assert ("collect", 1) not in phases  # killed mid-collection
+    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=800)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "(resumed)" in done.stdout and "report:" in done.stdout
+    config = load_config(TINY, OVERRIDES)
+    check_campaign(run_dir, config)
+    report = (run_dir / "report.md").read_text()
+    assert "60 / 60" in report
+    saved = json.loads(json.dumps(load_config(run_dir / "config.yaml").model_dump(mode="json")))
+    assert saved == config.model_dump(mode="json")
