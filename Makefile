@@ -4,16 +4,17 @@ PY := $(VENV)/bin/python
 export MS_SKIP_ASSET_DOWNLOAD_PROMPT ?= 1
 export HF_HUB_OFFLINE ?= 1
 export WANDB_MODE ?= offline
-RUN_DIR ?= runs/demo
-DEMO_EPISODES ?= 20
+RUN_DIR ?= runs/quickstart
+CONFIG ?= configs/quickstart.yaml
 
 .PHONY: setup demo test lint typecheck
 
 setup:
 	@VENV=$(VENV) bash scripts/setup.sh
 
+# The quickstart campaign on an embedded local Ray (rerun to resume; SET="rounds=3 collection.budget=800").
 demo: setup
-	$(VENV)/bin/tdagger oracle --all --episodes $(DEMO_EPISODES) --run-dir $(RUN_DIR)
+	$(VENV)/bin/tdagger campaign --config $(CONFIG) --run-dir $(RUN_DIR) $(foreach s,$(SET),--set $(s))
 
 test: setup
 	WANDB_MODE=disabled $(PY) -m pytest -q --timeout=900 $(PYTEST_ARGS)

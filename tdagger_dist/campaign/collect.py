@@ -9,6 +9,7 @@ interventions), so gamma may take a few more steps than the committed suffixes e
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -59,13 +60,14 @@ def collect_distributed(
     ledger = ray.get(writer.ledger.remote(round))
     if ledger["is_full"]:
         return stats
-    in_flight: dict[Any, int] = {}
+    in_flight: dict[Any, tuple[int, int]] = {}  # ref -> (collector, its incarnation count when submitted)
     alive = set(range(len(collectors)))
+    restarts = [0] * len(collectors)
     submitted = 0
 
     def submit(i: int) -> None:
         nonlocal submitted
-        in_flight[collectors[i].run_episode.remote(round, next_seq[i])] = i
+        in_flight[collectors[i].run_episode.remote(round, next_seq[i])] = (i, restarts[i])
         next_seq[i] += 1
         submitted += 1
 
@@ -75,13 +77,15 @@ def collect_distributed(
     full = False
     while in_flight:
         [ref], _ = ray.wait(list(in_flight), num_returns=1)
-        i = in_flight.pop(ref)
+        i, epoch = in_flight.pop(ref)
         try:
             result = ray.get(ref)
         except ray.exceptions.RayActorError as err:
             stats.lost += 1
-            if i in alive and not _restart(collectors[i], i, on_restart, err):
-                alive.discard(i)
+            if i in alive and epoch == restarts[i]:  # the first failure of this incarnation: bring it back once
+                restarts[i] += 1
+                if not _restart(collectors[i], i, on_restart, err):
+                    alive.discard(i)
             if not alive:
                 raise RuntimeError(f"round {round}: every collector died; last error: {err}") from err
             if i in alive and not full and submitted < max_episodes:
@@ -104,14 +108,24 @@ def collect_distributed(
     return stats
 
 
-def _restart(collector: Any, i: int, on_restart: Callable[[int], None] | None, err: Exception) -> bool:
+def _restart(
+    collector: Any, i: int, on_restart: Callable[[int], None] | None, err: Exception, *, timeout_s: float = 300.0
+) -> bool:
     """Bring a crashed collector back (Ray restarts it; we reinstall its state); False if it is gone for good."""
-    logger.warning("collector %d died mid-episode (%s); reinstalling its state", i, type(err).__name__)
-    try:
-        if on_restart is not None:
-            on_restart(i)
-        ray.get(collector.ready.remote())
-    except ray.exceptions.RayActorError:
-        logger.warning("collector %d cannot be restarted: dropped", i)
-        return False
+    logger.warning("collector %d died mid-episode (%s); waiting for its restart", i, type(err).__name__)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            ray.get(collector.ready.remote())
+            break
+        except ray.exceptions.ActorUnavailableError:  # still restarting
+            if time.monotonic() > deadline:
+                logger.warning("collector %d did not come back within %.0f s: dropped", i, timeout_s)
+                return False
+            time.sleep(0.5)
+        except ray.exceptions.RayActorError:  # out of restarts
+            logger.warning("collector %d cannot be restarted: dropped", i)
+            return False
+    if on_restart is not None:
+        on_restart(i)
     return True

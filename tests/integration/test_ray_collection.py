@@ -19,9 +19,17 @@ from tdagger_dist.actors.factory import (  # noqa: E402
 from tdagger_dist.actors.store_writer import StoreWriter  # noqa: E402
 from tdagger_dist.actors.threshold_server import ThresholdServer, read_log, replay  # noqa: E402
 from tdagger_dist.campaign.collect import collect_distributed  # noqa: E402
-from tdagger_dist.core import BridgePCA  # noqa: E402
+from tdagger_dist.campaign.sequential import collect_corrections  # noqa: E402
+from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation  # noqa: E402
 from tdagger_dist.core.seeds import episode_seed  # noqa: E402
-from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, make_policy, weights_to_numpy  # noqa: E402
+from tdagger_dist.policy import (  # noqa: E402
+    Normalizer,
+    PolicyConfig,
+    PolicyRunner,
+    load_weights_numpy,
+    make_policy,
+    weights_to_numpy,
+)
 from tdagger_dist.sim import get_task  # noqa: E402
 from tdagger_dist.sim.demos import collect_oracle_demos  # noqa: E402
 from tdagger_dist.sim.factory import task_dims  # noqa: E402
@@ -129,3 +137,81 @@ def test_one_collector_equals_the_in_process_loop(ray_cluster, setup, tmp_path):
         for i in range(b.n_episodes):
             assert a.episode(i).equals(b.episode(i)), f"episode {i} differs"
         assert a.ledger(0).retained == b.ledger(0).retained == BUDGET
+
+
+def test_one_collector_equals_the_reference_algorithm_1(ray_cluster, setup, tmp_path):
+    """Sequential equivalence against the independent in-process Algorithm 1 (``campaign.sequential``).
+
+    Same seeds ``(campaign_seed, round, actor 0, k)``, same gamma_B and beta: the gamma sequence and every committed
+    episode (data, ids, threshold stamps) must be identical.
+    """
+    dims, policy_msg, gate_state, gamma = setup
+    server = threshold_server_actor(str(tmp_path / "ray_run"), beta=BETA)
+    writer = store_writer_actor(str(tmp_path / "ray_store"), dims=dims)
+    ray.get([server.reset.remote(TASK, gamma, round=0), writer.set_round_budget.remote(0, BUDGET, "truncate")])
+    collector = collector_actor(server_name(str(tmp_path / "ray_run")), **_kwargs(0))
+    ray.get([collector.set_policy.remote(*policy_msg), collector.set_gate.remote(gate_state)])
+    collect_distributed([collector], writer, round=0, max_in_flight=2)
+    ray.get(writer.close.remote())
+
+    version, weights, config, normalizer = policy_msg
+    policy = make_policy("vla_flow", PolicyConfig.model_validate(config))
+    load_weights_numpy(policy, weights)
+    runner = PolicyRunner(policy.eval(), Normalizer.from_state_dict(normalizer), get_task(TASK).instruction)
+    fta = FeedbackGuidedThresholdAdaptation(gamma, beta=BETA)
+    with EpisodeStore.create(tmp_path / "ref_store", **dims) as ref:
+        ref.set_round_budget(0, BUDGET, "truncate")
+        log = collect_corrections(
+            runner,
+            BridgePCA.from_state_dict(gate_state),
+            fta,
+            ref,
+            task=TASK,
+            round=0,
+            campaign_id="it",
+            policy_version=version,
+            seed=lambda k: episode_seed(SEED, 0, 0, k),
+        )
+    ray_log = read_log(tmp_path / "ray_run" / "threshold_log.jsonl")
+    ray_gammas = [e["gamma_after"] for e in ray_log]
+    assert ray_gammas[: len(log.gammas)] == log.gammas  # bit-identical gamma sequence (Ray may have a late extra)
+    with EpisodeStore.open(tmp_path / "ray_store") as a, EpisodeStore.open(tmp_path / "ref_store") as b:
+        assert a.n_episodes == b.n_episodes >= 2
+        for i in range(b.n_episodes):
+            assert a.episode(i).equals(b.episode(i)), f"episode {i} differs from the reference loop"
+
+
+def test_a_killed_collector_restarts_as_a_new_incarnation_and_the_budget_stays_exact(ray_cluster, setup, tmp_path):
+    """Kill collector 1 after the first result: Ray restarts it, its state is reinstalled, B is still met exactly.
+
+    The budget is larger than elsewhere so that collection is still going when the restarted collector is back.
+    """
+    dims, policy_msg, gate_state, gamma = setup
+    server = threshold_server_actor(str(tmp_path / "run"), beta=BETA)
+    writer = store_writer_actor(str(tmp_path / "store"), dims=dims)
+    ray.get([server.reset.remote(TASK, gamma, round=0), writer.set_round_budget.remote(0, 4 * BUDGET, "truncate")])
+    collectors = [collector_actor(server_name(str(tmp_path / "run")), **_kwargs(i)) for i in range(2)]
+    ray.get([c.set_policy.remote(*policy_msg) for c in collectors])
+    ray.get([c.set_gate.remote(gate_state) for c in collectors])
+    killed, restarted = [], []
+
+    def kill_once(result, ledger):
+        if not killed:
+            killed.append(result.episode.episode_id.key)
+            ray.kill(collectors[1], no_restart=False)
+
+    def reinstall(i):
+        restarted.append(i)
+        c = collectors[i]
+        ray.get([c.set_incarnation.remote(1), c.set_policy.remote(*policy_msg), c.set_gate.remote(gate_state)])
+
+    stats = collect_distributed(collectors, writer, round=0, on_result=kill_once, on_restart=reinstall)
+    ledger = ray.get(writer.ledger.remote(0))
+    ray.get(writer.close.remote())
+    assert restarted == [1] and stats.lost >= 1  # the in-flight episodes of the killed incarnation are lost
+    assert ledger["retained"] == 4 * BUDGET and ledger["is_full"]
+    with EpisodeStore.open(tmp_path / "store") as store:
+        keys = [r["key"] for r in store.records()]
+        assert len(keys) == len(set(keys))
+        assert any(r["actor_id"] == 1 and r["incarnation"] == 1 for r in store.records())  # it came back and worked
+        assert store.ledger(0).retained == sum(store.episode(i).n_expert_actions for i in range(store.n_episodes))
