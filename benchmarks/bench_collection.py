@@ -52,12 +52,15 @@ def collection_rate(task, n, budget, policy_msg, gate_state, gamma, dims, root: 
     ray.get(
         [c.set_policy.remote(*policy_msg) for c in collectors] + [c.set_gate.remote(gate_state) for c in collectors]
     )
+    ray.get([c.ready.remote() for c in collectors])
     t0 = time.perf_counter()
     stats = collect_distributed(collectors, writer, round=0)
     wall = time.perf_counter() - t0
     for c in collectors:
         ray.kill(c)
-    return stats.env_steps / wall, wall / stats.episodes
+    # Ray overhead: collector time not spent inside run_episode (scheduling, serialisation, driver and writer calls)
+    overhead = (n * wall - stats.collector_seconds) / stats.episodes
+    return stats.env_steps / wall, overhead, stats.episodes
 
 
 def main() -> None:
@@ -81,13 +84,22 @@ def main() -> None:
     msg = (0, weights_to_numpy(policy), config.model_dump(mode="json"), normalizer.state_dict())
     raw = raw_steps_per_s(args.task, args.raw_steps)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    one, per_ep_1 = collection_rate(args.task, 1, args.budget, msg, gate.state_dict(), gamma, dims, root)
-    two, per_ep_2 = collection_rate(args.task, 2, args.budget, msg, gate.state_dict(), gamma, dims, root)
+    one, over_1, n1 = collection_rate(args.task, 1, args.budget, msg, gate.state_dict(), gamma, dims, root)
+    two, over_2, n2 = collection_rate(args.task, 2, args.budget, msg, gate.state_dict(), gamma, dims, root)
     ray.shutdown()
-    print(f"raw ManiSkill stepping (1 process): {raw:8.0f} env steps/s")
-    print(f"collection, 1 collector:            {one:8.0f} env steps/s  ({one / raw:.2f} of raw), {per_ep_1:.3f} s/ep")
-    print(f"collection, 2 collectors:           {two:8.0f} env steps/s  ({two / raw:.2f} of raw), {per_ep_2:.3f} s/ep")
-    print(f"2 vs 1 collectors: {two / one:.2f}x (target >= 1.7); 1 collector vs raw: {one / raw:.2f} (target >= 0.7)")
+    print(f"raw ManiSkill stepping, random actions (1 process): {raw:7.0f} env steps/s")
+    print(
+        f"collection, 1 collector:  {one:7.0f} env steps/s = {one / raw:.2f} of raw; {n1} episodes, "
+        f"Ray overhead {1000 * over_1:.1f} ms/episode"
+    )
+    print(
+        f"collection, 2 collectors: {two:7.0f} env steps/s = {two / (2 * raw):.2f} of 2x raw; {n2} episodes, "
+        f"Ray overhead {1000 * over_2:.1f} ms/episode"
+    )
+    print(
+        f"2 vs 1 collectors: {two / one:.2f}x (target >= 1.7); collection vs raw: 1 collector {one / raw:.2f}, "
+        f"2 collectors {two / (2 * raw):.2f} of two raw processes (target >= 0.7)"
+    )
 
 
 if __name__ == "__main__":

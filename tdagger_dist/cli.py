@@ -288,7 +288,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir or Path("runs") / config.name).resolve()
     console = _console()
     address = args.address or os.environ.get("RAY_ADDRESS")
-    runtime_env = {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
+    # Workers get this process's settings, except inside a Ray job, whose runtime env already carries them (Ray
+    # refuses to merge two runtime envs that set the same variable).
+    in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
+    runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
     if address:
         context = ray.init(address=address, runtime_env=runtime_env, log_to_driver=args.verbose)
     else:  # an embedded local instance; the dashboard only on this machine

@@ -39,11 +39,15 @@ class ThresholdClient(Protocol):
 
 @dataclass
 class CollectedEpisode:
-    """A finished episode with the FTA feedback it reported (None without takeover) and its env steps."""
+    """A finished episode, the FTA feedback it reported (None without takeover), its env steps and time.
+
+    ``seconds`` is the collector's own time on it: simulation, policy, oracle and the threshold-server calls.
+    """
 
     episode: Episode
     feedback: TimingFeedback | None
     env_steps: int
+    seconds: float = 0.0
 
 
 class Collector:
@@ -139,7 +143,7 @@ class Collector:
             threshold=gamma,
             threshold_version=version,
         )
-        return CollectedEpisode(episode, feedback, ep.length)
+        return CollectedEpisode(episode, feedback, ep.length, time.perf_counter() - start)
 
     # -- autonomous rollouts and demos (calibration, evaluation, D_ID) -------------------------------------
     def _fresh_env(self, condition: str) -> TaskEnv:

@@ -28,6 +28,7 @@ class CollectionStats:
     env_steps: int = 0
     commits: list[dict[str, Any]] = field(default_factory=list)
     lost: int = 0  # episodes lost with a crashed collector
+    collector_seconds: float = 0.0  # the collectors' own time on the finished episodes
     next_seq: list[int] = field(default_factory=list)
 
 
@@ -93,6 +94,7 @@ def collect_distributed(
             continue
         stats.episodes += 1
         stats.env_steps += result.env_steps
+        stats.collector_seconds += result.seconds
         if result.episode.takeover_step is not None:
             stats.takeovers += 1
             stats.commits += ray.get(writer.commit.remote([result.episode]))

@@ -162,7 +162,7 @@ class Campaign:
                 if offset > 2 * n + 10:
                     raise RuntimeError(f"the oracle failed too often on {self.config.task}: {len(kept)} of {offset}")
                 batch = range(offset, offset + n - len(kept))
-                calls = [("demo", (DEMO_SEED_BASE + k, EpisodeId(self.config.name, 0, 0, 0, k)), {}) for k in batch]
+                calls = [("demo", (DEMO_SEED_BASE + k, self._demo_id(k)), {}) for k in batch]
                 for k, episode in zip(batch, self._map(calls, lambda _: advance()), strict=True):
                     if episode is not None:
                         kept[k] = episode
@@ -174,6 +174,10 @@ class Campaign:
             None,
             {"episodes": n, "steps": int(sum(e.length for e in episodes)), "seconds": time.perf_counter() - start},
         )
+
+    def _demo_id(self, k: int) -> EpisodeId:
+        """Demo ``k``'s id: its own campaign-id namespace, never equal to a collector episode's id."""
+        return EpisodeId(f"{self.config.name}.demos", 0, 0, 0, k)
 
     def train_base(self) -> None:
         """pi_0: behaviour cloning on D_ID, then its autonomous ID/OOD success."""

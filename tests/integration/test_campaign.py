@@ -34,8 +34,12 @@ def local_ray():
     ray.shutdown()
 
 
-def check_campaign(run_dir: Path, config) -> None:
-    """What every finished campaign must satisfy, however it got there."""
+def check_campaign(run_dir: Path, config, *, killed: bool = False) -> None:
+    """What every finished campaign must satisfy, however it got there.
+
+    Unless the campaign was killed (an episode whose feedback was applied may then have died before its commit),
+    every intervention the threshold server applied has exactly one store record, rejected or not.
+    """
     phases = PhaseLog(run_dir / "phases.jsonl").entries
     kinds = Counter((e["phase"], e["round"]) for e in phases)
     expected = {("demos", None), ("base", None), ("evaluate", None)}
@@ -65,6 +69,11 @@ def check_campaign(run_dir: Path, config) -> None:
     assert [e["round"] for e in resets] == list(range(config.rounds))  # one reset per round, never repeated
     feedback_ids = [e["episode_id"] for e in log if e["kind"] == "feedback"]
     assert len(feedback_ids) == len(set(feedback_ids))
+    correction_keys = {x["key"] for x in records if x["source"] == "correction"}
+    if killed:
+        assert correction_keys <= set(feedback_ids)
+    else:
+        assert correction_keys == set(feedback_ids)  # no intervention lost silently (e.g. as a "duplicate")
     for v in range(config.rounds + 1):
         assert (run_dir / "checkpoints" / f"v{v}" / "meta.json").is_file()
 
@@ -143,7 +152,7 @@ def test_campaign_killed_mid_collection_resumes_with_exact_budgets(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     assert "(resumed)" in done.stdout and "report:" in done.stdout
     config = load_config(TINY, OVERRIDES)
-    check_campaign(run_dir, config)
+    check_campaign(run_dir, config, killed=True)
     report = (run_dir / "report.md").read_text()
     assert "60 / 60" in report
     saved = json.loads(json.dumps(load_config(run_dir / "config.yaml").model_dump(mode="json")))

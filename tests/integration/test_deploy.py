@@ -330,9 +330,15 @@ def test_local_cluster_runs_a_submitted_job(local_cluster: LocalCluster):
     status = subprocess.run(
         [ray_cli, "job", "status", "--address", dashboard, job_id], env=env, capture_output=True, text=True
     )
-    assert status.returncode == 0 and "SUCCEEDED" in status.stdout + status.stderr, status.stdout + status.stderr
+    assert status.returncode == 0 and f"Job '{job_id}' succeeded" in status.stdout, status.stdout + status.stderr
     logs = subprocess.run(
         [ray_cli, "job", "logs", "--address", dashboard, job_id], env=env, capture_output=True, text=True
     )
     assert "DEPLOY_CHECK nodes 2" in logs.stdout, logs.stdout + logs.stderr
+    # And so does the HTTP API, given the token as a bearer header.
+    request = urllib.request.Request(f"{dashboard}/api/jobs/{job_id}")
+    request.add_header("Authorization", f"Bearer {local_cluster.token()}")
+    info = json.loads(urllib.request.urlopen(request, timeout=10).read())
+    assert info["status"] == "SUCCEEDED", info
+    assert info["runtime_env"]["env_vars"]["WANDB_MODE"] == "disabled", info["runtime_env"]
     print(f"\nlocal cluster up in {local_cluster.up_seconds:.1f} s, job submitted and SUCCEEDED in {job_seconds:.1f} s")

@@ -1,0 +1,71 @@
+"""The campaign config tree: YAML + dotted overrides, validation with clear errors, the run dir's saved copy."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, load_config, save_config
+
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
+
+
+@pytest.mark.parametrize("name", ["quickstart.yaml", "tiny.yaml"])
+def test_shipped_configs_load(name):
+    """Every shipped config is valid and names its campaign."""
+    cfg = load_config(CONFIGS / name)
+    assert cfg.name == name.removesuffix(".yaml")
+    assert cfg.resources.collectors == 2 and cfg.rounds == 2
+
+
+def test_overrides_are_parsed_as_yaml_scalars_and_applied_in_order():
+    """``--set`` values become ints, bools, lists; the later assignment of a key wins."""
+    cfg = load_config(
+        CONFIGS / "quickstart.yaml",
+        ["rounds=3", "fta.enabled=false", "finetune.ratio=[1, 3]", "collection.budget=10", "collection.budget=20"],
+    )
+    assert cfg.rounds == 3 and cfg.fta.enabled is False and cfg.finetune.ratio == (1, 3)
+    assert cfg.collection.budget == 20
+    assert load_config(None).task == "StackCube-Green"  # no file: every default
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("task=NoSuchTask", "not a registered task"),
+        ("collection.budget=0", "budget"),
+        ("collection.bugdet=10", "bugdet"),  # a typo is an error, not a silent default
+        ("collection.max_in_flight=3", "max_in_flight"),
+        ("name=a/b", "name"),
+        ("finetune.ratio=[1, 0]", "corrections a share"),
+        ("rounds", "key.sub=value"),
+        ("rounds.x=1", "is a value, not a section"),
+    ],
+)
+def test_bad_values_raise_naming_the_value(override, message):
+    """Bad input gets a ValueError that names the key or value and the rule."""
+    with pytest.raises(ValueError, match=message):
+        load_config(CONFIGS / "tiny.yaml", [override])
+
+
+def test_missing_or_non_mapping_file_raises(tmp_path):
+    """A missing file and a YAML list are both clear errors."""
+    with pytest.raises(ValueError, match="does not exist"):
+        load_config(tmp_path / "nope.yaml")
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ValueError, match="must be a YAML mapping"):
+        load_config(tmp_path / "list.yaml")
+
+
+def test_saved_tree_is_complete_and_guards_the_run_dir(tmp_path):
+    """The run dir keeps the resolved tree; the same config resumes, another one is refused with the difference."""
+    cfg = load_config(CONFIGS / "tiny.yaml")
+    path = save_config(cfg, tmp_path)
+    saved = yaml.safe_load(path.read_text())
+    assert saved["gate"]["alpha"] == cfg.gate.alpha  # defaults are written out, not only the file's keys
+    assert CampaignConfig.model_validate(saved) == cfg
+    assert save_config(cfg, tmp_path) == path  # same config: fine (resume)
+    other = load_config(CONFIGS / "tiny.yaml", ["collection.budget=61"])
+    with pytest.raises(ValueError, match=r"collection\.budget: saved 60, given 61"):
+        save_config(other, tmp_path)
+    assert yaml.safe_load(config_to_yaml(cfg)) == saved
