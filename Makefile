@@ -3,7 +3,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 export MS_SKIP_ASSET_DOWNLOAD_PROMPT ?= 1
 export HF_HUB_OFFLINE ?= 1
+ifeq ($(WANDB_API_KEY),)
 export WANDB_MODE ?= offline
+endif
 RUN_DIR ?= runs/quickstart
 CONFIG ?= configs/quickstart.yaml
 

@@ -11,7 +11,8 @@ from pathlib import Path
 
 os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("WANDB_MODE", "offline")
+if not os.environ.get("WANDB_API_KEY"):  # W&B goes online only when a key is configured
+    os.environ.setdefault("WANDB_MODE", "offline")
 
 
 def _console():  # rich is imported lazily so `tdagger --help` stays fast

@@ -1,8 +1,9 @@
 """The campaign logger: owns the one W&B run and the campaign-level dashboard metrics; the others feed it.
 
 Every logged dict is also appended to ``run_dir/metrics.jsonl`` (the W&B-independent record). W&B's mode is the
-config's, else ``$WANDB_MODE``, else ``offline`` (files under ``run_dir/wandb``; ``wandb sync`` uploads them later);
-tests run with ``WANDB_MODE=disabled``. A rerun of the same campaign resumes the same W&B run id.
+config's, else ``$WANDB_MODE``, else ``online`` when ``$WANDB_API_KEY`` is set, else ``offline`` (files under
+``run_dir/wandb``; ``wandb sync`` uploads them later); tests run with ``WANDB_MODE=disabled``. A rerun of the same
+campaign resumes the same W&B run id.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ class CampaignLogger:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.run_dir / METRICS_NAME
-        self.mode = mode or os.environ.get("WANDB_MODE") or "offline"
+        self.mode = mode or os.environ.get("WANDB_MODE") or ("online" if os.environ.get("WANDB_API_KEY") else "offline")
         if self.mode not in ("online", "offline", "disabled"):
             raise ValueError(f"wandb mode={self.mode!r} must be one of online, offline, disabled")
         self._run: Any = None

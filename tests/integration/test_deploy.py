@@ -253,13 +253,13 @@ def _http_status(url: str, token: str | None) -> int:
         return err.code
 
 
-# Runs inside the job: connects through RAY_ADDRESS like the campaign CLI, and like it forwards env vars through
-# ray.init(runtime_env=...) (Ray refuses that merge unless submit.sh sets RAY_OVERRIDE_JOB_RUNTIME_ENV=1).
+# Runs inside the job: connects through RAY_ADDRESS like the campaign CLI, and like it inside a job passes no
+# runtime env of its own (the job's carries the variables; Ray refuses to merge two that set the same key).
 JOB_CODE = """
 import os, shutil, ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 keys = ("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "HF_HUB_OFFLINE", "WANDB_MODE")
-ray.init(address=os.environ.get("RAY_ADDRESS"), runtime_env={"env_vars": {k: os.environ[k] for k in keys}})
+ray.init(address=os.environ.get("RAY_ADDRESS"))
 
 @ray.remote(num_cpus=1)
 def probe():
@@ -277,7 +277,7 @@ print("DEPLOY_CHECK cwd", os.getcwd(), sorted(os.listdir(".")))
 """
 
 
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(1200)
 def test_local_cluster_runs_a_submitted_job(local_cluster: LocalCluster):
     env, dashboard = local_cluster.env, local_cluster.dashboard
     ray_cli = str(VENV / "bin" / "ray")
@@ -342,3 +342,26 @@ def test_local_cluster_runs_a_submitted_job(local_cluster: LocalCluster):
     assert info["status"] == "SUCCEEDED", info
     assert info["runtime_env"]["env_vars"]["WANDB_MODE"] == "disabled", info["runtime_env"]
     print(f"\nlocal cluster up in {local_cluster.up_seconds:.1f} s, job submitted and SUCCEEDED in {job_seconds:.1f} s")
+
+    # The real entrypoint: a one-round tiny campaign submitted with the script's default `tdagger campaign`.
+    run_dir = local_cluster.temp_dir.parent / "runs" / "tiny"
+    start = time.monotonic()
+    campaign = subprocess.run(
+        [str(DEPLOY / "submit.sh"), "--config", "configs/tiny.yaml", "--run-dir", str(run_dir)]
+        + [a for o in ("rounds=1", "demos.episodes=20", "evaluation.episodes=2") for a in ("--set", o)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert campaign.returncode == 0, campaign.stdout[-4000:] + campaign.stderr[-4000:]
+    assert "round 0:" in campaign.stdout and "report:" in campaign.stdout, campaign.stdout[-4000:]
+    phases = [json.loads(line) for line in (run_dir / "phases.jsonl").read_text().splitlines()]
+    assert [(p["phase"], p["round"]) for p in phases][-4:] == [
+        ("gate", 0),
+        ("collect", 0),
+        ("finetune", 0),
+        ("evaluate", 0),
+    ]
+    assert phases[-3]["ledger"]["retained"] == 60 and (run_dir / "report.md").is_file()
+    print(f"tiny campaign as a Ray job: SUCCEEDED in {time.monotonic() - start:.1f} s")
