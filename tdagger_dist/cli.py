@@ -234,6 +234,13 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+def _phase_label(name: str, round: int | None) -> str:
+    """``demos``, ``train base``, ``evaluate base``, ``round 0 collect``, ..."""
+    if round is not None:
+        return f"round {round} {name}"
+    return name if name == "demos" else f"{'train' if name == 'base' else name} base"
+
+
 class _RichProgress:
     """The campaign's progress on a rich console: one bar per phase, one line per resumed phase and round."""
 
@@ -243,7 +250,7 @@ class _RichProgress:
     def phase(self, name: str, round: int | None, total: int | None):
         from contextlib import contextmanager
 
-        label = f"{'base' if round is None else f'round {round}'} {name}"
+        label = _phase_label(name, round)
 
         @contextmanager
         def running():
@@ -261,8 +268,7 @@ class _RichProgress:
         return running()
 
     def skipped(self, name: str, round: int | None, record: dict) -> None:
-        where = "base" if round is None else f"round {round}"
-        self.console.print(f"[dim]{where} {name}: done at {record.get('at', '?')} (resumed)[/dim]")
+        self.console.print(f"[dim]{_phase_label(name, round)}: done at {record.get('at', '?')} (resumed)[/dim]")
 
     def round_done(self, s: dict) -> None:
         success = s["success"] or {}

@@ -28,8 +28,8 @@ from tdagger_dist.sim.factory import TaskEnv, make_env, run_oracle_episode
 class ThresholdClient(Protocol):
     """What a collector needs of the threshold server (in-process: the server itself)."""
 
-    def get(self, task: str) -> Any:
-        """(gamma, version) of ``task``."""
+    def start_episode(self, task: str, round: int) -> Any:
+        """(gamma, version, open) of ``task``; ``open`` is False once the round's budget is full."""
         ...
 
     def report(self, task: str, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback) -> Any:
@@ -44,7 +44,7 @@ class CollectedEpisode:
     ``seconds`` is the collector's own time on it: simulation, policy, oracle and the threshold-server calls.
     """
 
-    episode: Episode
+    episode: Episode | None  # None: not run, the round was closed (budget full) when it was to start
     feedback: TimingFeedback | None
     env_steps: int
     seconds: float = 0.0
@@ -119,7 +119,9 @@ class Collector:
         """One gated episode with seed ``(campaign_seed, round, actor_id, episode_seq)``."""
         if self.runner is None or self.gate is None:
             raise RuntimeError(f"collector {self.actor_id}: set_policy and set_gate before run_episode")
-        gamma, version = self.server.get(self.spec.name)[:2]
+        gamma, version, is_open = self.server.start_episode(self.spec.name, round)
+        if not is_open:
+            return CollectedEpisode(None, None, 0)
         seed = episode_seed(self.campaign_seed, round, self.actor_id, episode_seq)
         start = time.perf_counter()
         ep = run_gated_episode(

@@ -37,9 +37,9 @@ class RemoteThresholdClient:
     def __getstate__(self) -> dict[str, Any]:
         return {"name": self.name, "_handle": None}
 
-    def get(self, task: str) -> Any:
-        """(gamma, version) of ``task``."""
-        return ray.get(self.handle.get.remote(task))
+    def start_episode(self, task: str, round: int) -> Any:
+        """(gamma, version, open) of ``task`` at an episode start of ``round``."""
+        return ray.get(self.handle.start_episode.remote(task, round))
 
     def report(self, task: str, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback) -> Any:
         """Apply feedback on the server and wait for it (so the next episode sees the new gamma)."""

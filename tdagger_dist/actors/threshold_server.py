@@ -54,6 +54,7 @@ class ThresholdServer:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._gamma: dict[str, ThresholdReading] = {}
         self._seen: set[str] = set()
+        self._closed: set[tuple[str, int]] = set()
         self._seq = 0
         for entry in read_log(self.path):
             self._apply(entry)
@@ -95,7 +96,20 @@ class ThresholdServer:
         }
         return self._commit(entry)
 
+    def close_round(self, task: str, round: int) -> None:
+        """The round's budget is full: episodes that have not started yet are not run (see :meth:`start_episode`).
+
+        Kept in memory only: after a server restart a closed round reads as open, which costs at most the episodes
+        then in flight (they run and are counted as wasted), never a wrong gamma.
+        """
+        self._closed.add((task, int(round)))
+
     # -- queries -------------------------------------------------------------------------------------
+    def start_episode(self, task: str, round: int) -> tuple[float, int, bool]:
+        """What a collector reads at an episode start: (gamma, version, open); ``open`` is False once closed."""
+        reading = self.get(task)
+        return reading.gamma, reading.version, (task, int(round)) not in self._closed
+
     def get(self, task: str) -> ThresholdReading:
         """Current (gamma, version) of ``task``; collectors read it at every episode start."""
         try:

@@ -1,9 +1,10 @@
 """Distributed budgeted collection: collectors run episodes, the store writer retains, until the budget is full.
 
 At most ``max_in_flight`` episode requests per collector (DESIGN §4: 2), results handled in completion order with
-``ray.wait``. Episodes that arrive after the round's budget is full are still handed to the writer, which counts
-their expert actions as wasted (``budget_full``); their FTA feedback was applied by the server (they were real
-interventions), so gamma may take a few more steps than the committed suffixes explain.
+``ray.wait``. When the budget fills, the round is closed (``on_full``): requests still queued return without running.
+Episodes already running finish and are handed to the writer, which counts their expert actions as wasted
+(``budget_full``); their FTA feedback was applied by the server (they were real interventions), so gamma may take a
+few more steps than the committed suffixes explain.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ class CollectionStats:
     env_steps: int = 0
     commits: list[dict[str, Any]] = field(default_factory=list)
     lost: int = 0  # episodes lost with a crashed collector
+    skipped: int = 0  # requests that found the round closed and ran nothing
     collector_seconds: float = 0.0  # the collectors' own time on the finished episodes
     next_seq: list[int] = field(default_factory=list)
 
@@ -42,6 +44,7 @@ def collect_distributed(
     start_seq: list[int] | None = None,
     on_result: Callable[[Any, dict[str, Any]], None] | None = None,
     on_restart: Callable[[int], None] | None = None,
+    on_full: Callable[[], None] | None = None,
 ) -> CollectionStats:
     """Run gated episodes on every collector until the writer reports the round's budget full.
 
@@ -49,6 +52,8 @@ def collect_distributed(
     used, so no seed is run twice). ``on_result(result, ledger)`` sees every finished episode with the ledger after
     its commit. When a collector dies mid-episode, that episode is lost (nothing of it was committed),
     ``on_restart(i)`` reinstalls its state, and collection goes on; a collector Ray cannot restart is dropped.
+    ``on_full()`` is called once when the budget fills (the driver closes the round on the threshold server, so
+    requests still queued return without running an episode).
     """
     if not 1 <= max_in_flight <= 2:
         raise ValueError(f"max_in_flight={max_in_flight} must be 1 or 2 (DESIGN §4)")
@@ -85,12 +90,15 @@ def collect_distributed(
             stats.lost += 1
             if i in alive and epoch == restarts[i]:  # the first failure of this incarnation: bring it back once
                 restarts[i] += 1
-                if not _restart(collectors[i], i, on_restart, err):
+                if not restart_collector(collectors[i], i, on_restart, err):
                     alive.discard(i)
             if not alive:
                 raise RuntimeError(f"round {round}: every collector died; last error: {err}") from err
             if i in alive and not full and submitted < max_episodes:
                 submit(i)
+            continue
+        if result.episode is None:  # queued when the round closed: never ran
+            stats.skipped += 1
             continue
         stats.episodes += 1
         stats.env_steps += result.env_steps
@@ -100,6 +108,8 @@ def collect_distributed(
             stats.commits += ray.get(writer.commit.remote([result.episode]))
             ledger = ray.get(writer.ledger.remote(round))
             full = ledger["is_full"]
+            if full and on_full is not None:
+                on_full()
         if on_result is not None:
             on_result(result, ledger)
         if not full and submitted < max_episodes:
@@ -110,7 +120,7 @@ def collect_distributed(
     return stats
 
 
-def _restart(
+def restart_collector(
     collector: Any, i: int, on_restart: Callable[[int], None] | None, err: Exception, *, timeout_s: float = 300.0
 ) -> bool:
     """Bring a crashed collector back (Ray restarts it; we reinstall its state); False if it is gone for good."""

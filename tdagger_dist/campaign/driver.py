@@ -46,7 +46,7 @@ from tdagger_dist.actors.factory import (
     threshold_server_actor,
 )
 from tdagger_dist.actors.threshold_server import read_log
-from tdagger_dist.campaign.collect import collect_distributed
+from tdagger_dist.campaign.collect import collect_distributed, restart_collector
 from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, save_config
 from tdagger_dist.campaign.sequential import CALIBRATION_SEED_BASE
 from tdagger_dist.core import BridgePCA
@@ -183,7 +183,7 @@ class Campaign:
         """pi_0: behaviour cloning on D_ID, then its autonomous ID/OOD success."""
         done = self.phases.get("base", None)
         if done is None:
-            with self.progress.phase("base", None, None):
+            with self.progress.phase("train", None, None):
                 result = ray.get(
                     self.learner.train.remote(0, self.config.base.model_dump(mode="json"), seed=self.config.seed)
                 )
@@ -270,6 +270,7 @@ class Campaign:
                 start_seq=start_seq,
                 on_result=on_result,
                 on_restart=self._reinstall,
+                on_full=lambda: ray.get(self.server.close_round.remote(task, r)),
             )
         record = self.phases.record(
             "collect",
@@ -280,6 +281,7 @@ class Campaign:
                 "takeovers": stats.takeovers,
                 "env_steps": stats.env_steps,
                 "lost": stats.lost,
+                "skipped": stats.skipped,
                 "seconds": time.perf_counter() - start,
                 "gamma_final": float(ray.get(self.server.get.remote(task))[0]),
                 "resumed_from_retained": ledger0["retained"],
@@ -466,9 +468,10 @@ class Campaign:
             k, ci = in_flight.pop(ref)
             try:
                 results[k] = ray.get(ref)
-            except ray.exceptions.RayActorError:
-                self._reinstall(ci)  # the collector was restarted: same call again
-                pending.append((k, calls[k]))
+            except ray.exceptions.RayActorError as err:
+                if not restart_collector(self.collectors[ci], ci, self._reinstall, err):
+                    raise RuntimeError(f"collector {ci} died and could not be restarted: {err}") from err
+                pending.append((k, calls[k]))  # the same call again, on the restarted collector
             else:
                 on_done(results[k])
             if pending:

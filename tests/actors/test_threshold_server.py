@@ -65,3 +65,16 @@ def test_bad_input_errors(tmp_path):
     with pytest.raises(ValueError, match=r"beta=0 must be finite and > 0"):
         ThresholdServer(tmp_path, beta=0)
     assert server.log() == []  # nothing was written by the failed calls
+
+
+def test_a_closed_round_reads_as_closed_at_episode_start_and_the_next_round_is_open(tmp_path):
+    """close_round marks only that (task, round); gamma and its version are still reported."""
+    server = ThresholdServer(tmp_path)
+    server.reset("T", 1.5, round=0)
+    assert server.start_episode("T", 0) == (1.5, 0, True)
+    server.close_round("T", 0)
+    assert server.start_episode("T", 0) == (1.5, 0, False)
+    assert server.start_episode("T", 1)[2] is True  # another round of the same task
+    server.reset("T", 2.0, round=1)
+    assert server.start_episode("T", 1) == (2.0, 1, True)
+    assert server.start_episode("T", 0)[2] is False
