@@ -9,7 +9,6 @@ campaign resumes the same W&B run id.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import math
 import os
@@ -17,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from tdagger_dist.actors.metrics import counter, gauge
+from tdagger_dist.core.jsonl import append_jsonl
 
 logger = logging.getLogger(__name__)
 
@@ -64,9 +64,7 @@ class CampaignLogger:
 
     def log(self, metrics: dict[str, Any]) -> None:
         """Record one flat dict (JSON numbers/strings) in metrics.jsonl and W&B."""
-        line = json.dumps(metrics, allow_nan=True, default=float)
-        with self.path.open("a", encoding="utf-8") as f:
-            f.write(line + "\n")
+        append_jsonl(self.path, metrics, fsync=False)
         if self._run is not None:
             self._run.log({k: v for k, v in metrics.items() if isinstance(v, int | float | bool)})
 

@@ -16,7 +16,6 @@ acknowledged. The version of a task's gamma is the ``seq`` of the log entry that
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -24,6 +23,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from tdagger_dist.core.fta import DEFAULT_BETA, TimingFeedback
+from tdagger_dist.core.jsonl import append_jsonl, read_jsonl
 
 logger = logging.getLogger(__name__)
 
@@ -126,10 +126,7 @@ class ThresholdServer:
 
     # -- internals -----------------------------------------------------------------------------------
     def _commit(self, entry: dict[str, Any]) -> ThresholdReading:
-        with self.path.open("a", encoding="utf-8") as f:  # log first, then memory
-            f.write(json.dumps(entry) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        append_jsonl(self.path, entry)  # log first (on disk), then memory
         return self._apply(entry)
 
     def _apply(self, entry: dict[str, Any]) -> ThresholdReading:
@@ -145,22 +142,7 @@ class ThresholdServer:
 
 def read_log(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """Log entries of ``path`` (empty if absent); a torn final line is dropped, a corrupt earlier one raises."""
-    p = Path(path)
-    if not p.exists():
-        return []
-    lines = p.read_text(encoding="utf-8").split("\n")
-    entries = []
-    for i, line in enumerate(lines):
-        if not line:
-            continue
-        try:
-            entries.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i == len(lines) - 1:  # no newline after it: the write was cut by a kill
-                logger.warning("%s: ignoring a torn last line", p)
-                continue
-            raise ValueError(f"{p}: line {i + 1} is not valid JSON: {line[:80]!r}") from None
-    return entries
+    return read_jsonl(path)
 
 
 def replay(entries: list[dict[str, Any]], *, beta: float = DEFAULT_BETA) -> dict[str, float]:

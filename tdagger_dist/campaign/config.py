@@ -185,19 +185,23 @@ def config_to_yaml(config: CampaignConfig) -> str:
 def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str]) -> Path:
     """Write the resolved tree to ``run_dir/config.yaml``; a different tree already there is an error.
 
-    Resuming a campaign with another config would mix two experiments in one store, so the saved tree must match.
+    Resuming a campaign with another config would mix two experiments in one store, so the saved tree must match;
+    the one exception is ``rounds``, which may grow (extend a finished campaign with more rounds), never shrink.
     """
     out = Path(run_dir) / CONFIG_NAME
     text = config_to_yaml(config)
     if out.is_file():
         saved = CampaignConfig.model_validate(yaml.safe_load(out.read_text(encoding="utf-8")))
-        if saved != config:
+        if config.rounds > saved.rounds and saved.model_copy(update={"rounds": config.rounds}) == config:
+            saved = config  # more rounds of the same campaign: the saved tree is rewritten below
+        elif saved != config:
             diff = _diff(saved.model_dump(mode="json"), config.model_dump(mode="json"))
             raise ValueError(
                 f"run dir {str(out.parent)!r} holds a campaign with another config ({'; '.join(diff)}): "
-                "resume with the same config or use a new --run-dir"
+                "resume with the same config (rounds may only grow) or use a new --run-dir"
             )
-        return out
+        else:
+            return out
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")
     tmp.write_text(text, encoding="utf-8")

@@ -24,7 +24,6 @@ The driver needs a connected Ray (``ray.init`` by the caller); it never prints: 
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -51,6 +50,7 @@ from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, save_co
 from tdagger_dist.campaign.sequential import CALIBRATION_SEED_BASE
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.episode import EpisodeId
+from tdagger_dist.core.jsonl import append_jsonl
 from tdagger_dist.evaluation.report import read_phases
 from tdagger_dist.evaluation.rollout import EVAL_SEED_BASE
 from tdagger_dist.sim.demos import DEMO_SEED_BASE
@@ -77,13 +77,6 @@ class Progress:
         """One round finished (its summary: gamma, budget, success)."""
 
 
-def _append_line(path: Path, entry: dict[str, Any]) -> None:
-    with path.open("a", encoding="utf-8") as f:
-        f.write(json.dumps(entry) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
 class PhaseLog:
     """``phases.jsonl``: the completed phases of a campaign, in order (a torn last line is ignored)."""
 
@@ -101,7 +94,7 @@ class PhaseLog:
     def record(self, phase: str, round: int | None, payload: dict[str, Any]) -> dict[str, Any]:
         """Mark a phase completed (durably) with its results."""
         entry = {"phase": phase, "round": round, **payload, "at": datetime.now(UTC).isoformat(timespec="seconds")}
-        _append_line(self.path, entry)
+        append_jsonl(self.path, entry)
         self.entries.append(entry)
         return entry
 
@@ -385,7 +378,7 @@ class Campaign:
     def _new_incarnation(self, actor_id: int) -> int:
         path = self.run_dir / INCARNATIONS_NAME
         n = sum(1 for e in read_log(path) if e["actor_id"] == actor_id)
-        _append_line(path, {"actor_id": actor_id, "incarnation": n})
+        append_jsonl(path, {"actor_id": actor_id, "incarnation": n})
         return n
 
     def _start_actors(self) -> None:

@@ -23,7 +23,6 @@ files gives the same markdown. Plots use matplotlib's Agg canvas on their own ``
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -40,6 +39,7 @@ from matplotlib.ticker import FormatStrFormatter
 
 from tdagger_dist.actors.threshold_server import LOG_NAME, read_log
 from tdagger_dist.core.budget import WasteReason
+from tdagger_dist.core.jsonl import parse_object, read_jsonl
 from tdagger_dist.storage import EpisodeStore
 
 logger = logging.getLogger(__name__)
@@ -66,31 +66,12 @@ def read_phases(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     integer >= 0; other keys are passed through. A torn last line (no newline after it and not a valid object:
     a kill mid-write) is dropped; an invalid earlier line raises ``ValueError`` naming the file and line.
     """
-    p = Path(path)
-    if not p.exists():
-        return []
-    lines = p.read_text(encoding="utf-8").split("\n")
-    entries = []
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            entries.append(_phase_entry(line))
-        except ValueError as err:
-            if i == len(lines) - 1:  # no newline after it: the write was cut
-                continue
-            raise ValueError(f"{p}: line {i + 1} {err}: {line[:80]!r}") from None
-    return entries
+    return read_jsonl(path, _phase_entry)
 
 
 def _phase_entry(line: str) -> dict[str, Any]:
     """Parse one phases line; raise ``ValueError`` saying what is wrong with it."""
-    try:
-        entry = json.loads(line)
-    except json.JSONDecodeError:
-        raise ValueError("is not valid JSON") from None
-    if not isinstance(entry, dict):
-        raise ValueError(f"is a JSON {type(entry).__name__}, not an object")
+    entry = parse_object(line)
     if not isinstance(entry.get("phase"), str) or not entry["phase"]:
         raise ValueError(f"has phase={entry.get('phase')!r}; it must be a non-empty string")
     rnd = entry.get("round")

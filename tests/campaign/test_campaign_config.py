@@ -69,3 +69,15 @@ def test_saved_tree_is_complete_and_guards_the_run_dir(tmp_path):
     with pytest.raises(ValueError, match=r"collection\.budget: saved 60, given 61"):
         save_config(other, tmp_path)
     assert yaml.safe_load(config_to_yaml(cfg)) == saved
+
+
+def test_rounds_may_grow_on_resume_but_not_shrink(tmp_path):
+    """Extending a campaign with more rounds rewrites the saved tree; fewer rounds is another campaign."""
+    save_config(load_config(CONFIGS / "tiny.yaml"), tmp_path)
+    more = load_config(CONFIGS / "tiny.yaml", ["rounds=3"])
+    save_config(more, tmp_path)
+    assert load_config(tmp_path / "config.yaml") == more
+    with pytest.raises(ValueError, match="rounds: saved 3, given 1"):
+        save_config(load_config(CONFIGS / "tiny.yaml", ["rounds=1"]), tmp_path)
+    with pytest.raises(ValueError, match="seed: saved 0, given 1"):  # growing rounds does not excuse another change
+        save_config(load_config(CONFIGS / "tiny.yaml", ["rounds=4", "seed=1"]), tmp_path)

@@ -74,26 +74,30 @@ def _kwargs(actor_id):
     }
 
 
-def test_two_collectors_fill_the_budget_exactly(ray_cluster, setup, tmp_path):
+def _ray_system(tmp_path, setup, n, budget=BUDGET):
+    """Threshold server (gamma_B set), store writer (budget set) and ``n`` collectors holding the policy and gate."""
     dims, policy_msg, gate_state, gamma = setup
-    server = threshold_server_actor(str(tmp_path / "run"), beta=BETA)
-    writer = store_writer_actor(str(tmp_path / "store"), dims=dims)
-    ray.get(server.reset.remote(TASK, gamma, round=0))
-    ray.get(writer.set_round_budget.remote(0, BUDGET, "truncate"))
-    collectors = [collector_actor(server_name(str(tmp_path / "run")), **_kwargs(i)) for i in range(2)]
-    ray.get(
-        [c.set_policy.remote(*policy_msg) for c in collectors] + [c.set_gate.remote(gate_state) for c in collectors]
-    )
+    server = threshold_server_actor(str(tmp_path / "ray_run"), beta=BETA)
+    writer = store_writer_actor(str(tmp_path / "ray_store"), dims=dims)
+    ray.get([server.reset.remote(TASK, gamma, round=0), writer.set_round_budget.remote(0, budget, "truncate")])
+    collectors = [collector_actor(server_name(str(tmp_path / "ray_run")), **_kwargs(i)) for i in range(n)]
+    ray.get([c.set_policy.remote(*policy_msg) for c in collectors])
+    ray.get([c.set_gate.remote(gate_state) for c in collectors])
+    return server, writer, collectors
+
+
+def test_two_collectors_fill_the_budget_exactly(ray_cluster, setup, tmp_path):
+    server, writer, collectors = _ray_system(tmp_path, setup, 2)
     stats = collect_distributed(collectors, writer, round=0)
     ledger = ray.get(writer.ledger.remote(0))
     ray.get(writer.close.remote())
     assert ledger["retained"] == BUDGET and ledger["is_full"]
-    with EpisodeStore.open(tmp_path / "store") as store:
+    with EpisodeStore.open(tmp_path / "ray_store") as store:
         keys = [(r["actor_id"], r["incarnation"], r["episode_seq"]) for r in store.records()]
         assert len(keys) == len(set(keys)) == stats.takeovers  # every episode id once
         assert {k[0] for k in keys} == {0, 1}  # both collectors contributed
         assert store.ledger(0).retained == sum(store.episode(i).n_expert_actions for i in range(store.n_episodes))
-    log = read_log(tmp_path / "run" / "threshold_log.jsonl")
+    log = read_log(tmp_path / "ray_run" / "threshold_log.jsonl")
     final = ray.get(server.get.remote(TASK))
     assert replay(log, beta=BETA)[TASK] == final.gamma
     assert len(log) - 1 == stats.takeovers  # one reset, then one feedback per completed intervention
@@ -103,12 +107,8 @@ def test_one_collector_equals_the_in_process_loop(ray_cluster, setup, tmp_path):
     """Sequential equivalence: the Ray system with one collector == the same classes called in a plain loop."""
     dims, policy_msg, gate_state, gamma = setup
     # distributed
-    server = threshold_server_actor(str(tmp_path / "ray_run"), beta=BETA)
-    writer = store_writer_actor(str(tmp_path / "ray_store"), dims=dims)
-    ray.get([server.reset.remote(TASK, gamma, round=0), writer.set_round_budget.remote(0, BUDGET, "truncate")])
-    collector = collector_actor(server_name(str(tmp_path / "ray_run")), **_kwargs(0))
-    ray.get([collector.set_policy.remote(*policy_msg), collector.set_gate.remote(gate_state)])
-    collect_distributed([collector], writer, round=0, max_in_flight=2)
+    _, writer, collectors = _ray_system(tmp_path, setup, 1)
+    collect_distributed(collectors, writer, round=0, max_in_flight=2)
     ray.get(writer.close.remote())
     # in-process: Algorithm 1's loop, one episode after the other
     local_server = ThresholdServer(tmp_path / "local_run", beta=BETA)
@@ -146,12 +146,8 @@ def test_one_collector_equals_the_reference_algorithm_1(ray_cluster, setup, tmp_
     episode (data, ids, threshold stamps) must be identical.
     """
     dims, policy_msg, gate_state, gamma = setup
-    server = threshold_server_actor(str(tmp_path / "ray_run"), beta=BETA)
-    writer = store_writer_actor(str(tmp_path / "ray_store"), dims=dims)
-    ray.get([server.reset.remote(TASK, gamma, round=0), writer.set_round_budget.remote(0, BUDGET, "truncate")])
-    collector = collector_actor(server_name(str(tmp_path / "ray_run")), **_kwargs(0))
-    ray.get([collector.set_policy.remote(*policy_msg), collector.set_gate.remote(gate_state)])
-    collect_distributed([collector], writer, round=0, max_in_flight=2)
+    _, writer, collectors = _ray_system(tmp_path, setup, 1)
+    collect_distributed(collectors, writer, round=0, max_in_flight=2)
     ray.get(writer.close.remote())
 
     version, weights, config, normalizer = policy_msg
@@ -187,12 +183,7 @@ def test_a_killed_collector_restarts_as_a_new_incarnation_and_the_budget_stays_e
     The budget is larger than elsewhere so that collection is still going when the restarted collector is back.
     """
     dims, policy_msg, gate_state, gamma = setup
-    server = threshold_server_actor(str(tmp_path / "run"), beta=BETA)
-    writer = store_writer_actor(str(tmp_path / "store"), dims=dims)
-    ray.get([server.reset.remote(TASK, gamma, round=0), writer.set_round_budget.remote(0, 4 * BUDGET, "truncate")])
-    collectors = [collector_actor(server_name(str(tmp_path / "run")), **_kwargs(i)) for i in range(2)]
-    ray.get([c.set_policy.remote(*policy_msg) for c in collectors])
-    ray.get([c.set_gate.remote(gate_state) for c in collectors])
+    _, writer, collectors = _ray_system(tmp_path, setup, 2, budget=4 * BUDGET)
     killed, restarted = [], []
 
     def kill_once(result, ledger):
@@ -210,7 +201,7 @@ def test_a_killed_collector_restarts_as_a_new_incarnation_and_the_budget_stays_e
     ray.get(writer.close.remote())
     assert restarted == [1] and stats.lost >= 1  # the in-flight episodes of the killed incarnation are lost
     assert ledger["retained"] == 4 * BUDGET and ledger["is_full"]
-    with EpisodeStore.open(tmp_path / "store") as store:
+    with EpisodeStore.open(tmp_path / "ray_store") as store:
         keys = [r["key"] for r in store.records()]
         assert len(keys) == len(set(keys))
         assert any(r["actor_id"] == 1 and r["incarnation"] == 1 for r in store.records())  # it came back and worked
