@@ -22,7 +22,7 @@ from tdagger_dist.evaluation.gated import bridge_pca_rule, run_gated_episode, to
 from tdagger_dist.evaluation.rollout import run_rollout
 from tdagger_dist.sim import get_task
 from tdagger_dist.sim.demos import oracle_to_episode
-from tdagger_dist.sim.factory import TaskEnv, make_env, run_oracle_episode
+from tdagger_dist.sim.factory import TaskEnv, env_dims, make_env, run_oracle_episode
 
 
 class ThresholdClient(Protocol):
@@ -103,9 +103,7 @@ class Collector:
 
     def dims(self) -> dict[str, int]:
         """``obs_dim``, ``act_dim``, ``state_dim`` of this collector's env (the store's shapes)."""
-        env = self._fresh_env("id")  # not the collection env: its physics history must not change
-        env.reset(0)
-        return {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "state_dim": int(env.flat_state().size)}
+        return env_dims(self._fresh_env("id"))  # not the collection env: its physics history must not change
 
     def ready(self) -> tuple[int, int]:
         """(actor_id, policy version installed): a cheap call to see the actor is up and what it holds."""

@@ -12,9 +12,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from tdagger_dist.core import BridgePCA
+from tdagger_dist.campaign.sequential import fit_gate
 from tdagger_dist.learner.train import TrainConfig, train_policy
 from tdagger_dist.policy import (
     PolicyConfig,
@@ -129,8 +127,4 @@ class Learner:
             raise RuntimeError("the learner has no policy yet: train or load a version first")
         runner = PolicyRunner(self.policy, self.normalizer, self.spec.instruction)
         with EpisodeStore.open(self.store_path) as store:
-            index = store.episode_indices(source=["id_demo"])
-            if len(index) == 0:
-                raise ValueError(f"the store at {self.store_path} has no id_demo episodes to fit the gate on")
-            obs = np.concatenate([store.episode(int(i)).obs for i in index])
-        return BridgePCA(rank).fit(runner.bridge(obs)).state_dict()
+            return fit_gate(runner, store, rank).state_dict()

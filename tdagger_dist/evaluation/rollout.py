@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
-from tdagger_dist.sim.factory import TaskEnv, make_env
+from tdagger_dist.sim.factory import TaskEnv, run_seed_block
 
 #: Evaluation seeds start here; demonstrations use seeds from 1,000,000 (sim.demos), so they never overlap.
 EVAL_SEED_BASE = 0
@@ -99,18 +98,7 @@ def evaluate_success(
     on_episode: Callable[[Rollout], None] | None = None,
 ) -> SuccessSummary:
     """Success rate of ``policy`` without assistance on seeds ``seed .. seed + episodes - 1``."""
-    if episodes < 1:
-        raise ValueError(f"episodes={episodes} must be >= 1")
-    env = make_env(task, condition)
-    start = time.perf_counter()
-    successes, lengths = 0, []
-    try:
-        for i in range(episodes):
-            r = run_rollout(env, policy, seed + i, execute=execute)
-            successes += r.success
-            lengths.append(r.length)
-            if on_episode is not None:
-                on_episode(r)
-    finally:
-        env.close()
-    return SuccessSummary(task, condition, episodes, successes, float(np.mean(lengths)), time.perf_counter() - start)
+    successes, lengths, seconds = run_seed_block(
+        task, condition, episodes, seed, lambda env, s: run_rollout(env, policy, s, execute=execute), on_episode
+    )
+    return SuccessSummary(task, condition, episodes, successes, float(np.mean(lengths)), seconds)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -133,14 +135,43 @@ class TaskEnv:
         return obs.detach().numpy().reshape(-1).astype(np.float32)
 
 
+def env_dims(env: TaskEnv) -> dict[str, int]:
+    """``obs_dim``, ``act_dim`` and ``state_dim`` (flat simulator state) of an env (resets it with seed 0)."""
+    env.reset(0)
+    return {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "state_dim": int(env.flat_state().shape[0])}
+
+
 def task_dims(task: str, condition: str = "id") -> dict[str, int]:
-    """``obs_dim``, ``act_dim`` and ``state_dim`` (flat simulator state) of a task: the store's and policy's shapes."""
+    """:func:`env_dims` of a task on a throwaway env: the store's and policy's shapes."""
     env = make_env(task, condition)
     try:
-        env.reset(0)
-        return {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "state_dim": int(env.flat_state().shape[0])}
+        return env_dims(env)
     finally:
         env.close()
+
+
+def run_seed_block(
+    task: str, condition: str, episodes: int, seed: int, run: Callable[[TaskEnv, int], Any], on_episode: Any = None
+) -> tuple[int, list[int], float]:
+    """``run(env, seed)`` on seeds ``seed .. seed + episodes - 1`` of one env; (successes, lengths, seconds).
+
+    ``run`` returns anything with ``success`` and ``length``; ``on_episode`` sees each result.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    env = make_env(task, condition)
+    start = time.perf_counter()
+    successes, lengths = 0, []
+    try:
+        for i in range(episodes):
+            result = run(env, seed + i)
+            successes += bool(result.success)
+            lengths.append(int(result.length))
+            if on_episode is not None:
+                on_episode(result)
+    finally:
+        env.close()
+    return successes, lengths, time.perf_counter() - start
 
 
 def make_env(task: str, condition: str, *, fresh_scene_each_reset: bool = False) -> TaskEnv:
@@ -245,24 +276,14 @@ def evaluate_oracle(
     on_episode: Any = None,
 ) -> OracleSummary:
     """Run the oracle for ``episodes`` seeds ``seed, seed+1, ...``; ``on_episode(ep)`` is called after each one."""
-    import time
-
-    if episodes < 1:
-        raise ValueError(f"episodes={episodes} must be >= 1")
     if random_prefix < 0:
         raise ValueError(f"random_prefix={random_prefix} must be >= 0")
-    env = make_env(task, condition)
-    start = time.perf_counter()
-    successes, lengths = 0, []
-    try:
-        for i in range(episodes):
-            ep = run_oracle_episode(env, seed + i, random_prefix=random_prefix)
-            successes += ep.success
-            lengths.append(ep.length)
-            if on_episode is not None:
-                on_episode(ep)
-    finally:
-        env.close()
-    return OracleSummary(
-        task, condition, episodes, successes, tuple(lengths), random_prefix, time.perf_counter() - start
+    successes, lengths, seconds = run_seed_block(
+        task,
+        condition,
+        episodes,
+        seed,
+        lambda env, s: run_oracle_episode(env, s, random_prefix=random_prefix),
+        on_episode,
     )
+    return OracleSummary(task, condition, episodes, successes, tuple(lengths), random_prefix, seconds)

@@ -3,7 +3,6 @@
 All use ``configs/tiny.yaml`` (PickCube-Goal, 2 rounds, B = 60): the numbers are bookkeeping, not quality.
 """
 
-import json
 import os
 import signal
 import subprocess
@@ -155,5 +154,4 @@ def test_campaign_killed_mid_collection_resumes_with_exact_budgets(tmp_path):
     check_campaign(run_dir, config, killed=True)
     report = (run_dir / "report.md").read_text()
     assert "60 / 60" in report
-    saved = json.loads(json.dumps(load_config(run_dir / "config.yaml").model_dump(mode="json")))
-    assert saved == config.model_dump(mode="json")
+    assert load_config(run_dir / "config.yaml") == config
