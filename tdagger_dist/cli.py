@@ -276,17 +276,18 @@ class _RichProgress:
         cells = "  ".join(
             f"{c.upper()} {100 * base.get(c, float('nan')):.0f}% -> {100 * v:.0f}%" for c, v in success.items()
         )
+        tol = s.get("fta_tolerance")
+        tol_text = f", FTA tolerance {tol:.3g}" if isinstance(tol, float) else ""
         self.console.print(
-            f"[bold]round {s['round']}[/bold]: gamma_B {s['gamma_B']:.3g} -> {s['gamma_final']:.3g}, "
+            f"[bold]round {s['round']}[/bold]: gamma_B {s['gamma_B']:.3g} -> {s['gamma_final']:.3g}{tol_text}, "
             f"{s['takeovers']} takeovers in {s['episodes']} episodes, retained {s['retained']}/{s['budget']} "
             f"(wasted {s['wasted']}); success (base -> now) {cells}"
         )
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    """Run (or resume) a multi-round campaign on Ray and write its report."""
-    import ray
-
+    """Run (or resume) a multi-round campaign (Ray or in-process, per ``resources.backend``) and write its report."""
+    from tdagger_dist.campaign.backend import make_backend
     from tdagger_dist.campaign.config import load_config
     from tdagger_dist.campaign.driver import Campaign
     from tdagger_dist.evaluation.report import write_report
@@ -294,24 +295,23 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     config = load_config(args.config, args.set or [])
     run_dir = Path(args.run_dir or Path("runs") / config.name).resolve()
     console = _console()
-    address = args.address or os.environ.get("RAY_ADDRESS")
-    # Workers get this process's settings, except inside a Ray job, whose runtime env already carries them (Ray
+    kind = config.resources.backend
+    if args.address and kind != "ray":
+        raise ValueError(f"--address={args.address!r} needs resources.backend=ray (the config says {kind!r})")
+    # Ray workers get this process's settings, except inside a Ray job, whose runtime env already carries them (Ray
     # refuses to merge two runtime envs that set the same variable).
     in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
     runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
-    if address:
-        context = ray.init(address=address, runtime_env=runtime_env, log_to_driver=args.verbose)
-    else:  # an embedded local instance; the dashboard only on this machine
-        context = ray.init(
-            runtime_env=runtime_env, include_dashboard=True, dashboard_host="127.0.0.1", log_to_driver=args.verbose
-        )
-    console.print(f"campaign {config.name!r} on {config.task}, {config.rounds} rounds, run dir {run_dir}")
-    if context.dashboard_url:
-        console.print(f"Ray dashboard: http://{context.dashboard_url}")
+    backend = make_backend(kind, address=args.address, runtime_env=runtime_env)
+    console.print(
+        f"campaign {config.name!r} on {config.task}, {config.rounds} rounds, backend {kind}, run dir {run_dir}"
+    )
+    if backend.dashboard_url:
+        console.print(f"Ray dashboard: http://{backend.dashboard_url}")
     try:
-        Campaign(config, run_dir, progress=_RichProgress(console)).run()
+        Campaign(config, run_dir, progress=_RichProgress(console), backend=backend).run()
     finally:
-        ray.shutdown()
+        backend.shutdown()
     report = write_report(run_dir)
     console.print(f"report: {report}")
     return 0
@@ -366,11 +366,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0, help="first evaluation seed")
     p.set_defaults(func=cmd_rollout)
-    p = sub.add_parser("campaign", help="run or resume a multi-round TimelyDAgger campaign on Ray")
+    p = sub.add_parser("campaign", help="run or resume a multi-round TimelyDAgger campaign (Ray or local)")
     p.add_argument("--config", help="campaign YAML (configs/quickstart.yaml); omitted: all defaults")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. rounds=3")
     p.add_argument("--run-dir", help="where everything is written (default runs/<name>); rerun to resume")
-    p.add_argument("--address", help="Ray cluster address (default $RAY_ADDRESS, else an embedded local instance)")
+    p.add_argument(
+        "--address", help="Ray cluster address (backend ray; default $RAY_ADDRESS, else an embedded local instance)"
+    )
     p.set_defaults(func=cmd_campaign)
     return parser
 

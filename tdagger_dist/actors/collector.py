@@ -17,9 +17,11 @@ import numpy as np
 from tdagger_dist.actors.metrics import gauge
 from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation, TimingFeedback
 from tdagger_dist.core.episode import Episode, EpisodeId
+from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.seeds import episode_seed
-from tdagger_dist.evaluation.gated import bridge_pca_rule, run_gated_episode, to_episode
-from tdagger_dist.evaluation.rollout import run_rollout
+from tdagger_dist.rollouts.acquisition import RuleContext, make_rule
+from tdagger_dist.rollouts.autonomous import run_rollout
+from tdagger_dist.rollouts.gated import run_gated_episode, to_episode
 from tdagger_dist.sim import get_task
 from tdagger_dist.sim.demos import oracle_to_episode
 from tdagger_dist.sim.factory import TaskEnv, env_dims, make_env, run_oracle_episode
@@ -51,7 +53,13 @@ class CollectedEpisode:
 
 
 class Collector:
-    """Runs gated episodes on ``task``/``condition`` with the policy and gate it was last given."""
+    """Runs gated episodes on ``task``/``condition`` with the policy and gate it was last given.
+
+    ``acquisition`` names the rule (``rollouts.acquisition``) and ``acquisition_params`` its parameters. FTA's
+    block Δ is the installed policy's ``execute``; ``fta`` holds the rest of FTA's feedback rule
+    (``reversal_cosine``, ``min_motion``, and ``tolerance``, which the round's gate overrides when it was
+    calibrated); ``use_fta=False`` reports no feedback (gamma stays at gamma_B).
+    """
 
     def __init__(
         self,
@@ -63,8 +71,10 @@ class Collector:
         campaign_id: str,
         campaign_seed: int,
         threshold_client: ThresholdClient,
-        fta_block_length: int = 5,
+        acquisition: str = "timely",
+        acquisition_params: dict[str, Any] | None = None,
         use_fta: bool = True,
+        fta: dict[str, float] | None = None,
     ) -> None:
         self.spec = get_task(task)
         self.env = make_env(task, condition)
@@ -73,8 +83,14 @@ class Collector:
         self.campaign_id, self.campaign_seed = campaign_id, campaign_seed
         self.server = threshold_client
         self.use_fta = use_fta
-        # Only the feedback rule is used here (gamma lives in the server); 1.0 is a placeholder threshold.
-        self._fta = FeedbackGuidedThresholdAdaptation(1.0, fta_block_length)
+        self.acquisition, self.acquisition_params = acquisition, dict(acquisition_params or {})
+        fta = dict(fta or {})
+        self._fta_kwargs = {
+            "agreement_tolerance": float(fta.get("tolerance", DEFAULT_AGREEMENT_TOLERANCE)),
+            **({"reversal_cosine_threshold": float(fta["reversal_cosine"])} if "reversal_cosine" in fta else {}),
+            **({"min_motion": float(fta["min_motion"])} if "min_motion" in fta else {}),
+        }
+        make_rule(acquisition, RuleContext(BridgePCA(1), 1.0, self.acquisition_params))  # unknown names raise now
         self.runner: Any = None
         self.policy_version = -1
         self.gate: BridgePCA | None = None
@@ -83,11 +99,13 @@ class Collector:
         self._fresh_envs: dict[str, TaskEnv] = {}
         self._steps_per_s = gauge("tdagger_collector_env_steps_per_s", "env steps/s of a collector", ("actor_id",))
 
-    def set_policy(self, version: int, weights: dict[str, np.ndarray], config: dict, normalizer: dict) -> int:
-        """Install versioned policy weights (plain arrays); returns the version."""
+    def set_policy(
+        self, version: int, weights: dict[str, np.ndarray], config: dict, normalizer: dict, name: str = "vla_flow"
+    ) -> int:
+        """Install versioned weights (plain arrays) of the registered policy ``name``; returns the version."""
         from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, load_weights_numpy, make_policy
 
-        policy = make_policy("vla_flow", PolicyConfig.model_validate(config))
+        policy = make_policy(name, PolicyConfig.model_validate(config))
         load_weights_numpy(policy, weights)
         self.runner = PolicyRunner(policy.eval(), Normalizer.from_state_dict(normalizer), self.spec.instruction)
         self.policy_version = int(version)
@@ -95,7 +113,9 @@ class Collector:
 
     def set_policy_message(self, message: dict[str, Any]) -> int:
         """:meth:`set_policy` from the learner's ``policy_message`` (one object-store value shared by all)."""
-        return self.set_policy(message["version"], message["weights"], message["config"], message["normalizer"])
+        return self.set_policy(
+            message["version"], message["weights"], message["config"], message["normalizer"], message["name"]
+        )
 
     def set_incarnation(self, incarnation: int) -> None:
         """A restarted collector is a new incarnation: its episode ids never collide with the old one's."""
@@ -109,9 +129,17 @@ class Collector:
         """(actor_id, policy version installed): a cheap call to see the actor is up and what it holds."""
         return self.actor_id, self.policy_version
 
-    def set_gate(self, state: dict[str, Any]) -> None:
-        """Install the round's fitted Bridge-PCA (its ``state_dict``)."""
+    def set_gate(self, state: dict[str, Any], agreement_tolerance: float | None = None) -> None:
+        """Install the round's fitted Bridge-PCA (its ``state_dict``) and, if calibrated, FTA's agreement tolerance."""
         self.gate = BridgePCA.from_state_dict(state)
+        if agreement_tolerance is not None:
+            self._fta_kwargs["agreement_tolerance"] = float(agreement_tolerance)
+
+    def feedback_rule(self) -> FeedbackGuidedThresholdAdaptation:
+        """FTA's feedback rule with Δ = the installed policy's ``execute`` (gamma lives in the server: 1.0 unused)."""
+        if self.runner is None:
+            raise RuntimeError(f"collector {self.actor_id}: set_policy before running episodes")
+        return FeedbackGuidedThresholdAdaptation(1.0, self.runner.config.execute, **self._fta_kwargs)
 
     def run_episode(self, round: int, episode_seq: int) -> CollectedEpisode:
         """One gated episode with seed ``(campaign_seed, round, actor_id, episode_seq)``."""
@@ -122,14 +150,13 @@ class Collector:
             return CollectedEpisode(None, None, 0)
         seed = episode_seed(self.campaign_seed, round, self.actor_id, episode_seq)
         start = time.perf_counter()
-        ep = run_gated_episode(
-            self.env, self.runner, bridge_pca_rule(self.gate, gamma), seed, execute=self.runner.config.execute
-        )
+        rule = make_rule(self.acquisition, RuleContext(self.gate, gamma, self.acquisition_params))
+        ep = run_gated_episode(self.env, self.runner, rule, seed, execute=self.runner.config.execute)
         self._steps_per_s.set(ep.length / max(time.perf_counter() - start, 1e-9), {"actor_id": str(self.actor_id)})
         eid = EpisodeId(self.campaign_id, round, self.actor_id, self.incarnation, episode_seq)
         feedback = None
         if ep.takeover_step is not None and self.use_fta:
-            feedback = ep.timing_feedback(self._fta)
+            feedback = ep.timing_feedback(self.feedback_rule())
             self.server.report(
                 self.spec.name, round=round, actor_id=self.actor_id, episode_id=eid.key, feedback=feedback
             )

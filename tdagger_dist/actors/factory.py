@@ -79,9 +79,11 @@ def collector_actor(server_name: str, *, max_restarts: int = 2, num_cpus: float 
     return cls.remote(threshold_client=RemoteThresholdClient(server_name), **kwargs)
 
 
-def learner_actor(run_dir: str, store_path: str, task: str, *, num_cpus: float = 0.0, threads: int = 0) -> Any:
+def learner_actor(
+    run_dir: str, task: str, *, policy: dict[str, Any] | None = None, num_cpus: float = 0.0, threads: int = 0
+) -> Any:
     """The learner as a Ray actor; by default it reserves no CPU (it trains while the collectors idle)."""
-    return ray.remote(num_cpus=num_cpus)(Learner).remote(run_dir, store_path, task, threads=threads)
+    return ray.remote(num_cpus=num_cpus)(Learner).remote(run_dir, task, policy=policy, threads=threads)
 
 
 def logger_actor(run_dir: str, **kwargs: Any) -> Any:

@@ -1,18 +1,18 @@
-"""The learner: trains the base policy, fine-tunes it between rounds, publishes versioned weights.
+"""The learner: trains the base policy, fine-tunes it between rounds, constructs each round's gate, publishes weights.
 
-Version k is the policy after k rounds (0: behaviour cloning on D_ID). Every version is a checkpoint in
-``run_dir/checkpoints/v<k>`` written before it is published, so a resumed campaign reloads it instead of training
-again. :meth:`policy_message` is what collectors install (plain arrays, so it travels through Ray's object store
-once per version and is shared by every collector).
+Version k is the policy after k rounds (0: behaviour cloning on D_ID). Every version is a checkpoint in the run
+directory's ``checkpoints/v<k>`` written before it is published, so a resumed campaign reloads it instead of
+training again. :meth:`policy_message` is what collectors install (plain arrays, so under Ray it travels through the
+object store once per version and is shared by every collector).
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Any
 
-from tdagger_dist.campaign.sequential import fit_gate
+import numpy as np
+
 from tdagger_dist.learner.train import TrainConfig, train_policy
 from tdagger_dist.policy import (
     PolicyConfig,
@@ -21,27 +21,36 @@ from tdagger_dist.policy import (
     save_checkpoint,
     weights_to_numpy,
 )
+from tdagger_dist.rollouts.gate import agreement_distances, calibrate_agreement_tolerance, fit_gate
 from tdagger_dist.sim import get_task
 from tdagger_dist.storage import EpisodeStore
-
-
-def checkpoint_dir(run_dir: str | os.PathLike[str], version: int) -> Path:
-    """Where policy version ``version`` of a campaign lives."""
-    return Path(run_dir) / "checkpoints" / f"v{version}"
+from tdagger_dist.storage.run_dir import RunDir
 
 
 class Learner:
-    """Owns the current policy; reads the store (read-only snapshots) to train and to fit the gate."""
+    """Owns the current policy; reads the store (read-only snapshots) to train and to construct the gate.
+
+    ``policy`` is the campaign's ``policy:`` section: ``name`` (a registered architecture) and the
+    ``PolicyConfig`` shape fields; ``obs_dim``/``act_dim`` come from the store.
+    """
 
     def __init__(
-        self, run_dir: str | os.PathLike[str], store_path: str | os.PathLike[str], task: str, *, threads: int = 0
+        self,
+        run_dir: str | os.PathLike[str],
+        task: str,
+        *,
+        policy: dict[str, Any] | None = None,
+        threads: int = 0,
     ) -> None:
         import torch
 
         # Ray sets OMP_NUM_THREADS=1 in workers without CPUs: train on the node's cores unless told otherwise.
         torch.set_num_threads(threads if threads > 0 else os.cpu_count() or 1)
-        self.run_dir, self.store_path = Path(run_dir), Path(store_path)
+        self.run_dir = RunDir(run_dir)
         self.spec = get_task(task)
+        spec = dict(policy or {})
+        self.policy_name = str(spec.pop("name", "vla_flow"))
+        self.policy_shape = spec
         self.version = -1
         self.policy: Any = None
         self.config: PolicyConfig | None = None
@@ -62,13 +71,15 @@ class Learner:
             ratio=tuple(train["ratio"]),
             seed=seed,
         )
-        with EpisodeStore.open(self.store_path) as store:
+        with EpisodeStore.open(self.run_dir.store) as store:
             if version == 0:
-                config = PolicyConfig(obs_dim=store.dims["obs_dim"], act_dim=store.dims["act_dim"])
-                result = train_policy(store, config, cfg, ratio=(1, 0))
+                dims = {"obs_dim": store.dims["obs_dim"], "act_dim": store.dims["act_dim"]}
+                config = PolicyConfig(**dims, **self.policy_shape)
+                result = train_policy(store, config, cfg, ratio=(1, 0), policy_name=self.policy_name)
             else:
                 self.load(version - 1)
-                assert self.config is not None
+                if self.config is None:
+                    raise RuntimeError(f"version {version - 1} loaded without a config")
                 config = self.config
                 result = train_policy(
                     store,
@@ -77,9 +88,10 @@ class Learner:
                     init_weights=self.policy.state_dict(),
                     normalizer=self.normalizer,
                     rounds=rounds,
+                    policy_name=self.policy_name,
                 )
         save_checkpoint(
-            checkpoint_dir(self.run_dir, version),
+            self.run_dir.checkpoint(version),
             result.policy,
             config,
             result.normalizer,
@@ -98,7 +110,7 @@ class Learner:
     def load(self, version: int) -> int:
         """Make the stored checkpoint of ``version`` the current policy (resume); returns the version."""
         if version != self.version:
-            path = checkpoint_dir(self.run_dir, version)
+            path = self.run_dir.checkpoint(version)
             self.policy, self.config, self.normalizer, meta = load_checkpoint(path)
             if meta["version"] != version:
                 raise ValueError(f"checkpoint {path} holds version {meta['version']}, expected {version}")
@@ -107,24 +119,40 @@ class Learner:
 
     def has_checkpoint(self, version: int) -> bool:
         """True if version ``version`` was trained and saved."""
-        return (checkpoint_dir(self.run_dir, version) / "meta.json").is_file()
+        return (self.run_dir.checkpoint(version) / "meta.json").is_file()
 
     # -- publication and gate ------------------------------------------------------------------------
     def policy_message(self) -> dict[str, Any]:
-        """The current version as collectors install it: version, weights (numpy), config, normaliser state."""
+        """The current version as collectors install it: version, name, weights (numpy), config, normaliser."""
         if self.policy is None or self.config is None:
             raise RuntimeError("the learner has no policy yet: train or load a version first")
         return {
             "version": self.version,
+            "name": self.policy_name,
             "weights": weights_to_numpy(self.policy),
             "config": self.config.model_dump(mode="json"),
             "normalizer": self.normalizer.state_dict(),
         }
 
-    def fit_gate(self, rank: int) -> dict[str, Any]:
-        """Bridge-PCA fitted on the current policy's bridge features of every stored ID-demo observation."""
-        if self.policy is None:
+    def construct_gate(self, rank: int, tolerance_quantile: float | None = None) -> dict[str, Any]:
+        """The current policy's Bridge-PCA on D_ID and, with ``tolerance_quantile``, FTA's calibrated tolerance.
+
+        Returns ``{"gate": state_dict, "agreement": {...}}``; ``agreement`` holds the quantiles of the ID-demo
+        block distances and ``tolerance`` (None when not calibrated).
+        """
+        if self.policy is None or self.config is None:
             raise RuntimeError("the learner has no policy yet: train or load a version first")
         runner = PolicyRunner(self.policy, self.normalizer, self.spec.instruction)
-        with EpisodeStore.open(self.store_path) as store:
-            return fit_gate(runner, store, rank).state_dict()
+        with EpisodeStore.open(self.run_dir.store) as store:
+            gate = fit_gate(runner, store, rank)
+            distances = agreement_distances(runner, store, self.config.execute)
+        agreement = {
+            "blocks": int(distances.size),
+            "median": float(np.median(distances)),
+            "q90": float(np.quantile(distances, 0.9, method="higher")),
+            "below_0.05": float(np.mean(distances <= 0.05)),
+            "tolerance": None,
+        }
+        if tolerance_quantile is not None:
+            agreement["tolerance"] = calibrate_agreement_tolerance(distances, tolerance_quantile)
+        return {"gate": gate.state_dict(), "agreement": agreement}

@@ -12,15 +12,15 @@ import hashlib
 import logging
 import math
 import os
-from pathlib import Path
 from typing import Any
 
 from tdagger_dist.actors.metrics import counter, gauge
 from tdagger_dist.core.jsonl import append_jsonl
+from tdagger_dist.storage.run_dir import RunDir
 
 logger = logging.getLogger(__name__)
 
-METRICS_NAME = "metrics.jsonl"
+METRICS_NAME = RunDir.METRICS
 
 
 class CampaignLogger:
@@ -36,9 +36,10 @@ class CampaignLogger:
         mode: str | None = None,
         entity: str | None = None,
     ) -> None:
-        self.run_dir = Path(run_dir)
+        rd = RunDir(run_dir)
+        self.run_dir = rd.root
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.path = self.run_dir / METRICS_NAME
+        self.path = rd.metrics
         self.mode = mode or os.environ.get("WANDB_MODE") or ("online" if os.environ.get("WANDB_API_KEY") else "offline")
         if self.mode not in ("online", "offline", "disabled"):
             raise ValueError(f"wandb mode={self.mode!r} must be one of online, offline, disabled")
@@ -53,7 +54,7 @@ class CampaignLogger:
                 name=name,
                 id=run_id,
                 resume="allow",
-                dir=str(self.run_dir),
+                dir=str(rd.wandb),
                 mode=self.mode,  # type: ignore[arg-type]
                 config=config,
             )

@@ -19,15 +19,15 @@ from __future__ import annotations
 import logging
 import math
 import os
-from pathlib import Path
 from typing import Any, NamedTuple
 
 from tdagger_dist.core.fta import DEFAULT_BETA, TimingFeedback
 from tdagger_dist.core.jsonl import append_jsonl, read_jsonl
+from tdagger_dist.storage.run_dir import RunDir
 
 logger = logging.getLogger(__name__)
 
-LOG_NAME = "threshold_log.jsonl"
+LOG_NAME = RunDir.THRESHOLD_LOG
 
 
 class ThresholdReading(NamedTuple):
@@ -50,7 +50,7 @@ class ThresholdServer:
 
     def __init__(self, run_dir: str | os.PathLike[str], *, beta: float = DEFAULT_BETA) -> None:
         self.beta = _check_gamma("beta", beta)
-        self.path = Path(run_dir) / LOG_NAME
+        self.path = RunDir(run_dir).threshold_log
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._gamma: dict[str, ThresholdReading] = {}
         self._seen: set[str] = set()

@@ -20,10 +20,16 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tdagger_dist.core.episode import EpisodeId
-from tdagger_dist.core.fta import DEFAULT_BETA
+from tdagger_dist.core.fta import (
+    DEFAULT_BETA,
+    DEFAULT_MIN_MOTION,
+    DEFAULT_REVERSAL_COSINE_THRESHOLD,
+    DEFAULT_TOLERANCE_QUANTILE,
+)
+from tdagger_dist.policy.config import policy_names
+from tdagger_dist.rollouts.acquisition import acquisition_names, get_acquisition
 from tdagger_dist.sim import task_names
-
-CONFIG_NAME = "config.yaml"
+from tdagger_dist.storage.run_dir import RunDir
 
 
 class _Frozen(BaseModel):
@@ -55,13 +61,94 @@ class GateConfig(_Frozen):
     calibration_rollouts: int = Field(default=30, ge=1)
 
 
+class PolicySection(_Frozen):
+    """The policy every collector and the learner build: a registered architecture and its shape.
+
+    ``execute`` is Δ: actions executed per query, the gate's scoring period *and* FTA's block (the expert actions
+    compared with the frozen policy's predictions). ``obs_dim``/``act_dim`` come from the store. Defaults are
+    ``PolicyConfig``'s (chunk 10 / execute 5 follow the public reference implementation; the rest are this
+    project's choices).
+    """
+
+    name: str = "vla_flow"
+    chunk: int = Field(default=10, ge=1)
+    execute: int = Field(default=5, ge=1)
+    flow_steps: int = Field(default=10, ge=1)
+    d_model: int = Field(default=128, ge=1)
+    n_layers: int = Field(default=2, ge=1)
+    n_heads: int = Field(default=4, ge=1)
+    n_obs_tokens: int = Field(default=4, ge=1)
+    instruction_dim: int = Field(default=64, ge=1)
+    dropout: float = Field(default=0.0, ge=0.0, lt=1.0)
+
+    @field_validator("name")
+    @classmethod
+    def _known_policy(cls, name: str) -> str:
+        if name not in policy_names():
+            raise ValueError(f"policy.name={name!r} is not a registered policy; known: {', '.join(policy_names())}")
+        return name
+
+    @model_validator(mode="after")
+    def _check(self) -> PolicySection:
+        if self.execute > self.chunk:
+            raise ValueError(f"policy.execute={self.execute} must be <= policy.chunk={self.chunk}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"policy.d_model={self.d_model} must be divisible by policy.n_heads={self.n_heads}")
+        return self
+
+    def shape(self) -> dict[str, Any]:
+        """The ``PolicyConfig`` fields (everything but ``name``; obs_dim/act_dim are added by the learner)."""
+        return self.model_dump(mode="json", exclude={"name"})
+
+
 class FTAConfig(_Frozen):
-    """Feedback-guided Threshold Adaptation (``enabled: false`` is the "TimelyDAgger without FTA" baseline)."""
+    """Feedback-guided Threshold Adaptation (``enabled: false`` is the "TimelyDAgger without FTA" baseline).
+
+    FTA's block Δ is ``policy.execute``. ``tolerance`` is the agreement tolerance (L2 in ManiSkill's normalised
+    action units): a number, or ``calibrated`` (default): the ``tolerance_quantile`` of the frozen policy's max
+    paired distance to the oracle over Δ-blocks of the ID demos, computed at every gate construction
+    (``rollouts.gate``). The reference's fixed 0.05 is ``tolerance: 0.05``. ``reversal_cosine`` (reference −0.5)
+    and ``min_motion`` (metres per block; a project choice) decide the corrective reversal.
+    """
 
     enabled: bool = True
     beta: float = Field(default=DEFAULT_BETA, gt=0)
-    #: Delta, the number of expert steps compared with the frozen policy's predictions.
-    block_length: int = Field(default=5, ge=1)
+    tolerance: float | Literal["calibrated"] = "calibrated"
+    tolerance_quantile: float = Field(default=DEFAULT_TOLERANCE_QUANTILE, gt=0, lt=1)
+    reversal_cosine: float = Field(default=DEFAULT_REVERSAL_COSINE_THRESHOLD, ge=-1, le=1)
+    min_motion: float = Field(default=DEFAULT_MIN_MOTION, ge=0)
+
+    @field_validator("tolerance")
+    @classmethod
+    def _tolerance(cls, value: float | str) -> float | str:
+        if not isinstance(value, str) and not (value >= 0 and value < float("inf")):
+            raise ValueError(f"fta.tolerance={value!r} must be a finite number >= 0 or 'calibrated'")
+        return value
+
+
+class AcquisitionConfig(_Frozen):
+    """Who decides the takeover: a rule from the registry (``rollouts.acquisition``), by name.
+
+    ``timely`` (default): the Bridge-PCA gate against gamma (FTA per ``fta.enabled``); ``fixed_step``: take over
+    at the first query at or after ``takeover_step`` (the timing study); ``never`` is for autonomous rollouts and
+    cannot fill a collection budget.
+    """
+
+    rule: str = "timely"
+    takeover_step: int = Field(default=0, ge=0)
+
+    @field_validator("rule")
+    @classmethod
+    def _known_rule(cls, rule: str) -> str:
+        if rule not in acquisition_names():
+            raise ValueError(f"acquisition.rule={rule!r} is not registered; choose one of {acquisition_names()}")
+        if not get_acquisition(rule).can_take_over:
+            raise ValueError(f"acquisition.rule={rule!r} never takes over, so no collection budget could be filled")
+        return rule
+
+    def params(self) -> dict[str, Any]:
+        """The rule's parameters as collectors receive them."""
+        return {"takeover_step": self.takeover_step}
 
 
 class CollectionConfig(_Frozen):
@@ -73,6 +160,8 @@ class CollectionConfig(_Frozen):
     max_in_flight: int = Field(default=2, ge=1, le=2)
     #: Stop with an error if the budget is still not full after this many episodes in one round.
     max_episodes: int = Field(default=2000, ge=1)
+    #: Corrections a round's fine-tune sees: ``all`` rounds so far (DAgger aggregation) or this ``round`` only.
+    aggregate: Literal["all", "round"] = "all"
 
 
 class EvalConfig(_Frozen):
@@ -83,8 +172,13 @@ class EvalConfig(_Frozen):
 
 
 class ResourcesConfig(_Frozen):
-    """Ray resources: collectors hold a CPU each; the learner trains while collectors idle (phases alternate)."""
+    """Where the actors run: ``ray`` or ``local``.
 
+    ``ray``: Ray actors; collectors hold a CPU each, the learner trains while they idle (phases alternate).
+    ``local``: the same classes in the driver's process, one call after the other; ``import ray`` never happens.
+    """
+
+    backend: Literal["ray", "local"] = "ray"
     collectors: int = Field(default=2, ge=1)
     collector_cpus: float = Field(default=1.0, ge=0)
     learner_cpus: float = Field(default=0.0, ge=0)
@@ -110,10 +204,12 @@ class CampaignConfig(_Frozen):
     seed: int = Field(default=0, ge=0)
     rounds: int = Field(default=2, ge=1)
     demos: DemoConfig = DemoConfig()
+    policy: PolicySection = PolicySection()
     base: TrainingConfig = TrainingConfig()
     finetune: TrainingConfig = TrainingConfig()
     gate: GateConfig = GateConfig()
     fta: FTAConfig = FTAConfig()
+    acquisition: AcquisitionConfig = AcquisitionConfig()
     collection: CollectionConfig = CollectionConfig()
     evaluation: EvalConfig = EvalConfig()
     resources: ResourcesConfig = ResourcesConfig()
@@ -134,6 +230,22 @@ class CampaignConfig(_Frozen):
         except ValueError:
             raise ValueError(f"name={name!r} must be a non-empty string of letters, digits, '_', '.', '-'") from None
         return name
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fta_block_is_execute(cls, tree: Any) -> Any:
+        """``fta.block_length`` (older configs) must equal ``policy.execute``, which now defines FTA's block."""
+        fta = tree.get("fta") if isinstance(tree, dict) else None
+        if isinstance(fta, dict) and "block_length" in fta:
+            policy = tree.get("policy") if isinstance(tree.get("policy"), dict) else {}
+            execute = policy.get("execute", PolicySection.model_fields["execute"].default)
+            if fta["block_length"] != execute:
+                raise ValueError(
+                    f"fta.block_length={fta['block_length']!r} differs from policy.execute={execute!r}: FTA compares "
+                    "the policy's execute steps, so set policy.execute and drop fta.block_length"
+                )
+            tree = {**tree, "fta": {k: v for k, v in fta.items() if k != "block_length"}}
+        return tree
 
     @model_validator(mode="after")
     def _check(self) -> CampaignConfig:
@@ -188,7 +300,7 @@ def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str]) -> Path
     Resuming a campaign with another config would mix two experiments in one store, so the saved tree must match;
     the one exception is ``rounds``, which may grow (extend a finished campaign with more rounds), never shrink.
     """
-    out = Path(run_dir) / CONFIG_NAME
+    out = RunDir(run_dir).config
     text = config_to_yaml(config)
     if out.is_file():
         saved = CampaignConfig.model_validate(yaml.safe_load(out.read_text(encoding="utf-8")))

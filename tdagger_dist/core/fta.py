@@ -32,6 +32,9 @@ DEFAULT_BETA = 0.05
 DEFAULT_BLOCK_LENGTH = 5
 DEFAULT_AGREEMENT_TOLERANCE = 0.05
 DEFAULT_REVERSAL_COSINE_THRESHOLD = -0.5
+#: The campaign's default for a calibrated agreement tolerance: this quantile of the frozen policy's max paired
+#: distance to the oracle over Δ-blocks of the ID demos (``rollouts.gate``). A project choice, not the paper's.
+DEFAULT_TOLERANCE_QUANTILE = 0.9
 #: Displacements shorter than this (metres over one block) are "negligible"; a project choice, not the paper's.
 DEFAULT_MIN_MOTION = 1e-3
 

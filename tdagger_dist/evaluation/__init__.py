@@ -1,5 +1,8 @@
-"""Evaluation: autonomous rollouts and success (AUPRC, TASR and baselines come next). No ray."""
+"""Evaluation: success of policies and the campaign report, read from run directories (AUPRC, TASR, baselines next).
 
-from tdagger_dist.evaluation.rollout import EVAL_SEED_BASE, Rollout, SuccessSummary, evaluate_success, run_rollout
+No ray. Autonomous success over seed blocks is ``rollouts.evaluate_success`` (re-exported here).
+"""
 
-__all__ = ["EVAL_SEED_BASE", "Rollout", "SuccessSummary", "evaluate_success", "run_rollout"]
+from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE, SuccessSummary, evaluate_success
+
+__all__ = ["EVAL_SEED_BASE", "SuccessSummary", "evaluate_success"]

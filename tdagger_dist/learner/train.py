@@ -98,16 +98,17 @@ def train_policy(
     rounds: list[int] | None = None,
     correction_sources: tuple[str, ...] = ("correction",),
     on_step: Callable[[int, float], None] | None = None,
+    policy_name: str = "vla_flow",
 ) -> TrainResult:
     """Train from ``init_weights`` (a torch state dict; None: from scratch) with a fresh AdamW optimiser.
 
     ``ratio`` overrides ``config.ratio`` ((1, 0) is behaviour cloning on ID demos alone). ``on_step(step, loss)``
-    is called after every optimiser step (progress bars, logging).
+    is called after every optimiser step (progress bars, logging). ``policy_name`` is a registered architecture.
     """
     ratio = config.ratio if ratio is None else ratio
     torch.manual_seed(config.seed)
     normalizer = normalizer if normalizer is not None else fit_normalizer(store)
-    policy = make_policy("vla_flow", policy_config)
+    policy = make_policy(policy_name, policy_config)
     if init_weights is not None:
         policy.load_state_dict(dict(init_weights))
     sampler = MixedChunkSampler(

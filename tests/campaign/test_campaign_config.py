@@ -40,6 +40,16 @@ def test_overrides_are_parsed_as_yaml_scalars_and_applied_in_order():
         ("finetune.ratio=[1, 0]", "corrections a share"),
         ("rounds", "key.sub=value"),
         ("rounds.x=1", "is a value, not a section"),
+        ("policy.name=nope", "not a registered policy"),
+        ("policy.execute=11", r"policy\.execute=11 must be <= policy\.chunk=10"),
+        ("fta.block_length=3", r"fta\.block_length=3 differs from policy\.execute=5"),
+        ("fta.tolerance=-0.1", "fta.tolerance"),
+        ("fta.tolerance=loose", "fta.tolerance"),
+        ("fta.tolerance_quantile=1.0", "tolerance_quantile"),
+        ("acquisition.rule=oracle", r"acquisition\.rule='oracle' is not registered; choose one of \['timely'"),
+        ("acquisition.rule=never", "never takes over"),
+        ("resources.backend=spark", "backend"),
+        ("collection.aggregate=some", "aggregate"),
     ],
 )
 def test_bad_values_raise_naming_the_value(override, message):
@@ -81,3 +91,29 @@ def test_rounds_may_grow_on_resume_but_not_shrink(tmp_path):
         save_config(load_config(CONFIGS / "tiny.yaml", ["rounds=1"]), tmp_path)
     with pytest.raises(ValueError, match="seed: saved 0, given 1"):  # growing rounds does not excuse another change
         save_config(load_config(CONFIGS / "tiny.yaml", ["rounds=4", "seed=1"]), tmp_path)
+
+
+def test_every_knob_has_a_section_and_fta_block_is_the_policys_execute():
+    """policy, acquisition and the FTA knobs are config values; an old fta.block_length equal to execute is accepted."""
+    cfg = load_config(
+        CONFIGS / "tiny.yaml",
+        [
+            "policy.execute=4",
+            "policy.chunk=8",
+            "fta.block_length=4",
+            "fta.tolerance=0.05",
+            "fta.reversal_cosine=-0.7",
+            "acquisition.rule=fixed_step",
+            "acquisition.takeover_step=15",
+            "collection.aggregate=round",
+            "resources.backend=local",
+        ],
+    )
+    assert cfg.policy.execute == 4 and cfg.policy.shape()["chunk"] == 8 and "name" not in cfg.policy.shape()
+    assert cfg.fta.tolerance == 0.05 and cfg.fta.reversal_cosine == -0.7
+    assert cfg.acquisition.params() == {"takeover_step": 15} and cfg.collection.aggregate == "round"
+    assert cfg.resources.backend == "local"
+    default = load_config(None)
+    assert default.fta.tolerance == "calibrated" and default.fta.tolerance_quantile == 0.9
+    assert default.acquisition.rule == "timely" and default.collection.aggregate == "all"
+    assert default.resources.backend == "ray"

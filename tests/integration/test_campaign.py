@@ -1,6 +1,8 @@
-"""Multi-round campaigns on Ray end to end: exact budgets, unique ids, replayable gamma, resume after interruption.
+"""Multi-round campaigns end to end on both backends: exact budgets, unique ids, replayable gamma, resume, and the
+Ray backend with one collector reproducing the local backend.
 
-All use ``configs/tiny.yaml`` (PickCube-Goal, 2 rounds, B = 60): the numbers are bookkeeping, not quality.
+All use ``configs/tiny.yaml`` (PickCube-Goal, 2 rounds, B = 60): the numbers are bookkeeping, not quality. Where Ray
+adds nothing to what a test proves (resume after an interruption or a kill), it runs on the local backend.
 """
 
 import os
@@ -17,13 +19,16 @@ ray = pytest.importorskip("ray")
 
 from tdagger_dist.actors.threshold_server import read_log, replay  # noqa: E402
 from tdagger_dist.campaign.config import load_config  # noqa: E402
-from tdagger_dist.campaign.driver import Campaign, PhaseLog, Progress  # noqa: E402
+from tdagger_dist.campaign.driver import Campaign, Progress  # noqa: E402
 from tdagger_dist.core.budget import DecisionStatus  # noqa: E402
 from tdagger_dist.storage import EpisodeStore  # noqa: E402
+from tdagger_dist.storage.run_dir import RunDir  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "configs" / "tiny.yaml"
 OVERRIDES = ["demos.episodes=20"]
+LOCAL = [*OVERRIDES, "resources.backend=local"]
+ONE = ["resources.collectors=1"]
 
 
 @pytest.fixture
@@ -39,7 +44,7 @@ def check_campaign(run_dir: Path, config, *, killed: bool = False) -> None:
     Unless the campaign was killed (an episode whose feedback was applied may then have died before its commit),
     every intervention the threshold server applied has exactly one store record, rejected or not.
     """
-    phases = PhaseLog(run_dir / "phases.jsonl").entries
+    phases = RunDir(run_dir).phases
     kinds = Counter((e["phase"], e["round"]) for e in phases)
     expected = {("demos", None), ("base", None), ("evaluate", None)}
     for r in range(config.rounds):
@@ -105,19 +110,19 @@ class _StopAt(Progress):
 
 
 @pytest.mark.timeout(600)
-def test_campaign_interrupted_between_phases_resumes_to_the_same_result(local_ray, tmp_path):
-    """Stop before round 0's fine-tune, rerun: the recorded phases are skipped, the rest runs once."""
-    config = load_config(TINY, OVERRIDES)
+def test_campaign_interrupted_between_phases_resumes_to_the_same_result(tmp_path):
+    """Stop before round 0's fine-tune, rerun: the recorded phases are skipped, the rest runs once (local backend)."""
+    config = load_config(TINY, LOCAL)
     with pytest.raises(KeyboardInterrupt):
         Campaign(config, tmp_path / "run", progress=_StopAt("finetune", 0)).run()
-    before = PhaseLog(tmp_path / "run" / "phases.jsonl").entries
+    before = RunDir(tmp_path / "run").phases
     assert [(e["phase"], e["round"]) for e in before][-2:] == [("gate", 0), ("collect", 0)]
     resumed = _StopAt("never", -1)
     Campaign(config, tmp_path / "run", progress=resumed).run()
     assert resumed.skips[:5] == [("demos", None), ("base", None), ("evaluate", None), ("gate", 0), ("collect", 0)]
     check_campaign(tmp_path / "run", config)
     with pytest.raises(ValueError, match="another config"):  # the run dir belongs to this config
-        Campaign(load_config(TINY, [*OVERRIDES, "collection.budget=61"]), tmp_path / "run").run()
+        Campaign(load_config(TINY, [*LOCAL, "collection.budget=61"]), tmp_path / "run").run()
 
 
 def _feedback_lines(run_dir: Path, round: int) -> int:
@@ -129,10 +134,10 @@ def _feedback_lines(run_dir: Path, round: int) -> int:
 
 @pytest.mark.timeout(900)
 def test_campaign_killed_mid_collection_resumes_with_exact_budgets(tmp_path):
-    """SIGKILL the whole `tdagger campaign` process group during round 1's collection, rerun the same command."""
+    """SIGKILL `tdagger campaign` (local backend) during round 1's collection, rerun the same command."""
     run_dir = tmp_path / "run"
     cmd = [sys.executable, "-m", "tdagger_dist.cli", "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
-    for o in OVERRIDES:
+    for o in LOCAL:
         cmd += ["--set", o]
     env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": ""}
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL)
@@ -145,13 +150,68 @@ def test_campaign_killed_mid_collection_resumes_with_exact_budgets(tmp_path):
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    phases = [(e["phase"], e["round"]) for e in PhaseLog(run_dir / "phases.jsonl").entries]
+    phases = [(e["phase"], e["round"]) for e in RunDir(run_dir).phases]
     assert ("collect", 1) not in phases  # killed mid-collection
     done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=800)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "(resumed)" in done.stdout and "report:" in done.stdout
-    config = load_config(TINY, OVERRIDES)
+    config = load_config(TINY, LOCAL)
     check_campaign(run_dir, config, killed=True)
     report = (run_dir / "report.md").read_text()
     assert "60 / 60" in report
     assert load_config(run_dir / "config.yaml") == config
+
+
+# ----------------------------------------------------------------------------------- the two backends agree
+NO_RAY = """
+import sys
+from tdagger_dist.cli import main
+rc = main(sys.argv[1:])
+print("ray imported:", "ray" in sys.modules)
+sys.exit(rc)
+"""
+
+
+@pytest.fixture(scope="module")
+def local_campaign(tmp_path_factory):
+    """``tdagger campaign`` on the local backend with one collector, in a fresh interpreter; (run dir, stdout)."""
+    run_dir = tmp_path_factory.mktemp("local") / "run"
+    cmd = [sys.executable, "-c", NO_RAY, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
+    for o in [*LOCAL, *ONE]:
+        cmd += ["--set", o]
+    env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": ""}
+    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=800)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return run_dir, done.stdout
+
+
+@pytest.mark.timeout(900)
+def test_a_local_campaign_never_imports_ray(local_campaign):
+    run_dir, stdout = local_campaign
+    assert "ray imported: False" in stdout and "backend local" in stdout and "report:" in stdout
+    check_campaign(run_dir, load_config(run_dir / "config.yaml"))
+
+
+@pytest.mark.timeout(900)
+def test_ray_with_one_collector_reproduces_the_local_backend(local_campaign, local_ray, tmp_path):
+    """Round 0 of the same campaign on Ray with one collector: the same threshold log, store and success numbers.
+
+    The Ray run stops after round 0 (``rounds=1``; every phase of round 0 is the same in both). Fine-tuning may
+    differ in the last bits between the two processes (torch threads), so losses are not compared; the threshold log,
+    every committed episode and the evaluation of both policy versions are.
+    """
+    local_dir, _ = local_campaign
+    config = load_config(TINY, [*OVERRIDES, *ONE, "rounds=1"])
+    Campaign(config, tmp_path / "ray").run()
+    local, remote = RunDir(local_dir), RunDir(tmp_path / "ray")
+    remote_log = remote.read_threshold_log()
+    assert remote_log == [e for e in local.read_threshold_log() if e["round"] == 0]
+    with EpisodeStore.open(local.store) as a, EpisodeStore.open(remote.store) as b:
+        records = b.records()
+        assert len(records) > config.demos.episodes and a.records()[: len(records)] == records
+        for i in range(b.n_episodes):
+            assert a.episode(i).equals(b.episode(i)), f"episode {i} differs"
+    for phase, r in (("evaluate", None), ("gate", 0), ("evaluate", 0)):
+        mine, theirs = local.done(phase, r), remote.done(phase, r)
+        keys = ("success", "policy_version") if phase == "evaluate" else ("gamma_B", "fta_tolerance", "agreement")
+        assert {k: mine[k] for k in keys} == {k: theirs[k] for k in keys}, (phase, r)

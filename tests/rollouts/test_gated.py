@@ -5,13 +5,8 @@ import pytest
 
 from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation
 from tdagger_dist.core.episode import EpisodeId
-from tdagger_dist.evaluation.gated import (
-    bridge_pca_rule,
-    fixed_step_rule,
-    never_rule,
-    run_gated_episode,
-    to_episode,
-)
+from tdagger_dist.rollouts.acquisition import Query, bridge_pca_rule, fixed_step_rule, never_rule
+from tdagger_dist.rollouts.gated import run_gated_episode, to_episode
 from tdagger_dist.sim.factory import make_env
 
 
@@ -93,7 +88,7 @@ def test_bridge_pca_rule_fires_strictly_above_threshold(env):
     obs = env.reset(6)
     z = obs[:4]
     score = gate.score(z)
-    assert bridge_pca_rule(gate, score)(0, z) == (False, score)
-    assert bridge_pca_rule(gate, score * 0.999)(0, z)[0] is True
+    assert bridge_pca_rule(gate, score)(Query(0, obs, z)) == (False, score)
+    assert bridge_pca_rule(gate, score * 0.999)(Query(0, obs, z))[0] is True
     ep = run_gated_episode(env, ConstantPolicy(), bridge_pca_rule(gate, score * 0.999), seed=6, execute=5)
     assert ep.takeover_step == 0 and ep.gate_score[0] == pytest.approx(score, rel=1e-6)

@@ -3,45 +3,21 @@
 The policy runs in blocks of Δ actions; before each block the *acquisition rule* sees the bridge feature and the
 step and decides whether the expert takes over. After a takeover a fresh oracle controls the rest of the episode,
 while the frozen policy also predicts actions at the expert's first Δ observations (never executed) for FTA's
-agreement signal. The rule is the only thing the baselines change (DESIGN §1, §6): Bridge-PCA with a threshold
-(TimelyDAgger, with or without FTA), a fixed takeover step (the timing study), or never (autonomous rollouts).
+agreement signal. The acquisition rule (``rollouts.acquisition``) is the only thing the baselines change.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation, TimingFeedback
+from tdagger_dist.core import FeedbackGuidedThresholdAdaptation, TimingFeedback
 from tdagger_dist.core.episode import Episode, EpisodeId
-from tdagger_dist.evaluation.rollout import ChunkPolicy
+from tdagger_dist.rollouts.acquisition import AcquisitionRule, Query
+from tdagger_dist.rollouts.autonomous import ChunkPolicy
 from tdagger_dist.sim.factory import TaskEnv
 from tdagger_dist.sim.oracle import make_oracle
-
-#: ``rule(step, bridge_feature) -> (takeover?, score)``; ``score`` is stored per step (NaN when not scored).
-AcquisitionRule = Callable[[int, np.ndarray], tuple[bool, float]]
-
-
-def bridge_pca_rule(gate: BridgePCA, threshold: float) -> AcquisitionRule:
-    """Take over when ``score(z) > threshold`` (strict), the Bridge-PCA gate."""
-
-    def rule(step: int, z: np.ndarray) -> tuple[bool, float]:
-        score = gate.score(z)
-        return score > threshold, score
-
-    return rule
-
-
-def fixed_step_rule(takeover_step: int) -> AcquisitionRule:
-    """Take over at the first query at or after ``takeover_step`` (the timing study's fixed takeover steps)."""
-    return lambda step, z: (step >= takeover_step, float("nan"))
-
-
-def never_rule() -> AcquisitionRule:
-    """Never take over (autonomous rollouts)."""
-    return lambda step, z: (False, float("nan"))
 
 
 @dataclass
@@ -139,7 +115,7 @@ def run_gated_episode(
     success, takeover, prev_motion, score = False, None, None, float("nan")
     while not success and env.steps < env.horizon:
         chunk, z = policy.act_chunk(obs)
-        fire, score = rule(env.steps, np.asarray(z))
+        fire, score = rule(Query(env.steps, np.asarray(obs), np.asarray(z)))
         if fire:
             takeover = env.steps
             break

@@ -1,0 +1,119 @@
+"""The campaign's Ray backend: the actor classes as Ray actors behind :class:`~tdagger_dist.campaign.backend.Handle`.
+
+Connecting: if Ray is already initialised (a test, a Ray job's driver) that connection is used and left open;
+otherwise :class:`RayBackend` calls ``ray.init`` (``address`` or ``$RAY_ADDRESS`` for a cluster, else an embedded
+local instance with its dashboard on 127.0.0.1) and shuts Ray down again in :meth:`RayBackend.shutdown`.
+
+Calls are ``actor.method.remote(...)``; ``wait`` is ``ray.wait(num_returns=1)`` (completion order, never
+``ray.get`` over a list in submission order); a ``RayActorError`` becomes :class:`ActorLost`. A crashed collector
+is restarted by Ray (``max_restarts``); :meth:`RayBackend.wait_restarted` waits until it answers again.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from typing import Any
+
+import ray
+
+from tdagger_dist.actors.factory import (
+    collector_actor,
+    learner_actor,
+    logger_actor,
+    server_name,
+    store_writer_actor,
+    threshold_server_actor,
+)
+from tdagger_dist.campaign.backend import ActorLost, Backend, Handle
+
+logger = logging.getLogger(__name__)
+
+
+class RayBackend(Backend):
+    """Actors on a Ray cluster (embedded or remote)."""
+
+    name = "ray"
+
+    def __init__(self, *, address: str | None = None, runtime_env: dict[str, Any] | None = None) -> None:
+        self._owns_ray = False
+        if not ray.is_initialized():
+            address = address or os.environ.get("RAY_ADDRESS") or None
+            if address:
+                context = ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
+            else:
+                context = ray.init(
+                    runtime_env=runtime_env, include_dashboard=True, dashboard_host="127.0.0.1", log_to_driver=False
+                )
+            self._owns_ray = True
+            self.dashboard_url = context.dashboard_url or None
+        self._server_name: str | None = None
+
+    # -- the actors -------------------------------------------------------------------------------------
+    def threshold_server(self, run_dir: str, *, beta: float) -> Handle:
+        """A named threshold-server actor (collectors find it by name, also after a restart)."""
+        self._server_name = server_name(run_dir)
+        return Handle(self, threshold_server_actor(run_dir, beta=beta, name=self._server_name), "threshold_server")
+
+    def collector(self, server: Handle, *, max_restarts: int, num_cpus: float, **kwargs: Any) -> Handle:
+        """A collector actor holding ``num_cpus``; Ray restarts it up to ``max_restarts`` times."""
+        if self._server_name is None:
+            raise RuntimeError("start the threshold server before the collectors")
+        actor = collector_actor(self._server_name, max_restarts=max_restarts, num_cpus=num_cpus, **kwargs)
+        return Handle(self, actor, f"collector {kwargs['actor_id']}")
+
+    def store_writer(self, path: str, *, dims: dict[str, int] | None) -> Handle:
+        """The store-writer actor."""
+        return Handle(self, store_writer_actor(path, dims=dims), "store_writer")
+
+    def learner(self, run_dir: str, task: str, *, policy: dict[str, Any], num_cpus: float, threads: int) -> Handle:
+        """The learner actor."""
+        return Handle(self, learner_actor(run_dir, task, policy=policy, num_cpus=num_cpus, threads=threads), "learner")
+
+    def logger(self, run_dir: str, **kwargs: Any) -> Handle:
+        """The logger actor."""
+        return Handle(self, logger_actor(run_dir, **kwargs), "logger")
+
+    # -- calls -----------------------------------------------------------------------------------------
+    def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+        """``actor.method.remote(*args, **kwargs)``."""
+        return getattr(handle.target, method).remote(*args, **kwargs)
+
+    def wait(self, refs: list[Any]) -> Any:
+        """The first reference to finish."""
+        [ref], _ = ray.wait(list(refs), num_returns=1)
+        return ref
+
+    def get(self, ref: Any) -> Any:
+        """``ray.get``; a dead actor raises :class:`ActorLost`."""
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayActorError as err:
+            raise ActorLost(f"{type(err).__name__}: {err}") from err
+
+    def wait_restarted(self, handle: Handle, timeout_s: float = 300.0) -> bool:
+        """Poll the actor's ``ready`` until Ray has restarted it (True) or it is out of restarts (False)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                ray.get(handle.target.ready.remote())
+                return True
+            except ray.exceptions.ActorUnavailableError:  # still restarting
+                if time.monotonic() > deadline:
+                    logger.warning("%s did not come back within %.0f s", handle.label, timeout_s)
+                    return False
+                time.sleep(0.5)
+            except ray.exceptions.RayActorError:  # out of restarts
+                return False
+
+    def stop(self, handles: list[Handle]) -> None:
+        """Kill the actors."""
+        for handle in handles:
+            ray.kill(handle.target)
+
+    def shutdown(self) -> None:
+        """Stop the Ray instance this backend started (a connection it found stays open)."""
+        if self._owns_ray:
+            ray.shutdown()
+            self._owns_ray = False

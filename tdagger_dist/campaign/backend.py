@@ -1,0 +1,184 @@
+"""Where the campaign's actors run: small handles over two backends, ``local`` and ``ray``.
+
+The driver never talks to Ray. It asks a :class:`Backend` for the five actors (threshold server, collectors, store
+writer, learner, logger) and gets :class:`Handle` objects with three verbs::
+
+    ref = handle.submit("run_episode", round, seq)   # start a call; a backend-specific reference
+    value = handle.call("ledger", round)             # start and wait
+    handle.tell("log", metrics)                      # fire and forget
+
+plus ``backend.wait(refs)`` (one finished reference, completion order) and ``backend.get(ref)`` (its value;
+:class:`ActorLost` when the actor died under it). A reference returned by one handle may be passed as an argument
+to another (the policy message: under Ray it travels through the object store once and every collector reads it).
+
+* :class:`LocalBackend`: the plain classes in the driver's process; a call runs when it is submitted, so
+  completion order is submission order; nothing can die, nothing restarts; ``import ray`` never happens. With one
+  collector it is the paper's sequential Algorithm 1, the reference the Ray backend must reproduce.
+* ``RayBackend`` (``actors.ray_backend``): the same classes as Ray actors; imported only when asked for.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any
+
+
+class ActorLost(RuntimeError):
+    """The actor behind a reference died (a collector crash); its request did not complete."""
+
+
+class Handle:
+    """One actor, as the driver sees it: ``submit`` / ``call`` / ``tell`` its methods by name."""
+
+    def __init__(self, backend: Backend, target: Any, label: str) -> None:
+        self.backend, self.target, self.label = backend, target, label
+
+    def submit(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        """Start ``method(*args, **kwargs)``; returns a reference for :meth:`Backend.wait` / :meth:`Backend.get`."""
+        return self.backend.submit(self, method, args, kwargs)
+
+    def call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        """Run ``method`` and return its value."""
+        return self.backend.get(self.submit(method, *args, **kwargs))
+
+    def tell(self, method: str, *args: Any, **kwargs: Any) -> None:
+        """Run ``method`` without waiting for it (logging)."""
+        self.submit(method, *args, **kwargs)
+
+    def __repr__(self) -> str:
+        return f"Handle({self.label!r} on {self.backend.name})"
+
+
+class Backend(abc.ABC):
+    """Builds the campaign's actors and runs calls on them (see the module docstring)."""
+
+    name: str = "?"
+    #: The Ray dashboard's address, when there is one.
+    dashboard_url: str | None = None
+
+    # -- the actors -------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def threshold_server(self, run_dir: str, *, beta: float) -> Handle:
+        """The threshold server (gamma per task, sequential FTA updates, persisted log)."""
+
+    @abc.abstractmethod
+    def collector(self, server: Handle, *, max_restarts: int, num_cpus: float, **kwargs: Any) -> Handle:
+        """One collector; ``kwargs`` go to ``actors.collector.Collector`` (its threshold client is ``server``)."""
+
+    @abc.abstractmethod
+    def store_writer(self, path: str, *, dims: dict[str, int] | None) -> Handle:
+        """The single writer of the episode store."""
+
+    @abc.abstractmethod
+    def learner(self, run_dir: str, task: str, *, policy: dict[str, Any], num_cpus: float, threads: int) -> Handle:
+        """The learner (training, gate construction, policy publication)."""
+
+    @abc.abstractmethod
+    def logger(self, run_dir: str, **kwargs: Any) -> Handle:
+        """The campaign logger (the W&B run, ``metrics.jsonl``)."""
+
+    # -- calls -----------------------------------------------------------------------------------------
+    @abc.abstractmethod
+    def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+        """Start a call on ``handle``'s actor."""
+
+    @abc.abstractmethod
+    def wait(self, refs: list[Any]) -> Any:
+        """One reference of ``refs`` that has finished (completion order)."""
+
+    @abc.abstractmethod
+    def get(self, ref: Any) -> Any:
+        """The value of a finished call; raises :class:`ActorLost` if its actor died, or the call's own error."""
+
+    def wait_restarted(self, handle: Handle, timeout_s: float = 300.0) -> bool:
+        """After :class:`ActorLost`: wait until the actor is back (True) or gone for good (False)."""
+        return False
+
+    def stop(self, handles: list[Handle]) -> None:  # noqa: B027 - optional hook: local actors need no release
+        """Release the actors (the backend itself stays usable)."""
+
+    def shutdown(self) -> None:  # noqa: B027 - optional hook: nothing to disconnect locally
+        """Disconnect (a Ray instance this backend started is stopped)."""
+
+
+@dataclass(eq=False)  # hashable by identity: the scheduler keys its in-flight table by reference
+class _Done:
+    """A local call that already ran: its value, or the exception it raised."""
+
+    value: Any = None
+    error: BaseException | None = None
+
+
+class LocalBackend(Backend):
+    """The actor classes in this process, called directly (see the module docstring)."""
+
+    name = "local"
+
+    def threshold_server(self, run_dir: str, *, beta: float) -> Handle:
+        """A :class:`~tdagger_dist.actors.threshold_server.ThresholdServer` object."""
+        from tdagger_dist.actors.threshold_server import ThresholdServer
+
+        return Handle(self, ThresholdServer(run_dir, beta=beta), "threshold_server")
+
+    def collector(self, server: Handle, *, max_restarts: int, num_cpus: float, **kwargs: Any) -> Handle:
+        """A :class:`~tdagger_dist.actors.collector.Collector` reading gamma from the server object itself."""
+        from tdagger_dist.actors.collector import Collector
+
+        return Handle(self, Collector(threshold_client=server.target, **kwargs), f"collector {kwargs['actor_id']}")
+
+    def store_writer(self, path: str, *, dims: dict[str, int] | None) -> Handle:
+        """A :class:`~tdagger_dist.actors.store_writer.StoreWriter` object."""
+        from tdagger_dist.actors.store_writer import StoreWriter
+
+        return Handle(self, StoreWriter(path, dims=dims), "store_writer")
+
+    def learner(self, run_dir: str, task: str, *, policy: dict[str, Any], num_cpus: float, threads: int) -> Handle:
+        """A :class:`~tdagger_dist.actors.learner.Learner` object."""
+        from tdagger_dist.actors.learner import Learner
+
+        return Handle(self, Learner(run_dir, task, policy=policy, threads=threads), "learner")
+
+    def logger(self, run_dir: str, **kwargs: Any) -> Handle:
+        """A :class:`~tdagger_dist.actors.logger.CampaignLogger` object."""
+        from tdagger_dist.actors.logger import CampaignLogger
+
+        return Handle(self, CampaignLogger(run_dir, **kwargs), "logger")
+
+    def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> _Done:
+        """Run the call now (references among the arguments are replaced by their values)."""
+        args = tuple(self.get(a) if isinstance(a, _Done) else a for a in args)
+        kwargs = {k: self.get(v) if isinstance(v, _Done) else v for k, v in kwargs.items()}
+        try:
+            return _Done(value=getattr(handle.target, method)(*args, **kwargs))
+        except Exception as err:  # re-raised by get(), where the caller waits for it
+            return _Done(error=err)
+
+    def wait(self, refs: list[Any]) -> Any:
+        """The first reference (every local call is finished, in submission order)."""
+        if not refs:
+            raise ValueError("wait needs at least one reference")
+        return refs[0]
+
+    def get(self, ref: Any) -> Any:
+        """The call's value, or its exception raised again."""
+        if not isinstance(ref, _Done):
+            raise TypeError(f"{ref!r} is not a reference of the local backend")
+        if ref.error is not None:
+            raise ref.error
+        return ref.value
+
+
+def make_backend(kind: str, *, address: str | None = None, runtime_env: dict[str, Any] | None = None) -> Backend:
+    """The backend ``kind`` (``local`` or ``ray``); Ray is imported only for ``ray``.
+
+    ``address`` names a Ray cluster (None: the connected one, else an embedded local instance with a dashboard on
+    127.0.0.1); ``runtime_env`` is passed to ``ray.init`` when this call connects.
+    """
+    if kind == "local":
+        return LocalBackend()
+    if kind == "ray":
+        from tdagger_dist.actors.ray_backend import RayBackend
+
+        return RayBackend(address=address, runtime_env=runtime_env)
+    raise ValueError(f"backend={kind!r} must be one of ['local', 'ray']")

@@ -1,0 +1,88 @@
+"""Gate construction without Ray: Bridge-PCA on the bridge features of D_ID, gamma_B, and FTA's agreement tolerance.
+
+* :func:`fit_gate`: Bridge-PCA fitted on the policy's bridge features of every stored ID-demo observation.
+* :func:`calibrate_threshold`: gamma_B from the successful ones of autonomous ID rollouts (Bridge-PCA's
+  ``calibrate``: the (1 - alpha) quantile, ``method="higher"``, of the per-rollout maximum score).
+* :func:`agreement_distances` / :func:`calibrate_agreement_tolerance`: FTA's agreement tolerance for *this*
+  policy and action space. The reference's 0.05 (L2 in ManiSkill's normalised 7-D action) is stricter than our
+  policies ever are even in distribution, so the campaign's default is calibrated: split every ID demo into
+  consecutive blocks of Δ (= the policy's ``execute``) oracle actions; at each demo observation the frozen policy
+  predicts its next action, exactly as FTA pairs them after a takeover; a block's distance is the maximum paired
+  L2 over its actions; the tolerance is the ``quantile`` (default 0.9) of those block maxima (``method="higher"``,
+  so it is an observed value). A takeover whose paired block is at least as close to the expert as 90 % of ID
+  blocks then counts as agreement. An implementation choice of this project, not the paper's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tdagger_dist.core import BridgePCA
+from tdagger_dist.core.fta import DEFAULT_TOLERANCE_QUANTILE
+from tdagger_dist.policy import PolicyRunner
+from tdagger_dist.rollouts.autonomous import run_rollout
+from tdagger_dist.sim.factory import make_env
+from tdagger_dist.storage import EpisodeStore
+
+#: Seeds of the calibration rollouts of round r: CALIBRATION_SEED_BASE + 1000 r + i (demos use 1,000,000+,
+#: evaluation 0+, so the blocks never overlap).
+CALIBRATION_SEED_BASE = 500_000
+
+
+def calibration_seeds(round: int, n: int) -> list[int]:
+    """The seeds of round ``round``'s ``n`` calibration rollouts."""
+    return [CALIBRATION_SEED_BASE + 1000 * int(round) + i for i in range(n)]
+
+
+def _id_demos(store: EpisodeStore) -> list[int]:
+    index = store.episode_indices(source=["id_demo"])
+    if len(index) == 0:
+        raise ValueError(f"the store at {store.path} has no id_demo episodes to construct the gate from")
+    return [int(i) for i in index]
+
+
+def fit_gate(runner: PolicyRunner, store: EpisodeStore, rank: int) -> BridgePCA:
+    """Bridge-PCA fitted on the bridge features of every stored ID-demo observation."""
+    obs = np.concatenate([store.episode(i).obs for i in _id_demos(store)])  # (N, obs_dim)
+    return BridgePCA(rank).fit(runner.bridge(obs))
+
+
+def calibrate_threshold(
+    gate: BridgePCA, runner: PolicyRunner, task: str, rollouts: int, *, alpha: float, round: int = 0
+) -> tuple[float, int]:
+    """gamma_B from the successful ones of ``rollouts`` autonomous ID rollouts; returns (gamma_B, n successful).
+
+    In one process; the campaign runs the same rollouts on its collectors and calls ``gate.calibrate`` itself.
+    """
+    env = make_env(task, "id", fresh_scene_each_reset=True)
+    try:
+        runs = [run_rollout(env, runner, s, execute=runner.config.execute) for s in calibration_seeds(round, rollouts)]
+    finally:
+        env.close()
+    features = [r.bridge for r in runs if r.success]
+    if not features:
+        raise RuntimeError(f"none of {rollouts} ID calibration rollouts on {task} succeeded: the base policy fails ID")
+    return gate.calibrate(features, alpha=alpha), len(features)
+
+
+def agreement_distances(runner: PolicyRunner, store: EpisodeStore, block: int) -> np.ndarray:
+    """Per Δ-block of every ID demo: max L2 between the policy's next action and the oracle's, (n_blocks,)."""
+    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+        raise ValueError(f"block={block!r} must be an integer >= 1 (the policy's execute)")
+    out = []
+    for i in _id_demos(store):
+        ep = store.episode(i)
+        chunks, _ = runner.act_chunk(ep.obs)  # (T, H, A): the frozen policy at every demo observation
+        dist = np.linalg.norm(chunks[:, 0, :] - ep.action, axis=1)  # (T,) its next action vs the oracle's
+        out += [float(dist[s : s + block].max()) for s in range(0, ep.length, block)]
+    return np.asarray(out, dtype=np.float64)
+
+
+def calibrate_agreement_tolerance(distances: np.ndarray, quantile: float = DEFAULT_TOLERANCE_QUANTILE) -> float:
+    """The ``quantile`` (``method="higher"``) of per-block distances: FTA's calibrated agreement tolerance."""
+    d = np.asarray(distances, dtype=np.float64)
+    if d.ndim != 1 or d.size == 0 or not np.all(np.isfinite(d)):
+        raise ValueError(f"distances must be a non-empty finite 1-D array, got shape {d.shape}")
+    if not 0.0 < quantile < 1.0:
+        raise ValueError(f"quantile={quantile!r} must lie in (0, 1)")
+    return float(np.quantile(d, quantile, method="higher"))
