@@ -287,7 +287,7 @@ class _RichProgress:
 
 def cmd_campaign(args: argparse.Namespace) -> int:
     """Run (or resume) a multi-round campaign (Ray or in-process, per ``resources.backend``) and write its report."""
-    from tdagger_dist.campaign.backend import make_backend
+    from tdagger_dist.actors.backend import make_backend
     from tdagger_dist.campaign.config import load_config
     from tdagger_dist.campaign.driver import Campaign
     from tdagger_dist.evaluation.report import write_report

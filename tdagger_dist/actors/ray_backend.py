@@ -1,4 +1,4 @@
-"""The campaign's Ray backend: the actor classes as Ray actors behind :class:`~tdagger_dist.campaign.backend.Handle`.
+"""The campaign's Ray backend: the actor classes as Ray actors behind :class:`~tdagger_dist.actors.backend.Handle`.
 
 Connecting: if Ray is already initialised (a test, a Ray job's driver) that connection is used and left open;
 otherwise :class:`RayBackend` calls ``ray.init`` (``address`` or ``$RAY_ADDRESS`` for a cluster, else an embedded
@@ -26,7 +26,7 @@ from tdagger_dist.actors.factory import (
     store_writer_actor,
     threshold_server_actor,
 )
-from tdagger_dist.campaign.backend import ActorLost, Backend, Handle
+from tdagger_dist.actors.backend import ActorLost, Backend, Handle
 
 logger = logging.getLogger(__name__)
 

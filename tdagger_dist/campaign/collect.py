@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from tdagger_dist.campaign.backend import ActorLost, Handle
+from tdagger_dist.actors.backend import ActorLost, Handle
 from tdagger_dist.campaign.scheduler import Request, Scheduler
 
 

@@ -6,7 +6,7 @@ same run dir skips every phase recorded in ``phases.jsonl``; an interrupted coll
 and the threshold log stand (the store never retains past the budget; the server restores gamma from its log), an
 interrupted training or evaluation is redone from its start.
 
-The actors run where ``resources.backend`` says (``campaign.backend``): ``local`` in this process, ``ray`` as Ray
+The actors run where ``resources.backend`` says (``actors.backend``): ``local`` in this process, ``ray`` as Ray
 actors (the caller may connect Ray first; otherwise the backend starts an embedded instance). The driver never
 prints: progress goes to a :class:`Progress` the caller passes.
 """
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from tdagger_dist.campaign.backend import Backend, Handle, make_backend
+from tdagger_dist.actors.backend import Backend, Handle, make_backend
 from tdagger_dist.campaign.collect import collect_round
 from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, save_config
 from tdagger_dist.campaign.scheduler import Request, Scheduler

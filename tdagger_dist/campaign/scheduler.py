@@ -3,7 +3,7 @@
 At most ``max_in_flight`` requests per collector (DESIGN §4: 2), results handled in completion order
 (``backend.wait``), requests supplied on demand by the phase (``next_request(collector)``: None when it has
 nothing more for that collector, e.g. the budget is full). When a collector dies under a request
-(:class:`~tdagger_dist.campaign.backend.ActorLost`), the first failure of that incarnation waits for the backend
+(:class:`~tdagger_dist.actors.backend.ActorLost`), the first failure of that incarnation waits for the backend
 to restart it and calls ``on_restart(i)`` (the driver reinstalls its incarnation, policy and gate); a collector that
 cannot come back is dropped; the phase's ``on_lost`` decides what happens to the request (:meth:`Scheduler.map`
 runs it again, collection counts the episode as lost). When every collector is gone the phase raises.
@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from tdagger_dist.campaign.backend import ActorLost, Backend, Handle
+from tdagger_dist.actors.backend import ActorLost, Backend, Handle
 
 logger = logging.getLogger(__name__)
 

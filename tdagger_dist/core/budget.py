@@ -14,8 +14,14 @@ order, for an episode that spent ``n >= 1`` expert actions:
    - policy ``drop`` -> ``rejected_budget_full``: all ``n`` wasted (reason ``dropped``); the budget stays
      open, and a later suffix that fits whole is still committed (so B may be filled exactly later, or never).
 
-Invariant: ``spent == retained + wasted`` and ``retained <= budget``. A ledger is rebuilt from stored
-decisions with :meth:`BudgetLedger.from_decisions`, which re-checks every decision's arithmetic.
+Retained actions split by how their suffix was kept: ``retained_truncated`` is the sum of ``retain_steps`` of
+``truncated`` decisions (suffixes cut at the budget edge, whose retained rows never reach the episode's success;
+with policy ``truncate`` at most one per round, with ``drop`` none), ``retained_complete`` the sum over
+``committed`` ones (suffixes kept whole).
+
+Invariants: ``spent == retained + wasted``, ``retained == retained_complete + retained_truncated`` and
+``retained <= budget``. A ledger is rebuilt from stored decisions with :meth:`BudgetLedger.from_decisions`, which
+re-checks every decision's arithmetic and recomputes every total.
 """
 
 from __future__ import annotations
@@ -146,6 +152,7 @@ class BudgetLedger:
             raise ValueError(f"policy={policy!r} must be one of {[p.value for p in BudgetPolicy]}") from None
         self.retained = 0
         self.spent = 0
+        self._retained_truncated = 0
         self.wasted_by_reason: dict[WasteReason, int] = dict.fromkeys(WasteReason, 0)
         # Decisions recorded, by status; duplicates are not recorded, so they are not counted here.
         self.n_by_status: dict[DecisionStatus, int] = {
@@ -158,6 +165,19 @@ class BudgetLedger:
     def wasted(self) -> int:
         """Expert actions spent but not retained, all reasons."""
         return sum(self.wasted_by_reason.values())
+
+    @property
+    def retained_truncated(self) -> int:
+        """Expert actions retained from ``truncated`` decisions (suffixes cut at the budget edge)."""
+        return self._retained_truncated
+
+    @property
+    def retained_complete(self) -> int:
+        """Expert actions retained from ``committed`` decisions (suffixes stored whole).
+
+        Always ``retained - retained_truncated``.
+        """
+        return self.retained - self._retained_truncated
 
     @property
     def remaining(self) -> int:
@@ -204,6 +224,8 @@ class BudgetLedger:
             )
         self._keys.add(decision.episode_key)
         self.retained += decision.retain_steps
+        if decision.status is DecisionStatus.TRUNCATED:
+            self._retained_truncated += decision.retain_steps
         self.spent += decision.n_expert_actions
         if decision.waste_reason is not None:
             self.wasted_by_reason[decision.waste_reason] += decision.wasted
@@ -219,6 +241,7 @@ class BudgetLedger:
         """Return an independent copy."""
         out = BudgetLedger(self.budget, self.policy)
         out.retained, out.spent = self.retained, self.spent
+        out._retained_truncated = self._retained_truncated
         out.wasted_by_reason = dict(self.wasted_by_reason)
         out.n_by_status = dict(self.n_by_status)
         out._keys = set(self._keys)
@@ -236,11 +259,18 @@ class BudgetLedger:
         return ledger
 
     def summary(self) -> dict[str, Any]:
-        """Return the totals as a JSON-ready dict (for logs, metrics and round summaries)."""
+        """Return the totals as a JSON-ready dict (for logs, metrics and round summaries).
+
+        Keys: ``budget``, ``policy``, ``retained`` (= ``retained_complete + retained_truncated``),
+        ``retained_complete``, ``retained_truncated``, ``spent``, ``wasted``, ``remaining``, ``is_full``,
+        ``wasted_by_reason`` and ``n_by_status``.
+        """
         return {
             "budget": self.budget,
             "policy": self.policy.value,
             "retained": self.retained,
+            "retained_complete": self.retained_complete,
+            "retained_truncated": self.retained_truncated,
             "spent": self.spent,
             "wasted": self.wasted,
             "remaining": self.remaining,

@@ -4,8 +4,8 @@ Inputs, all optional (the report shows what exists and says "no data yet" for th
 
     <run_dir>/
       config.yaml            the resolved config tree; only ``name``, ``task`` and ``rounds`` are read
-      phases.jsonl           one JSON object per completed phase, in order (see :func:`read_phases`)
-      threshold_log.jsonl    the threshold server's log (``actors.threshold_server.read_log``)
+      phases.jsonl           one JSON object per completed phase, in order (``storage.run_dir``)
+      threshold_log.jsonl    the threshold server's log
       store/                 the EpisodeStore (opened read-only); score traces of committed corrections
 
 Outputs (overwritten on every call; a plot whose input is missing is removed, so the directory matches the text)::
@@ -37,18 +37,16 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FormatStrFormatter
 
-from tdagger_dist.actors.threshold_server import LOG_NAME, read_log
 from tdagger_dist.core.budget import WasteReason
-from tdagger_dist.core.jsonl import parse_object, read_jsonl
 from tdagger_dist.storage import EpisodeStore
+from tdagger_dist.storage.run_dir import RunDir, read_phases
 
 logger = logging.getLogger(__name__)
 
-REPORT_NAME: Final = "report.md"
-PLOTS_DIR: Final = "plots"
-PHASES_NAME: Final = "phases.jsonl"
-CONFIG_NAME: Final = "config.yaml"
-STORE_DIR: Final = "store"
+PLOTS_DIR: Final = RunDir.PLOTS
+PHASES_NAME: Final = RunDir.PHASES
+LOG_NAME: Final = RunDir.THRESHOLD_LOG
+STORE_DIR: Final = RunDir.STORE
 #: Score traces drawn from the last round, spread evenly over its committed corrections in commit order.
 MAX_SCORE_TRACES: Final = 6
 MISSING: Final = "—"
@@ -59,27 +57,6 @@ _ByRound = dict[int | None, dict[str, dict[str, Any]]]  # round (None: before ro
 
 
 # -------------------------------------------------------------------- inputs
-def read_phases(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """Entries of a ``phases.jsonl`` (empty if absent), in order.
-
-    Each line must be a JSON object with a string ``phase`` and, if present, a ``round`` that is null or an
-    integer >= 0; other keys are passed through. A torn last line (no newline after it and not a valid object:
-    a kill mid-write) is dropped; an invalid earlier line raises ``ValueError`` naming the file and line.
-    """
-    return read_jsonl(path, _phase_entry)
-
-
-def _phase_entry(line: str) -> dict[str, Any]:
-    """Parse one phases line; raise ``ValueError`` saying what is wrong with it."""
-    entry = parse_object(line)
-    if not isinstance(entry.get("phase"), str) or not entry["phase"]:
-        raise ValueError(f"has phase={entry.get('phase')!r}; it must be a non-empty string")
-    rnd = entry.get("round")
-    if rnd is not None and (isinstance(rnd, bool) or not isinstance(rnd, int) or rnd < 0):
-        raise ValueError(f"has round={rnd!r}; it must be null or an integer >= 0")
-    return entry
-
-
 def _by_round(phases: list[dict[str, Any]]) -> _ByRound:
     """Group entries by round; a phase repeated within a round keeps its first entry (what the driver resumes on)."""
     out: _ByRound = {}
@@ -184,11 +161,20 @@ _TABLE_HEAD: Final = (
 
 
 def _round_row(rnd: int, kinds: dict[str, dict[str, Any]]) -> str:
+    """One round's row of the table.
+
+    The ``retained / budget`` cell is e.g. ``"1000 / 1000"``, with ``" (truncated 20)"`` appended when
+    ``ledger.retained_truncated`` (retained expert actions of the suffix cut at the budget edge, whose stored
+    rows never reach success) is > 0, and ``" (truncated —)"`` when the ledger predates that key.
+    """
     gate, collect = kinds.get("gate", {}), kinds.get("collect", {})
     evaluation = kinds.get("evaluate")
     version = kinds.get("finetune", evaluation or {}).get("policy_version")
     ledger = collect.get("ledger") or {}
     retained = f"{_fmt(ledger.get('retained'), 'ledger.retained')} / {_fmt(ledger.get('budget'), 'ledger.budget')}"
+    cut = ledger.get("retained_truncated")
+    if cut is None or _number(cut, "ledger.retained_truncated"):
+        retained += f" (truncated {_fmt(cut, 'ledger.retained_truncated')})"
     cells = [
         str(rnd),
         _fmt(version, "policy_version"),
@@ -431,15 +417,16 @@ def _plot_success(by_round: _ByRound, path: Path) -> bool:
 # -------------------------------------------------------------------- the report
 def write_report(run_dir: str | os.PathLike[str]) -> Path:
     """Build ``run_dir/report.md`` and ``run_dir/plots/*.png`` from the run directory; return the report's path."""
-    run = Path(run_dir)
+    rd = RunDir(run_dir)
+    run = rd.root
     if not run.is_dir():
-        raise ValueError(f"run_dir={str(run)!r} is not a directory")
-    config = _read_config(run / CONFIG_NAME)
-    phases = read_phases(run / PHASES_NAME)
+        raise ValueError(f"run_dir={str(run_dir)!r} is not a directory")
+    config = _read_config(rd.config)
+    phases = read_phases(rd.phases_path)
     by_round = _by_round(phases)
-    log = read_log(run / LOG_NAME)
-    traces = _score_traces(run / STORE_DIR)
-    plots_dir = run / PLOTS_DIR
+    log = rd.read_threshold_log()
+    traces = _score_traces(rd.store)
+    plots_dir = rd.plots
     plots_dir.mkdir(exist_ok=True)
     drawers: dict[str, tuple[Callable[[Path], bool], str]] = {
         "gamma": (lambda p: _plot_gamma(log, p), f"no feedback update in {LOG_NAME}"),
@@ -457,7 +444,7 @@ def write_report(run_dir: str | os.PathLike[str]) -> Path:
         if name == "scores":
             sections += _trace_lines(traces)
     text = "\n".join([*_header(run, config, by_round, log), *_body(by_round, log, phases, sections)]) + "\n"
-    out = run / REPORT_NAME
+    out = rd.report
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, out)

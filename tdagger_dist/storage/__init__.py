@@ -3,9 +3,17 @@
 from tdagger_dist.storage.store import (
     SCHEMA_VERSION,
     CommitResult,
+    EpisodeIdCollisionError,
     EpisodeStore,
     StoreLockedError,
     StoreReadOnlyError,
 )
 
-__all__ = ["SCHEMA_VERSION", "CommitResult", "EpisodeStore", "StoreLockedError", "StoreReadOnlyError"]
+__all__ = [
+    "SCHEMA_VERSION",
+    "CommitResult",
+    "EpisodeIdCollisionError",
+    "EpisodeStore",
+    "StoreLockedError",
+    "StoreReadOnlyError",
+]

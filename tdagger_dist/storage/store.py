@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import copy
 import fcntl
+import hashlib
 import json
 import logging
 import math
@@ -37,6 +38,9 @@ DEFAULT_BUDGETED_SOURCES: Final = ("correction",)
 _INDEX_CHUNK: Final = 4096
 _RECORDS_FILE: Final = "meta/records.jsonl"
 _LOCK_FILE: Final = "writer.lock"
+# Arrays and metadata fields covered by a record's ``data_hash`` (see :func:`episode_data_hash`).
+_HASH_ARRAYS: Final = ("obs", "action", "expert")
+_HASH_DIGITS: Final = 16
 # Record fields copied from (and back into) an ``Episode``'s metadata.
 _EPISODE_FIELDS: Final = (
     "source",
@@ -58,6 +62,15 @@ class StoreReadOnlyError(PermissionError):
 
 class StoreLockedError(RuntimeError):
     """Another process holds the store's single-writer lock."""
+
+
+class EpisodeIdCollisionError(ValueError):
+    """A commit reused an episode id that already names a different episode (in the store or the same batch).
+
+    Raised before anything of the batch is written. Episodes are the same when their ``seed``, ``source``,
+    ``length`` (as committed, before any truncation) and ``data_hash`` (:func:`episode_data_hash`) agree; a
+    record written before ``data_hash`` existed is compared on ``seed``, ``source`` and ``length`` only.
+    """
 
 
 @dataclass(frozen=True)
@@ -134,7 +147,8 @@ class EpisodeStore:
           meta/
             episode_ends  (R,) int64       cumulative end row of each record; fill value -1
             records.jsonl                  one JSON record per line: episode id and metadata, the budget
-                                           decision, n_steps stored, start/end rows
+                                           decision, n_steps stored, start/end rows, ``length`` and
+                                           ``data_hash`` of the episode as committed, ``truncated``
 
     Every commit decision is a record, including rejected ones (a failed suffix, a suffix past a full
     budget): they store no rows (``n_steps == 0``, the end repeats the previous one) but keep the expert
@@ -142,6 +156,19 @@ class EpisodeStore:
     recomputed from the store on open (and checked against the ``expert`` rows actually stored). A correction
     whose suffix is truncated to fill the budget is stored as its policy prefix plus the first
     ``retain_steps`` expert steps; the dropped tail is only counted. Unbudgeted sources are stored whole.
+
+    Record fields beyond the episode metadata: ``length`` and ``n_expert_actions`` describe the episode as
+    committed (``n_steps`` is what was stored, shorter for a truncated one, 0 for a rejected one);
+    ``data_hash`` is :func:`episode_data_hash` of the episode as committed; ``truncated`` is True exactly when
+    the decision is ``truncated`` (its stored rows stop before the end of the episode). ``success`` keeps
+    meaning "the episode as run succeeded": the stored rows reach success only when
+    ``success and not truncated``. A record written before these fields existed has no ``data_hash`` and reads
+    (in memory; the file is never rewritten) with ``truncated`` derived from its status, so False unless the
+    status is ``truncated``.
+
+    An episode id names one episode. Re-committing an identical episode (same ``seed``, ``source``, ``length``
+    and ``data_hash``) is an idempotent ``duplicate``; committing a different episode under an id already
+    recorded, or twice in one batch, raises :class:`EpisodeIdCollisionError` and writes nothing of the batch.
 
     Crash safety (against a killed process; power loss is not claimed: Zarr's ``LocalStore`` does not fsync).
     An append writes the data rows first, then the record lines, then the ``episode_ends`` entries. Zarr's
@@ -312,6 +339,8 @@ class EpisodeStore:
                 logger.warning("repaired a torn tail of %s: dropped %s", self._root, self.repaired)
             else:
                 logger.info("read-only view of %s ignores a torn tail: %s", self._root, self.repaired)
+        for rec in scan.records:  # a record written before the field existed: derive it from the status
+            rec.setdefault("truncated", rec.get("status") == DecisionStatus.TRUNCATED.value)
         self._records = scan.records
         self._records_bytes = scan.records_bytes
         self._stored = [i for i, rec in enumerate(self._records) if rec["n_steps"] > 0]
@@ -337,9 +366,14 @@ class EpisodeStore:
             p.unlink(missing_ok=True)
 
     def _rebuild_ledgers(self) -> dict[int, BudgetLedger]:
-        """Recompute every round's ledger from the records and check it against the stored ``expert`` rows."""
+        """Recompute every round's ledger from the records; check each record's fields and its ``expert`` rows."""
         by_round: dict[int, list[BudgetDecision]] = {}
         for rec in self._records:
+            if rec["truncated"] != (rec["status"] == DecisionStatus.TRUNCATED.value):
+                raise ValueError(
+                    f"record {rec['key']!r} has truncated={rec['truncated']!r} but status={rec['status']!r} "
+                    "(truncated must be true exactly for status 'truncated'); the store is corrupt"
+                )
             if rec["budgeted"]:
                 by_round.setdefault(int(rec["round"]), []).append(BudgetDecision.from_dict(rec["decision"]))
         ledgers: dict[int, BudgetLedger] = {}
@@ -445,9 +479,11 @@ class EpisodeStore:
 
     # ---------------------------------------------------------------- writing
     def add_episode(self, episode: Episode) -> CommitResult:
-        """Store a whole episode of an unbudgeted source (a duplicate id is a no-op reporting ``duplicate``).
+        """Store a whole episode of an unbudgeted source.
 
-        Budgeted sources (``budgeted_sources``, default ``correction``) must go through :meth:`commit`.
+        Budgeted sources (``budgeted_sources``, default ``correction``) must go through :meth:`commit`. An
+        identical recommit is a no-op reporting ``duplicate``; a different episode under a recorded id raises
+        :class:`EpisodeIdCollisionError` (see the class docstring).
         """
         self._check_episode(episode)
         if episode.source in self._budgeted:
@@ -461,8 +497,11 @@ class EpisodeStore:
     def commit_many(self, episodes: Iterable[Episode]) -> list[CommitResult]:
         """Decide and store episodes in order with one write per array (the results are in the same order).
 
-        Each episode is decided as if committed alone and in sequence; all are durable when this returns.
-        Validation errors raise before anything is written.
+        Each episode is decided as if committed alone and in sequence; all are durable when this returns. An
+        identical recommit of a recorded id, or a repeat of an id earlier in the batch by an identical episode,
+        is a ``duplicate`` (nothing recorded). Errors raise before anything of the batch is written: a
+        ``ValueError`` for an invalid episode or a round without a budget, :class:`EpisodeIdCollisionError`
+        for an id that names a different episode in the store or earlier in the batch.
         """
         self._require_writable()
         batch = list(episodes)
@@ -474,25 +513,33 @@ class EpisodeStore:
         return results
 
     def _plan(self, batch: list[Episode]) -> tuple[list[tuple[Episode | None, dict[str, Any]]], list[CommitResult]]:
-        """Decide a batch against scratch ledgers; return what to write and the results."""
+        """Decide a batch against scratch ledgers; return what to write and the results (writes nothing).
+
+        Raises :class:`EpisodeIdCollisionError` when an id already names a different episode, in the store or
+        earlier in the batch.
+        """
         scratch: dict[int, BudgetLedger] = {}
-        seen: set[str] = set()
+        planned: dict[str, dict[str, Any]] = {}  # key -> record planned earlier in this batch
         plans: list[tuple[Episode | None, dict[str, Any]]] = []
         results: list[CommitResult] = []
         start, index, n_stored = self.n_steps, self.n_records, self.n_episodes
         for ep in batch:
             key = ep.episode_id.key
             budgeted = ep.source in self._budgeted
-            if key in self._keys or key in seen:
+            data_hash = episode_data_hash(ep)
+            held = self._records[self._keys[key]] if key in self._keys else planned.get(key)
+            if held is not None:
+                _check_same_episode(ep, data_hash, held, in_batch=key not in self._keys)
                 results.append(
                     CommitResult(key, DecisionStatus.DUPLICATE, budgeted, ep.n_expert_actions, 0, 0, None, 0, None)
                 )
                 continue
-            seen.add(key)
             decision = self._decide(ep, scratch) if budgeted else None
             rows = _rows_to_store(ep, decision)
             n_rows = 0 if rows is None else rows.length
-            plans.append((rows, _record(ep, decision, index=index, start=start, n_steps=n_rows)))
+            rec = _record(ep, decision, index=index, start=start, n_steps=n_rows, data_hash=data_hash)
+            planned[key] = rec
+            plans.append((rows, rec))
             kept = ep.n_expert_actions if decision is None else decision.retain_steps
             results.append(
                 CommitResult(
@@ -706,8 +753,10 @@ def _rows_to_store(ep: Episode, decision: BudgetDecision | None) -> Episode | No
     return ep.truncated(ep.takeover_step + decision.retain_steps)
 
 
-def _record(ep: Episode, decision: BudgetDecision | None, *, index: int, start: int, n_steps: int) -> dict[str, Any]:
-    """Build the JSON record of one decision."""
+def _record(
+    ep: Episode, decision: BudgetDecision | None, *, index: int, start: int, n_steps: int, data_hash: str
+) -> dict[str, Any]:
+    """Build the JSON record of one decision (fields in the :class:`EpisodeStore` docstring)."""
     meta = ep.metadata()
     if meta["threshold"] is not None:
         meta["threshold"] = float(meta["threshold"])
@@ -718,13 +767,73 @@ def _record(ep: Episode, decision: BudgetDecision | None, *, index: int, start: 
         **meta,
         "length": ep.length,
         "n_expert_actions": ep.n_expert_actions,
+        "data_hash": data_hash,
         "budgeted": decision is not None,
         "status": DecisionStatus.COMMITTED.value if decision is None else decision.status.value,
+        "truncated": decision is not None and decision.status is DecisionStatus.TRUNCATED,
         "decision": None if decision is None else decision.to_dict(),
         "start": start,
         "end": start + n_steps,
         "n_steps": n_steps,
     }
+
+
+def episode_data_hash(episode: Episode) -> str:
+    """Return the content hash a record stores as ``data_hash``: 16 hex digits of a sha256.
+
+    The sha256 is fed, in order: for each of ``obs``, ``action`` and ``expert``, the key, the shape (``str`` of
+    the tuple) and the C-order little-endian bytes of the array; then the JSON (sorted keys, no spaces) of
+    ``{"length", "seed", "source", "takeover_step"}``. Other metadata (``success``, ``threshold``, ...) is not
+    hashed. Hash the episode as committed, before any truncation.
+    """
+    h = hashlib.sha256()
+    for key in _HASH_ARRAYS:
+        arr = np.ascontiguousarray(getattr(episode, key))
+        arr = arr.astype(arr.dtype.newbyteorder("<"), copy=False)
+        h.update(key.encode())
+        h.update(str(tuple(arr.shape)).encode())
+        h.update(arr.tobytes())
+    meta = {
+        "length": episode.length,
+        "seed": int(episode.seed),
+        "source": episode.source,
+        "takeover_step": None if episode.takeover_step is None else int(episode.takeover_step),
+    }
+    h.update(json.dumps(meta, sort_keys=True, separators=(",", ":")).encode())
+    return h.hexdigest()[:_HASH_DIGITS]
+
+
+def _identity(seed: Any, source: Any, length: Any, data_hash: Any) -> str:
+    """``"seed=3 source='correction' length=12 data_hash='0123456789abcdef'"`` for collision messages."""
+    return f"seed={seed!r} source={source!r} length={length!r} data_hash={data_hash!r}"
+
+
+def _check_same_episode(ep: Episode, data_hash: str, held: dict[str, Any], *, in_batch: bool) -> None:
+    """Raise :class:`EpisodeIdCollisionError` unless ``ep`` is the episode of record ``held`` (same id).
+
+    Same: equal ``seed``, ``source``, ``length`` and ``data_hash``; ``data_hash`` is skipped when ``held``
+    predates it (has none).
+    """
+    new = {"seed": int(ep.seed), "source": ep.source, "length": ep.length, "data_hash": data_hash}
+    old = {name: held.get(name) for name in new}
+    compared = [name for name in new if not (name == "data_hash" and old[name] is None)]
+    differ = [name for name in compared if old[name] != new[name]]
+    if not differ:
+        return
+    key = ep.episode_id.key
+    where = (
+        "is used twice in this batch by different episodes"
+        if in_batch
+        else f"already names a different episode in the store (record {held['index']})"
+    )
+    first = "first" if in_batch else "stored"
+    second = "second" if in_batch else "new"
+    note = "" if old["data_hash"] is not None else " (a record without data_hash: seed/source/length compared)"
+    raise EpisodeIdCollisionError(
+        f"episode id {key!r} {where}: {first} {_identity(**old)}{note}; {second} {_identity(**new)}; they differ "
+        f"in {differ}. An id must name one episode (only an identical recommit is a no-op duplicate); nothing of "
+        "this batch was written"
+    )
 
 
 def _episode_from(rec: dict[str, Any], arrays: dict[str, Any]) -> Episode:

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 
 from tdagger_dist.core.budget import (
@@ -29,6 +30,66 @@ def test_truncate_fills_budget_exactly():
     assert led.spent == 20 and led.wasted == 10
     assert led.wasted_by_reason == {W.FAILED: 6, W.BUDGET_FULL: 2, W.TRUNCATED_TAIL: 2, W.DROPPED: 0}
     assert led.spent == led.retained + led.wasted
+    assert (led.retained_complete, led.retained_truncated) == (4 + 3, 3)  # e3's cut suffix
+
+
+def test_retained_splits_into_complete_and_truncated():
+    led = BudgetLedger(10)
+    assert (led.retained_complete, led.retained_truncated) == (0, 0)
+    led.decide("a", 6, True)  # committed 6
+    led.decide("f", 9, False)  # failed: nothing retained
+    assert (led.retained, led.retained_complete, led.retained_truncated) == (6, 6, 0)
+    led.decide("b", 7, True)  # 4 fit: truncated
+    led.decide("c", 1, True)  # full
+    assert (led.retained, led.retained_complete, led.retained_truncated) == (10, 6, 4)
+    summary = led.summary()
+    assert (summary["retained"], summary["retained_complete"], summary["retained_truncated"]) == (10, 6, 4)
+    assert set(summary) == {
+        "budget",
+        "policy",
+        "retained",
+        "retained_complete",
+        "retained_truncated",
+        "spent",
+        "wasted",
+        "remaining",
+        "is_full",
+        "wasted_by_reason",
+        "n_by_status",
+    }
+    copy = led.copy()
+    assert (copy.retained_complete, copy.retained_truncated) == (6, 4)
+    # drop never truncates: everything retained is complete
+    drop = BudgetLedger(10, "drop")
+    for key, n in [("a", 6), ("b", 7), ("c", 4)]:
+        drop.decide(key, n, True)
+    assert (drop.retained, drop.retained_complete, drop.retained_truncated) == (10, 10, 0)
+
+
+def test_from_decisions_recomputes_the_retained_split():
+    led = BudgetLedger(12)
+    sizes = [(5, True), (3, False), (4, True), (6, True), (2, True)]  # 5 + 4 committed, 3 of 6 truncated, full
+    decisions = [led.decide(f"e{i}", n, ok) for i, (n, ok) in enumerate(sizes)]
+    rebuilt = BudgetLedger.from_decisions(12, "truncate", [BudgetDecision.from_dict(d.to_dict()) for d in decisions])
+    assert (rebuilt.retained, rebuilt.retained_complete, rebuilt.retained_truncated) == (12, 9, 3)
+    assert rebuilt == led
+
+
+@pytest.mark.parametrize("policy", ["truncate", "drop"])
+def test_retained_split_invariants_over_random_streams(policy):
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        led = BudgetLedger(int(rng.integers(0, 40)), policy)
+        for i in range(int(rng.integers(0, 15))):
+            led.decide(f"t{trial}e{i}", int(rng.integers(1, 12)), bool(rng.random() < 0.8))
+            assert led.retained == led.retained_complete + led.retained_truncated
+            assert led.spent == led.retained + led.wasted and led.retained <= led.budget
+            if led.retained_truncated:  # a truncated suffix always leaves a wasted tail
+                assert led.wasted_by_reason[W.TRUNCATED_TAIL] > 0
+            assert led.n_by_status[S.TRUNCATED] <= 1  # the budget is full right after a truncation
+            assert (led.retained_truncated > 0) == (led.n_by_status[S.TRUNCATED] == 1)
+        if policy == "drop":
+            assert led.retained_truncated == 0
 
 
 def test_drop_keeps_accepting_suffixes_that_fit():

@@ -144,7 +144,8 @@ def test_table_has_the_numbers_of_each_round(report_text):
     r0 = _row(text, "0")
     gamma0 = 2.0 * np.exp(-0.05 * 4)  # cues of round 0 sum to +4
     assert r0[:6] == ["0", "1", "2", f"{gamma0:.4g}", "6", "6"]
-    assert r0[6:] == ["100 / 100", "130", "30 (failed 20, truncated_tail 10)", "100.0%", "70.0%"]
+    # 20 of round 0's 100 retained actions are the cut suffix of e5 (30 spent: the first 20 retained).
+    assert r0[6:] == ["100 / 100 (truncated 20)", "130", "30 (failed 20, truncated_tail 10)", "100.0%", "70.0%"]
     r1 = _row(text, "1")
     gamma1 = 1.5 * np.exp(-0.05 * -1)  # cues of round 1 sum to -1
     assert r1 == [
@@ -267,6 +268,18 @@ def test_incomplete_round_shows_what_exists(template, tmp_path):
     assert "- rounds completed (evaluated): 1 of 2" in text
     assert (run_dir / "plots" / "budget.png").read_bytes()[:8] == PNG_MAGIC
     assert text.count("_No data yet_") == 2  # gamma and scores: no log, no store
+
+
+def test_a_ledger_older_than_retained_truncated_shows_a_dash(template, tmp_path):
+    run_dir = _phases_only(template, tmp_path)
+    phases = read_phases(run_dir / PHASES_NAME)
+    for phase in phases:
+        if phase["phase"] == "collect":
+            del phase["ledger"]["retained_truncated"], phase["ledger"]["retained_complete"]
+    (run_dir / PHASES_NAME).write_text("".join(json.dumps(p) + "\n" for p in phases))
+    text = write_report(run_dir).read_text()
+    assert _row(text, "0")[6] == "100 / 100 (truncated —)"
+    assert _row(text, "1")[6] == "100 / 100 (truncated —)"
 
 
 def test_empty_run_dir_and_bad_arguments(tmp_path):

@@ -1,5 +1,8 @@
+import dataclasses
+import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +14,8 @@ from storage_helpers import ACT_DIM, OBS_DIM, STATE_DIM, make_episode, stored_fo
 
 from tdagger_dist.core.budget import DecisionStatus, WasteReason
 from tdagger_dist.core.episode import DATA_KEYS
-from tdagger_dist.storage import EpisodeStore, StoreLockedError, StoreReadOnlyError
+from tdagger_dist.storage import EpisodeIdCollisionError, EpisodeStore, StoreLockedError, StoreReadOnlyError
+from tdagger_dist.storage.store import episode_data_hash
 
 S = DecisionStatus
 
@@ -138,6 +142,171 @@ def test_duplicate_commit_is_a_no_op_across_reopen(tmp_path):
     assert again.commit(ep).status is S.DUPLICATE
     assert again.commit_many([make_episode(5), make_episode(5)])[1].status is S.DUPLICATE  # within a batch
     assert _state(again)[0] == state[0] + 1
+
+
+def _ident(ep):
+    return f"seed={ep.seed} source={ep.source!r} length={ep.length} data_hash={episode_data_hash(ep)!r}"
+
+
+def test_episode_data_hash_follows_its_documented_rule():
+    ep = make_episode(0)
+    h = hashlib.sha256()
+    for key in ("obs", "action", "expert"):
+        arr = getattr(ep, key)
+        h.update(key.encode() + str(arr.shape).encode() + arr.astype(arr.dtype.newbyteorder("<")).tobytes())
+    h.update(f'{{"length":12,"seed":{ep.seed},"source":"correction","takeover_step":4}}'.encode())
+    assert episode_data_hash(ep) == h.hexdigest()[:16]
+    assert episode_data_hash(dataclasses.replace(ep, success=False, threshold=2.0)) == episode_data_hash(ep)
+    assert episode_data_hash(make_episode(0, marker=9.0)) != episode_data_hash(ep)
+
+
+def _colliders():
+    """(stored episode, a different episode with its id, the differing fields) -- the first two of each pair."""
+    ep = make_episode(0)
+    other_seed = dataclasses.replace(ep, seed=ep.seed + 1)  # same arrays, other seed
+    other_data = make_episode(0, marker=9.0)  # same seed, action[:, 0] = 9 instead of 0
+    other_length = make_episode(0, length=13)  # its rng draws differ too: another seed and other data
+    assert other_data.seed == ep.seed and other_length.seed != ep.seed
+    return [
+        (other_seed, ["seed", "data_hash"]),
+        (other_data, ["data_hash"]),
+        (other_length, ["seed", "length", "data_hash"]),
+    ]
+
+
+@pytest.mark.parametrize("index", range(3), ids=["other-seed", "other-data", "other-length"])
+def test_colliding_id_raises_naming_both_episodes_and_writes_nothing(tmp_path, index):
+    store = _create(tmp_path)
+    store.set_round_budget(0, 100)
+    ep = make_episode(0)
+    store.commit(ep)
+    store.add_episode(make_episode(1, source="id_demo"))
+    state, records, files = _state(store), store.records(), _snapshot(tmp_path / "store")
+    other, differ = _colliders()[index]
+    message = (
+        f"episode id 'camp/r0/a1/i0/e0' already names a different episode in the store (record 0): "
+        f"stored {_ident(ep)}; new {_ident(other)}; they differ in {differ}. An id must name one episode "
+        "(only an identical recommit is a no-op duplicate); nothing of this batch was written"
+    )
+    with pytest.raises(EpisodeIdCollisionError) as err:
+        store.commit(other)
+    assert str(err.value) == message
+    assert isinstance(err.value, ValueError)
+    with pytest.raises(EpisodeIdCollisionError, match=re.escape(message)):
+        store.commit_many([make_episode(2), other])  # the new, valid e2 is not written either
+    assert _state(store) == state and store.records() == records
+    assert _snapshot(tmp_path / "store") == files
+    assert "camp/r0/a1/i0/e2" not in store
+    assert store.commit(ep).status is S.DUPLICATE  # the identical recommit is still a no-op
+    assert _snapshot(tmp_path / "store") == files
+    store.close()
+    again = EpisodeStore.open(tmp_path / "store", mode="a")
+    assert _state(again) == state and again.records() == records
+    with pytest.raises(EpisodeIdCollisionError, match=re.escape(message)):  # data_hash survives reopen
+        again.commit(other)
+    assert again.commit(ep).status is S.DUPLICATE
+
+
+def test_colliding_demo_id_raises_through_add_episode(tmp_path):
+    """The bug this guards: a second demo set reusing ids was reported ``duplicate`` and silently dropped."""
+    store = _create(tmp_path)
+    demo = make_episode(3, source="id_demo")
+    store.add_episode(demo)
+    files = _snapshot(tmp_path / "store")
+    other = make_episode(3, source="id_demo", marker=-1.0)
+    with pytest.raises(EpisodeIdCollisionError, match=r"'camp/r0/a1/i0/e3' already names a different episode"):
+        store.add_episode(other)
+    assert _snapshot(tmp_path / "store") == files
+    assert store.add_episode(demo).status is S.DUPLICATE
+
+
+def test_collision_within_one_batch_raises_and_writes_nothing(tmp_path):
+    store = _create(tmp_path)
+    store.set_round_budget(0, 100)
+    store.commit(make_episode(0))
+    state, files = _state(store), _snapshot(tmp_path / "store")
+    first, second = make_episode(5), make_episode(5, marker=9.0)
+    message = (
+        f"episode id 'camp/r0/a1/i0/e5' is used twice in this batch by different episodes: first {_ident(first)}; "
+        f"second {_ident(second)}; they differ in ['data_hash']."
+    )
+    with pytest.raises(EpisodeIdCollisionError, match=re.escape(message)):
+        store.commit_many([make_episode(4), first, make_episode(6), second])
+    assert _state(store) == state and _snapshot(tmp_path / "store") == files
+    results = store.commit_many([make_episode(4), first, first])  # identical twice: the second is a duplicate
+    assert [r.status for r in results] == [S.COMMITTED, S.COMMITTED, S.DUPLICATE]
+    assert store.n_records == state[0] + 2
+
+
+def _strip_new_fields(root: Path) -> None:
+    """Rewrite records.jsonl as a store older than ``data_hash`` and ``truncated`` wrote it."""
+    path = root / "meta" / "records.jsonl"
+    recs = [json.loads(line) for line in path.read_text().splitlines()]
+    for rec in recs:
+        del rec["data_hash"], rec["truncated"]
+    path.write_text("".join(json.dumps(rec) + "\n" for rec in recs))
+
+
+def test_records_without_data_hash_compare_seed_source_length(tmp_path):
+    store = _create(tmp_path)
+    store.set_round_budget(0, 10)
+    ep = make_episode(0)  # 8 expert actions: committed
+    store.commit(ep)
+    store.commit(make_episode(1))  # 8 more: 2 retained, truncated
+    store.close()
+    _strip_new_fields(tmp_path / "store")
+    old = EpisodeStore.open(tmp_path / "store", mode="a")
+    assert [r["truncated"] for r in old.records()] == [False, True]  # derived from the status
+    assert old.commit(make_episode(0, marker=9.0)).status is S.DUPLICATE  # data not comparable: same seed etc.
+    other = dataclasses.replace(ep, seed=ep.seed + 1)
+    message = (
+        f"(record 0): stored seed={ep.seed} source='correction' length=12 data_hash=None (a record without "
+        f"data_hash: seed/source/length compared); new {_ident(other)}; they differ in ['seed']."
+    )
+    with pytest.raises(EpisodeIdCollisionError, match=re.escape(message)):
+        old.commit(other)
+    led = old.ledger(0)
+    assert (led.retained, led.retained_complete, led.retained_truncated) == (10, 8, 2)
+
+
+def test_truncated_suffix_is_recorded_truncated(tmp_path):
+    store = _create(tmp_path)
+    store.set_round_budget(0, 10, "truncate")
+    store.add_episode(make_episode(9, source="id_demo"))
+    # expert actions 4, 3, 5, 2 against B = 10: committed 4, committed 3, truncated to 3 (2 wasted), full
+    r = [store.commit(make_episode(i, length=4 + n, takeover_step=4)) for i, n in enumerate([4, 3, 5, 2])]
+    assert [x.status for x in r] == [S.COMMITTED, S.COMMITTED, S.TRUNCATED, S.REJECTED_BUDGET_FULL]
+    recs = store.records()
+    assert [rec["truncated"] for rec in recs] == [False, False, False, True, False]
+    assert [rec["success"] for rec in recs] == [True] * 5  # the episodes as run all succeeded
+    cut = recs[3]
+    assert (cut["length"], cut["n_steps"], cut["n_expert_actions"]) == (9, 7, 5)  # length as committed
+    assert cut["success"] is True and (cut["success"] and not cut["truncated"]) is False  # stored rows fall short
+    assert all(rec["success"] and not rec["truncated"] for rec in recs[:3])
+    assert [rec["data_hash"] for rec in recs] == [
+        episode_data_hash(e)
+        for e in [make_episode(9, source="id_demo")]
+        + [make_episode(i, length=4 + n, takeover_step=4) for i, n in enumerate([4, 3, 5, 2])]
+    ]  # of the episodes as committed, before truncation
+    led = store.ledger(0)
+    assert (led.retained, led.retained_complete, led.retained_truncated) == (10, 7, 3)
+    summary = led.summary()
+    assert (summary["retained"], summary["retained_complete"], summary["retained_truncated"]) == (10, 7, 3)
+    store.close()
+    again = EpisodeStore.open(tmp_path / "store")
+    assert again.records() == recs
+    assert again.ledger(0).summary() == summary  # recomputed from the records
+
+
+def test_inconsistent_truncated_field_is_corruption(tmp_path):
+    store = _create(tmp_path)
+    store.set_round_budget(0, 100)
+    store.commit(make_episode(0))
+    store.close()
+    path = tmp_path / "store" / "meta" / "records.jsonl"
+    path.write_text(path.read_text().replace('"truncated": false', '"truncated": true'))
+    with pytest.raises(ValueError, match="'camp/r0/a1/i0/e0' has truncated=True but status='committed'"):
+        EpisodeStore.open(tmp_path / "store")
 
 
 def test_truncate_policy_through_store(tmp_path):
