@@ -2,10 +2,10 @@
 
     .venv/bin/python benchmarks/bench_collection.py [--task PickCube-Goal] [--budget 400] [--out DIR]
 
-Prints env steps/s of (a) raw stepping with random actions in this process, (b) the same collection loop without
-Ray (Collector, ThresholdServer, StoreWriter in this process: what the policy, gate, oracle and store cost on top of
-the simulator), (c) one collector, (d) two collectors (untrained policy, gate at the median score so takeovers
-vary), the 2-vs-1 ratio (target >= 1.7), collection vs raw (target >= 0.7), and Ray overhead per episode (the
+Prints env steps/s of (a) raw stepping with random actions in this process, (b) the same collection on the local
+backend (Collector, ThresholdServer, StoreWriter in this process: what the policy, gate, oracle and store cost on top
+of the simulator), (c) one Ray collector, (d) two Ray collectors (untrained policy, gate at the median score so
+takeovers vary), the 2-vs-1 ratio (target >= 1.7), collection vs raw (target >= 0.7), and Ray overhead per episode (the
 collectors' wall time not spent inside ``run_episode``). Measure on a
 quiet machine: another busy process on this 2-core box halves everything. Not run in CI.
 """
@@ -21,11 +21,10 @@ import numpy as np
 import ray
 import torch
 
-from tdagger_dist.actors.collector import Collector
-from tdagger_dist.actors.factory import collector_actor, server_name, store_writer_actor, threshold_server_actor
-from tdagger_dist.actors.store_writer import StoreWriter
-from tdagger_dist.actors.threshold_server import ThresholdServer
-from tdagger_dist.campaign.collect import collect_distributed
+from tdagger_dist.actors.backend import LocalBackend
+from tdagger_dist.actors.ray_backend import RayBackend
+from tdagger_dist.campaign.collect import collect_round
+from tdagger_dist.campaign.scheduler import Scheduler
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, make_policy, weights_to_numpy
 from tdagger_dist.sim import get_task
@@ -48,43 +47,28 @@ def raw_steps_per_s(task: str, steps: int) -> float:
     return rate
 
 
-def in_process_rate(task, budget, policy_msg, gate_state, gamma, dims, root: Path) -> tuple[float, int]:
-    """The same Collector, ThresholdServer and StoreWriter called in a plain loop: collection without Ray."""
-    server = ThresholdServer(root / "local_run", beta=0.05)
-    server.reset(task, gamma, round=0)
-    writer = StoreWriter(root / "local_store", dims=dims)
-    writer.set_round_budget(0, budget, "truncate")
-    kw = {"task": task, "condition": "ood", "incarnation": 0, "campaign_id": "bench", "campaign_seed": 0}
-    collector = Collector(actor_id=0, threshold_client=server, **kw)
-    collector.set_policy(*policy_msg)
-    collector.set_gate(gate_state)
-    t0, steps, seq = time.perf_counter(), 0, 0
-    while not writer.ledger(0)["is_full"]:
-        result = collector.run_episode(0, seq)
-        steps, seq = steps + result.env_steps, seq + 1
-        if result.episode.takeover_step is not None:
-            writer.commit([result.episode])
-    rate = steps / (time.perf_counter() - t0)
-    writer.close()
-    return rate, seq
+def collection_rate(backend, n, task, budget, policy_msg, gate_state, gamma, dims, root: Path):
+    """Collection of one round through the campaign's scheduler on ``backend`` with ``n`` collectors.
 
-
-def collection_rate(task, n, budget, policy_msg, gate_state, gamma, dims, root: Path) -> tuple[float, float]:
-    server = threshold_server_actor(str(root / f"run{n}"), beta=0.05)
-    writer = store_writer_actor(str(root / f"store{n}"), dims=dims)
-    ray.get([server.reset.remote(task, gamma, round=0), writer.set_round_budget.remote(0, budget, "truncate")])
+    Returns (env steps/s, overhead per episode, episodes). The overhead is the collectors' wall time not spent inside
+    ``run_episode`` (scheduling, serialisation, driver and writer calls); in-process it is the driver's commits.
+    """
+    tag = f"{backend.name}{n}"
+    server = backend.threshold_server(str(root / f"run_{tag}"), beta=0.05)
+    writer = backend.store_writer(str(root / f"store_{tag}"), dims=dims)
+    server.call("reset", task, gamma, round=0)
+    writer.call("set_round_budget", 0, budget, "truncate")
     kw = {"task": task, "condition": "ood", "incarnation": 0, "campaign_id": "bench", "campaign_seed": 0}
-    collectors = [collector_actor(server_name(str(root / f"run{n}")), actor_id=i, **kw) for i in range(n)]
-    ray.get(
-        [c.set_policy.remote(*policy_msg) for c in collectors] + [c.set_gate.remote(gate_state) for c in collectors]
-    )
-    ray.get([c.ready.remote() for c in collectors])
-    t0 = time.perf_counter()
-    stats = collect_distributed(collectors, writer, round=0)
-    wall = time.perf_counter() - t0
+    collectors = [backend.collector(server, max_restarts=0, num_cpus=1, actor_id=i, **kw) for i in range(n)]
     for c in collectors:
-        ray.kill(c)
-    # Ray overhead: collector time not spent inside run_episode (scheduling, serialisation, driver and writer calls)
+        c.call("set_policy", *policy_msg)
+        c.call("set_gate", gate_state)
+        c.call("ready")
+    t0 = time.perf_counter()
+    stats = collect_round(Scheduler(backend, collectors), writer, round=0)
+    wall = time.perf_counter() - t0
+    writer.call("close")
+    backend.stop([*collectors, writer, server])
     overhead = (n * wall - stats.collector_seconds) / stats.episodes
     return stats.env_steps / wall, overhead, stats.episodes
 
@@ -109,10 +93,11 @@ def main() -> None:
     gamma = float(np.median(gate.score_batch(runner.bridge(obs))))
     msg = (0, weights_to_numpy(policy), config.model_dump(mode="json"), normalizer.state_dict())
     raw = raw_steps_per_s(args.task, args.raw_steps)
-    local, n0 = in_process_rate(args.task, args.budget, msg, gate.state_dict(), gamma, dims, root)
+    setting = (args.task, args.budget, msg, gate.state_dict(), gamma, dims, root)
+    local, _, n0 = collection_rate(LocalBackend(), 1, *setting)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    one, over_1, n1 = collection_rate(args.task, 1, args.budget, msg, gate.state_dict(), gamma, dims, root)
-    two, over_2, n2 = collection_rate(args.task, 2, args.budget, msg, gate.state_dict(), gamma, dims, root)
+    one, over_1, n1 = collection_rate(RayBackend(), 1, *setting)
+    two, over_2, n2 = collection_rate(RayBackend(), 2, *setting)
     ray.shutdown()
     print(f"raw ManiSkill stepping, random actions (1 process): {raw:7.0f} env steps/s")
     print(

@@ -1,4 +1,8 @@
-"""The pure packages must not pull in ray (and core not torch or mani_skill): checked in a fresh interpreter."""
+"""The pure packages must not pull in ray (and core not torch or mani_skill): checked in a fresh interpreter.
+
+The static contract is ``lint-imports`` (pyproject.toml); this checks what really gets imported at run time,
+including the campaign driver and the local backend, which must work without Ray.
+"""
 
 import subprocess
 import sys
@@ -31,15 +35,18 @@ print(",".join(bad))
         (
             [
                 "tdagger_dist.learner",
+                "tdagger_dist.rollouts",
+                "tdagger_dist.rollouts.gate",
                 "tdagger_dist.evaluation",
-                "tdagger_dist.evaluation.gated",
                 "tdagger_dist.evaluation.report",
             ],
             ["ray"],
         ),
         (
             [
-                "tdagger_dist.campaign.sequential",
+                "tdagger_dist.campaign.driver",
+                "tdagger_dist.campaign.scheduler",
+                "tdagger_dist.actors.backend",
                 "tdagger_dist.actors.collector",
                 "tdagger_dist.actors.threshold_server",
                 "tdagger_dist.actors.learner",

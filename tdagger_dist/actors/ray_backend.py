@@ -18,6 +18,7 @@ from typing import Any
 
 import ray
 
+from tdagger_dist.actors.backend import ActorLost, Backend, Handle
 from tdagger_dist.actors.factory import (
     collector_actor,
     learner_actor,
@@ -26,7 +27,6 @@ from tdagger_dist.actors.factory import (
     store_writer_actor,
     threshold_server_actor,
 )
-from tdagger_dist.actors.backend import ActorLost, Backend, Handle
 
 logger = logging.getLogger(__name__)
 

@@ -9,9 +9,9 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
+from tdagger_dist.actors.backend import LocalBackend  # noqa: E402
 from tdagger_dist.actors.ray_backend import RayBackend  # noqa: E402
 from tdagger_dist.actors.threshold_server import read_log, replay  # noqa: E402
-from tdagger_dist.actors.backend import LocalBackend  # noqa: E402
 from tdagger_dist.campaign.collect import collect_round  # noqa: E402
 from tdagger_dist.campaign.scheduler import Scheduler  # noqa: E402
 from tdagger_dist.core import BridgePCA  # noqa: E402

@@ -1,0 +1,197 @@
+"""The one scheduler: bounded in-flight requests, completion order, restarts, budgeted collection; no sim, no Ray.
+
+A deferred test backend runs a call only when the scheduler waits for it, picking a pending call at random (seeded),
+so completion order differs from submission order, as it does under Ray.
+"""
+
+import random
+from types import SimpleNamespace
+
+import pytest
+
+from tdagger_dist.actors.backend import ActorLost, Backend, Handle, LocalBackend
+from tdagger_dist.campaign.collect import collect_round
+from tdagger_dist.campaign.scheduler import Request, Scheduler
+
+
+class _Ref:
+    def __init__(self, handle, method, args, kwargs):
+        self.handle, self.method, self.args, self.kwargs = handle, method, args, kwargs
+        self.done, self.value, self.error = False, None, None
+
+
+class DeferredBackend(Backend):
+    """Calls run when waited for, in a seeded random order; tracks how many are pending per actor."""
+
+    name = "deferred"
+
+    def __init__(self, restartable=True, seed=0):
+        self.rng = random.Random(seed)
+        self.pending: list[_Ref] = []
+        self.max_pending: dict[str, int] = {}
+        self.restartable = restartable
+
+    def threshold_server(self, run_dir, *, beta):  # pragma: no cover - not used here
+        raise NotImplementedError
+
+    collector = store_writer = learner = logger = threshold_server
+
+    def submit(self, handle, method, args, kwargs):
+        ref = _Ref(handle, method, args, kwargs)
+        self.pending.append(ref)
+        n = sum(1 for r in self.pending if r.handle is handle)
+        self.max_pending[handle.label] = max(self.max_pending.get(handle.label, 0), n)
+        return ref
+
+    def wait(self, refs):
+        ref = self.rng.choice([r for r in self.pending if r in refs])
+        self.pending.remove(ref)
+        try:
+            ref.value = getattr(ref.handle.target, ref.method)(*ref.args, **ref.kwargs)
+        except Exception as err:
+            ref.error = err
+        ref.done = True
+        return ref
+
+    def get(self, ref):
+        if not ref.done:
+            self.pending.remove(ref)
+            self.wait([ref])
+        if ref.error is not None:
+            raise ref.error
+        return ref.value
+
+    def wait_restarted(self, handle, timeout_s=300.0):
+        handle.target.dead = False
+        return self.restartable
+
+
+class Echo:
+    """A collector stand-in: ``work(x)`` returns (x, who); dies (ActorLost) at its calls numbered in ``die_on``.
+
+    Once dead, every call raises until the backend restarts it (``wait_restarted`` clears ``dead``).
+    """
+
+    def __init__(self, name, die_on=()):
+        self.name, self.die_on, self.dead, self.calls = name, set(die_on), False, 0
+
+    def work(self, x):
+        self.calls += 1
+        if self.dead or self.calls in self.die_on:
+            self.dead = True
+            raise ActorLost(f"{self.name} died on {x}")
+        return x, self.name
+
+
+def _collectors(backend, *die_on):
+    return [Handle(backend, Echo(f"c{i}", d), f"c{i}") for i, d in enumerate(die_on)]
+
+
+def test_map_keeps_request_order_under_completion_order_and_bounds_in_flight():
+    backend = DeferredBackend()
+    collectors = _collectors(backend, (), ())
+    done = []
+    out = Scheduler(backend, collectors, max_in_flight=2).map([Request("work", (k,)) for k in range(9)], done.append)
+    assert [x for x, _ in out] == list(range(9))  # request order
+    assert [x for x, _ in done] != list(range(9))  # ... although they finished in another order
+    assert backend.max_pending == {"c0": 2, "c1": 2}
+    assert {who for _, who in out} == {"c0", "c1"}
+
+
+def test_a_request_lost_with_its_collector_runs_again_after_one_restart():
+    backend = DeferredBackend()
+    collectors = _collectors(backend, (2,), ())
+    restarts = []
+    sched = Scheduler(backend, collectors, max_in_flight=2, on_restart=restarts.append)
+    out = sched.map([Request("work", (k,)) for k in range(8)])
+    assert [x for x, _ in out] == list(range(8))  # nothing missing, nothing twice
+    assert restarts == [0]  # one death, one restart (later failures of the dead incarnation restart nothing)
+    assert sched.alive == {0, 1}
+
+
+def test_a_collector_that_cannot_restart_is_dropped_and_the_rest_finish():
+    backend = DeferredBackend(restartable=False)
+    collectors = _collectors(backend, (2,), ())
+    sched = Scheduler(backend, collectors, max_in_flight=1)
+    out = sched.map([Request("work", (k,)) for k in range(6)])
+    assert [x for x, _ in out] == list(range(6)) and sched.alive == {1}
+    assert {who for x, who in out if x >= 2} == {"c1"}
+
+
+def test_every_collector_dead_raises():
+    backend = DeferredBackend(restartable=False)
+    collectors = _collectors(backend, (1,))
+    with pytest.raises(RuntimeError, match="every collector died"):
+        Scheduler(backend, collectors, max_in_flight=1).map([Request("work", (k,)) for k in range(3)])
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError, match="max_in_flight=3"):
+        Scheduler(LocalBackend(), _collectors(LocalBackend(), ()), max_in_flight=3)
+    with pytest.raises(ValueError, match="at least one collector"):
+        Scheduler(LocalBackend(), [])
+
+
+# ------------------------------------------------------------------------------------------- collection
+class FakeWriter:
+    """Budget of ``budget`` expert actions; every takeover episode brings 4."""
+
+    def __init__(self, budget):
+        self.budget, self.retained, self.commits = budget, 0, []
+
+    def ledger(self, round):
+        return {"retained": self.retained, "is_full": self.retained >= self.budget}
+
+    def commit(self, episodes):
+        for ep in episodes:
+            self.commits.append(ep.seq)
+            self.retained = min(self.budget, self.retained + 4)
+        return [{}] * len(episodes)
+
+
+class FakeCollector:
+    """Every episode takes over, unless the server closed the round (then it does not run)."""
+
+    def __init__(self, server):
+        self.server, self.seqs = server, []
+
+    def run_episode(self, round, seq):
+        if server_closed(self.server):
+            return SimpleNamespace(episode=None)
+        self.seqs.append(seq)
+        return SimpleNamespace(episode=SimpleNamespace(seq=seq, takeover_step=3), env_steps=10, seconds=0.0)
+
+
+def server_closed(server):
+    return server["closed"]
+
+
+def test_collection_stops_at_the_budget_closes_the_round_once_and_continues_seqs():
+    backend = LocalBackend()
+    server = {"closed": False}
+    collectors = [Handle(backend, FakeCollector(server), f"c{i}") for i in range(2)]
+    writer = Handle(backend, FakeWriter(budget=10), "writer")
+    closes = []
+
+    def close():
+        closes.append(1)
+        server["closed"] = True
+
+    stats = collect_round(Scheduler(backend, collectors), writer, round=0, start_seq=[5, 0], on_full=close)
+    assert closes == [1] and writer.target.retained == 10
+    assert collectors[0].target.seqs[:2] == [5, 6] and collectors[1].target.seqs[:2] == [0, 1]
+    # Local calls run at submission. Two per collector first (c0: 5, 6; c1: 0, 1); handling 5 and 6 (4 and 8
+    # retained) tops c0 up with 7 and 8; handling c1's 0 fills the budget (12 -> 10): the round closes and nothing more
+    # is submitted; 1, 7 and 8 had already run (late in-flight episodes, waste for a real writer).
+    assert writer.target.commits == [5, 6, 0, 1, 7, 8]
+    assert stats.episodes == 6 and stats.takeovers == 6 and stats.skipped == 0
+    assert stats.next_seq == [9, 2]
+
+
+def test_collection_that_cannot_fill_the_budget_raises():
+    backend = LocalBackend()
+    server = {"closed": False}
+    collectors = [Handle(backend, FakeCollector(server), "c0")]
+    writer = Handle(backend, FakeWriter(budget=1000), "writer")
+    with pytest.raises(RuntimeError, match="budget not filled after 3 episodes"):
+        collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=3)
