@@ -134,7 +134,7 @@ def _timely(context: RuleContext) -> AcquisitionRule:
 
 @register_acquisition("fixed_step", needs_gate=False, needs_threshold=False)
 def _fixed_step(context: RuleContext) -> AcquisitionRule:
-    return fixed_step_rule(int(context.params.get("takeover_step", 0)), context.gate)
+    return fixed_step_rule(context.params.get("takeover_step", 0), context.gate)
 
 
 @register_acquisition("never", needs_gate=False, needs_threshold=False, can_take_over=False)

@@ -5,6 +5,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from tdagger_dist.core import BridgePCA
+from tdagger_dist.core.bridge_pca import DEFAULT_ALPHA
 
 
 def line_data():
@@ -143,3 +144,27 @@ def test_state_dict_errors():
         BridgePCA.from_state_dict({**state, "components": state["components"] * 2})
     with pytest.raises(ValueError, match=r"threshold'\]=inf must be finite or NaN"):
         BridgePCA.from_state_dict({**state, "threshold": np.inf})
+
+
+def test_reference_quantile_case_separates_higher_from_nearest():
+    # The line gate (mean (0, 1), subspace = x-axis) scores a point by |y - 1|, so each rollout's max is chosen.
+    gate = BridgePCA(rank=1).fit(line_data())
+    maxima = [0.2, 0.4, 0.6, 1.0]
+    rollouts = [np.array([[0.0, 1.0 + m], [3.0, 1.0 + m / 2], [-1.0, 1.0 - m / 4]]) for m in maxima]
+    np.testing.assert_allclose([gate.score_batch(r).max() for r in rollouts], maxima, rtol=1e-12)
+    # 1 - alpha = 0.75 over 4 sorted maxima: virtual index 0.75 * 3 = 2.25; "higher" -> ceil = 3 -> 1.0,
+    # "nearest" -> round = 2 -> 0.6 (and "linear" 0.7). The reference uses "higher".
+    assert gate.calibrate(rollouts, alpha=0.25) == pytest.approx(1.0)
+    assert gate.threshold_ == pytest.approx(1.0)
+    assert np.quantile(maxima, 0.75, method="nearest") == pytest.approx(0.6)
+    assert np.quantile(maxima, 0.75, method="linear") == pytest.approx(0.7)
+
+
+def test_reference_default_alpha():
+    assert DEFAULT_ALPHA == 0.05
+    gate = BridgePCA(rank=1).fit(line_data())
+    # 20 rollouts with maxima 1..20: 0.95 * 19 = 18.05 -> "higher" index 19 -> 20. alpha=0.1 would give
+    # 0.9 * 19 = 17.1 -> index 18 -> 19, so this pins that calibrate's default is DEFAULT_ALPHA.
+    rollouts = [np.array([[0.0, 1.0 + m], [2.0, 1.0]]) for m in range(1, 21)]
+    assert gate.calibrate(rollouts) == pytest.approx(20.0)
+    assert gate.calibrate(rollouts, alpha=0.1) == pytest.approx(19.0)

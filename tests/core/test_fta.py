@@ -4,6 +4,14 @@ import numpy as np
 import pytest
 
 from tdagger_dist.core import FeedbackGuidedThresholdAdaptation, TimingFeedback, timing_cue
+from tdagger_dist.core.fta import (
+    DEFAULT_AGREEMENT_TOLERANCE,
+    DEFAULT_BETA,
+    DEFAULT_BLOCK_LENGTH,
+    DEFAULT_MIN_MOTION,
+    DEFAULT_REVERSAL_COSINE_THRESHOLD,
+    DEFAULT_TOLERANCE_QUANTILE,
+)
 
 
 def make(**kw):
@@ -132,3 +140,51 @@ def test_sequential_updates_reproduce_paper_recursion():
     for y in cues:
         fta.update(y)
     assert fta.threshold == pytest.approx(2.0 * math.exp(-0.05 * sum(cues)))
+
+
+def test_reference_defaults():
+    assert (DEFAULT_BETA, DEFAULT_BLOCK_LENGTH, DEFAULT_AGREEMENT_TOLERANCE, DEFAULT_REVERSAL_COSINE_THRESHOLD) == (
+        0.05,
+        5,
+        0.05,
+        -0.5,
+    )
+    assert DEFAULT_MIN_MOTION == 1e-3 and DEFAULT_TOLERANCE_QUANTILE == 0.9
+    fta = FeedbackGuidedThresholdAdaptation(1.0)
+    assert fta.threshold == 1.0 and fta.history == [1.0]
+    assert fta.beta == 0.05
+    assert fta.block_length == 5
+    assert fta.agreement_tolerance == 0.05
+    assert fta.reversal_cosine_threshold == -0.5
+    assert fta.min_motion == 1e-3
+    assert fta.update(1) == pytest.approx(math.exp(-0.05))
+
+
+def test_default_agreement_tolerance_is_inclusive():
+    fta = FeedbackGuidedThresholdAdaptation(1.0)
+    expert = np.zeros((1, 7))
+    at = expert.copy()
+    at[0, 2] = 0.05  # L2 distance exactly 0.05 == tolerance
+    assert fta.agreement(at, expert) is True
+    above = expert.copy()
+    above[0, 2] = np.nextafter(0.05, 1.0)  # the next float above the tolerance
+    assert fta.agreement(above, expert) is False
+    # one pair out of a full block above tolerance breaks agreement
+    block = np.zeros((5, 7))
+    block[:, 0] = 0.05
+    assert fta.agreement(block, np.zeros((5, 7))) is True
+    block[4, 0] = np.nextafter(0.05, 1.0)
+    assert fta.agreement(block, np.zeros((5, 7))) is False
+
+
+def test_default_reversal_cosine_is_inclusive():
+    fta = FeedbackGuidedThresholdAdaptation(1.0)
+    before = np.array([1.0, 1.0, 0.0])
+    # cos = -3 / (sqrt(2) * sqrt(18)) = -3 / 6 = -0.5 exactly (also in floating point)
+    exact = np.array([-3.0, 0.0, 3.0])
+    assert float(before @ exact) / (np.linalg.norm(before) * np.linalg.norm(exact)) == -0.5
+    assert fta.corrective_reversal(before, exact) is True
+    assert fta.corrective_reversal(before, np.array([-3.0, 0.01, 3.0])) is False  # cos slightly above -0.5
+    assert fta.corrective_reversal(before, np.array([-3.0, -0.01, 3.0])) is True  # slightly below
+    fb = fta.timing_feedback(before, exact, np.zeros((5, 7)), np.ones((5, 7)))
+    assert (fb.cue, fb.corrective_reversal, fb.policy_expert_agreement) == (1, True, False)

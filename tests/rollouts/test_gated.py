@@ -92,3 +92,70 @@ def test_bridge_pca_rule_fires_strictly_above_threshold(env):
     assert bridge_pca_rule(gate, score * 0.999)(Query(0, obs, z))[0] is True
     ep = run_gated_episode(env, ConstantPolicy(), bridge_pca_rule(gate, score * 0.999), seed=6, execute=5)
     assert ep.takeover_step == 0 and ep.gate_score[0] == pytest.approx(score, rel=1e-6)
+
+
+_OBS_WEIGHTS = np.random.default_rng(7).normal(size=256)
+
+
+class ObsDependentPolicy:
+    """Moves along +x like ConstantPolicy, but ``action[1]`` is a fixed function of the whole observation."""
+
+    def __init__(self, chunk=10):
+        self.chunk = chunk
+
+    @staticmethod
+    def action_at(obs):
+        o = np.asarray(obs, dtype=np.float64)
+        a = np.zeros(7, dtype=np.float32)
+        a[0] = 0.3
+        a[1] = np.tanh(0.05 * o @ _OBS_WEIGHTS[: o.shape[0]])  # in (-1, 1), not saturated on these obs
+        a[6] = 1.0
+        return a
+
+    def act_chunk(self, obs, deterministic=True, rng_seed=None):
+        return np.tile(self.action_at(obs), (self.chunk, 1)), np.asarray(obs[:4], dtype=np.float32)
+
+
+def test_fta_pairs_the_policy_prediction_with_the_observation_the_expert_acted_on(env):
+    policy = ObsDependentPolicy()
+    ep = run_gated_episode(env, policy, fixed_step_rule(10), seed=3, execute=5)
+    t0 = ep.takeover_step
+    assert t0 == 10 and ep.expert[t0] and not ep.expert[t0 - 1]
+    assert ep.policy_actions.shape == ep.expert_actions.shape == (5, 7)
+    for k in range(5):
+        # row t0 + k of the episode is (the observation, the expert action taken at it)
+        np.testing.assert_array_equal(ep.expert_actions[k], ep.action[t0 + k])
+        np.testing.assert_array_equal(ep.policy_actions[k], policy.action_at(ep.obs[t0 + k]))
+        # an off-by-one (predicting at the observation after the expert's action) would give a different action
+        assert ep.policy_actions[k, 1] != policy.action_at(ep.obs[t0 + k + 1])[1]
+        if k > 0:
+            assert ep.policy_actions[k, 1] != policy.action_at(ep.obs[t0 + k - 1])[1]
+    # the prefix executed the policy's own prediction at each observation of its blocks' starts
+    np.testing.assert_array_equal(ep.action[0], policy.action_at(ep.obs[0]))
+    np.testing.assert_array_equal(ep.action[5], policy.action_at(ep.obs[5]))
+
+
+def test_takeover_that_ends_within_one_expert_block(env):
+    horizon = env.horizon
+    assert horizon == 100
+    # execute=5: queries at 0, 5, ..., 95, so a takeover at horizon - 3 = 97 is never reached (no takeover), and
+    # one at 95 leaves exactly 5 = Δ expert steps. execute=6: queries at 0, 6, ..., 96; 96 leaves 4 < Δ.
+    late = run_gated_episode(env, ConstantPolicy(), fixed_step_rule(horizon - 3), seed=8, execute=5)
+    assert late.takeover_step is None and late.length == horizon
+    policy = ObsDependentPolicy()
+    ep = run_gated_episode(env, policy, fixed_step_rule(horizon - 5), seed=8, execute=6)
+    t0 = ep.takeover_step
+    assert t0 == 96 and ep.length == horizon and not ep.success
+    k = horizon - t0
+    assert k == 4 < 6
+    assert ep.expert[t0:].all() and ep.expert.sum() == k
+    assert ep.policy_actions.shape == ep.expert_actions.shape == (k, 7)
+    np.testing.assert_array_equal(ep.expert_actions, ep.action[t0:])
+    for i in range(k):
+        np.testing.assert_array_equal(ep.policy_actions[i], policy.action_at(ep.obs[t0 + i]))
+    assert ep.initial_expert_motion is not None and ep.initial_expert_motion.shape == (3,)
+    assert np.all(np.isfinite(ep.initial_expert_motion)) and np.linalg.norm(ep.initial_expert_motion) > 0
+    assert ep.previous_robot_motion is not None
+    fb = ep.timing_feedback(FeedbackGuidedThresholdAdaptation(1.0, 5))
+    assert fb.cue in (-1, 0, 1)
+    assert fb == ep.timing_feedback(FeedbackGuidedThresholdAdaptation(1.0, 6))
