@@ -26,7 +26,7 @@ from tdagger_dist.core.fta import (
     DEFAULT_REVERSAL_COSINE_THRESHOLD,
     DEFAULT_TOLERANCE_QUANTILE,
 )
-from tdagger_dist.policy.config import policy_names
+from tdagger_dist.policy.config import PolicyConfig, policy_names
 from tdagger_dist.rollouts.acquisition import acquisition_names, get_acquisition
 from tdagger_dist.sim import task_names
 from tdagger_dist.storage.run_dir import RunDir
@@ -90,10 +90,12 @@ class PolicySection(_Frozen):
 
     @model_validator(mode="after")
     def _check(self) -> PolicySection:
-        if self.execute > self.chunk:
-            raise ValueError(f"policy.execute={self.execute} must be <= policy.chunk={self.chunk}")
-        if self.d_model % self.n_heads:
-            raise ValueError(f"policy.d_model={self.d_model} must be divisible by policy.n_heads={self.n_heads}")
+        try:  # PolicyConfig owns the consistency rules (execute <= chunk, heads divide d_model)
+            PolicyConfig(obs_dim=1, **self.shape())
+        except ValidationError as err:
+            raise ValueError(
+                f"policy: {'; '.join(str(e['ctx']['error']) if 'ctx' in e else e['msg'] for e in err.errors())}"
+            ) from None
         return self
 
     def shape(self) -> dict[str, Any]:

@@ -10,7 +10,7 @@ Inputs, all optional (the report shows what exists and says "no data yet" for th
 
 Outputs (overwritten on every call; a plot whose input is missing is removed, so the directory matches the text)::
 
-      report.md              title, per-round table, FTA feedback counts, plots, phase log
+      report.md              title, per-round table, FTA feedback counts and agreement tolerance, plots, phase log
       plots/gamma.png        gamma_after per feedback update across the campaign, one colour per round
       plots/scores.png       gate score at query steps of up to 6 committed corrections of the last round
       plots/budget.png       retained and wasted (by reason) expert actions per round, budget marked
@@ -225,6 +225,37 @@ def _feedback_lines(log: list[dict[str, Any]]) -> list[str]:
         end = _fmt(entries[-1]["gamma_after"], "gamma_after")
         counts = [str(len(cues)), str(cues.count(1)), str(cues.count(-1)), str(cues.count(0))]
         lines.append("| " + " | ".join([str(rnd), *counts, start, end]) + " |")
+    return lines
+
+
+def _agreement_lines(by_round: _ByRound, log: list[dict[str, Any]]) -> list[str]:
+    """Per round: FTA's agreement tolerance, the ID-demo block distances it came from, and agreements at takeover.
+
+    The distances are the frozen policy's max paired L2 to the oracle over Δ-blocks of the ID demos (gate phase's
+    ``agreement``); "u at takeover" counts the feedback entries whose paired block was within the tolerance.
+    """
+    rounds = sorted(r for r, kinds in by_round.items() if r is not None and "gate" in kinds)
+    if not rounds:
+        return ["No gate constructed yet."]
+    lines = [
+        "| round | tolerance | ID blocks | ID median | ID 0.9 quantile | ID blocks ≤ 0.05 | u at takeover |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for rnd in rounds:
+        gate = by_round[rnd]["gate"]
+        agreement = gate.get("agreement") if isinstance(gate.get("agreement"), dict) else {}
+        tolerance = gate.get("fta_tolerance")
+        feedback = [e for e in log if e["kind"] == "feedback" and e["round"] == rnd]
+        cells = [
+            str(rnd),
+            tolerance if isinstance(tolerance, str) else _fmt(tolerance, "fta_tolerance"),
+            _fmt(agreement.get("blocks"), "agreement.blocks"),
+            _fmt(agreement.get("median"), "agreement.median"),
+            _fmt(agreement.get("q90"), "agreement.q90"),
+            _pct(agreement.get("below_0.05"), "agreement.below_0.05"),
+            f"{sum(bool(e['u']) for e in feedback)} / {len(feedback)}",
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
@@ -473,6 +504,10 @@ def _body(by_round: _ByRound, log: list[dict[str, Any]], phases: list[dict[str, 
         "## FTA feedback",
         "",
         *_feedback_lines(log),
+        "",
+        "### Agreement tolerance",
+        "",
+        *_agreement_lines(by_round, log),
         "",
         "## Plots",
         "",

@@ -44,18 +44,18 @@ class RuleContext:
     """What a rule factory may use: the round's gate, the episode's threshold gamma, the rule's parameters."""
 
     gate: BridgePCA | None = None
-    threshold: float | None = None
+    gamma: float | None = None
     params: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
 class RuleSpec:
-    """A registered rule: its factory and whether it needs a fitted gate and a threshold."""
+    """A registered rule: its factory and whether it needs a fitted gate and the threshold gamma."""
 
     name: str
     factory: Callable[[RuleContext], AcquisitionRule]
     needs_gate: bool
-    needs_threshold: bool
+    needs_gamma: bool
     can_take_over: bool = True
 
 
@@ -63,14 +63,14 @@ ACQUISITION_RULES: dict[str, RuleSpec] = {}
 
 
 def register_acquisition(
-    name: str, *, needs_gate: bool, needs_threshold: bool, can_take_over: bool = True
+    name: str, *, needs_gate: bool, needs_gamma: bool, can_take_over: bool = True
 ) -> Callable[[Callable[[RuleContext], AcquisitionRule]], Callable[[RuleContext], AcquisitionRule]]:
     """Decorator: record a rule factory ``factory(context) -> rule`` under ``name``."""
 
     def wrap(factory: Callable[[RuleContext], AcquisitionRule]) -> Callable[[RuleContext], AcquisitionRule]:
         if name in ACQUISITION_RULES:
             raise ValueError(f"acquisition rule {name!r} is already registered")
-        ACQUISITION_RULES[name] = RuleSpec(name, factory, needs_gate, needs_threshold, can_take_over)
+        ACQUISITION_RULES[name] = RuleSpec(name, factory, needs_gate, needs_gamma, can_take_over)
         return factory
 
     return wrap
@@ -90,21 +90,21 @@ def get_acquisition(name: str) -> RuleSpec:
 
 
 def make_rule(name: str, context: RuleContext) -> AcquisitionRule:
-    """Build rule ``name`` for one episode; raises when the context lacks the gate or threshold it needs."""
+    """Build rule ``name`` for one episode; raises when the context lacks the gate or gamma it needs."""
     spec = get_acquisition(name)
     if spec.needs_gate and context.gate is None:
         raise ValueError(f"acquisition rule {name!r} needs a fitted gate: install the round's gate first")
-    if spec.needs_threshold and context.threshold is None:
-        raise ValueError(f"acquisition rule {name!r} needs a threshold gamma")
+    if spec.needs_gamma and context.gamma is None:
+        raise ValueError(f"acquisition rule {name!r} needs the threshold gamma")
     return spec.factory(context)
 
 
-def bridge_pca_rule(gate: BridgePCA, threshold: float) -> AcquisitionRule:
-    """Take over when ``score(z) > threshold`` (strict), the Bridge-PCA gate."""
+def bridge_pca_rule(gate: BridgePCA, gamma: float) -> AcquisitionRule:
+    """Take over when ``score(z) > gamma`` (strict), the Bridge-PCA gate."""
 
     def rule(query: Query) -> tuple[bool, float]:
         score = gate.score(query.bridge)
-        return score > threshold, score
+        return score > gamma, score
 
     return rule
 
@@ -126,17 +126,17 @@ def never_rule() -> AcquisitionRule:
     return lambda query: (False, float("nan"))
 
 
-@register_acquisition("timely", needs_gate=True, needs_threshold=True)
+@register_acquisition("timely", needs_gate=True, needs_gamma=True)
 def _timely(context: RuleContext) -> AcquisitionRule:
-    assert context.gate is not None and context.threshold is not None  # checked by make_rule
-    return bridge_pca_rule(context.gate, context.threshold)
+    assert context.gate is not None and context.gamma is not None  # checked by make_rule
+    return bridge_pca_rule(context.gate, context.gamma)
 
 
-@register_acquisition("fixed_step", needs_gate=False, needs_threshold=False)
+@register_acquisition("fixed_step", needs_gate=False, needs_gamma=False)
 def _fixed_step(context: RuleContext) -> AcquisitionRule:
     return fixed_step_rule(context.params.get("takeover_step", 0), context.gate)
 
 
-@register_acquisition("never", needs_gate=False, needs_threshold=False, can_take_over=False)
+@register_acquisition("never", needs_gate=False, needs_gamma=False, can_take_over=False)
 def _never(context: RuleContext) -> AcquisitionRule:
     return never_rule()

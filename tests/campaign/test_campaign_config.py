@@ -41,7 +41,7 @@ def test_overrides_are_parsed_as_yaml_scalars_and_applied_in_order():
         ("rounds", "key.sub=value"),
         ("rounds.x=1", "is a value, not a section"),
         ("policy.name=nope", "not a registered policy"),
-        ("policy.execute=11", r"policy\.execute=11 must be <= policy\.chunk=10"),
+        ("policy.execute=11", r"policy: execute=11 must be <= chunk=10"),
         ("fta.block_length=3", r"fta\.block_length=3 differs from policy\.execute=5"),
         ("fta.tolerance=-0.1", "fta.tolerance"),
         ("fta.tolerance=loose", "fta.tolerance"),

@@ -56,6 +56,11 @@ ROUND_EPISODES = {
 GAMMA_B = {0: 2.0, 1: 1.5}
 CUES = {0: [ADVANCE, ADVANCE, POSTPONE, ADVANCE, ADVANCE, ADVANCE], 1: [POSTPONE, POSTPONE, ADVANCE, POSTPONE, ADVANCE]}
 GATE = {"rank": 2, "alpha": 0.05}
+# Round 0 calibrated FTA's tolerance on ID-demo blocks; round 1 used a fixed one (no distances recorded).
+AGREEMENT = {
+    0: {"fta_tolerance": 0.25, "agreement": {"blocks": 80, "median": 0.12, "q90": 0.25, "below_0.05": 0.1}},
+    1: {"fta_tolerance": 0.05},
+}
 SUCCESS = {None: {"id": 0.98, "ood": 0.4}, 0: {"id": 1.0, "ood": 0.7}, 1: {"id": 1.0, "ood": 0.9}}
 
 
@@ -86,7 +91,15 @@ def _build_run(run_dir, *, rounds=(0, 1)):
     for rnd in rounds:
         server.reset(TASK, GAMMA_B[rnd], round=rnd)
         phases.append(
-            _phase("gate", rnd, gamma_B=GAMMA_B[rnd], calibration_successes=29, calibration_rollouts=30, **GATE)
+            _phase(
+                "gate",
+                rnd,
+                gamma_B=GAMMA_B[rnd],
+                calibration_successes=29,
+                calibration_rollouts=30,
+                **GATE,
+                **AGREEMENT[rnd],
+            )
         )
         store.set_round_budget(rnd, 100)
         for seq, ((takeover, success), fb) in enumerate(zip(ROUND_EPISODES[rnd], CUES[rnd], strict=True)):
@@ -172,6 +185,13 @@ def test_feedback_counts_and_score_traces_of_the_last_round(report_text):
     assert [line.split("`")[1] for line in shown] == [f"camp/r1/a0/i0/e{i}" for i in range(4)]
     gamma_e0 = 1.5  # read right after the reset
     assert shown[0] == f"| `camp/r1/a0/i0/e0` | {gamma_e0:.4g} | 15 | {1.5 * gamma_e0:.4g} |"
+
+
+def test_agreement_tolerance_per_round_with_the_id_distances_and_agreements_at_takeover(report_text):
+    rows = _section(report_text, "FTA feedback").split("### Agreement tolerance")[1].strip().splitlines()[2:]
+    u0 = sum(c == POSTPONE for c in CUES[0])  # the fixture's feedback has u = True exactly on postpones
+    u1 = sum(c == POSTPONE for c in CUES[1])
+    assert rows == [f"| 0 | 0.25 | 80 | 0.12 | 0.25 | 10.0% | {u0} / 6 |", f"| 1 | 0.05 | — | — | — | — | {u1} / 5 |"]
 
 
 def test_all_four_plots_are_valid_pngs_linked_from_the_report(template, report_text):

@@ -37,9 +37,9 @@ def test_builtin_names_in_registration_order():
 
 def test_builtin_specs():
     timely, fixed, never = (get_acquisition(n) for n in ("timely", "fixed_step", "never"))
-    assert (timely.needs_gate, timely.needs_threshold, timely.can_take_over) == (True, True, True)
-    assert (fixed.needs_gate, fixed.needs_threshold, fixed.can_take_over) == (False, False, True)
-    assert (never.needs_gate, never.needs_threshold) == (False, False)
+    assert (timely.needs_gate, timely.needs_gamma, timely.can_take_over) == (True, True, True)
+    assert (fixed.needs_gate, fixed.needs_gamma, fixed.can_take_over) == (False, False, True)
+    assert (never.needs_gate, never.needs_gamma) == (False, False)
     assert never.can_take_over is False
 
 
@@ -54,8 +54,8 @@ def test_timely_needs_a_gate_and_a_threshold(gate):
     with pytest.raises(ValueError, match=r"'timely' needs a fitted gate"):
         make_rule("timely", RuleContext())
     with pytest.raises(ValueError, match=r"'timely' needs a fitted gate"):
-        make_rule("timely", RuleContext(threshold=1.0))
-    with pytest.raises(ValueError, match=r"'timely' needs a threshold gamma"):
+        make_rule("timely", RuleContext(gamma=1.0))
+    with pytest.raises(ValueError, match=r"'timely' needs the threshold gamma"):
         make_rule("timely", RuleContext(gate=gate))
 
 
@@ -63,11 +63,11 @@ def test_timely_fires_strictly_above_the_threshold(gate):
     z = np.array([1.0, -2.0, 0.5, 3.0, 0.0, -1.0])
     score = gate.score(z)
     assert score > 0
-    at = make_rule("timely", RuleContext(gate=gate, threshold=score))
+    at = make_rule("timely", RuleContext(gate=gate, gamma=score))
     assert at(query(0, z)) == (False, score)  # score == threshold does not fire
-    below = make_rule("timely", RuleContext(gate=gate, threshold=np.nextafter(score, 0.0)))
+    below = make_rule("timely", RuleContext(gate=gate, gamma=np.nextafter(score, 0.0)))
     assert below(query(0, z)) == (True, score)
-    above = make_rule("timely", RuleContext(gate=gate, threshold=score * 1.5))
+    above = make_rule("timely", RuleContext(gate=gate, gamma=score * 1.5))
     assert above(query(50, z)) == (False, score)  # the step does not matter
     assert bridge_pca_rule(gate, score)(query(3, z)) == (False, score)
 
@@ -108,7 +108,7 @@ def test_never_never_fires():
 def test_registering_a_duplicate_name_raises():
     before = dict(ACQUISITION_RULES)
     with pytest.raises(ValueError, match=r"acquisition rule 'timely' is already registered"):
-        register_acquisition("timely", needs_gate=False, needs_threshold=False)(lambda context: never_rule())
+        register_acquisition("timely", needs_gate=False, needs_gamma=False)(lambda context: never_rule())
     assert before == ACQUISITION_RULES  # the original spec is kept
 
 
@@ -116,14 +116,14 @@ def test_register_a_new_rule_then_remove_it():
     name = "_test_every_other"
     try:
 
-        @register_acquisition(name, needs_gate=False, needs_threshold=True)
+        @register_acquisition(name, needs_gate=False, needs_gamma=True)
         def _factory(context):
-            return lambda q: (q.step % 2 == 1, float(context.threshold))
+            return lambda q: (q.step % 2 == 1, float(context.gamma))
 
         assert acquisition_names()[-1] == name
-        with pytest.raises(ValueError, match="needs a threshold"):
+        with pytest.raises(ValueError, match="needs the threshold"):
             make_rule(name, RuleContext())
-        rule = make_rule(name, RuleContext(threshold=2.5))
+        rule = make_rule(name, RuleContext(gamma=2.5))
         assert rule(query(1, np.zeros(6))) == (True, 2.5) and rule(query(2, np.zeros(6))) == (False, 2.5)
     finally:
         ACQUISITION_RULES.pop(name, None)
