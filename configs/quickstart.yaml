@@ -24,6 +24,7 @@ collection:
   budget: 1000             # B: retained expert actions per round
   budget_policy: truncate
   condition: ood
+  max_episodes: 400        # a round ends here even short of B (a policy that no longer needs help rarely asks)
 evaluation:
   episodes: 30             # held-out seeds per condition, the same for every policy version
 resources:

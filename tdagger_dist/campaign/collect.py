@@ -7,16 +7,24 @@ already running finish and are handed to the writer, which counts their expert a
 their FTA feedback was applied by the server (they were real interventions), so gamma may take a few more steps than
 the committed suffixes explain. An episode lost with a crashed collector is counted in ``lost``; nothing of it was
 committed.
+
+A round also ends after ``max_episodes`` episodes (counted over the whole round, a resumed one included: the
+episode sequence numbers handed out), full or not: a policy that no longer needs help may not ask for B expert
+actions in any reasonable number of episodes (FTA postpones raise gamma while the policy agrees with the expert).
+Such a round ends *short*: ``CollectionStats.filled`` is False and the ledger says how much was retained.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from tdagger_dist.actors.backend import ActorLost, Handle
 from tdagger_dist.campaign.scheduler import Request, Scheduler
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -31,6 +39,7 @@ class CollectionStats:
     skipped: int = 0  # requests that found the round closed and ran nothing
     collector_seconds: float = 0.0  # the collectors' own time on the finished episodes
     next_seq: list[int] = field(default_factory=list)
+    filled: bool = False  # False: the round ended at max_episodes, short of its budget
 
 
 def collect_round(
@@ -46,17 +55,19 @@ def collect_round(
     """Run gated episodes on every collector until the writer reports the round's budget full.
 
     ``on_result(result, ledger)`` sees every finished episode with the ledger after its commit; ``on_full()`` is
-    called once when the budget fills. Raises if ``max_episodes`` requests did not fill it.
+    called once when the budget fills. After ``max_episodes`` episodes of the round the round ends unfilled.
     """
+    if isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1:
+        raise ValueError(f"max_episodes={max_episodes!r} must be an integer >= 1")
     n = len(scheduler.collectors)
     next_seq = list(start_seq) if start_seq is not None else [0] * n
     if len(next_seq) != n:
         raise ValueError(f"start_seq has {len(next_seq)} entries for {n} collectors")
     stats = CollectionStats()
     ledger = writer.call("ledger", round)
-    state = {"full": bool(ledger["is_full"]), "submitted": 0, "ledger": ledger}
+    state = {"full": bool(ledger["is_full"]), "submitted": sum(next_seq), "ledger": ledger}
     if state["full"]:
-        stats.next_seq = next_seq
+        stats.next_seq, stats.filled = next_seq, True
         return stats
 
     def next_request(i: int) -> Request | None:
@@ -88,7 +99,13 @@ def collect_round(
         stats.lost += 1
 
     scheduler.run(next_request, handle, lost)
-    if not state["full"]:
-        raise RuntimeError(f"round {round}: budget not filled after {stats.episodes} episodes (max {max_episodes})")
-    stats.next_seq = next_seq
+    stats.next_seq, stats.filled = next_seq, bool(state["full"])
+    if not stats.filled:
+        logger.warning(
+            "round %d ended after max_episodes=%d episodes with %d of %d expert actions retained",
+            round,
+            max_episodes,
+            state["ledger"]["retained"],
+            state["ledger"].get("budget", -1),
+        )
     return stats

@@ -160,7 +160,7 @@ class CollectionConfig(_Frozen):
     budget_policy: Literal["truncate", "drop"] = "truncate"
     condition: Literal["id", "ood"] = "ood"
     max_in_flight: int = Field(default=2, ge=1, le=2)
-    #: Stop with an error if the budget is still not full after this many episodes in one round.
+    #: A round ends after this many episodes even if its budget is not full (it ends short; the ledger says so).
     max_episodes: int = Field(default=2000, ge=1)
     #: Corrections a round's fine-tune sees: ``all`` rounds so far (DAgger aggregation) or this ``round`` only.
     aggregate: Literal["all", "round"] = "all"

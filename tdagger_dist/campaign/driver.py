@@ -232,6 +232,8 @@ class Campaign:
             )
         return {
             "ledger": self.writer.call("ledger", r),
+            "filled": stats.filled,
+            "max_episodes": cfg.max_episodes,
             "episodes": stats.episodes,
             "takeovers": stats.takeovers,
             "env_steps": stats.env_steps,
@@ -292,6 +294,8 @@ class Campaign:
             "retained": coll["ledger"]["retained"] if coll else None,
             "budget": coll["ledger"]["budget"] if coll else None,
             "wasted": coll["ledger"]["wasted"] if coll else None,
+            "filled": coll.get("filled", True) if coll else None,
+            "max_episodes": coll.get("max_episodes") if coll else None,
             "success": ev["success"] if ev else None,
             "base_success": base["success"] if base else None,
         }

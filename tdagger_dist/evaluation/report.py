@@ -165,7 +165,8 @@ def _round_row(rnd: int, kinds: dict[str, dict[str, Any]]) -> str:
 
     The ``retained / budget`` cell is e.g. ``"1000 / 1000"``, with ``" (truncated 20)"`` appended when
     ``ledger.retained_truncated`` (retained expert actions of the suffix cut at the budget edge, whose stored
-    rows never reach success) is > 0, and ``" (truncated —)"`` when the ledger predates that key.
+    rows never reach success) is > 0, and ``" (truncated —)"`` when the ledger predates that key; a round that ended
+    at ``max_episodes`` before its budget filled adds ``" (short: ended at N episodes)"``.
     """
     gate, collect = kinds.get("gate", {}), kinds.get("collect", {})
     evaluation = kinds.get("evaluate")
@@ -175,6 +176,8 @@ def _round_row(rnd: int, kinds: dict[str, dict[str, Any]]) -> str:
     cut = ledger.get("retained_truncated")
     if cut is None or _number(cut, "ledger.retained_truncated"):
         retained += f" (truncated {_fmt(cut, 'ledger.retained_truncated')})"
+    if collect.get("filled") is False:  # the round ended at max_episodes
+        retained += f" (short: ended at {_fmt(collect.get('max_episodes'), 'max_episodes')} episodes)"
     cells = [
         str(rnd),
         _fmt(version, "policy_version"),

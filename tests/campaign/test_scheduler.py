@@ -188,10 +188,14 @@ def test_collection_stops_at_the_budget_closes_the_round_once_and_continues_seqs
     assert stats.next_seq == [9, 2]
 
 
-def test_collection_that_cannot_fill_the_budget_raises():
+def test_a_round_ends_short_at_max_episodes_counted_over_the_whole_round():
     backend = LocalBackend()
     server = {"closed": False}
     collectors = [Handle(backend, FakeCollector(server), "c0")]
     writer = Handle(backend, FakeWriter(budget=1000), "writer")
-    with pytest.raises(RuntimeError, match="budget not filled after 3 episodes"):
-        collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=3)
+    stats = collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=3)
+    assert not stats.filled and stats.episodes == 3 and writer.target.retained == 12
+    resumed = collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=5, start_seq=[3])
+    assert resumed.episodes == 2 and resumed.next_seq == [5]  # 3 used before the resume + 2 = 5 in the round
+    with pytest.raises(ValueError, match="max_episodes=0"):
+        collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=0)

@@ -310,3 +310,12 @@ def test_empty_run_dir_and_bad_arguments(tmp_path):
         write_report(tmp_path / "missing")
     (tmp_path / LOG_NAME).write_text("")  # an empty log is no data, not an error
     assert write_report(tmp_path).read_text() == text
+
+
+def test_a_round_that_ended_short_of_its_budget_says_so():
+    from tdagger_dist.evaluation.report import _round_row
+
+    ledger = {"retained": 250, "budget": 1000, "retained_truncated": 0, "spent": 410, "wasted": 160}
+    row = _round_row(1, {"collect": {"ledger": ledger, "filled": False, "max_episodes": 400}})
+    assert "| 250 / 1000 (short: ended at 400 episodes) |" in row
+    assert "short" not in _round_row(1, {"collect": {"ledger": ledger, "filled": True}})
