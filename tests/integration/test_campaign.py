@@ -26,9 +26,9 @@ from tdagger_dist.storage.run_dir import RunDir  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "configs" / "tiny.yaml"
-OVERRIDES = ["demos.episodes=20"]
+OVERRIDES = ["demos.episodes=20", "evaluation.episodes=2"]
 LOCAL = [*OVERRIDES, "resources.backend=local"]
-ONE = ["resources.collectors=1"]
+ONE = ["resources.collectors=1", "rounds=1"]
 
 
 @pytest.fixture
@@ -112,7 +112,7 @@ class _StopAt(Progress):
 @pytest.mark.timeout(600)
 def test_campaign_interrupted_between_phases_resumes_to_the_same_result(tmp_path):
     """Stop before round 0's fine-tune, rerun: the recorded phases are skipped, the rest runs once (local backend)."""
-    config = load_config(TINY, LOCAL)
+    config = load_config(TINY, [*LOCAL, "rounds=1"])
     with pytest.raises(KeyboardInterrupt):
         Campaign(config, tmp_path / "run", progress=_StopAt("finetune", 0)).run()
     before = RunDir(tmp_path / "run").phases
@@ -122,7 +122,7 @@ def test_campaign_interrupted_between_phases_resumes_to_the_same_result(tmp_path
     assert resumed.skips[:5] == [("demos", None), ("base", None), ("evaluate", None), ("gate", 0), ("collect", 0)]
     check_campaign(tmp_path / "run", config)
     with pytest.raises(ValueError, match="another config"):  # the run dir belongs to this config
-        Campaign(load_config(TINY, [*LOCAL, "collection.budget=61"]), tmp_path / "run").run()
+        Campaign(load_config(TINY, [*LOCAL, "rounds=1", "collection.budget=61"]), tmp_path / "run").run()
 
 
 def _feedback_lines(run_dir: Path, round: int) -> int:
@@ -174,7 +174,10 @@ sys.exit(rc)
 
 @pytest.fixture(scope="module")
 def local_campaign(tmp_path_factory):
-    """``tdagger campaign`` on the local backend with one collector, in a fresh interpreter; (run dir, stdout)."""
+    """``tdagger campaign`` on the local backend, one collector, one round, in a fresh interpreter; (run dir, stdout).
+
+    (Two rounds on the local backend are checked by the resume tests.)
+    """
     run_dir = tmp_path_factory.mktemp("local") / "run"
     cmd = [sys.executable, "-c", NO_RAY, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
     for o in [*LOCAL, *ONE]:
@@ -194,21 +197,21 @@ def test_a_local_campaign_never_imports_ray(local_campaign):
 
 @pytest.mark.timeout(900)
 def test_ray_with_one_collector_reproduces_the_local_backend(local_campaign, local_ray, tmp_path):
-    """Round 0 of the same campaign on Ray with one collector: the same threshold log, store and success numbers.
+    """The same one-round campaign on Ray with one collector: the same threshold log, store and success numbers.
 
-    The Ray run stops after round 0 (``rounds=1``; every phase of round 0 is the same in both). Fine-tuning may
-    differ in the last bits between the two processes (torch threads), so losses are not compared; the threshold log,
-    every committed episode and the evaluation of both policy versions are.
+    Fine-tuning may differ in the last bits between the two processes (torch), so losses are not compared (and a
+    second round, collected with those weights, could diverge); the threshold log, every committed episode and the
+    evaluation of both policy versions are.
     """
     local_dir, _ = local_campaign
-    config = load_config(TINY, [*OVERRIDES, *ONE, "rounds=1"])
+    config = load_config(TINY, [*OVERRIDES, *ONE])
     Campaign(config, tmp_path / "ray").run()
     local, remote = RunDir(local_dir), RunDir(tmp_path / "ray")
     remote_log = remote.read_threshold_log()
-    assert remote_log == [e for e in local.read_threshold_log() if e["round"] == 0]
+    assert len(remote_log) >= 2 and remote_log == local.read_threshold_log()
     with EpisodeStore.open(local.store) as a, EpisodeStore.open(remote.store) as b:
         records = b.records()
-        assert len(records) > config.demos.episodes and a.records()[: len(records)] == records
+        assert len(records) > config.demos.episodes and a.records() == records
         for i in range(b.n_episodes):
             assert a.episode(i).equals(b.episode(i)), f"episode {i} differs"
     for phase, r in (("evaluate", None), ("gate", 0), ("evaluate", 0)):

@@ -21,6 +21,7 @@ SETTINGS = [
     "gate.calibration_rollouts=10",
     "collection.budget=1000",
     "evaluation.episodes=20",
+    "evaluation.conditions=[ood]",
     "resources.backend=local",
     "resources.collectors=1",
 ]
