@@ -97,3 +97,12 @@ def test_train_then_rollout_then_fine_tune_init(capsys, tmp_path):
     # a checkpoint for other observations is refused with both shapes named
     assert main(["rollout", "--ckpt", str(ckpt), "--task", "StackCube-Red", "--episodes", "1"]) == 2
     assert "obs_dim" in capsys.readouterr().err
+
+
+def test_campaign_config_errors_exit_2_before_anything_runs(capsys, tmp_path):
+    run = tmp_path / "run"
+    assert main(["campaign", "--set", "resources.backend=local", "--address", "ray://x:1", "--run-dir", str(run)]) == 2
+    assert "--address='ray://x:1' needs resources.backend=ray" in capsys.readouterr().err
+    assert main(["campaign", "--set", "acquisition.rule=oracle", "--run-dir", str(run)]) == 2
+    assert "acquisition.rule='oracle' is not registered" in capsys.readouterr().err
+    assert not run.exists()  # nothing written

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "configs" / "tiny.yaml"
 OVERRIDES = ["demos.episodes=20", "evaluation.episodes=2"]
 LOCAL = [*OVERRIDES, "resources.backend=local"]
-ONE = ["resources.collectors=1", "rounds=1"]
+ONE_COLLECTOR = "resources.collectors=1"
 
 
 @pytest.fixture
@@ -132,37 +132,6 @@ def _feedback_lines(run_dir: Path, round: int) -> int:
     return sum(1 for e in read_log(path) if e["kind"] == "feedback" and e["round"] == round)
 
 
-@pytest.mark.timeout(900)
-def test_campaign_killed_mid_collection_resumes_with_exact_budgets(tmp_path):
-    """SIGKILL `tdagger campaign` (local backend) during round 1's collection, rerun the same command."""
-    run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "tdagger_dist.cli", "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
-    for o in LOCAL:
-        cmd += ["--set", o]
-    env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": ""}
-    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 600
-        while _feedback_lines(run_dir, 1) < 2:  # round 1's collection is under way
-            assert proc.poll() is None, "the campaign ended before it could be killed"
-            assert time.monotonic() < deadline, "round 1's collection never started"
-            time.sleep(0.2)
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    phases = [(e["phase"], e["round"]) for e in RunDir(run_dir).phases]
-    assert ("collect", 1) not in phases  # killed mid-collection
-    done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=800)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "(resumed)" in done.stdout and "report:" in done.stdout
-    config = load_config(TINY, LOCAL)
-    check_campaign(run_dir, config, killed=True)
-    report = (run_dir / "report.md").read_text()
-    assert "60 / 60" in report
-    assert load_config(run_dir / "config.yaml") == config
-
-
-# ----------------------------------------------------------------------------------- the two backends agree
 NO_RAY = """
 import sys
 from tdagger_dist.cli import main
@@ -173,45 +142,66 @@ sys.exit(rc)
 
 
 @pytest.fixture(scope="module")
-def local_campaign(tmp_path_factory):
-    """``tdagger campaign`` on the local backend, one collector, one round, in a fresh interpreter; (run dir, stdout).
+def killed_local_campaign(tmp_path_factory):
+    """``tdagger campaign`` (local backend, one collector) SIGKILLed during round 1's collection, then rerun.
 
-    (Two rounds on the local backend are checked by the resume tests.)
+    Both runs go through ``NO_RAY``: the CLI in a fresh interpreter that reports whether ``ray`` was imported.
+    Returns (run dir, the rerun's completed process).
     """
-    run_dir = tmp_path_factory.mktemp("local") / "run"
+    run_dir = tmp_path_factory.mktemp("killed") / "run"
     cmd = [sys.executable, "-c", NO_RAY, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
-    for o in [*LOCAL, *ONE]:
+    for o in [*LOCAL, ONE_COLLECTOR]:
         cmd += ["--set", o]
     env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": ""}
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 600
+        while _feedback_lines(run_dir, 1) < 1:  # round 1's collection is under way
+            assert proc.poll() is None, "the campaign ended before it could be killed"
+            assert time.monotonic() < deadline, "round 1's collection never started"
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    phases = [(e["phase"], e["round"]) for e in RunDir(run_dir).phases]
+    assert ("collect", 1) not in phases  # killed mid-collection
     done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=800)
     assert done.returncode == 0, done.stderr[-3000:]
-    return run_dir, done.stdout
+    return run_dir, done
 
 
-@pytest.mark.timeout(900)
-def test_a_local_campaign_never_imports_ray(local_campaign):
-    run_dir, stdout = local_campaign
-    assert "ray imported: False" in stdout and "backend local" in stdout and "report:" in stdout
-    check_campaign(run_dir, load_config(run_dir / "config.yaml"))
+@pytest.mark.timeout(1200)
+def test_campaign_killed_mid_collection_resumes_with_exact_budgets_and_never_imports_ray(killed_local_campaign):
+    run_dir, done = killed_local_campaign
+    assert "(resumed)" in done.stdout and "report:" in done.stdout and "backend local" in done.stdout
+    assert "ray imported: False" in done.stdout
+    config = load_config(TINY, [*LOCAL, ONE_COLLECTOR])
+    check_campaign(run_dir, config, killed=True)
+    report = (run_dir / "report.md").read_text()
+    assert "60 / 60" in report
+    assert load_config(run_dir / "config.yaml") == config
 
 
-@pytest.mark.timeout(900)
-def test_ray_with_one_collector_reproduces_the_local_backend(local_campaign, local_ray, tmp_path):
-    """The same one-round campaign on Ray with one collector: the same threshold log, store and success numbers.
+# ----------------------------------------------------------------------------------- the two backends agree
+@pytest.mark.timeout(1200)
+def test_ray_with_one_collector_reproduces_the_local_backend(killed_local_campaign, local_ray, tmp_path):
+    """Round 0 of the same campaign on Ray with one collector: the same threshold log, store and success numbers.
 
-    Fine-tuning may differ in the last bits between the two processes (torch), so losses are not compared (and a
-    second round, collected with those weights, could diverge); the threshold log, every committed episode and the
-    evaluation of both policy versions are.
+    The local campaign was killed in round 1, after every phase of round 0 had completed, so its round 0 is an
+    uninterrupted one; the Ray run stops after round 0 (``rounds=1``). Fine-tuning may differ in the last bits
+    between the two processes (torch), so losses are not compared (and a second round, collected with those
+    weights, could diverge); the threshold log, every committed episode and the evaluation of both policy versions
+    are.
     """
-    local_dir, _ = local_campaign
-    config = load_config(TINY, [*OVERRIDES, *ONE])
+    local_dir, _ = killed_local_campaign
+    config = load_config(TINY, [*OVERRIDES, ONE_COLLECTOR, "rounds=1"])
     Campaign(config, tmp_path / "ray").run()
     local, remote = RunDir(local_dir), RunDir(tmp_path / "ray")
     remote_log = remote.read_threshold_log()
-    assert len(remote_log) >= 2 and remote_log == local.read_threshold_log()
+    assert len(remote_log) >= 2 and remote_log == [e for e in local.read_threshold_log() if e["round"] == 0]
     with EpisodeStore.open(local.store) as a, EpisodeStore.open(remote.store) as b:
         records = b.records()
-        assert len(records) > config.demos.episodes and a.records() == records
+        assert len(records) > config.demos.episodes and a.records()[: len(records)] == records
         for i in range(b.n_episodes):
             assert a.episode(i).equals(b.episode(i)), f"episode {i} differs"
     for phase, r in (("evaluate", None), ("gate", 0), ("evaluate", 0)):
