@@ -28,7 +28,9 @@ ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "configs" / "tiny.yaml"
 OVERRIDES = ["demos.episodes=20", "evaluation.episodes=2"]
 LOCAL = [*OVERRIDES, "resources.backend=local"]
-ONE_COLLECTOR = "resources.collectors=1"
+# One collector (the local backend is sequential anyway); a larger budget keeps round 1's collection going long
+# enough to be killed in the middle of it even on a loaded machine.
+ONE_COLLECTOR = ["resources.collectors=1", "collection.budget=150"]
 
 
 @pytest.fixture
@@ -150,7 +152,7 @@ def killed_local_campaign(tmp_path_factory):
     """
     run_dir = tmp_path_factory.mktemp("killed") / "run"
     cmd = [sys.executable, "-c", NO_RAY, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
-    for o in [*LOCAL, ONE_COLLECTOR]:
+    for o in [*LOCAL, *ONE_COLLECTOR]:
         cmd += ["--set", o]
     env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": ""}
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL)
@@ -175,10 +177,10 @@ def test_campaign_killed_mid_collection_resumes_with_exact_budgets_and_never_imp
     run_dir, done = killed_local_campaign
     assert "(resumed)" in done.stdout and "report:" in done.stdout and "backend local" in done.stdout
     assert "ray imported: False" in done.stdout
-    config = load_config(TINY, [*LOCAL, ONE_COLLECTOR])
+    config = load_config(TINY, [*LOCAL, *ONE_COLLECTOR])
     check_campaign(run_dir, config, killed=True)
     report = (run_dir / "report.md").read_text()
-    assert "60 / 60" in report
+    assert "150 / 150" in report
     assert load_config(run_dir / "config.yaml") == config
 
 
@@ -194,7 +196,7 @@ def test_ray_with_one_collector_reproduces_the_local_backend(killed_local_campai
     are.
     """
     local_dir, _ = killed_local_campaign
-    config = load_config(TINY, [*OVERRIDES, ONE_COLLECTOR, "rounds=1"])
+    config = load_config(TINY, [*OVERRIDES, *ONE_COLLECTOR, "rounds=1"])
     Campaign(config, tmp_path / "ray").run()
     local, remote = RunDir(local_dir), RunDir(tmp_path / "ray")
     remote_log = remote.read_threshold_log()
