@@ -19,9 +19,18 @@ from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation, Timi
 from tdagger_dist.core.episode import Episode, EpisodeId
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.seeds import episode_seed
-from tdagger_dist.rollouts.acquisition import RuleContext, make_rule
+from tdagger_dist.rollouts.acquisition import (
+    Query,
+    RuleContext,
+    RuleSpec,
+    check_params,
+    get_acquisition,
+    make_rule,
+    make_scorer,
+    resolve_milestone,
+)
 from tdagger_dist.rollouts.autonomous import run_rollout
-from tdagger_dist.rollouts.gated import run_gated_episode, to_episode
+from tdagger_dist.rollouts.gated import env_progress, run_gated_episode, to_episode
 from tdagger_dist.sim import get_task
 from tdagger_dist.sim.demos import oracle_to_episode
 from tdagger_dist.sim.factory import TaskEnv, env_dims, make_env, run_oracle_episode
@@ -55,10 +64,12 @@ class CollectedEpisode:
 class Collector:
     """Runs gated episodes on ``task``/``condition`` with the policy and gate it was last given.
 
-    ``acquisition`` names the rule (``rollouts.acquisition``) and ``acquisition_params`` its parameters. FTA's
-    block Δ is the installed policy's ``execute``; ``fta`` holds the rest of FTA's feedback rule
-    (``reversal_cosine``, ``min_motion``, and ``tolerance``, which the round's gate overrides when it was
-    calibrated); ``use_fta=False`` reports no feedback (gamma stays at gamma_B).
+    ``acquisition`` names the rule (``rollouts.acquisition``) and ``acquisition_params`` its parameters; every
+    episode's rule sees the installed policy, the task's milestone and the threshold the rule calibrated in the
+    gate phase (:meth:`set_gate`). FTA's block Δ is the installed policy's ``execute``; ``fta`` holds the rest of
+    FTA's feedback rule (``reversal_cosine``, ``min_motion``, and ``tolerance``, which the round's gate overrides
+    when it was calibrated); feedback is reported only when ``use_fta`` and the rule uses FTA (otherwise gamma
+    stays at gamma_B).
     """
 
     def __init__(
@@ -77,23 +88,24 @@ class Collector:
         fta: dict[str, float] | None = None,
     ) -> None:
         self.spec = get_task(task)
+        self.acquisition, self.acquisition_params = acquisition, dict(acquisition_params or {})
+        self.rule_spec = _check_acquisition(self.spec, acquisition, self.acquisition_params)  # before the env
         self.env = make_env(task, condition)
         self.condition = condition
         self.actor_id, self.incarnation = actor_id, incarnation
         self.campaign_id, self.campaign_seed = campaign_id, campaign_seed
         self.server = threshold_client
         self.use_fta = use_fta
-        self.acquisition, self.acquisition_params = acquisition, dict(acquisition_params or {})
         fta = dict(fta or {})
         self._fta_kwargs = {
             "agreement_tolerance": float(fta.get("tolerance", DEFAULT_AGREEMENT_TOLERANCE)),
             **({"reversal_cosine_threshold": float(fta["reversal_cosine"])} if "reversal_cosine" in fta else {}),
             **({"min_motion": float(fta["min_motion"])} if "min_motion" in fta else {}),
         }
-        make_rule(acquisition, RuleContext(BridgePCA(1), 1.0, self.acquisition_params))  # unknown names raise now
         self.runner: Any = None
         self.policy_version = -1
         self.gate: BridgePCA | None = None
+        self.rule_threshold: float | None = None
         # Rollouts (calibration, evaluation) and demos run on their own envs that rebuild the scene at every reset,
         # so their outcome depends on the seed alone, not on which collector ran what before (see TaskEnv).
         self._fresh_envs: dict[str, TaskEnv] = {}
@@ -129,11 +141,37 @@ class Collector:
         """(actor_id, policy version installed): a cheap call to see the actor is up and what it holds."""
         return self.actor_id, self.policy_version
 
-    def set_gate(self, state: dict[str, Any], agreement_tolerance: float | None = None) -> None:
-        """Install the round's fitted Bridge-PCA (its ``state_dict``) and, if calibrated, FTA's agreement tolerance."""
+    @property
+    def milestone(self) -> Any:
+        """The task's milestone (``TaskSpec.milestone``: ``stage``, ``by_step``), None when it defines none."""
+        return getattr(self.spec, "milestone", None)
+
+    def set_gate(
+        self,
+        state: dict[str, Any],
+        agreement_tolerance: float | None = None,
+        rule_threshold: float | None = None,
+    ) -> None:
+        """Install the round's fitted Bridge-PCA (its ``state_dict``) and what the gate phase calibrated.
+
+        ``agreement_tolerance``: FTA's, if calibrated; ``rule_threshold``: the acquisition rule's score threshold,
+        if the rule calibrates one (None keeps none).
+        """
         self.gate = BridgePCA.from_state_dict(state)
         if agreement_tolerance is not None:
             self._fta_kwargs["agreement_tolerance"] = float(agreement_tolerance)
+        self.rule_threshold = None if rule_threshold is None else float(rule_threshold)
+
+    def rule_context(self, gamma: float | None) -> RuleContext:
+        """What this collector's rule is built from: gate, gamma, params, policy, milestone, calibrated threshold."""
+        return RuleContext(
+            self.gate,
+            gamma,
+            self.acquisition_params,
+            policy=self.runner,
+            milestone=self.milestone,
+            threshold=self.rule_threshold,
+        )
 
     def feedback_rule(self) -> FeedbackGuidedThresholdAdaptation:
         """FTA's feedback rule with Δ = the installed policy's ``execute`` (gamma lives in the server: 1.0 unused)."""
@@ -150,12 +188,12 @@ class Collector:
             return CollectedEpisode(None, None, 0)
         seed = episode_seed(self.campaign_seed, round, self.actor_id, episode_seq)
         start = time.perf_counter()
-        rule = make_rule(self.acquisition, RuleContext(self.gate, gamma, self.acquisition_params))
+        rule = make_rule(self.acquisition, self.rule_context(gamma))
         ep = run_gated_episode(self.env, self.runner, rule, seed, execute=self.runner.config.execute)
         self._steps_per_s.set(ep.length / max(time.perf_counter() - start, 1e-9), {"actor_id": str(self.actor_id)})
         eid = EpisodeId(self.campaign_id, round, self.actor_id, self.incarnation, episode_seq)
         feedback = None
-        if ep.takeover_step is not None and self.use_fta:
+        if ep.takeover_step is not None and self.use_fta and self.rule_spec.uses_fta:
             feedback = ep.timing_feedback(self.feedback_rule())
             self.server.report(
                 self.spec.name, round=round, actor_id=self.actor_id, episode_id=eid.key, feedback=feedback
@@ -178,14 +216,31 @@ class Collector:
             self._fresh_envs[condition] = make_env(self.spec.name, condition, fresh_scene_each_reset=True)
         return self._fresh_envs[condition]
 
-    def rollout(self, condition: str, seed: int, *, with_bridge: bool = False) -> dict[str, Any]:
-        """One autonomous rollout of the installed policy: success, length and (optionally) its bridge features."""
+    def rollout(
+        self, condition: str, seed: int, *, with_bridge: bool = False, with_scores: bool = False
+    ) -> dict[str, Any]:
+        """One autonomous rollout of the installed policy: success, length and, optionally, per query (Q, ...).
+
+        ``with_bridge``: its bridge features ``bridge`` (Q, d); ``with_scores``: the acquisition rule's scorer
+        score at every query, ``scores`` (Q,) float64 (what a calibrating rule's threshold is computed from).
+        """
         if self.runner is None:
             raise RuntimeError(f"collector {self.actor_id}: set_policy before rollout")
-        r = run_rollout(self._fresh_env(condition), self.runner, seed, execute=self.runner.config.execute)
+        env = self._fresh_env(condition)
+        scores: list[float] = []
+        on_query = None
+        if with_scores:
+            scorer = make_scorer(self.acquisition, self.rule_context(None))
+
+            def on_query(step: int, obs: np.ndarray, chunk: np.ndarray, bridge: np.ndarray) -> None:
+                scores.append(scorer(Query(step, obs, bridge, chunk, env_progress(env))))
+
+        r = run_rollout(env, self.runner, seed, execute=self.runner.config.execute, on_query=on_query)
         out: dict[str, Any] = {"seed": seed, "success": r.success, "length": r.length, "version": self.policy_version}
         if with_bridge:
             out["bridge"] = r.bridge
+        if with_scores:
+            out["scores"] = np.asarray(scores, dtype=np.float64)
         return out
 
     def demo(self, seed: int, episode_id: EpisodeId) -> Episode | None:
@@ -202,3 +257,15 @@ class Collector:
             seed=seed,
             instruction=self.spec.instruction,
         )
+
+
+def _check_acquisition(task: Any, name: str, params: dict[str, Any]) -> RuleSpec:
+    """The rule ``name``'s spec; unknown names, bad parameters and a missing milestone raise (nothing is built)."""
+    spec = get_acquisition(name)
+    check_params(params)
+    if spec.needs_milestone:
+        try:
+            resolve_milestone(name, params, getattr(task, "milestone", None))
+        except ValueError as err:
+            raise ValueError(f"task {task.name!r}: {err}; pass milestone_stage and milestone_step") from None
+    return spec

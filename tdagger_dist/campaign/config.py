@@ -27,8 +27,8 @@ from tdagger_dist.core.fta import (
     DEFAULT_TOLERANCE_QUANTILE,
 )
 from tdagger_dist.policy.config import PolicyConfig, policy_names
-from tdagger_dist.rollouts.acquisition import acquisition_names, get_acquisition
-from tdagger_dist.sim import task_names
+from tdagger_dist.rollouts.acquisition import acquisition_names, get_acquisition, resolve_milestone
+from tdagger_dist.sim import get_task, task_names
 from tdagger_dist.storage.run_dir import RunDir
 
 
@@ -131,13 +131,23 @@ class FTAConfig(_Frozen):
 class AcquisitionConfig(_Frozen):
     """Who decides the takeover: a rule from the registry (``rollouts.acquisition``), by name.
 
-    ``timely`` (default): the Bridge-PCA gate against gamma (FTA per ``fta.enabled``); ``fixed_step``: take over
-    at the first query at or after ``takeover_step`` (the timing study); ``never`` is for autonomous rollouts and
-    cannot fill a collection budget.
+    ``timely`` (default): the Bridge-PCA gate against gamma (FTA per ``fta.enabled``; the only rule that uses
+    FTA, every other one needs ``fta.enabled: false``); ``fixed_step``: take over at the first query at or after
+    ``takeover_step`` (the timing study); ``offline_bc``: the expert takes over at step 0 (full OOD oracle demos,
+    the Offline BC baseline); ``milestone``: take over once the task's milestone (its ``stage`` not reached by
+    step ``by_step``) is missed, with ``milestone_stage`` / ``milestone_step`` overriding the task's (the HG-DAgger
+    baseline); ``diff_dagger``: take over when the policy's denoising loss of its own chunk exceeds its
+    calibrated threshold (the ``quantile`` of the successful ID calibration rollouts' per-query losses) on
+    ``patience`` consecutive queries (the Diff-DAgger baseline). ``never`` is for autonomous rollouts and cannot
+    fill a collection budget. ``patience`` 2 and ``quantile`` 0.95 are this project's defaults, not the paper's.
     """
 
     rule: str = "timely"
     takeover_step: int = Field(default=0, ge=0)
+    patience: int = Field(default=2, ge=1)
+    quantile: float = Field(default=0.95, gt=0, lt=1)
+    milestone_stage: str | None = Field(default=None, min_length=1)
+    milestone_step: int | None = Field(default=None, ge=0)
 
     @field_validator("rule")
     @classmethod
@@ -150,7 +160,13 @@ class AcquisitionConfig(_Frozen):
 
     def params(self) -> dict[str, Any]:
         """The rule's parameters as collectors receive them."""
-        return {"takeover_step": self.takeover_step}
+        return {
+            "takeover_step": self.takeover_step,
+            "patience": self.patience,
+            "quantile": self.quantile,
+            "milestone_stage": self.milestone_stage,
+            "milestone_step": self.milestone_step,
+        }
 
 
 class CollectionConfig(_Frozen):
@@ -253,6 +269,19 @@ class CampaignConfig(_Frozen):
     def _check(self) -> CampaignConfig:
         if self.finetune.ratio[1] == 0:
             raise ValueError(f"finetune.ratio={self.finetune.ratio} must give corrections a share (second entry > 0)")
+        rule = get_acquisition(self.acquisition.rule)
+        if self.fta.enabled and not rule.uses_fta:
+            raise ValueError(
+                f"acquisition.rule={rule.name!r} does not use FTA (FTA adapts the Bridge-PCA gate's gamma, which only "
+                "'timely' reads): set fta.enabled=false"
+            )
+        if rule.needs_milestone:
+            try:
+                resolve_milestone(rule.name, self.acquisition.params(), getattr(get_task(self.task), "milestone", None))
+            except ValueError as err:
+                raise ValueError(
+                    f"task={self.task!r}: {err}; set acquisition.milestone_stage and acquisition.milestone_step"
+                ) from None
         return self
 
 

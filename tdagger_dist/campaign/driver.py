@@ -28,6 +28,7 @@ from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, save_co
 from tdagger_dist.campaign.scheduler import Request, Scheduler
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.episode import EpisodeId
+from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
 from tdagger_dist.sim.demos import DEMO_SEED_BASE
@@ -152,15 +153,21 @@ class Campaign:
         self.evaluate(None, version=0)
 
     def construct_gate(self, r: int) -> float:
-        """Fit Bridge-PCA on pi_r's bridge features of D_ID, calibrate gamma_B (and FTA's tolerance), install it."""
+        """Fit Bridge-PCA on pi_r's bridge features of D_ID, calibrate gamma_B (and what else calibrates), install it.
+
+        What else: FTA's agreement tolerance when ``fta.tolerance`` is ``calibrated``, and the acquisition rule's
+        score threshold when the rule calibrates one (``RuleSpec.calibrates``, e.g. ``diff_dagger``).
+        """
         record = self._once(Phase.GATE, r, lambda: self._gate(r))
         state = dict(np.load(self.run_dir.gate(r)))
         tolerance = state.pop("agreement_tolerance", None)
+        rule_threshold = state.pop("rule_threshold", None)
         state.update(rank=int(state["rank"]), threshold=float(state["threshold"]))
         self._gate_state = BridgePCA.from_state_dict(state).state_dict()
         self._tolerance = None if tolerance is None else float(tolerance)
+        self._rule_threshold = None if rule_threshold is None else float(rule_threshold)
         for c in self.collectors:
-            c.call("set_gate", self._gate_state, self._tolerance)
+            c.call("set_gate", self._gate_state, self._tolerance, self._rule_threshold)
         return float(record["gamma_B"])
 
     def _gate(self, r: int) -> dict[str, Any]:
@@ -169,8 +176,10 @@ class Campaign:
         built = self.learner.call("construct_gate", cfg.rank, quantile)
         gate = BridgePCA.from_state_dict(built["gate"])
         seeds = calibration_seeds(r, cfg.calibration_rollouts)
+        calibrates = get_acquisition(self.config.acquisition.rule).calibrates
         with self.progress.phase("calibrate", r, len(seeds)) as advance:
-            requests = [Request("rollout", ("id", s), {"with_bridge": True}) for s in seeds]
+            kwargs = {"with_bridge": True, **({"with_scores": True} if calibrates else {})}
+            requests = [Request("rollout", ("id", s), kwargs) for s in seeds]
             rollouts = self.scheduler.map(requests, lambda _: advance())
         features = [o["bridge"] for o in rollouts if o["success"]]
         if not features:
@@ -183,12 +192,7 @@ class Campaign:
         state = gate.state_dict()
         if agreement["tolerance"] is not None:
             state["agreement_tolerance"] = np.float64(agreement["tolerance"])
-        path = self.run_dir.gate(r)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez(tmp, **state)
-        tmp.replace(path)
-        return {
+        record = {
             "gamma_B": gamma_b,
             "calibration_successes": len(features),
             "calibration_rollouts": len(seeds),
@@ -197,6 +201,25 @@ class Campaign:
             "fta_tolerance": agreement["tolerance"] if agreement["tolerance"] is not None else fta.tolerance,
             "agreement": agreement,
         }
+        if calibrates:
+            record["rule_threshold"] = self._rule_threshold_of([o["scores"] for o in rollouts if o["success"]])
+            state["rule_threshold"] = np.float64(record["rule_threshold"])
+        self._save_gate(r, state)
+        return record
+
+    def _rule_threshold_of(self, scores: list[np.ndarray]) -> float:
+        """The rule's threshold: the ``acquisition.quantile`` (``method="higher"``) of every per-query score."""
+        flat = np.concatenate([np.asarray(s, dtype=np.float64).ravel() for s in scores])  # (sum of Q,)
+        if flat.size == 0 or not np.all(np.isfinite(flat)):
+            raise RuntimeError(f"the calibration rollouts gave {flat.size} scores, not all finite: no rule threshold")
+        return float(np.quantile(flat, self.config.acquisition.quantile, method="higher"))
+
+    def _save_gate(self, r: int, state: dict[str, Any]) -> None:
+        path = self.run_dir.gate(r)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez(tmp, **state)
+        tmp.replace(path)
 
     def collect(self, r: int, gamma_b: float) -> dict[str, Any]:
         """Gated collection of round ``r`` until the store has retained exactly B expert actions."""
@@ -328,12 +351,13 @@ class Campaign:
         if self._message is not None:
             c.call("set_policy_message", self._message)
         if self._gate_state is not None:
-            c.call("set_gate", self._gate_state, self._tolerance)
+            c.call("set_gate", self._gate_state, self._tolerance, self._rule_threshold)
 
     def _start_actors(self) -> None:
         cfg, backend, run_dir = self.config, self.backend, str(self.run_dir.root)
         assert backend is not None  # set by run()
         self._published, self._message, self._gate_state, self._tolerance = None, None, None, None
+        self._rule_threshold = None
         self.server = backend.threshold_server(run_dir, beta=cfg.fta.beta)
         fta = {"reversal_cosine": cfg.fta.reversal_cosine, "min_motion": cfg.fta.min_motion}
         if cfg.fta.tolerance != "calibrated":

@@ -40,8 +40,24 @@ class Rollout:
         return int(self.action.shape[0])
 
 
-def run_rollout(env: TaskEnv, policy: ChunkPolicy, seed: int, *, execute: int, full_horizon: bool = False) -> Rollout:
-    """Run ``policy`` from ``env.reset(seed)``; stops at success unless ``full_horizon`` (then runs to the limit)."""
+#: ``on_query(step, obs, chunk, bridge)``: called at every policy query, before its block is executed.
+OnQuery = Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]
+
+
+def run_rollout(
+    env: TaskEnv,
+    policy: ChunkPolicy,
+    seed: int,
+    *,
+    execute: int,
+    full_horizon: bool = False,
+    on_query: OnQuery | None = None,
+) -> Rollout:
+    """Run ``policy`` from ``env.reset(seed)``; stops at success unless ``full_horizon`` (then runs to the limit).
+
+    ``on_query(step, obs (obs_dim,), chunk (H, A), bridge (d,))`` sees every query before its block runs (e.g. a
+    rule's scorer during calibration); it does not change the rollout.
+    """
     if execute < 1:
         raise ValueError(f"execute={execute} must be >= 1")
     obs = env.reset(seed)
@@ -49,6 +65,8 @@ def run_rollout(env: TaskEnv, policy: ChunkPolicy, seed: int, *, execute: int, f
     success_step = -1
     while env.steps < env.horizon and (full_horizon or success_step < 0):
         chunk, z = policy.act_chunk(obs)
+        if on_query is not None:
+            on_query(env.steps, np.asarray(obs), np.asarray(chunk), np.asarray(z))
         bridges.append(z)
         queries.append(env.steps)
         for a in np.asarray(chunk)[:execute]:

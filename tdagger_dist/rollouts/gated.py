@@ -1,14 +1,16 @@
 """One robot-gated episode (TimelyDAgger, Algorithm 1, inner loop), without Ray.
 
-The policy runs in blocks of Δ actions; before each block the *acquisition rule* sees the bridge feature and the
-step and decides whether the expert takes over. After a takeover a fresh oracle controls the rest of the episode,
-while the frozen policy also predicts actions at the expert's first Δ observations (never executed) for FTA's
-agreement signal. The acquisition rule (``rollouts.acquisition``) is the only thing the baselines change.
+The policy runs in blocks of Δ actions; before each block the *acquisition rule* sees the step, the observation, the
+policy's chunk and bridge feature and the task's progress, and decides whether the expert takes over. After a
+takeover a fresh oracle controls the rest of the episode, while the frozen policy also predicts actions at the
+expert's first Δ observations (never executed) for FTA's agreement signal. The acquisition rule
+(``rollouts.acquisition``) is the only thing the baselines change.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -104,6 +106,11 @@ _ROW_DTYPES = {
 }
 
 
+def env_progress(env: Any) -> frozenset[str]:
+    """The task stages ``env`` reached so far in its episode (``TaskEnv.progress``); empty for envs without it."""
+    return frozenset(getattr(env, "progress", frozenset)())
+
+
 def run_gated_episode(
     env: TaskEnv, policy: ChunkPolicy, rule: AcquisitionRule, seed: int, *, execute: int
 ) -> GatedEpisode:
@@ -115,7 +122,7 @@ def run_gated_episode(
     success, takeover, prev_motion, score = False, None, None, float("nan")
     while not success and env.steps < env.horizon:
         chunk, z = policy.act_chunk(obs)
-        fire, score = rule(Query(env.steps, np.asarray(obs), np.asarray(z)))
+        fire, score = rule(Query(env.steps, np.asarray(obs), np.asarray(z), np.asarray(chunk), env_progress(env)))
         if fire:
             takeover = env.steps
             break

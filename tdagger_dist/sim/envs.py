@@ -1,20 +1,21 @@
-"""ManiSkill3 task variants of the ID->OOD suite (state observations, CPU simulation).
+"""ManiSkill3 family envs of the ID->OOD suite (state observations, CPU simulation), driven by a :class:`VariantSpec`.
 
-Each family subclasses the ManiSkill task it builds on and replaces its initial-state sampler with disjoint ID and
-OOD regions chosen by the ``condition`` constructor argument. A *static* variant changes the initial-state
-distribution; a *stage-triggered* variant starts from the ID distribution and, in the OOD condition only, moves an
-object the moment the affected stage begins. The trigger state (fired flag, step, offset) and ``elapsed_steps`` are
-part of :meth:`get_state_dict`, so a snapshot restores a branch exactly.
+Each family subclasses the ManiSkill task it builds on and replaces its initial-state sampler: every object is drawn
+from the variant's distribution for the env's ``condition`` (``VariantSpec.distribution``: the family's ID default,
+with the OOD overrides in the OOD condition). A stage-triggered variant, in the OOD condition only, moves an object
+by an offset drawn at reset, a drawn number of steps after a family stage first begins. The env also latches which
+family stages were reached (:meth:`SuiteEnvMixin.progress`). The trigger state (offset, delay, stage and shift steps,
+fired flag), the reached stages and ``elapsed_steps`` are part of :meth:`get_state_dict`, so a snapshot restores a
+branch exactly. One env class per variant is made on first use (:func:`env_class`) and registered with ManiSkill.
 
-Frames and units: world frame, metres, radians; the robot base sits at x = -0.615 m (ManiSkill's placement);
-the table top is z = 0.
+Frames and units: world frame, metres, radians (ranges in the spec are in degrees); the robot base sits at
+x = -0.615 m (ManiSkill's placement); the table top is z = 0.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import sapien
 import torch
@@ -26,14 +27,11 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.pose import Pose
 
-from tdagger_dist.sim.registry import TaskSpec, check_condition, register_task
+from tdagger_dist.sim.registry import check_condition
+from tdagger_dist.sim.variants import FAMILIES, Box, Range, VariantSpec
 
-Box = tuple[tuple[float, float], tuple[float, float]]  # ((x_lo, y_lo), (x_hi, y_hi)) in metres
 DEG = math.pi / 180.0
-#: Cube yaw is drawn from this range in ID (and in every variant that does not shift yaw); a cube is symmetric
-#: under 90 degree turns, so the OOD yaw range [30, 60] deg of PickCube-Yaw is disjoint from it modulo symmetry.
-ID_YAW = (-15 * DEG, 15 * DEG)
-OOD_YAW = (30 * DEG, 60 * DEG)
+AXES = ("x", "y", "z")
 
 
 def _uniform(low: float, high: float, n: int) -> torch.Tensor:
@@ -51,46 +49,31 @@ def _yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     return torch.stack([torch.cos(yaw / 2), zeros, zeros, torch.sin(yaw / 2)], dim=1)
 
 
-def _place(actor: Any, xy: torch.Tensor, z: float, yaw: torch.Tensor) -> None:
-    xyz = torch.cat([xy, torch.full((xy.shape[0], 1), z)], dim=1)
-    actor.set_pose(Pose.create_from_pq(p=xyz, q=_yaw_quat(yaw)))
-
-
-_C = TypeVar("_C", bound=type)
-
-
-def suite_variant(spec: TaskSpec) -> Callable[[_C], _C]:
-    """Class decorator: register the env with ManiSkill under ``spec.env_id`` and the spec in the suite."""
-
-    def wrap(cls: _C) -> _C:
-        register_env(spec.env_id, max_episode_steps=spec.max_episode_steps)(cls)
-        return register_task(spec)(cls)
-
-    return wrap
-
-
 class SuiteEnvMixin:
-    """Condition handling, the stage trigger and task state shared by every suite env.
+    """Condition handling, object sampling, stage latches and the stage trigger shared by every family env.
 
-    Subclasses set ``regions`` (object name -> Box per condition), and stage-triggered ones set ``shift_object``,
-    ``shift_offset`` (metres, world frame) and implement :meth:`_stage_begins`.
+    A family sets ``family`` and implements :meth:`_stage_reached` for each of its stages and :meth:`_object_z`.
+    The per-variant subclass made by :func:`env_class` sets ``task_spec``.
     """
 
-    task_spec: ClassVar[TaskSpec]
-    regions: ClassVar[dict[str, dict[str, Box]]] = {}
-    yaw_range: ClassVar[dict[str, tuple[float, float]]] = {"id": ID_YAW, "ood": ID_YAW}
-    shift_object: ClassVar[str | None] = None
-    shift_offset: ClassVar[tuple[float, float, float]] = (0.0, 0.0, 0.0)
-    shift_is_kinematic: ClassVar[bool] = False  # kinematic actors (PickCube's goal marker) have no velocity to zero
+    task_spec: ClassVar[VariantSpec]
+    family: ClassVar[str]
 
     def _init_condition(self, condition: str) -> None:
         self.condition = check_condition(condition)
+        self._stages = FAMILIES[self.family].stages
+        trigger = self.task_spec.trigger
+        self.shift_object = trigger.object if trigger is not None and self.condition == "ood" else None
+        self._reached = torch.zeros(len(self._stages), dtype=torch.bool)
         self._shift_fired = torch.zeros(1, dtype=torch.bool)
         self._shift_step = torch.full((1,), -1, dtype=torch.int32)
+        self._stage_step = torch.full((1,), -1, dtype=torch.int32)
+        self._shift_offset = torch.zeros(3)
+        self._shift_delay = torch.zeros(1, dtype=torch.int32)
 
     @property
     def stage_triggered(self) -> bool:
-        """Whether this variant's OOD change happens mid-episode."""
+        """Whether this env moves an object mid-episode (a stage-triggered variant in the OOD condition)."""
         return self.shift_object is not None
 
     @property
@@ -103,29 +86,61 @@ class SuiteEnvMixin:
         """Step index (elapsed steps) at which the change happened, -1 if it has not."""
         return int(self._shift_step[0])
 
+    @property
+    def shift_offset(self) -> tuple[float, float, float]:
+        """The episode's drawn offset (metres, world frame) of the stage-triggered change."""
+        return tuple(float(v) for v in self._shift_offset)  # type: ignore[return-value]
+
+    @property
+    def shift_delay(self) -> int:
+        """The episode's drawn delay (steps after the stage begins) of the stage-triggered change."""
+        return int(self._shift_delay[0])
+
     def region(self, obj: str) -> Box:
         """Initial xy box of object ``obj`` under this env's condition."""
-        per_condition = self.regions[obj]
-        return per_condition.get(self.condition, per_condition["id"])
+        return self.task_spec.distribution(self.condition, obj).region
 
-    def _sample_objects(self, names: list[str], heights: list[float], n: int) -> None:
-        lo, hi = self.yaw_range[self.condition]
-        for name, z in zip(names, heights, strict=True):
-            _place(getattr(self, name), _sample_xy(self.region(name), n), z, _uniform(lo, hi, n))
+    def progress(self) -> frozenset[str]:
+        """The family stages reached so far in this episode (latched; see ``Family.stages``)."""
+        return frozenset(s for s, hit in zip(self._stages, self._reached.tolist(), strict=True) if hit)
+
+    def _sample_objects(self, n: int) -> None:
+        """Place every object of the family from its distribution; draw the episode's trigger; clear the latches."""
+        for name in FAMILIES[self.family].objects:
+            d = self.task_spec.distribution(self.condition, name)
+            xy = _sample_xy(d.region, n)
+            z = _uniform(*d.height, n) if d.height is not None else torch.full((n,), self._object_z(name))
+            yaw = _uniform(d.yaw_deg[0] * DEG, d.yaw_deg[1] * DEG, n) if d.yaw_deg else torch.zeros(n)
+            pose = Pose.create_from_pq(p=torch.cat([xy, z[:, None]], dim=1), q=_yaw_quat(yaw))
+            getattr(self, name).set_pose(pose)
+        self._reached[:] = False
         self._shift_fired[:] = False
         self._shift_step[:] = -1
+        self._stage_step[:] = -1
+        trigger = self.task_spec.trigger
+        if self.stage_triggered and trigger is not None:
+            ranges: dict[str, Range] = {a: trigger.offset.get(a, (0.0, 0.0)) for a in AXES}  # type: ignore[call-overload]
+            self._shift_offset[:] = torch.tensor([float(_uniform(*ranges[a], 1)) for a in AXES])
+            lo, hi = trigger.delay
+            self._shift_delay[:] = int(torch.randint(lo, hi + 1, (1,)))
 
-    def _stage_begins(self) -> bool:
+    def _object_z(self, name: str) -> float:
+        return 0.02
+
+    def _stage_reached(self, stage: str) -> bool:
         raise NotImplementedError
 
     def step(self, action: Any) -> Any:
-        """Step the task; in a stage-triggered OOD episode, apply the shift the first time its stage begins."""
+        """Step the task, latch the stages reached and, in a stage-triggered OOD episode, apply the change when due."""
         obs, reward, terminated, truncated, info = super().step(action)  # type: ignore[misc]
-        if self.stage_triggered and self.condition == "ood" and not self.shift_fired and self._stage_begins():
+        for i, stage in enumerate(self._stages):
+            if not self._reached[i] and self._stage_reached(stage):
+                self._reached[i] = True
+        if self.stage_triggered and not self.shift_fired and self._trigger_due():
             actor = getattr(self, self.shift_object)  # type: ignore[arg-type]
             pose = actor.pose
-            actor.set_pose(Pose.create_from_pq(p=pose.p + torch.tensor([self.shift_offset]), q=pose.q))
-            if not self.shift_is_kinematic:
+            actor.set_pose(Pose.create_from_pq(p=pose.p + self._shift_offset[None], q=pose.q))
+            if not self.shift_is_kinematic(self.shift_object):  # type: ignore[arg-type]
                 actor.set_linear_velocity(torch.zeros(1, 3))
             self._shift_fired[:] = True
             self._shift_step[:] = int(self.elapsed_steps[0])
@@ -134,13 +149,27 @@ class SuiteEnvMixin:
             terminated = info["success"].clone()
         return obs, reward, terminated, truncated, info
 
+    def _trigger_due(self) -> bool:
+        stage = self.task_spec.trigger.stage  # type: ignore[union-attr]
+        if self._stage_step[0] < 0 and self._reached[self._stages.index(stage)]:
+            self._stage_step[:] = int(self.elapsed_steps[0])
+        return bool(self._stage_step[0] >= 0 and self.elapsed_steps[0] - self._stage_step[0] >= self._shift_delay[0])
+
+    def shift_is_kinematic(self, name: str) -> bool:
+        """Kinematic actors (PickCube's goal marker) have no velocity to zero."""
+        return name == "goal_site"
+
     def get_state_dict(self) -> dict[str, Any]:
-        """Simulator state plus task state (elapsed steps, trigger flag and step) so branches restore exactly."""
+        """Simulator state plus task state (elapsed steps, stage latches, trigger) so branches restore exactly."""
         state = super().get_state_dict()  # type: ignore[misc]
         state["task"] = {
             "elapsed_steps": self.elapsed_steps.clone().reshape(1, 1).float(),
+            "reached": self._reached.clone().reshape(1, -1).float(),
             "shift_fired": self._shift_fired.clone().reshape(1, 1).float(),
             "shift_step": self._shift_step.clone().reshape(1, 1).float(),
+            "stage_step": self._stage_step.clone().reshape(1, 1).float(),
+            "shift_offset": self._shift_offset.clone().reshape(1, 3),
+            "shift_delay": self._shift_delay.clone().reshape(1, 1).float(),
         }
         return state
 
@@ -151,47 +180,46 @@ class SuiteEnvMixin:
         super().set_state_dict(state, env_idx)  # type: ignore[misc]
         if task is not None:
             self._elapsed_steps[:] = task["elapsed_steps"].reshape(-1).to(self._elapsed_steps.dtype)
+            self._reached[:] = task["reached"].reshape(-1) > 0.5
             self._shift_fired[:] = task["shift_fired"].reshape(-1) > 0.5
             self._shift_step[:] = task["shift_step"].reshape(-1).round().to(torch.int32)
+            self._stage_step[:] = task["stage_step"].reshape(-1).round().to(torch.int32)
+            self._shift_offset[:] = task["shift_offset"].reshape(3)
+            self._shift_delay[:] = task["shift_delay"].reshape(-1).round().to(torch.int32)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # StackCube: pick the red cube A and stack it on the green cube B.
 # ----------------------------------------------------------------------------------------------------------
 class SuiteStackCubeEnv(SuiteEnvMixin, StackCubeEnv):
-    """StackCube with disjoint ID/OOD regions.
+    """StackCube with the variant's ID/OOD distributions.
 
     **Task Description:** pick up the red cube A and place it on the green cube B, then let go.
 
-    **Randomizations:** A and B xy uniform in their condition's box, yaw in ``yaw_range``; A's half size is
-    ``half_size_a[condition]`` (the Size variant changes it).
+    **Randomizations:** A and B xy uniform in their condition's box, yaw in their yaw range; A's half size is drawn
+    from its range when the scene is built (a drawn size makes :class:`~tdagger_dist.sim.factory.TaskEnv` rebuild
+    the scene at every reset); B's half size is 2 cm.
 
     **Success Conditions:** A on B (xy within A's half diagonal + 5 mm, z offset = hA + hB within 5 mm), A static,
-    A not grasped.
+    A not grasped. Stages: ``grasp`` (A grasped), ``placed`` (A on B).
     """
 
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        "cubeA": {"id": ((-0.05, -0.15), (0.05, -0.05))},
-        "cubeB": {"id": ((-0.05, 0.05), (0.05, 0.15))},
-    }
-    half_size_a: ClassVar[dict[str, float]] = {"id": 0.02, "ood": 0.02}
+    family = "stack_cube"
     half_size_b = 0.02
 
     def __init__(self, *args: Any, condition: str = "id", **kwargs: Any) -> None:
         self._init_condition(condition)
-        self.half_a = self.half_size_a[condition]
+        self.half_a = 0.02
         super().__init__(*args, robot_uids="panda", **kwargs)
 
     def _load_scene(self, options: dict[str, Any]) -> None:
+        lo, hi = self.task_spec.distribution(self.condition, "cubeA").half_size  # type: ignore[misc]
+        self.half_a = float(_uniform(lo, hi, 1)) if hi > lo else float(lo)  # torch RNG: seeded by the reset
         self.cube_half_size = torch.tensor([0.02] * 3)  # read by the base reward only
         self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
         self.cubeA = actors.build_cube(
-            self.scene,
-            half_size=self.half_a,
-            color=[1, 0, 0, 1],
-            name="cubeA",
-            initial_pose=sapien.Pose(p=[0, 0, 0.1]),
+            self.scene, half_size=self.half_a, color=[1, 0, 0, 1], name="cubeA", initial_pose=sapien.Pose(p=[0, 0, 0.1])
         )
         self.cubeB = actors.build_cube(
             self.scene,
@@ -203,7 +231,10 @@ class SuiteStackCubeEnv(SuiteEnvMixin, StackCubeEnv):
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict[str, Any]) -> None:
         self.table_scene.initialize(env_idx)
-        self._sample_objects(["cubeA", "cubeB"], [self.half_a, self.half_size_b], len(env_idx))
+        self._sample_objects(len(env_idx))
+
+    def _object_z(self, name: str) -> float:
+        return self.half_a if name == "cubeA" else self.half_size_b
 
     def evaluate(self) -> dict[str, torch.Tensor]:
         """Success with per-cube half sizes (the base task assumes equal cubes)."""
@@ -225,188 +256,47 @@ class SuiteStackCubeEnv(SuiteEnvMixin, StackCubeEnv):
         obs["cube_half_sizes"] = torch.tensor([[self.half_a, self.half_size_b]])
         return obs
 
-    def _stage_begins(self) -> bool:
-        return bool(self.agent.is_grasping(self.cubeA)[0])
-
-
-_SC_PHASES_EARLY = ("reach", "descend", "grasp")
-_SC_PHASES_LATE = ("transport", "lower", "release")
-_SC_INSTR = "pick up the red cube and stack it on the green cube"
-
-
-@suite_variant(
-    TaskSpec(
-        "StackCube-Red",
-        "stack_cube",
-        "TD-StackCube-Red-v1",
-        _SC_INSTR,
-        "static",
-        "red (picked) cube spawns 14 cm nearer the robot (x shifted by -0.14 m)",
-        _SC_PHASES_EARLY,
-        100,
-    )
-)
-class StackCubeRedEnv(SuiteStackCubeEnv):
-    """StackCube, OOD: the picked cube's spawn region shifted (affects reach/grasp)."""
-
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        "cubeA": {"id": ((-0.05, -0.15), (0.05, -0.05)), "ood": ((-0.19, -0.15), (-0.09, -0.05))},
-        "cubeB": {"id": ((-0.05, 0.05), (0.05, 0.15))},
-    }
-
-
-@suite_variant(
-    TaskSpec(
-        "StackCube-Green",
-        "stack_cube",
-        "TD-StackCube-Green-v1",
-        _SC_INSTR,
-        "static",
-        "green (target) cube spawns 15 cm further out (y shifted by +0.15 m)",
-        _SC_PHASES_LATE,
-        100,
-    )
-)
-class StackCubeGreenEnv(SuiteStackCubeEnv):
-    """StackCube, OOD: the target cube's spawn region shifted (affects transport/place)."""
-
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        "cubeA": {"id": ((-0.05, -0.15), (0.05, -0.05))},
-        "cubeB": {"id": ((-0.05, 0.05), (0.05, 0.15)), "ood": ((-0.05, 0.20), (0.05, 0.30))},
-    }
-
-
-@suite_variant(
-    TaskSpec(
-        "StackCube-Size",
-        "stack_cube",
-        "TD-StackCube-Size-v1",
-        _SC_INSTR,
-        "static",
-        "red cube is 2.8 cm instead of 4 cm wide (identity)",
-        ("descend", "grasp", "lower", "release"),
-        100,
-    )
-)
-class StackCubeSizeEnv(SuiteStackCubeEnv):
-    """StackCube, OOD: the picked cube's size changed (affects grasp and placement height)."""
-
-    half_size_a: ClassVar[dict[str, float]] = {"id": 0.02, "ood": 0.014}
-
-
-@suite_variant(
-    TaskSpec(
-        "StackCube-Green-Late",
-        "stack_cube",
-        "TD-StackCube-Green-Late-v1",
-        _SC_INSTR,
-        "stage_triggered",
-        "green cube moves 20 cm (y +0.20 m) the moment the red cube is first grasped",
-        _SC_PHASES_LATE,
-        100,
-    )
-)
-class StackCubeGreenLateEnv(SuiteStackCubeEnv):
-    """StackCube, OOD: the target cube moves when the picked cube is first grasped (affects place)."""
-
-    shift_object = "cubeB"
-    shift_offset = (0.0, 0.20, 0.0)
+    def _stage_reached(self, stage: str) -> bool:
+        if stage == "grasp":
+            return bool(self.agent.is_grasping(self.cubeA)[0])
+        return bool(self.evaluate()["is_cubeA_on_cubeB"][0])  # "placed"
 
 
 # ----------------------------------------------------------------------------------------------------------
 # PickCube: pick the red cube and bring it to a goal point in the air.
 # ----------------------------------------------------------------------------------------------------------
 class SuitePickCubeEnv(SuiteEnvMixin, PickCubeEnv):
-    """PickCube with disjoint ID/OOD regions.
+    """PickCube with the variant's ID/OOD distributions.
 
     **Task Description:** grasp the red cube and move it to the goal point (the green sphere).
 
-    **Randomizations:** cube xy in its box, yaw in ``yaw_range``; goal xy in its box, height in ``goal_height``.
+    **Randomizations:** cube xy in its box, yaw in its range; goal xy in its box, height in its range.
 
-    **Success Conditions:** cube within 2.5 cm of the goal and the robot static (ManiSkill's rule).
+    **Success Conditions:** cube within 2.5 cm of the goal and the robot static (ManiSkill's rule). Stages:
+    ``grasp`` (cube grasped), ``lifted`` (cube grasped and 3 cm above the table), ``at_goal`` (cube within the goal
+    radius, robot moving or not).
     """
 
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        "cube": {"id": ((-0.05, -0.10), (0.05, 0.0))},
-        "goal_site": {"id": ((-0.05, 0.0), (0.05, 0.10))},
-    }
-    goal_height = (0.08, 0.20)
-    shift_is_kinematic = True
+    family = "pick_cube"
 
     def __init__(self, *args: Any, condition: str = "id", **kwargs: Any) -> None:
         self._init_condition(condition)
         super().__init__(*args, robot_uids="panda", **kwargs)
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict[str, Any]) -> None:
-        n = len(env_idx)
         self.table_scene.initialize(env_idx)
-        self._sample_objects(["cube"], [self.cube_half_size], n)
-        goal = torch.cat([_sample_xy(self.region("goal_site"), n), _uniform(*self.goal_height, n)[:, None]], dim=1)
-        self.goal_site.set_pose(Pose.create_from_pq(goal))
+        self._sample_objects(len(env_idx))
 
-    def _stage_begins(self) -> bool:
-        return bool(self.agent.is_grasping(self.cube)[0])
+    def _object_z(self, name: str) -> float:
+        return float(self.cube_half_size)
 
-
-_PC_INSTR = "pick up the red cube and move it to the green goal"
-
-
-@suite_variant(
-    TaskSpec(
-        "PickCube-Goal",
-        "pick_cube",
-        "TD-PickCube-Goal-v1",
-        _PC_INSTR,
-        "static",
-        "goal region shifted 20 cm (y +0.20 m)",
-        ("transport",),
-        80,
-    )
-)
-class PickCubeGoalEnv(SuitePickCubeEnv):
-    """PickCube, OOD: the goal region shifted (affects transport)."""
-
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        "cube": {"id": ((-0.05, -0.10), (0.05, 0.0))},
-        "goal_site": {"id": ((-0.05, 0.0), (0.05, 0.10)), "ood": ((-0.05, 0.20), (0.05, 0.30))},
-    }
-
-
-@suite_variant(
-    TaskSpec(
-        "PickCube-Yaw",
-        "pick_cube",
-        "TD-PickCube-Yaw-v1",
-        _PC_INSTR,
-        "static",
-        "cube yaw in [30, 60] deg instead of [-15, 15] deg (pose)",
-        ("reach", "descend", "grasp"),
-        80,
-    )
-)
-class PickCubeYawEnv(SuitePickCubeEnv):
-    """PickCube, OOD: the cube's yaw outside the ID range (affects grasp)."""
-
-    yaw_range: ClassVar[dict[str, tuple[float, float]]] = {"id": ID_YAW, "ood": OOD_YAW}
-
-
-@suite_variant(
-    TaskSpec(
-        "PickCube-Goal-Late",
-        "pick_cube",
-        "TD-PickCube-Goal-Late-v1",
-        _PC_INSTR,
-        "stage_triggered",
-        "goal moves 30 cm (y +0.30 m) the moment the cube is first grasped",
-        ("transport",),
-        80,
-    )
-)
-class PickCubeGoalLateEnv(SuitePickCubeEnv):
-    """PickCube, OOD: the goal moves when the cube is first grasped (affects transport)."""
-
-    shift_object = "goal_site"
-    shift_offset = (0.0, 0.30, 0.0)
+    def _stage_reached(self, stage: str) -> bool:
+        if stage == "at_goal":
+            return bool(torch.linalg.norm(self.goal_site.pose.p - self.cube.pose.p, axis=1)[0] <= self.goal_thresh)
+        grasped = bool(self.agent.is_grasping(self.cube)[0])
+        if stage == "grasp":
+            return grasped
+        return grasped and float(self.cube.pose.p[0, 2]) >= float(self.cube_half_size) + 0.03  # "lifted"
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -419,21 +309,18 @@ PYRAMID_SLOT_OFFSET = (-0.052, 0.0)
 
 
 class SuiteStackPyramidEnv(SuiteEnvMixin, StackPyramidEnv):
-    """StackPyramid with disjoint ID/OOD regions.
+    """StackPyramid with the variant's ID/OOD distributions.
 
     **Task Description:** place the red cube A next to the green cube B (stages 1-2), then stack the blue cube C
     on top of both (stage 3).
 
-    **Randomizations:** each cube's xy in its box, yaw in ``yaw_range``.
+    **Randomizations:** each cube's xy in its box, yaw in its range.
 
-    **Success Conditions:** ManiSkill's: A next to B, C on top of A and B, C static, no cube grasped.
+    **Success Conditions:** ManiSkill's: A next to B, C on top of A and B, C static, no cube grasped. Stages:
+    ``grasp_a`` (A grasped), ``pair`` (A released in B's slot), ``grasp_c`` (C grasped).
     """
 
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        "cubeA": {"id": ((-0.04, -0.25), (0.04, -0.17))},
-        "cubeB": {"id": ((-0.04, -0.07), (0.04, 0.01))},
-        "cubeC": {"id": ((-0.04, 0.17), (0.04, 0.25))},
-    }
+    family = "stack_pyramid"
 
     def __init__(self, *args: Any, condition: str = "id", **kwargs: Any) -> None:
         self._init_condition(condition)
@@ -441,7 +328,7 @@ class SuiteStackPyramidEnv(SuiteEnvMixin, StackPyramidEnv):
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict[str, Any]) -> None:
         self.table_scene.initialize(env_idx)
-        self._sample_objects(["cubeA", "cubeB", "cubeC"], [0.02, 0.02, 0.02], len(env_idx))
+        self._sample_objects(len(env_idx))
 
     def pair_stacked(self) -> bool:
         """Stage 2 complete: A released next to B (in B's slot, on the table)."""
@@ -450,90 +337,31 @@ class SuiteStackPyramidEnv(SuiteEnvMixin, StackPyramidEnv):
         near = bool(torch.linalg.norm(a[:2] - slot) <= 0.015) and abs(float(a[2]) - 0.02) <= 0.01
         return near and not bool(self.agent.is_grasping(self.cubeA)[0])
 
-    def _stage_begins(self) -> bool:
-        return self.pair_stacked()
+    def _stage_reached(self, stage: str) -> bool:
+        if stage == "grasp_a":
+            return bool(self.agent.is_grasping(self.cubeA)[0])
+        if stage == "grasp_c":
+            return bool(self.agent.is_grasping(self.cubeC)[0])
+        return self.pair_stacked()  # "pair"
 
 
-_SP_INSTR = "put the red cube next to the green cube and stack the blue cube on top of both"
+FAMILY_ENVS: dict[str, type] = {
+    "stack_cube": SuiteStackCubeEnv,
+    "pick_cube": SuitePickCubeEnv,
+    "stack_pyramid": SuiteStackPyramidEnv,
+}
+_CLASSES: dict[str, type] = {}
 
 
-@suite_variant(
-    TaskSpec(
-        "StackPyramid-Red",
-        "stack_pyramid",
-        "TD-StackPyramid-Red-v1",
-        _SP_INSTR,
-        "static",
-        "red cube spawns 17 cm nearer the robot (x -0.17 m)",
-        ("reach_a", "grasp_a"),
-        200,
-    )
-)
-class StackPyramidRedEnv(SuiteStackPyramidEnv):
-    """StackPyramid, OOD: red cube region shifted (stage 1)."""
-
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        **SuiteStackPyramidEnv.regions,
-        "cubeA": {"id": ((-0.04, -0.25), (0.04, -0.17)), "ood": ((-0.21, -0.25), (-0.13, -0.17))},
-    }
-
-
-@suite_variant(
-    TaskSpec(
-        "StackPyramid-Green",
-        "stack_pyramid",
-        "TD-StackPyramid-Green-v1",
-        _SP_INSTR,
-        "static",
-        "green cube spawns 12 cm towards the blue one (y +0.12 m)",
-        ("place_a",),
-        200,
-    )
-)
-class StackPyramidGreenEnv(SuiteStackPyramidEnv):
-    """StackPyramid, OOD: green cube region shifted (stage 2)."""
-
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        **SuiteStackPyramidEnv.regions,
-        "cubeB": {"id": ((-0.04, -0.07), (0.04, 0.01)), "ood": ((-0.04, 0.05), (0.04, 0.13))},
-    }
-
-
-@suite_variant(
-    TaskSpec(
-        "StackPyramid-Blue",
-        "stack_pyramid",
-        "TD-StackPyramid-Blue-v1",
-        _SP_INSTR,
-        "static",
-        "blue cube spawns 17 cm nearer the robot (x -0.17 m)",
-        ("reach_c", "grasp_c", "place_c"),
-        200,
-    )
-)
-class StackPyramidBlueEnv(SuiteStackPyramidEnv):
-    """StackPyramid, OOD: blue cube region shifted (stage 3)."""
-
-    regions: ClassVar[dict[str, dict[str, Box]]] = {
-        **SuiteStackPyramidEnv.regions,
-        "cubeC": {"id": ((-0.04, 0.17), (0.04, 0.25)), "ood": ((-0.21, 0.17), (-0.13, 0.25))},
-    }
-
-
-@suite_variant(
-    TaskSpec(
-        "StackPyramid-Blue-Late",
-        "stack_pyramid",
-        "TD-StackPyramid-Blue-Late-v1",
-        _SP_INSTR,
-        "stage_triggered",
-        "blue cube moves 15 cm (x -0.15 m) when the red-green pair completes",
-        ("reach_c", "grasp_c", "place_c"),
-        200,
-    )
-)
-class StackPyramidBlueLateEnv(SuiteStackPyramidEnv):
-    """StackPyramid, OOD: the last cube moves when the second stage completes (stage 3)."""
-
-    shift_object = "cubeC"
-    shift_offset = (-0.15, 0.0, 0.0)
+def env_class(spec: VariantSpec) -> type:
+    """The env class of ``spec`` (its family's, with ``task_spec`` set), registered with ManiSkill on first use."""
+    cls = _CLASSES.get(spec.env_id)
+    if cls is not None:
+        if cls.task_spec != spec:  # type: ignore[attr-defined]
+            raise ValueError(f"env {spec.env_id} is already registered with another definition of {spec.name!r}")
+        return cls
+    name = "".join(part.capitalize() for part in spec.name.replace("_", "-").split("-")) + "Env"
+    cls = type(name, (FAMILY_ENVS[spec.family],), {"task_spec": spec, "__doc__": f"{spec.name}: {spec.change}"})
+    register_env(spec.env_id, max_episode_steps=spec.horizon)(cls)
+    _CLASSES[spec.env_id] = cls
+    return cls

@@ -57,22 +57,25 @@ class TaskEnv:
         _quiet_imports()
         import gymnasium as gym
 
-        import tdagger_dist.sim.envs  # noqa: F401  (registers the suite with ManiSkill)
+        from tdagger_dist.sim.envs import env_class
 
         self.spec: TaskSpec = get_task(task)
         self.condition = check_condition(condition)
+        env_class(self.spec)  # registers the variant with ManiSkill on first use
         self._env = gym.make(self.spec.env_id, condition=condition, **SIM_KWARGS)
         self.raw = self._env.unwrapped
         self.obs_dim = int(self._env.observation_space.shape[-1])
         self.act_dim = int(self._env.action_space.shape[-1])
         self.steps = 0
-        self.fresh_scene_each_reset = fresh_scene_each_reset
+        self.seed = 0
+        # an object size drawn per episode is fixed when the scene is built, so such an env rebuilds at every reset
+        self.fresh_scene_each_reset = fresh_scene_each_reset or (condition == "ood" and self.spec.rebuild_each_reset)
 
     def reset(self, seed: int) -> np.ndarray:
         """Reset with an integer seed (deterministic); returns the first observation."""
         options = {"reconfigure": True} if self.fresh_scene_each_reset else None
         self._env.reset(seed=int(seed), options=options)
-        self.steps = 0
+        self.steps, self.seed = 0, int(seed)
         return self.observation()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -112,7 +115,7 @@ class TaskEnv:
         def clone(x: Any) -> Any:
             return {k: clone(v) for k, v in x.items()} if isinstance(x, dict) else torch.clone(x)
 
-        return Snapshot(state={"sim": clone(self.raw.get_state_dict()), "steps": self.steps})
+        return Snapshot(state={"sim": clone(self.raw.get_state_dict()), "steps": self.steps, "seed": self.seed})
 
     def restore(self, snap: Snapshot, *, exact: bool = True) -> None:
         """Return to a :meth:`snapshot`.
@@ -121,10 +124,14 @@ class TaskEnv:
         gives the bit-identical trajectory whatever ran before; ``exact=False`` only sets the state (about 0.1 ms)
         and is identical only until the first new contact when the history differs (see the class docstring).
         """
-        if exact:
-            self._env.reset(seed=0, options={"reconfigure": True})
+        if exact:  # the episode's seed: a scene built with drawn sizes is rebuilt with the same sizes
+            self._env.reset(seed=int(snap.state.get("seed", 0)), options={"reconfigure": True})
         self.raw.set_state_dict(snap.state["sim"])
         self.steps = int(snap.state["steps"])
+
+    def progress(self) -> frozenset[str]:
+        """The family stages (``Family.stages``) reached so far in this episode, e.g. ``{"grasp"}``."""
+        return self.raw.progress()
 
     def close(self) -> None:
         """Release the simulator."""

@@ -1,51 +1,42 @@
-"""The ID->OOD task suite registry: one :class:`TaskSpec` per variant, registered by decorator."""
+"""The ID->OOD task suite registry: one :class:`~tdagger_dist.sim.variants.VariantSpec` per variant, by name.
+
+The built-in suite is the variant file ``sim/suite.yaml``, loaded on first use; :func:`register_variants` adds a
+user's variants (from :func:`~tdagger_dist.sim.variants.load_variants`) the same way. Registering is idempotent for
+an identical definition and refuses a different one under a taken name. No simulator is imported here: the env class
+of a variant is made when an env is first built (``sim.envs.env_class``).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Literal, TypeVar
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
 
-ShiftKind = Literal["static", "stage_triggered"]
+from tdagger_dist.sim.variants import VariantSpec, load_variants
+
+#: A registered variant (the name the rest of the code uses).
+TaskSpec = VariantSpec
 CONDITIONS = ("id", "ood")
+SUITE_FILE = Path(__file__).with_name("suite.yaml")
+TASKS: dict[str, VariantSpec] = {}
+_loaded = False
 
 
-@dataclass(frozen=True)
-class TaskSpec:
-    """A suite variant: its ManiSkill env id, what the OOD condition changes, and which oracle phases it affects.
-
-    ``affected_phases`` are the oracle phase names whose steps form the TASR target interval; ``max_episode_steps``
-    leaves the oracle room to finish after a late takeover.
-    """
-
-    name: str
-    family: str
-    env_id: str
-    instruction: str
-    kind: ShiftKind
-    change: str
-    affected_phases: tuple[str, ...]
-    max_episode_steps: int
+def register_variants(specs: Iterable[VariantSpec | dict[str, Any]]) -> list[str]:
+    """Add variants (specs or their plain dicts) to the suite; returns their names."""
+    _ensure_loaded()
+    return [_register(VariantSpec.model_validate(s) if isinstance(s, dict) else s) for s in specs]
 
 
-TASKS: dict[str, TaskSpec] = {}
-_T = TypeVar("_T", bound=type)
+def _register(spec: VariantSpec) -> str:
+    known = TASKS.get(spec.name)
+    if known is not None and known != spec:
+        raise ValueError(f"task {spec.name!r} is already registered with another definition")
+    TASKS[spec.name] = spec
+    return spec.name
 
 
-def register_task(spec: TaskSpec) -> Callable[[_T], _T]:
-    """Class decorator: record ``spec`` in :data:`TASKS` (the class itself is registered with ManiSkill apart)."""
-
-    def wrap(cls: _T) -> _T:
-        if spec.name in TASKS:
-            raise ValueError(f"task {spec.name!r} is already registered")
-        TASKS[spec.name] = spec
-        cls.task_spec = spec  # type: ignore[attr-defined]
-        return cls
-
-    return wrap
-
-
-def get_task(name: str) -> TaskSpec:
+def get_task(name: str) -> VariantSpec:
     """Look up a registered task; unknown names raise with the list of choices."""
     _ensure_loaded()
     try:
@@ -55,7 +46,7 @@ def get_task(name: str) -> TaskSpec:
 
 
 def task_names() -> list[str]:
-    """All registered task names, in registration order."""
+    """All registered task names, in registration order (the built-in suite first)."""
     _ensure_loaded()
     return list(TASKS)
 
@@ -68,5 +59,8 @@ def check_condition(condition: str) -> str:
 
 
 def _ensure_loaded() -> None:
-    # Importing the env module registers every variant (it imports mani_skill, so it is deferred to first use).
-    from tdagger_dist.sim import envs  # noqa: F401
+    global _loaded
+    if not _loaded:
+        _loaded = True
+        for spec in load_variants(SUITE_FILE):
+            _register(spec)

@@ -6,6 +6,8 @@ import pytest
 import yaml
 
 from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, load_config, save_config
+from tdagger_dist.rollouts.acquisition import acquisition_names, check_params, get_acquisition
+from tdagger_dist.sim import get_task, task_names
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 
@@ -48,6 +50,11 @@ def test_overrides_are_parsed_as_yaml_scalars_and_applied_in_order():
         ("fta.tolerance_quantile=1.0", "tolerance_quantile"),
         ("acquisition.rule=oracle", r"acquisition\.rule='oracle' is not registered; choose one of \['timely'"),
         ("acquisition.rule=never", "never takes over"),
+        ("acquisition.patience=0", "patience"),
+        ("acquisition.quantile=1.0", "quantile"),
+        ("acquisition.quantile=0", "quantile"),
+        ("acquisition.milestone_step=-1", "milestone_step"),
+        ("acquisition.milestone_stage=", "milestone_stage"),
         ("resources.backend=spark", "backend"),
         ("collection.aggregate=some", "aggregate"),
     ],
@@ -105,15 +112,90 @@ def test_every_knob_has_a_section_and_fta_block_is_the_policys_execute():
             "fta.reversal_cosine=-0.7",
             "acquisition.rule=fixed_step",
             "acquisition.takeover_step=15",
+            "fta.enabled=false",
             "collection.aggregate=round",
             "resources.backend=local",
         ],
     )
     assert cfg.policy.execute == 4 and cfg.policy.shape()["chunk"] == 8 and "name" not in cfg.policy.shape()
     assert cfg.fta.tolerance == 0.05 and cfg.fta.reversal_cosine == -0.7
-    assert cfg.acquisition.params() == {"takeover_step": 15} and cfg.collection.aggregate == "round"
+    assert cfg.acquisition.params()["takeover_step"] == 15 and cfg.collection.aggregate == "round"
     assert cfg.resources.backend == "local"
     default = load_config(None)
     assert default.fta.tolerance == "calibrated" and default.fta.tolerance_quantile == 0.9
     assert default.acquisition.rule == "timely" and default.collection.aggregate == "all"
     assert default.resources.backend == "ray"
+
+
+def test_acquisition_baseline_fields_and_their_params():
+    """patience, quantile and the milestone overrides are config values the collectors receive as params."""
+    default = load_config(None).acquisition
+    assert (default.patience, default.quantile, default.milestone_stage, default.milestone_step) == (
+        2,
+        0.95,
+        None,
+        None,
+    )
+    assert default.params() == {
+        "takeover_step": 0,
+        "patience": 2,
+        "quantile": 0.95,
+        "milestone_stage": None,
+        "milestone_step": None,
+    }
+    check_params(default.params())  # what a collector accepts
+    cfg = load_config(
+        CONFIGS / "tiny.yaml",
+        [
+            "acquisition.rule=diff_dagger",
+            "acquisition.patience=3",
+            "acquisition.quantile=0.9",
+            "fta.enabled=false",
+        ],
+    )
+    assert cfg.acquisition.params()["patience"] == 3 and cfg.acquisition.params()["quantile"] == 0.9
+    for rule in ("offline_bc", "fixed_step"):
+        assert (
+            load_config(CONFIGS / "tiny.yaml", [f"acquisition.rule={rule}", "fta.enabled=false"]).fta.enabled is False
+        )
+    explicit = ["acquisition.rule=milestone", "acquisition.milestone_stage=grasp", "acquisition.milestone_step=40"]
+    cfg = load_config(CONFIGS / "tiny.yaml", [*explicit, "fta.enabled=false"])  # any task, with both overrides
+    assert (cfg.acquisition.params()["milestone_stage"], cfg.acquisition.params()["milestone_step"]) == ("grasp", 40)
+
+
+@pytest.mark.parametrize(
+    "rule", [n for n in acquisition_names() if get_acquisition(n).can_take_over and not get_acquisition(n).uses_fta]
+)
+def test_a_rule_without_fta_refuses_fta_enabled(rule):
+    """Every rule but timely ignores gamma's adaptation, so fta.enabled=true (the default) is an error."""
+    with pytest.raises(ValueError, match=rf"acquisition\.rule='{rule}' does not use FTA .*set fta\.enabled=false"):
+        load_config(
+            CONFIGS / "tiny.yaml",
+            [f"acquisition.rule={rule}", "acquisition.milestone_stage=grasp", "acquisition.milestone_step=40"],
+        )
+    assert load_config(CONFIGS / "tiny.yaml", ["fta.enabled=true"]).acquisition.rule == "timely"
+
+
+def test_the_milestone_rule_reads_the_tasks_milestone():
+    """A task with a milestone needs no overrides (the milestone rule works on it as configured)."""
+    with_one = [n for n in task_names() if getattr(get_task(n), "milestone", None) is not None]
+    if not with_one:
+        pytest.skip("no registered task defines a milestone yet")
+    cfg = load_config(None, [f"task={with_one[0]}", "acquisition.rule=milestone", "fta.enabled=false"])
+    assert cfg.acquisition.rule == "milestone" and cfg.acquisition.milestone_stage is None
+
+
+def test_the_milestone_rule_on_a_task_without_one_needs_both_overrides(monkeypatch):
+    """Without a task milestone both overrides are required; the error names the task and the missing value."""
+
+    class NoMilestone:  # a TaskSpec without the ``milestone`` attribute (before the sim change, or none defined)
+        pass
+
+    monkeypatch.setattr("tdagger_dist.campaign.config.get_task", lambda name: NoMilestone())
+    overrides = ["acquisition.rule=milestone", "fta.enabled=false"]
+    with pytest.raises(ValueError, match=r"task='PickCube-Goal': acquisition rule 'milestone' needs a milestone"):
+        load_config(CONFIGS / "tiny.yaml", overrides)
+    with pytest.raises(ValueError, match=r"milestone_stage='grasp', milestone_step=None"):
+        load_config(CONFIGS / "tiny.yaml", [*overrides, "acquisition.milestone_stage=grasp"])
+    both = [*overrides, "acquisition.milestone_stage=grasp", "acquisition.milestone_step=40"]
+    assert load_config(CONFIGS / "tiny.yaml", both).acquisition.milestone_step == 40

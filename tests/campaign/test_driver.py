@@ -1,10 +1,14 @@
 """The driver's phase bookkeeping with stand-in actors (no sim, no Ray): one place decides "done?", aggregation."""
 
+import numpy as np
 import pytest
 
 from tdagger_dist.actors.backend import Handle, LocalBackend
 from tdagger_dist.campaign.config import load_config
 from tdagger_dist.campaign.driver import Campaign, Progress
+from tdagger_dist.campaign.scheduler import Scheduler
+from tdagger_dist.core import BridgePCA
+from tdagger_dist.storage.run_dir import Phase
 
 
 class FakeLearner:
@@ -56,3 +60,77 @@ def test_a_recorded_phase_is_skipped_and_not_run_again(tmp_path):
     again, progress = _campaign(tmp_path)  # a resumed campaign on the same run dir
     assert again.finetune(0) == first
     assert again.learner.target.calls == [] and progress.skipped_phases == [("finetune", 0)]
+
+
+class GateLearner(FakeLearner):
+    def construct_gate(self, rank, tolerance_quantile=None):
+        gate = BridgePCA(rank=2).fit(np.random.default_rng(0).normal(size=(30, 4)))
+        return {"gate": gate.state_dict(), "agreement": {"tolerance": None, "blocks": 0}}
+
+
+class CalibrationCollector:
+    """Rollouts whose success and per-query scores are scripted by seed; records what it was asked and given."""
+
+    SCORES = {0: [0.1, 0.7], 1: [0.3], 2: [5.0, 9.0], 3: [0.2, 0.4, 0.6]}  # seed offset -> per-query scores
+
+    def __init__(self):
+        self.kwargs, self.gates = [], []
+
+    def rollout(self, condition, seed, *, with_bridge=False, with_scores=False):
+        k = seed % 1000
+        self.kwargs.append({"with_bridge": with_bridge, "with_scores": with_scores})
+        scores = self.SCORES[k]
+        out = {"seed": seed, "success": k != 2, "length": 5 * len(scores), "version": 0}
+        if with_bridge:
+            out["bridge"] = np.random.default_rng(k).normal(size=(len(scores), 4))
+        if with_scores:
+            out["scores"] = np.asarray(scores)
+        return out
+
+    def set_gate(self, state, agreement_tolerance=None, rule_threshold=None):
+        self.gates.append((agreement_tolerance, rule_threshold))
+
+    def set_incarnation(self, incarnation):
+        self.incarnation = incarnation
+
+
+def _gate_campaign(tmp_path, *overrides):
+    campaign, _ = _campaign(tmp_path, "gate.calibration_rollouts=4", "fta.tolerance=0.05", *overrides)
+    backend = LocalBackend()
+    collector = CalibrationCollector()
+    campaign.learner = Handle(backend, GateLearner(), "learner")
+    campaign.collectors = [Handle(backend, collector, "collector-0")]
+    campaign.scheduler = Scheduler(backend, campaign.collectors, max_in_flight=1)
+    campaign._message = None  # no policy published (set by _start_actors in a real campaign)
+    return campaign, collector
+
+
+def test_a_calibrating_rule_gets_its_threshold_from_the_successful_rollouts_scores(tmp_path):
+    campaign, collector = _gate_campaign(
+        tmp_path, "acquisition.rule=diff_dagger", "acquisition.quantile=0.5", "fta.enabled=false"
+    )
+    campaign.construct_gate(0)
+    assert all(k == {"with_bridge": True, "with_scores": True} for k in collector.kwargs)
+    # the successful rollouts (seed offsets 0, 1, 3) give 0.1 0.7 0.3 0.2 0.4 0.6; the failed one's 5, 9 are left out
+    expected = float(np.quantile([0.1, 0.7, 0.3, 0.2, 0.4, 0.6], 0.5, method="higher"))
+    assert expected == 0.4
+    record = campaign.run_dir.done(Phase.GATE, 0)
+    assert record["rule_threshold"] == expected and record["calibration_successes"] == 3
+    assert float(np.load(campaign.run_dir.gate(0))["rule_threshold"]) == expected
+    assert collector.gates == [(None, expected)]
+    campaign._reinstall(0)  # a restarted collector gets the same threshold
+    assert collector.gates[-1] == (None, expected)
+    again, collector2 = _gate_campaign(
+        tmp_path, "acquisition.rule=diff_dagger", "acquisition.quantile=0.5", "fta.enabled=false"
+    )
+    again.construct_gate(0)  # resume: read back from the gate file, no rollouts
+    assert collector2.kwargs == [] and collector2.gates == [(None, expected)]
+
+
+def test_a_rule_that_calibrates_nothing_requests_no_scores(tmp_path):
+    campaign, collector = _gate_campaign(tmp_path)
+    campaign.construct_gate(0)
+    assert all(k == {"with_bridge": True, "with_scores": False} for k in collector.kwargs)
+    assert "rule_threshold" not in campaign.run_dir.done(Phase.GATE, 0)
+    assert "rule_threshold" not in np.load(campaign.run_dir.gate(0))
+    assert collector.gates == [(None, None)]

@@ -8,15 +8,23 @@ import pytest
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.rollouts.acquisition import (
     ACQUISITION_RULES,
+    DIFF_DAGGER_NOISE_SEED,
+    Milestone,
     Query,
     RuleContext,
     acquisition_names,
     bridge_pca_rule,
+    check_params,
+    diff_dagger_rule,
     fixed_step_rule,
     get_acquisition,
     make_rule,
+    make_scorer,
+    milestone_rule,
     never_rule,
+    offline_bc_rule,
     register_acquisition,
+    resolve_milestone,
 )
 
 
@@ -25,8 +33,10 @@ def gate():
     return BridgePCA(rank=2).fit(np.random.default_rng(0).normal(size=(30, 6)))
 
 
-def query(step, bridge):
-    return Query(step, np.zeros(9, dtype=np.float32), np.asarray(bridge, dtype=np.float64))
+def query(step, bridge=(0.0,) * 6, progress=frozenset(), obs=None):
+    obs = np.zeros(9, dtype=np.float32) if obs is None else np.asarray(obs, dtype=np.float32)
+    chunk = np.zeros((10, 7), dtype=np.float32)
+    return Query(step, obs, np.asarray(bridge, dtype=np.float64), chunk, frozenset(progress))
 
 
 def test_builtin_names_in_registration_order():
@@ -41,6 +51,7 @@ def test_builtin_specs():
     assert (fixed.needs_gate, fixed.needs_gamma, fixed.can_take_over) == (False, False, True)
     assert (never.needs_gate, never.needs_gamma) == (False, False)
     assert never.can_take_over is False
+    assert (timely.uses_fta, fixed.uses_fta, never.uses_fta) == (True, False, False)
 
 
 def test_unknown_rule_lists_the_choices():
@@ -128,3 +139,165 @@ def test_register_a_new_rule_then_remove_it():
     finally:
         ACQUISITION_RULES.pop(name, None)
     assert name not in acquisition_names()
+
+
+# -- registry flags ------------------------------------------------------------------------------------------
+BASELINES = ("offline_bc", "milestone", "diff_dagger")
+
+
+def test_baselines_are_registered_after_the_builtins():
+    assert acquisition_names()[:6] == ["timely", "fixed_step", "never", *BASELINES]
+
+
+def test_only_timely_uses_fta_and_only_diff_dagger_calibrates():
+    assert [n for n in acquisition_names() if get_acquisition(n).uses_fta] == ["timely"]
+    assert [n for n in acquisition_names() if get_acquisition(n).calibrates] == ["diff_dagger"]
+    diff = get_acquisition("diff_dagger")
+    assert diff.scorer is not None and diff.needs_policy and not diff.needs_gate and not diff.needs_gamma
+    assert get_acquisition("milestone").needs_milestone and not get_acquisition("offline_bc").needs_milestone
+    for name in BASELINES:
+        spec = get_acquisition(name)
+        assert spec.can_take_over and not spec.needs_gate and not spec.needs_gamma
+        assert spec.calibrates == (spec.scorer is not None)
+
+
+# -- offline_bc ----------------------------------------------------------------------------------------------
+def test_offline_bc_takes_over_at_step_0(gate):
+    rule = make_rule("offline_bc", RuleContext())
+    fire, score = rule(query(0))
+    assert fire is True and math.isnan(score)
+    z = np.array([0.3, 1.0, -2.0, 0.0, 4.0, 1.0])
+    assert offline_bc_rule(gate)(query(0, z)) == (True, gate.score(z))  # the gate's score when one is installed
+
+
+# -- milestone -----------------------------------------------------------------------------------------------
+def test_milestone_fires_at_its_step_not_before():
+    rule = make_rule("milestone", RuleContext(milestone=Milestone("grasp", 30)))
+    fired = [rule(query(s))[0] for s in (0, 25, 29, 30, 35)]
+    assert fired == [False, False, False, True, True]
+    assert math.isnan(rule(query(30))[1])
+
+
+def test_milestone_does_not_fire_once_the_stage_was_reached():
+    rule = milestone_rule(Milestone("grasp", 30))
+    fire, score = rule(query(30, progress={"grasp"}))
+    assert fire is False and math.isnan(score)
+    assert rule(query(60, progress={"reach", "grasp"}))[0] is False
+    assert rule(query(30, progress={"reach"}))[0] is True  # another stage does not count
+    assert rule(query(0, progress=set()))[0] is False
+
+
+def test_milestone_params_override_the_tasks():
+    task = Milestone("grasp", 30)
+    step_only = make_rule("milestone", RuleContext(milestone=task, params={"milestone_step": 10}))
+    assert [step_only(query(s))[0] for s in (9, 10)] == [False, True]
+    assert step_only(query(10, progress={"grasp"}))[0] is False
+    stage_only = make_rule("milestone", RuleContext(milestone=task, params={"milestone_stage": "lift"}))
+    assert stage_only(query(30, progress={"grasp"}))[0] is True  # "lift" was not reached
+    assert stage_only(query(29))[0] is False
+    both = {"milestone_stage": "lift", "milestone_step": 5}
+    assert resolve_milestone("milestone", both, None) == Milestone("lift", 5)  # the task needs none then
+    nones = {"milestone_stage": None, "milestone_step": None}  # what the config passes by default
+    assert resolve_milestone("milestone", nones, task) == task
+
+
+def test_milestone_needs_one():
+    with pytest.raises(ValueError, match=r"acquisition rule 'milestone' needs a milestone: the task defines none"):
+        make_rule("milestone", RuleContext())
+    with pytest.raises(ValueError, match=r"'milestone' needs a milestone.*milestone_step=None"):
+        make_rule("milestone", RuleContext(params={"milestone_stage": "grasp"}))
+
+
+def test_milestone_reads_a_duck_typed_task_milestone():
+    class TaskMilestone:  # the shape of TaskSpec.milestone
+        stage, by_step = "grasp", 12
+
+    rule = make_rule("milestone", RuleContext(milestone=TaskMilestone()))
+    assert [rule(query(s))[0] for s in (11, 12)] == [False, True]
+
+
+# -- diff_dagger ---------------------------------------------------------------------------------------------
+class ScriptedPolicy:
+    """A stand-in runner whose denoising loss is ``obs[0]`` (so each query scripts its score)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def denoising_loss(self, obs, actions, *, rng_seed=0):
+        self.calls.append((np.asarray(obs).shape, np.asarray(actions).shape, rng_seed))
+        return np.float32(obs[0])
+
+
+def scored(step, loss):
+    return query(step, obs=[loss] + [0.0] * 8)
+
+
+def test_diff_dagger_fires_on_the_second_consecutive_exceedance():
+    policy = ScriptedPolicy()
+    rule = make_rule("diff_dagger", RuleContext(policy=policy, threshold=1.0))  # patience defaults to 2
+    assert rule(scored(0, 0.5)) == (False, 0.5)
+    assert rule(scored(5, 1.5)) == (False, 1.5)
+    assert rule(scored(10, 2.0)) == (True, 2.0)
+    assert policy.calls[0] == ((9,), (10, 7), DIFF_DAGGER_NOISE_SEED)  # the query's obs and chunk, a fixed seed
+
+
+def test_diff_dagger_is_strict_and_a_low_score_resets_the_count():
+    rule = make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy(), threshold=1.0))
+    fired = [rule(scored(5 * i, s))[0] for i, s in enumerate([1.0, 1.0, 1.5, 1.0, 1.5, 3.0, 0.2])]
+    # 1.0 == threshold never counts; 1.5 then 1.0 resets; 1.5, 3.0 fire; a low score resets again
+    assert fired == [False, False, False, False, False, True, False]
+
+
+def test_diff_dagger_patience_from_params():
+    one = make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy(), threshold=1.0, params={"patience": 1}))
+    assert one(scored(0, 1.01))[0] is True
+    three = diff_dagger_rule(make_scorer("diff_dagger", RuleContext(policy=ScriptedPolicy())), 1.0, patience=3)
+    assert [three(scored(s, 2.0))[0] for s in (0, 5, 10)] == [False, False, True]
+
+
+def test_diff_dagger_scorer_is_the_denoising_loss():
+    scorer = make_scorer("diff_dagger", RuleContext(policy=ScriptedPolicy()))
+    assert scorer(scored(0, 0.25)) == 0.25
+    with pytest.raises(ValueError, match=r"diff_dagger: the denoising loss at step 3 is nan"):
+        scorer(scored(3, float("nan")))
+    with pytest.raises(ValueError, match=r"'timely' calibrates nothing"):
+        make_scorer("timely", RuleContext())
+    with pytest.raises(ValueError, match=r"'diff_dagger' needs the policy to score"):
+        make_scorer("diff_dagger", RuleContext())
+
+
+def test_diff_dagger_needs_a_policy_and_a_threshold():
+    with pytest.raises(ValueError, match=r"acquisition rule 'diff_dagger' needs the policy"):
+        make_rule("diff_dagger", RuleContext(threshold=1.0))
+    with pytest.raises(ValueError, match=r"acquisition rule 'diff_dagger' needs its calibrated threshold"):
+        make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy()))
+    with pytest.raises(ValueError, match=r"threshold=inf must be a finite number"):
+        make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy(), threshold=float("inf")))
+    with pytest.raises(ValueError, match=r"patience=0 must be an integer >= 1"):
+        make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy(), threshold=1.0, params={"patience": 0}))
+
+
+# -- parameters ----------------------------------------------------------------------------------------------
+def test_check_params_accepts_the_configs_params():
+    check_params({})
+    check_params({"takeover_step": 0, "patience": 2, "quantile": 0.95, "milestone_stage": None, "milestone_step": None})
+    check_params({"takeover_step": np.int64(3), "milestone_stage": "grasp", "milestone_step": 0})
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ({"takeover_step": -1}, r"takeover_step=-1 must be an integer >= 0"),
+        ({"takeover_step": 2.0}, r"takeover_step=2.0 must be an integer >= 0"),
+        ({"patience": 0}, r"patience=0 must be an integer >= 1"),
+        ({"patience": True}, r"patience=True must be an integer >= 1"),
+        ({"quantile": 1.0}, r"quantile=1.0 must be a number with 0 < quantile < 1"),
+        ({"quantile": "0.9"}, r"quantile='0.9' must be a number"),
+        ({"milestone_stage": ""}, r"milestone_stage='' must be a non-empty string or None"),
+        ({"milestone_step": -3}, r"milestone_step=-3 must be an integer >= 0"),
+        ({"takeover": 3}, r"unknown acquisition parameters \['takeover'\]; known: \["),
+    ],
+)
+def test_check_params_names_the_bad_value(params, message):
+    with pytest.raises(ValueError, match=message):
+        check_params(params)

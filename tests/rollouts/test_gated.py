@@ -6,7 +6,7 @@ import pytest
 from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation
 from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.rollouts.acquisition import Query, bridge_pca_rule, fixed_step_rule, never_rule
-from tdagger_dist.rollouts.gated import run_gated_episode, to_episode
+from tdagger_dist.rollouts.gated import env_progress, run_gated_episode, to_episode
 from tdagger_dist.sim.factory import make_env
 
 
@@ -88,8 +88,9 @@ def test_bridge_pca_rule_fires_strictly_above_threshold(env):
     obs = env.reset(6)
     z = obs[:4]
     score = gate.score(z)
-    assert bridge_pca_rule(gate, score)(Query(0, obs, z)) == (False, score)
-    assert bridge_pca_rule(gate, score * 0.999)(Query(0, obs, z))[0] is True
+    chunk = ConstantPolicy().act_chunk(obs)[0]
+    assert bridge_pca_rule(gate, score)(Query(0, obs, z, chunk)) == (False, score)
+    assert bridge_pca_rule(gate, score * 0.999)(Query(0, obs, z, chunk))[0] is True
     ep = run_gated_episode(env, ConstantPolicy(), bridge_pca_rule(gate, score * 0.999), seed=6, execute=5)
     assert ep.takeover_step == 0 and ep.gate_score[0] == pytest.approx(score, rel=1e-6)
 
@@ -159,3 +160,32 @@ def test_takeover_that_ends_within_one_expert_block(env):
     fb = ep.timing_feedback(FeedbackGuidedThresholdAdaptation(1.0, 5))
     assert fb.cue in (-1, 0, 1)
     assert fb == ep.timing_feedback(FeedbackGuidedThresholdAdaptation(1.0, 6))
+
+
+def test_the_rule_sees_the_policys_chunk_and_the_tasks_progress(env):
+    seen = []
+
+    def rule(query):
+        seen.append(query)
+        return query.step >= 10, float("nan")
+
+    policy = ObsDependentPolicy()
+    ep = run_gated_episode(env, policy, rule, seed=3, execute=5)
+    assert ep.takeover_step == 10 and [q.step for q in seen] == [0, 5, 10]
+    for q, t in zip(seen, (0, 5, 10), strict=True):
+        np.testing.assert_array_equal(q.obs, ep.obs[t])  # row 10 is the expert's first, at the takeover obs
+        np.testing.assert_array_equal(q.chunk, np.tile(policy.action_at(q.obs), (10, 1)))  # (H, A), as predicted
+        assert isinstance(q.progress, frozenset) and all(isinstance(s, str) for s in q.progress)
+    assert seen[0].progress == frozenset()  # nothing is reached at reset
+
+
+def test_progress_is_empty_for_an_env_without_it():
+    class NoProgress:
+        pass
+
+    class Staged:
+        def progress(self):
+            return {"grasp"}
+
+    assert env_progress(NoProgress()) == frozenset()
+    assert env_progress(Staged()) == frozenset({"grasp"})

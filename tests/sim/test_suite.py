@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from tdagger_dist.sim import TASKS, get_task, task_names
-from tdagger_dist.sim.envs import ID_YAW, OOD_YAW
 from tdagger_dist.sim.factory import make_env, run_oracle_episode
 from tdagger_dist.sim.oracle import ORACLES, make_oracle
 from tdagger_dist.sim.registry import check_condition
@@ -83,18 +82,21 @@ def test_static_variant_id_and_ood_initial_states_are_disjoint(task, env_cache):
         env_c = env_cache(task, cond)
         for s in samples[cond]:
             for obj in ("cubeA", "cubeB", "cubeC", "cube", "goal_site"):
-                if f"{obj}.x" in s and obj in env_c.raw.regions:
+                if f"{obj}.x" in s:
                     (x0, y0), (x1, y1) = env_c.raw.region(obj)
                     assert x0 <= s[f"{obj}.x"] <= x1 and y0 <= s[f"{obj}.y"] <= y1, (task, cond, obj, s)
 
 
 def test_yaw_ranges_are_disjoint_modulo_cube_symmetry():
-    # ID [-15, 15] deg and OOD [30, 60] deg stay apart even after folding by 90 deg (60 == -30).
-    def fold(a):
-        return (a + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    # PickCube-Yaw: ID [-15, 15] deg and OOD [30, 60] deg stay apart even after folding by 90 deg (60 == -30).
+    spec = get_task("PickCube-Yaw")
+    id_yaw, ood_yaw = spec.distribution("id", "cube").yaw_deg, spec.distribution("ood", "cube").yaw_deg
 
-    ood = [fold(a) for a in np.linspace(*OOD_YAW, 101)]
-    assert min(abs(a) for a in ood) > ID_YAW[1]
+    def fold(a):
+        return (a + 45) % 90 - 45
+
+    ood = [fold(a) for a in np.linspace(*ood_yaw, 101)]
+    assert min(abs(a) for a in ood) > id_yaw[1]
 
 
 def _stage_active(env):
@@ -113,7 +115,7 @@ def test_stage_triggered_change_happens_exactly_when_the_stage_begins(task, cond
     for seed in range(2):
         env.reset(seed)
         oracle = make_oracle(env.spec.family, raw)
-        moved = getattr(raw, raw.shift_object)
+        moved = getattr(raw, env.spec.trigger.object)
         first_active, fired_at, jump = None, None, None
         success = False
         while not success and env.steps < env.horizon:

@@ -1,0 +1,141 @@
+"""The collector's acquisition wiring: rule context, calibration scores, FTA only for FTA rules (in-process).
+
+The policy is small and untrained (seeded random weights); what is checked is what reaches the rule and the
+threshold server, not the policy's quality.
+"""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from tdagger_dist.actors.collector import Collector
+from tdagger_dist.core import BridgePCA
+from tdagger_dist.policy import Normalizer, PolicyConfig, make_policy, weights_to_numpy
+from tdagger_dist.rollouts.acquisition import DIFF_DAGGER_NOISE_SEED
+from tdagger_dist.rollouts.gate import calibration_seeds
+from tdagger_dist.sim.factory import task_dims
+
+TASK = "PickCube-Goal"
+
+
+class Server:
+    """A threshold client with a fixed gamma that records every report."""
+
+    def __init__(self, gamma=1.0):
+        self.gamma, self.reports = gamma, []
+
+    def start_episode(self, task, round):
+        return self.gamma, 0, True
+
+    def report(self, task, **kwargs):
+        self.reports.append(kwargs)
+
+
+def _collector(rule, params=None, **kwargs):
+    return Collector(
+        TASK,
+        "ood",
+        actor_id=0,
+        incarnation=0,
+        campaign_id="t",
+        campaign_seed=0,
+        threshold_client=Server(),
+        acquisition=rule,
+        acquisition_params=params,
+        **kwargs,
+    )
+
+
+@pytest.fixture(scope="module")
+def policy_message():
+    torch.manual_seed(0)
+    obs_dim = task_dims(TASK)["obs_dim"]
+    config = PolicyConfig(obs_dim=obs_dim, d_model=32, n_heads=2, instruction_dim=16, flow_steps=2)
+    policy = make_policy("vla_flow", config).eval()
+    rng = np.random.default_rng(0)
+    normalizer = Normalizer().fit(rng.normal(size=(50, obs_dim)), rng.uniform(-0.5, 0.5, size=(50, 7)))
+    gate = BridgePCA(rank=2).fit(rng.normal(size=(40, config.d_model)))
+    return (0, weights_to_numpy(policy), config.model_dump(mode="json"), normalizer.state_dict()), gate.state_dict()
+
+
+def _ready(rule, message, params=None, rule_threshold=None):
+    collector = _collector(rule, params)
+    policy, gate = message
+    collector.set_policy(*policy)
+    collector.set_gate(gate, None, rule_threshold)
+    return collector
+
+
+@pytest.mark.parametrize(
+    ("rule", "params", "message"),
+    [
+        ("nope", {}, r"unknown acquisition rule 'nope'; choose one of \["),
+        ("diff_dagger", {"patience": 0}, r"patience=0 must be an integer >= 1"),
+        ("fixed_step", {"takeover_step": -2}, r"takeover_step=-2 must be an integer >= 0"),
+        ("timely", {"quantile": 1.5}, r"quantile=1.5 must be a number with 0 < quantile < 1"),
+        ("timely", {"takover_step": 3}, r"unknown acquisition parameters \['takover_step'\]"),
+    ],
+)
+def test_bad_rules_and_params_raise_at_construction(rule, params, message):
+    with pytest.raises(ValueError, match=message):
+        _collector(rule, params)
+
+
+def test_the_milestone_rule_needs_a_milestone_of_the_task(monkeypatch):
+    monkeypatch.setattr("tdagger_dist.actors.collector.get_task", lambda name: SimpleNamespace(name=name))
+    with pytest.raises(ValueError, match=rf"task '{TASK}': acquisition rule 'milestone' needs a milestone"):
+        _collector("milestone")
+
+
+def test_calibration_scores_are_the_denoising_loss_at_every_query(policy_message):
+    collector = _ready("diff_dagger", policy_message)
+    seed = calibration_seeds(0, 1)[0]
+    out = collector.rollout("id", seed, with_bridge=True, with_scores=True)
+    assert out["scores"].shape == (out["bridge"].shape[0],) and out["scores"].dtype == np.float64
+    assert np.all(np.isfinite(out["scores"])) and np.all(out["scores"] >= 0)
+    obs = collector._fresh_env("id").reset(seed)  # the fresh env rebuilds the scene: the same first observation
+    chunk, _ = collector.runner.act_chunk(obs)
+    expected = collector.runner.denoising_loss(obs, chunk, rng_seed=DIFF_DAGGER_NOISE_SEED)
+    assert out["scores"][0] == pytest.approx(float(expected), rel=1e-6)
+    assert "scores" not in collector.rollout("id", seed)
+
+
+def test_diff_dagger_takes_over_after_patience_queries_and_reports_no_fta(policy_message):
+    collector = _ready("diff_dagger", policy_message, {"patience": 2})
+    with pytest.raises(ValueError, match=r"'diff_dagger' needs its calibrated threshold"):
+        collector.run_episode(0, 0)
+    collector.set_gate(policy_message[1], None, -1.0)  # every loss (>= 0) exceeds it: queries 0 and 5, fire at 5
+    assert collector.rule_threshold == -1.0
+    result = collector.run_episode(0, 1)
+    ep = result.episode
+    assert ep.takeover_step == collector.runner.config.execute
+    assert result.feedback is None and collector.server.reports == []  # use_fta=True, but the rule has no FTA
+    assert np.isfinite(ep.gate_score[0]) and ep.gate_score[0] > -1.0  # the rule's score: the denoising loss
+
+
+def test_offline_bc_is_a_full_oracle_episode_without_feedback(policy_message):
+    collector = _ready("offline_bc", policy_message)
+    result = collector.run_episode(0, 0)
+    ep = result.episode
+    assert ep.takeover_step == 0 and ep.source == "correction" and ep.n_expert_actions == ep.length
+    assert result.feedback is None and collector.server.reports == []
+    with pytest.raises(ValueError, match=r"'offline_bc' calibrates nothing"):
+        collector.rollout("id", 0, with_scores=True)
+
+
+def test_milestone_params_override_the_tasks_milestone(policy_message):
+    params = {"milestone_stage": "__never_reached__", "milestone_step": 12}
+    collector = _ready("milestone", policy_message, params)
+    ep = collector.run_episode(0, 0).episode
+    assert ep.takeover_step == 15  # the first query (every 5 steps) at or after step 12
+    assert collector.server.reports == []
+
+
+def test_timely_reports_its_fta_feedback(policy_message):
+    collector = _ready("timely", policy_message)
+    collector.server.gamma = 1e-9  # every gate score exceeds it: takeover at the first query
+    result = collector.run_episode(0, 0)
+    assert result.episode.takeover_step == 0 and result.feedback is not None
+    assert [r["episode_id"] for r in collector.server.reports] == [result.episode.episode_id.key]
