@@ -41,11 +41,19 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     from tdagger_dist.sim import get_task, task_names
 
     table = Table(title="ID -> OOD task suite")
-    for col in ("task", "kind", "OOD change", "affected phases", "horizon"):
+    for col in ("task", "kind", "OOD change", "affected phases", "horizon", "milestone"):
         table.add_column(col)
     for name in task_names():
         spec = get_task(name)
-        table.add_row(name, spec.kind, spec.change, ", ".join(spec.affected_phases), str(spec.max_episode_steps))
+        m = spec.milestone
+        table.add_row(
+            name,
+            spec.kind,
+            spec.change,
+            ", ".join(spec.affected_phases),
+            str(spec.max_episode_steps),
+            f"{m.stage} by {m.by_step}" if m else "-",
+        )
     _console().print(table)
     return 0
 
@@ -293,7 +301,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     from tdagger_dist.campaign.driver import Campaign
     from tdagger_dist.evaluation.report import write_report
 
-    config = load_config(args.config, args.set or [])
+    config = load_config(args.config, args.set or [], variant_files=args.variants or [])
     run_dir = Path(args.run_dir or Path("runs") / config.name).resolve()
     console = _console()
     kind = config.resources.backend
@@ -325,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
     parser = argparse.ArgumentParser(prog="tdagger", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "--variants",
+        action="append",
+        metavar="FILE",
+        help="a YAML file of your own ID->OOD variants (see `tdagger tasks`); repeat for more",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("tasks", help="list the ID->OOD task suite").set_defaults(func=cmd_tasks)
     p = sub.add_parser("oracle", help="run the scripted oracle expert")
@@ -385,6 +399,10 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
     try:
+        if args.variants:
+            from tdagger_dist.sim import load_variants, register_variants
+
+            register_variants(load_variants(args.variants))
         return int(args.func(args))
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -71,7 +71,16 @@ class Backend(abc.ABC):
         """The single writer of the episode store."""
 
     @abc.abstractmethod
-    def learner(self, run_dir: str, task: str, *, policy: dict[str, Any], num_cpus: float, threads: int) -> Handle:
+    def learner(
+        self,
+        run_dir: str,
+        task: str,
+        *,
+        policy: dict[str, Any],
+        num_cpus: float,
+        threads: int,
+        variants: list[dict[str, Any]] | None = None,
+    ) -> Handle:
         """The learner (training, gate construction, policy publication)."""
 
     @abc.abstractmethod
@@ -133,11 +142,20 @@ class LocalBackend(Backend):
 
         return Handle(self, StoreWriter(path, dims=dims), "store_writer")
 
-    def learner(self, run_dir: str, task: str, *, policy: dict[str, Any], num_cpus: float, threads: int) -> Handle:
+    def learner(
+        self,
+        run_dir: str,
+        task: str,
+        *,
+        policy: dict[str, Any],
+        num_cpus: float,
+        threads: int,
+        variants: list[dict[str, Any]] | None = None,
+    ) -> Handle:
         """A :class:`~tdagger_dist.actors.learner.Learner` object."""
         from tdagger_dist.actors.learner import Learner
 
-        return Handle(self, Learner(run_dir, task, policy=policy, threads=threads), "learner")
+        return Handle(self, Learner(run_dir, task, policy=policy, threads=threads, variants=variants), "learner")
 
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:
         """A :class:`~tdagger_dist.actors.logger.CampaignLogger` object."""

@@ -31,7 +31,7 @@ from tdagger_dist.rollouts.acquisition import (
 )
 from tdagger_dist.rollouts.autonomous import run_rollout
 from tdagger_dist.rollouts.gated import env_progress, run_gated_episode, to_episode
-from tdagger_dist.sim import get_task
+from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.sim.demos import oracle_to_episode
 from tdagger_dist.sim.factory import TaskEnv, env_dims, make_env, run_oracle_episode
 
@@ -86,7 +86,9 @@ class Collector:
         acquisition_params: dict[str, Any] | None = None,
         use_fta: bool = True,
         fta: dict[str, float] | None = None,
+        variants: list[dict[str, Any]] | None = None,
     ) -> None:
+        register_variants(variants or [])  # a user's variants (the campaign config's), in this worker too
         self.spec = get_task(task)
         self.acquisition, self.acquisition_params = acquisition, dict(acquisition_params or {})
         self.rule_spec = _check_acquisition(self.spec, acquisition, self.acquisition_params)  # before the env

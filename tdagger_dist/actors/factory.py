@@ -80,10 +80,18 @@ def collector_actor(server_name: str, *, max_restarts: int = 2, num_cpus: float 
 
 
 def learner_actor(
-    run_dir: str, task: str, *, policy: dict[str, Any] | None = None, num_cpus: float = 0.0, threads: int = 0
+    run_dir: str,
+    task: str,
+    *,
+    policy: dict[str, Any] | None = None,
+    num_cpus: float = 0.0,
+    threads: int = 0,
+    variants: list[dict[str, Any]] | None = None,
 ) -> Any:
     """The learner as a Ray actor; by default it reserves no CPU (it trains while the collectors idle)."""
-    return ray.remote(num_cpus=num_cpus)(Learner).remote(run_dir, task, policy=policy, threads=threads)
+    return ray.remote(num_cpus=num_cpus)(Learner).remote(
+        run_dir, task, policy=policy, threads=threads, variants=variants
+    )
 
 
 def logger_actor(run_dir: str, **kwargs: Any) -> Any:

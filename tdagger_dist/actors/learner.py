@@ -22,7 +22,7 @@ from tdagger_dist.policy import (
     weights_to_numpy,
 )
 from tdagger_dist.rollouts.gate import agreement_distances, calibrate_agreement_tolerance, fit_gate
-from tdagger_dist.sim import get_task
+from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
 
@@ -41,12 +41,14 @@ class Learner:
         *,
         policy: dict[str, Any] | None = None,
         threads: int = 0,
+        variants: list[dict[str, Any]] | None = None,
     ) -> None:
         import torch
 
         # Ray sets OMP_NUM_THREADS=1 in workers without CPUs: train on the node's cores unless told otherwise.
         torch.set_num_threads(threads if threads > 0 else os.cpu_count() or 1)
         self.run_dir = RunDir(run_dir)
+        register_variants(variants or [])  # a user's variants (the campaign config's), in this worker too
         self.spec = get_task(task)
         spec = dict(policy or {})
         self.policy_name = str(spec.pop("name", "vla_flow"))

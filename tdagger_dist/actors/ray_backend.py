@@ -67,9 +67,19 @@ class RayBackend(Backend):
         """The store-writer actor."""
         return Handle(self, store_writer_actor(path, dims=dims), "store_writer")
 
-    def learner(self, run_dir: str, task: str, *, policy: dict[str, Any], num_cpus: float, threads: int) -> Handle:
+    def learner(
+        self,
+        run_dir: str,
+        task: str,
+        *,
+        policy: dict[str, Any],
+        num_cpus: float,
+        threads: int,
+        variants: list[dict[str, Any]] | None = None,
+    ) -> Handle:
         """The learner actor."""
-        return Handle(self, learner_actor(run_dir, task, policy=policy, num_cpus=num_cpus, threads=threads), "learner")
+        actor = learner_actor(run_dir, task, policy=policy, num_cpus=num_cpus, threads=threads, variants=variants)
+        return Handle(self, actor, "learner")
 
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:
         """The logger actor."""

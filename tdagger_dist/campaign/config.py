@@ -17,7 +17,15 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.core.fta import (
@@ -28,7 +36,8 @@ from tdagger_dist.core.fta import (
 )
 from tdagger_dist.policy.config import PolicyConfig, policy_names
 from tdagger_dist.rollouts.acquisition import acquisition_names, get_acquisition, resolve_milestone
-from tdagger_dist.sim import get_task, task_names
+from tdagger_dist.sim import TASKS, VariantSpec, get_task, task_names
+from tdagger_dist.sim.variants import FAMILIES, load_variants
 from tdagger_dist.storage.run_dir import RunDir
 
 
@@ -218,6 +227,9 @@ class CampaignConfig(_Frozen):
     """A multi-round TimelyDAgger campaign on one task."""
 
     name: str = "campaign"
+    #: A user's own variants (``sim.variants`` format), so ``task`` may name one; ``tdagger campaign --variants F``
+    #: fills this from a file, and the saved config carries them, so a resume or a worker needs no file.
+    variants: list[VariantSpec] = Field(default_factory=list)
     task: str = "StackCube-Green"
     seed: int = Field(default=0, ge=0)
     rounds: int = Field(default=2, ge=1)
@@ -235,10 +247,27 @@ class CampaignConfig(_Frozen):
 
     @field_validator("task")
     @classmethod
-    def _known_task(cls, task: str) -> str:
-        if task not in task_names():
-            raise ValueError(f"task={task!r} is not a registered task; known: {', '.join(task_names())}")
+    def _known_task(cls, task: str, info: ValidationInfo) -> str:
+        own = [v.name for v in info.data.get("variants", [])]
+        if task not in task_names() and task not in own:
+            raise ValueError(f"task={task!r} is not a registered task; known: {', '.join(task_names() + own)}")
         return task
+
+    @field_validator("variants")
+    @classmethod
+    def _distinct_variants(cls, variants: list[VariantSpec]) -> list[VariantSpec]:
+        names = [v.name for v in variants]
+        for v in variants:
+            if names.count(v.name) > 1:
+                raise ValueError(f"variant {v.name!r} is defined twice")
+            if v.name in task_names() and TASKS[v.name] != v:
+                raise ValueError(f"variant {v.name!r} is a registered task with another definition: rename it")
+        return variants
+
+    @property
+    def task_spec(self) -> VariantSpec:
+        """The campaign's task: one of ``variants`` or a registered one."""
+        return next((v for v in self.variants if v.name == self.task), None) or get_task(self.task)
 
     @field_validator("name")
     @classmethod
@@ -275,9 +304,12 @@ class CampaignConfig(_Frozen):
                 f"acquisition.rule={rule.name!r} does not use FTA (FTA adapts the Bridge-PCA gate's gamma, which only "
                 "'timely' reads): set fta.enabled=false"
             )
+        stage, stages = self.acquisition.milestone_stage, FAMILIES[self.task_spec.family].stages
+        if stage is not None and stage not in stages:
+            raise ValueError(f"acquisition.milestone_stage={stage!r} is not a stage of {self.task}: {stages}")
         if rule.needs_milestone:
             try:
-                resolve_milestone(rule.name, self.acquisition.params(), getattr(get_task(self.task), "milestone", None))
+                resolve_milestone(rule.name, self.acquisition.params(), self.task_spec.milestone)
             except ValueError as err:
                 raise ValueError(
                     f"task={self.task!r}: {err}; set acquisition.milestone_stage and acquisition.milestone_step"
@@ -300,9 +332,15 @@ def _set_dotted(tree: dict[str, Any], assignment: str) -> None:
 
 
 def load_config(
-    path: str | os.PathLike[str] | None = None, overrides: list[str] | tuple[str, ...] = ()
+    path: str | os.PathLike[str] | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    variant_files: list[str] | tuple[str, ...] = (),
 ) -> CampaignConfig:
-    """Read ``path`` (YAML; None: all defaults), apply ``key.sub=value`` overrides in order, validate."""
+    """Read ``path`` (YAML; None: all defaults), apply ``key.sub=value`` overrides in order, validate.
+
+    ``variants:`` entries in the file may be variant mappings or paths of variant files (relative to the config's
+    directory); ``variant_files`` adds more. Files are read here, so the resolved tree holds the variants inline.
+    """
     tree: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
@@ -314,10 +352,29 @@ def load_config(
         tree = loaded or {}
     for assignment in overrides:
         _set_dotted(tree, assignment)
+    base = Path(path).parent if path is not None else Path.cwd()
+    tree = {**tree, "variants": resolve_variant_entries(tree.get("variants") or [], base) + list(variant_files)}
+    tree["variants"] = resolve_variant_entries(tree["variants"], Path.cwd())
     try:
         return CampaignConfig.model_validate(tree)
     except ValidationError as err:
         raise ValueError(f"invalid campaign config ({path or 'defaults'}): {err}") from None
+
+
+def resolve_variant_entries(entries: Any, base: Path) -> list[Any]:
+    """Variant mappings as they are, variant-file paths (relative to ``base``) replaced by the file's variants."""
+    if isinstance(entries, str):
+        entries = [entries]
+    if not isinstance(entries, list):
+        raise ValueError(f"variants={entries!r} must be a list of variant mappings or variant-file paths")
+    out: list[Any] = []
+    for entry in entries:
+        if isinstance(entry, str | os.PathLike):
+            file = Path(entry) if Path(entry).is_absolute() else base / entry
+            out.extend(v.model_dump(mode="json") for v in load_variants(file))
+        else:
+            out.append(entry)
+    return out
 
 
 def config_to_yaml(config: CampaignConfig) -> str:

@@ -31,6 +31,7 @@ from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
+from tdagger_dist.sim import register_variants
 from tdagger_dist.sim.demos import DEMO_SEED_BASE
 from tdagger_dist.storage.run_dir import Phase, RunDir
 
@@ -73,6 +74,7 @@ class Campaign:
     def run(self) -> list[dict[str, Any]]:
         """Run (or resume) the whole campaign; returns every phase record."""
         save_config(self.config, self.run_dir.root)
+        register_variants(self.config.variants)
         self.run_dir.reload()  # after save_config accepted the run dir
         owns_backend = self.backend is None
         if self.backend is None:
@@ -362,6 +364,7 @@ class Campaign:
         fta = {"reversal_cosine": cfg.fta.reversal_cosine, "min_motion": cfg.fta.min_motion}
         if cfg.fta.tolerance != "calibrated":
             fta["tolerance"] = float(cfg.fta.tolerance)
+        variants = [v.model_dump(mode="json") for v in cfg.variants]
         self.collectors: list[Handle] = [
             backend.collector(
                 self.server,
@@ -377,6 +380,7 @@ class Campaign:
                 acquisition_params=cfg.acquisition.params(),
                 use_fta=cfg.fta.enabled,
                 fta=fta,
+                variants=variants,
             )
             for i in range(cfg.resources.collectors)
         ]
@@ -391,6 +395,7 @@ class Campaign:
             policy=cfg.policy.model_dump(mode="json"),
             num_cpus=cfg.resources.learner_cpus,
             threads=cfg.resources.learner_threads,
+            variants=variants,
         )
         self.logger = backend.logger(
             run_dir,

@@ -290,7 +290,7 @@ def load_variants(paths: str | Path | Iterable[str | Path]) -> list[VariantSpec]
     for p in paths:
         path = Path(p)
         if not path.is_file():
-            raise FileNotFoundError(f"variant file {str(path)!r} does not exist")
+            raise ValueError(f"variant file {str(path)!r} does not exist")
         out.extend(parse_variants(yaml.safe_load(path.read_text()), source=str(path)))
     return out
 
