@@ -326,6 +326,62 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Run (or resume) the acquisition benchmark grid and write results/results.md."""
+    from tdagger_dist.actors.backend import make_backend
+    from tdagger_dist.campaign.bench import Bench, load_bench_config
+
+    config = load_bench_config(args.config, args.set or [])
+    if args.variants:
+        from tdagger_dist.sim import load_variants
+
+        extra = [v.model_dump(mode="json") for v in load_variants(args.variants)]
+        config = config.model_copy(update={"variants": [*config.variants, *extra]})
+    run_dir = Path(args.run_dir or Path("runs") / config.name).resolve()
+    console = _console()
+    kind = config.campaign.get("resources", {}).get("backend", "ray")
+    in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
+    runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
+    backend = make_backend(kind, address=args.address, runtime_env=runtime_env)
+    bench = Bench(config, run_dir, backend=backend, progress=_QuietProgress(console))
+    sweep = bench.sweep_cells()
+    console.print(
+        f"bench {config.name!r}: {len(sweep)} sweep/timing cells on {len(config.sweep_tasks)} tasks x "
+        f"{len(config.seeds)} seeds, then the Table I point on {len(set(config.sweep_tasks + config.table_tasks))} "
+        f"tasks; backend {kind}, run dir {run_dir}"
+    )
+    if backend.dashboard_url:
+        console.print(f"Ray dashboard: http://{backend.dashboard_url}")
+    done = [len(bench.rows())]
+
+    def on_cell(cell, row) -> None:
+        done[0] += 1
+        console.print(
+            f"[{done[0]}] {cell.task} s{cell.seed} {cell.rule} B={cell.budget} ({cell.part}): OOD "
+            f"{row['ood_successes']}/{row['ood_episodes']} (base {row['base_success_ood']}), "
+            f"{row['takeovers']} takeovers in {row['episodes']} episodes, retained {row['retained']}, "
+            f"{row['seconds']:.0f} s"
+        )
+
+    bench.on_cell = on_cell
+    try:
+        bench.run()
+    finally:
+        backend.shutdown()
+    console.print(f"results: {run_dir / 'results' / 'acquisition.csv'}, {run_dir / 'results' / 'results.md'}")
+    return 0
+
+
+class _QuietProgress(_RichProgress):
+    """A bench's cells: the phase bars, without a line per resumed phase (every cell adopts four)."""
+
+    def skipped(self, name: str, round: int | None, record: dict) -> None:
+        pass
+
+    def round_done(self, s: dict) -> None:
+        pass
+
+
 _FORWARDED_ENV = ("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "HF_HUB_OFFLINE", "WANDB_MODE", "WANDB_API_KEY", "VK_ICD_FILENAMES")
 
 
@@ -389,6 +445,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--address", help="Ray cluster address (backend ray; default $RAY_ADDRESS, else an embedded local instance)"
     )
     p.set_defaults(func=cmd_campaign)
+    p = sub.add_parser("bench", help="compare acquisition rules at matched budgets (sweep, timing study, Table I)")
+    p.add_argument("--config", help="bench YAML (configs/bench.yaml); omitted: all defaults")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a bench config value")
+    p.add_argument("--run-dir", help="where everything is written (default runs/<name>); rerun to resume")
+    p.add_argument("--address", help="Ray cluster address (campaign.resources.backend ray)")
+    p.set_defaults(func=cmd_bench)
     return parser
 
 

@@ -89,6 +89,17 @@ class CampaignLogger:
             }
         )
 
+    def table(self, key: str, rows: list[dict[str, Any]], images: dict[str, str] | None = None) -> None:
+        """A results table (one dict per row, the same keys) and figures (name -> PNG path) as W&B media."""
+        if self._run is None or not rows:
+            return
+        import wandb
+
+        columns = list(rows[0])
+        media: dict[str, Any] = {key: wandb.Table(columns=columns, data=[[r.get(c) for c in columns] for r in rows])}
+        media.update({name: wandb.Image(path) for name, path in (images or {}).items()})
+        self._run.log(media)
+
     def summary(self, values: dict[str, Any]) -> None:
         """Values for the W&B run summary (e.g. the last round's success rates)."""
         if self._run is not None:

@@ -195,7 +195,13 @@ class EvalConfig(_Frozen):
     """Autonomous success of every policy version on held-out seeds (the same seeds for every version)."""
 
     episodes: int = Field(default=30, ge=1)
+    #: ID seeds, when fewer than ``episodes`` are enough (a benchmark compares OOD success; None: ``episodes``).
+    id_episodes: int | None = Field(default=None, ge=1)
     conditions: tuple[Literal["id", "ood"], ...] = ("id", "ood")
+
+    def episodes_for(self, condition: str) -> int:
+        """Evaluation seeds of ``condition``."""
+        return self.id_episodes if condition == "id" and self.id_episodes is not None else self.episodes
 
 
 class ResourcesConfig(_Frozen):

@@ -73,6 +73,32 @@ class Campaign:
     # -- the campaign ----------------------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
         """Run (or resume) the whole campaign; returns every phase record."""
+
+        def body() -> None:
+            self.collect_demos()
+            self.train_base()
+            for r in range(self.config.rounds):
+                self.run_round(r)
+            self.logger.tell("summary", self.final_summary())
+
+        return self._with_actors(body)
+
+    def prepare(self, *, gate: bool = True) -> list[dict[str, Any]]:
+        """Only what precedes round 0's collection: D_ID, pi_0 and its evaluation, and (``gate``) round 0's gate.
+
+        A benchmark prepares once and lets many one-round campaigns adopt the result (``campaign.bench``).
+        """
+
+        def body() -> None:
+            self.collect_demos()
+            self.train_base()
+            if gate:
+                self.publish(version=0)
+                self.construct_gate(0)
+
+        return self._with_actors(body)
+
+    def _with_actors(self, body: Callable[[], None]) -> list[dict[str, Any]]:
         save_config(self.config, self.run_dir.root)
         register_variants(self.config.variants)
         self.run_dir.reload()  # after save_config accepted the run dir
@@ -82,11 +108,7 @@ class Campaign:
         try:
             self._start_actors()
             try:
-                self.collect_demos()
-                self.train_base()
-                for r in range(self.config.rounds):
-                    self.run_round(r)
-                self.logger.tell("summary", self.final_summary())
+                body()
             finally:
                 self._stop_actors()
         finally:
@@ -293,16 +315,21 @@ class Campaign:
     def _evaluate(self, r: int | None, version: int) -> dict[str, Any]:
         self.publish(version)
         cfg = self.config.evaluation
-        requests = [Request("rollout", (c, EVAL_SEED_BASE + i)) for c in cfg.conditions for i in range(cfg.episodes)]
+        counts = {c: cfg.episodes_for(c) for c in cfg.conditions}
+        requests = [Request("rollout", (c, EVAL_SEED_BASE + i), tag=c) for c, n in counts.items() for i in range(n)]
         with self.progress.phase("evaluate", r, len(requests)) as advance:
             outs = self.scheduler.map(requests, lambda _: advance())
         if any(o["version"] != version for o in outs):
             raise RuntimeError(f"evaluation of version {version} ran on another policy version")
-        success = {
-            c: float(np.mean([o["success"] for o in outs[k * cfg.episodes : (k + 1) * cfg.episodes]]))
-            for k, c in enumerate(cfg.conditions)
+        wins = {c: [bool(o["success"]) for q, o in zip(requests, outs, strict=True) if q.tag == c] for c in counts}
+        success = {c: float(np.mean(w)) for c, w in wins.items()}
+        return {
+            "policy_version": version,
+            "success": success,
+            "successes": {c: int(sum(w)) for c, w in wins.items()},
+            "episodes": cfg.episodes,
+            "episodes_per_condition": counts,
         }
-        return {"policy_version": version, "success": success, "episodes": cfg.episodes}
 
     # -- summaries -------------------------------------------------------------------------------------
     def round_summary(self, r: int) -> dict[str, Any]:

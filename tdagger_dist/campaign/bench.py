@@ -1,0 +1,448 @@
+"""``tdagger bench``: acquisition rules compared at a matched retained expert-action budget (DESIGN §6).
+
+The grid is (variant, seed) x rule x budget; every *cell* is one campaign round (:class:`Campaign`, ``rounds=1``)
+in its own run directory. What a cell does not change is done once and adopted by every cell:
+
+* per family and seed, D_ID and the base policy pi_0 (every variant of a family shares its ID distribution);
+* per variant and seed, pi_0's ID/OOD evaluation and round 0's gate (Bridge-PCA, gamma_B, FTA's calibrated
+  tolerance and Diff-DAgger's threshold: one set of calibration rollouts serves every rule).
+
+So cells differ only in the acquisition rule (``rules``: campaign-config overrides per rule name) and the budget
+B; fine-tuning depends on B alone (``finetune``) and every cell is evaluated on the same held-out seeds. The
+*sweep* runs every rule at every budget on ``sweep_tasks`` plus the timing study (``fixed_step`` at
+``timing_steps``); the *table* runs every rule on ``sweep_tasks + table_tasks`` at the Table I point: the largest
+budget of the sweep at which no rule is above ``table_threshold`` OOD success (or ``table_budget`` when given).
+
+Layout under the bench's run directory::
+
+    bench.yaml                resolved bench config
+    prep/<family>-s<seed>/    D_ID + pi_0 (a campaign run dir)
+    prep/<task>-s<seed>/      + pi_0's evaluation and round 0's gate on that variant
+    cells/<task>/s<seed>/<rule>/B<budget>/   one campaign round per cell
+    results/acquisition.csv   one row per finished cell (written as cells finish: a rerun skips them)
+
+A rerun resumes cell by cell (a cell that was interrupted resumes inside, like any campaign).
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import logging
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from tdagger_dist.actors.backend import Backend, make_backend
+from tdagger_dist.campaign.config import CampaignConfig, resolve_variant_entries
+from tdagger_dist.campaign.driver import Campaign, Progress
+from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
+from tdagger_dist.sim import get_task, register_variants
+from tdagger_dist.storage import EpisodeStore
+from tdagger_dist.storage.run_dir import Phase, RunDir
+
+logger = logging.getLogger(__name__)
+
+#: The paper's baselines and ablations, as campaign-config overrides (DESIGN §6).
+DEFAULT_RULES: dict[str, dict[str, Any]] = {
+    "offline_bc": {"acquisition": {"rule": "offline_bc"}, "fta": {"enabled": False}},
+    "hg_dagger": {"acquisition": {"rule": "milestone"}, "fta": {"enabled": False}},
+    "diff_dagger": {"acquisition": {"rule": "diff_dagger"}, "fta": {"enabled": False}},
+    "timely_no_fta": {"acquisition": {"rule": "timely"}, "fta": {"enabled": False}},
+    "timely": {"acquisition": {"rule": "timely"}, "fta": {"enabled": True, "tolerance": "calibrated"}},
+    "timely_ref_tol": {
+        "acquisition": {"rule": "timely"},
+        "fta": {"enabled": True, "tolerance": DEFAULT_AGREEMENT_TOLERANCE},
+    },
+}
+FIELDS = [
+    "task", "kind", "seed", "rule", "budget", "part", "retained", "wasted", "episodes", "takeovers",
+    "mean_takeover_step", "success_ood", "ood_successes", "ood_episodes", "ci_low", "ci_high", "success_id",
+    "base_success_ood", "filled", "seconds", "takeover_steps",
+]  # fmt: skip
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class FinetuneScaling(_Frozen):
+    """Fine-tune steps from the budget: ``clip(steps_per_action * B, min_steps, max_steps)`` (this project's)."""
+
+    steps_per_action: float = Field(default=2.5, gt=0)
+    min_steps: int = Field(default=250, ge=1)
+    max_steps: int = Field(default=1000, ge=1)
+
+    def steps(self, budget: int) -> int:
+        """Fine-tune steps at budget ``budget``."""
+        return int(np.clip(round(self.steps_per_action * budget), self.min_steps, self.max_steps))
+
+
+class BenchConfig(_Frozen):
+    """The grid (see the module docstring); ``campaign`` holds the settings every cell shares."""
+
+    name: str = "bench"
+    variants: list[dict[str, Any]] = Field(default_factory=list)
+    campaign: dict[str, Any] = Field(default_factory=dict)
+    sweep_tasks: list[str] = Field(
+        default_factory=lambda: ["StackCube-Green", "PickCube-Yaw", "StackPyramid-Blue", "StackCube-Green-Late"]
+    )
+    table_tasks: list[str] = Field(default_factory=list)
+    seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
+    budgets: list[int] = Field(default_factory=lambda: [50, 100, 200, 400], min_length=1)
+    table_budget: int | None = Field(default=None, ge=1)
+    table_threshold: float = Field(default=0.9, gt=0, le=1)
+    rules: dict[str, dict[str, Any]] = Field(default_factory=lambda: copy.deepcopy(DEFAULT_RULES), min_length=1)
+    timing_steps: list[int] = Field(default_factory=lambda: [0, 10, 20, 30])
+    timing_budget: int | None = Field(default=None, ge=1)
+    finetune: FinetuneScaling = FinetuneScaling()
+    concurrent_cells: int = Field(default=1, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> BenchConfig:
+        for b in self.budgets:
+            if b < 1:
+                raise ValueError(f"budgets={self.budgets} must be positive integers")
+        for k in self.timing_steps:
+            if k < 0:
+                raise ValueError(f"timing_steps={self.timing_steps} must be integers >= 0")
+        if any(r.startswith("fixed_k") for r in self.rules):
+            raise ValueError("rule names 'fixed_k*' are the timing study's: rename the rule")
+        if not self.sweep_tasks:
+            raise ValueError("sweep_tasks must name at least one task")
+        return self
+
+    @property
+    def sweep_budget_for_timing(self) -> int:
+        """The budget of the timing study (default: the sweep's largest)."""
+        return self.timing_budget or max(self.budgets)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid point: a campaign round of ``rule`` at ``budget`` on ``task`` with ``seed``; ``part``: its study."""
+
+    task: str
+    seed: int
+    rule: str
+    budget: int
+    part: str  # "sweep", "timing" or "table"
+
+    @property
+    def key(self) -> tuple[str, int, str, int]:
+        """What identifies the cell's result (the same cell may belong to two parts)."""
+        return (self.task, self.seed, self.rule, self.budget)
+
+    def path(self, root: Path) -> Path:
+        """The cell's campaign run directory under the bench's root."""
+        return root / "cells" / self.task / f"s{self.seed}" / self.rule / f"B{self.budget}"
+
+
+def load_bench_config(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> BenchConfig:
+    """Read a bench YAML (None: defaults) with ``key.sub=value`` overrides; variant files are read here."""
+    from tdagger_dist.campaign.config import _set_dotted
+
+    tree: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ValueError(f"bench config={str(p)!r} does not exist")
+        tree = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+        if not isinstance(tree, dict):
+            raise ValueError(f"bench config={str(p)!r} must be a YAML mapping")
+    for assignment in overrides:
+        _set_dotted(tree, assignment)
+    base = Path(path).parent if path is not None else Path.cwd()
+    tree["variants"] = resolve_variant_entries(tree.get("variants") or [], base)
+    try:
+        config = BenchConfig.model_validate(tree)
+    except ValidationError as err:
+        raise ValueError(f"invalid bench config ({path or 'defaults'}): {err}") from None
+    register_variants(config.variants)
+    for task in [*config.sweep_tasks, *config.table_tasks]:
+        get_task(task)  # unknown names raise with the choices
+    cell_config(config, Cell(config.sweep_tasks[0], config.seeds[0], next(iter(config.rules)), 1, "sweep"))
+    return config
+
+
+def cell_config(config: BenchConfig, cell: Cell) -> CampaignConfig:
+    """The campaign config of one cell: the shared settings, the rule's overrides, B and its fine-tune steps."""
+    tree = _merge(copy.deepcopy(config.campaign), _rule_overrides(config, cell.rule))
+    tree = _merge(
+        tree,
+        {
+            "name": f"{config.name}-{cell.task}-s{cell.seed}-{cell.rule}-B{cell.budget}",
+            "task": cell.task,
+            "seed": cell.seed,
+            "rounds": 1,
+            "variants": config.variants,
+            "collection": {"budget": cell.budget},
+            "finetune": {"steps": config.finetune.steps(cell.budget)},
+            "wandb": {"mode": "disabled"},  # one W&B run for the bench, not one per cell
+        },
+    )
+    try:
+        return CampaignConfig.model_validate(tree)
+    except ValidationError as err:
+        raise ValueError(f"bench rule {cell.rule!r} on {cell.task}: invalid campaign config: {err}") from None
+
+
+def _prep_config(config: BenchConfig, task: str, seed: int) -> CampaignConfig:
+    """The preparation campaign of a variant: every rule's gate inputs in one gate phase (Diff-DAgger's scorer)."""
+    tree = _merge(
+        copy.deepcopy(config.campaign),
+        {
+            "name": f"{config.name}-prep-{task}-s{seed}",
+            "task": task,
+            "seed": seed,
+            "rounds": 1,
+            "variants": config.variants,
+            "acquisition": {"rule": "diff_dagger"},
+            "fta": {"enabled": False, "tolerance": "calibrated"},
+            "wandb": {"mode": "disabled"},
+        },
+    )
+    return CampaignConfig.model_validate(tree)
+
+
+def _rule_overrides(config: BenchConfig, rule: str) -> dict[str, Any]:
+    if rule.startswith("fixed_k"):
+        k = int(rule[len("fixed_k") :])
+        return {"acquisition": {"rule": "fixed_step", "takeover_step": k}, "fta": {"enabled": False}}
+    return config.rules[rule]
+
+
+def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    for k, v in b.items():
+        a[k] = _merge(dict(a[k]), v) if isinstance(v, dict) and isinstance(a.get(k), dict) else copy.deepcopy(v)
+    return a
+
+
+class Bench:
+    """Runs (or resumes) a bench in ``run_dir``; :meth:`run` returns the result rows."""
+
+    def __init__(
+        self,
+        config: BenchConfig,
+        run_dir: str | Path,
+        *,
+        backend: Backend | None = None,
+        progress: Progress | None = None,
+        on_cell: Callable[[Cell, dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.config, self.root = config, Path(run_dir).resolve()
+        self.backend, self.progress, self.on_cell = backend, progress or Progress(), on_cell
+        self.results_path = self.root / "results" / "acquisition.csv"
+
+    # -- the grid --------------------------------------------------------------------------------------
+    def sweep_cells(self) -> list[Cell]:
+        """Every rule at every budget on the sweep tasks, then the timing study."""
+        c = self.config
+        cells = [Cell(t, s, r, b, "sweep") for t in c.sweep_tasks for s in c.seeds for r in c.rules for b in c.budgets]
+        kb, ks = c.sweep_budget_for_timing, c.timing_steps
+        timing = [Cell(t, s, f"fixed_k{k}", kb, "timing") for t in c.sweep_tasks for s in c.seeds for k in ks]
+        return cells + timing
+
+    def table_cells(self, budget: int) -> list[Cell]:
+        """Every rule on every task at the Table I budget."""
+        c = self.config
+        tasks = list(dict.fromkeys([*c.sweep_tasks, *c.table_tasks]))
+        return [Cell(t, s, r, budget, "table") for t in tasks for s in c.seeds for r in c.rules]
+
+    def table_budget(self, rows: list[dict[str, Any]]) -> int:
+        """The largest sweep budget at which no rule's mean OOD success (over seeds) is above the threshold."""
+        if self.config.table_budget is not None:
+            return self.config.table_budget
+        ok = min(self.config.budgets)
+        for b in sorted(self.config.budgets):
+            means = []
+            for rule in self.config.rules:
+                vals = [float(r["success_ood"]) for r in rows if r["rule"] == rule and int(r["budget"]) == b]
+                means.append(np.mean(vals) if vals else np.nan)
+            if all(np.isfinite(m) and m <= self.config.table_threshold for m in means):
+                ok = b
+        return ok
+
+    # -- running ---------------------------------------------------------------------------------------
+    def run(self) -> list[dict[str, Any]]:
+        """The sweep, then the table at its budget; finished cells are skipped."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        (self.root / "bench.yaml").write_text(yaml.safe_dump(self.config.model_dump(mode="json"), sort_keys=False))
+        owns = self.backend is None
+        if self.backend is None:
+            self.backend = make_backend(self.config.campaign.get("resources", {}).get("backend", "ray"))
+        try:
+            self._run_cells(self.sweep_cells())
+            budget = self.table_budget(self.rows())
+            self._run_cells(self.table_cells(budget))
+            self.publish()
+        finally:
+            if owns:
+                self.backend.shutdown()
+        return self.rows()
+
+    def publish(self) -> Path:
+        """``results/results.md`` and its figures from the CSV, and the same to the bench's W&B run."""
+        from tdagger_dist.evaluation.bench_report import write_bench_report
+
+        report = write_bench_report(self.root)
+        assert self.backend is not None
+        wandb = self.config.campaign.get("wandb", {})
+        log = self.backend.logger(
+            str(self.root),
+            name=self.config.name,
+            config=self.config.model_dump(mode="json"),
+            project=wandb.get("project", "tdagger_dist"),
+            mode=wandb.get("mode"),
+            entity=wandb.get("entity"),
+        )
+        try:
+            images = {f"bench/{p.stem}": str(p) for p in sorted(report.parent.glob("*.png"))}
+            log.call("table", "bench/acquisition", self.rows(), images)
+            log.call("finish")
+        finally:
+            self.backend.stop([log])
+        return report
+
+    def rows(self) -> list[dict[str, Any]]:
+        """Every finished cell's result row."""
+        if not self.results_path.exists():
+            return []
+        with self.results_path.open(newline="") as f:
+            return list(csv.DictReader(f))
+
+    def _run_cells(self, cells: list[Cell]) -> None:
+        done = {(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in self.rows()}
+        todo = [c for c in cells if c.key not in done]
+        for task, seed in dict.fromkeys((c.task, c.seed) for c in todo):
+            self._prepare(task, seed)
+        if self.config.concurrent_cells == 1:
+            for cell in todo:
+                self._run_cell(cell)
+        else:
+            with ThreadPoolExecutor(self.config.concurrent_cells) as pool:
+                list(pool.map(self._run_cell, todo))
+
+    def _prepare(self, task: str, seed: int) -> RunDir:
+        """prep/<family>-s<seed> (D_ID, pi_0) and prep/<task>-s<seed> (+ evaluation, gate), each once."""
+        family = get_task(task).family
+        fam_dir = RunDir(self.root / "prep" / f"{family}-s{seed}")
+        config = _prep_config(self.config, task, seed)
+        if fam_dir.done(Phase.BASE, None) is None:
+            Campaign(config, fam_dir.root, progress=self.progress, backend=self.backend).prepare(gate=False)
+            fam_dir.reload()
+        task_dir = RunDir(self.root / "prep" / f"{task}-s{seed}")
+        if task_dir.done(Phase.GATE, 0) is None:
+            if task_dir.done(Phase.BASE, None) is None:
+                adopt(fam_dir, task_dir, [(Phase.DEMOS, None), (Phase.BASE, None)])
+            Campaign(config, task_dir.root, progress=self.progress, backend=self.backend).prepare(gate=True)
+            task_dir.reload()
+        return task_dir
+
+    def _run_cell(self, cell: Cell) -> dict[str, Any]:
+        config = cell_config(self.config, cell)
+        prep = RunDir(self.root / "prep" / f"{cell.task}-s{cell.seed}")
+        run_dir = RunDir(cell.path(self.root))
+        start = time.perf_counter()
+        if run_dir.done(Phase.GATE, 0) is None:
+            shutil.rmtree(run_dir.root, ignore_errors=True)  # a half-adopted cell starts over
+            adopt(prep, run_dir, ADOPTED, keep_tolerance=config.fta.tolerance == "calibrated")
+        Campaign(config, run_dir.root, progress=self.progress, backend=self.backend).run()
+        run_dir.reload()
+        row = cell_row(cell, run_dir, time.perf_counter() - start)
+        self._append(row)
+        if self.on_cell is not None:
+            self.on_cell(cell, row)
+        return row
+
+    def _append(self, row: dict[str, Any]) -> None:
+        self.results_path.parent.mkdir(parents=True, exist_ok=True)
+        new = not self.results_path.exists()
+        with self.results_path.open("a", newline="") as f:
+            w = csv.DictWriter(f, FIELDS)
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+
+#: The phases a cell adopts from its variant's preparation.
+ADOPTED = [(Phase.DEMOS, None), (Phase.BASE, None), (Phase.EVALUATE, None), (Phase.GATE, 0)]
+
+
+def adopt(src: RunDir, dst: RunDir, phases: list[tuple[Phase, int | None]], *, keep_tolerance: bool = True) -> None:
+    """Copy ``phases`` (records and their files: the store's D_ID, pi_0, round 0's gate) from ``src`` to ``dst``.
+
+    ``keep_tolerance=False`` drops FTA's calibrated tolerance from the gate (a cell with a fixed tolerance).
+    """
+    dst.root.mkdir(parents=True, exist_ok=True)
+    for phase, rnd in phases:
+        record = src.done(phase, rnd)
+        if record is None:
+            raise ValueError(f"{src.root}: phase {phase.value} of round {rnd} is not done, nothing to adopt")
+        payload = {k: v for k, v in record.items() if k not in ("phase", "round", "at")}
+        if phase is Phase.DEMOS:
+            shutil.copytree(src.store, dst.store)
+        elif phase is Phase.BASE:
+            shutil.copytree(src.checkpoint(0), dst.checkpoint(0))
+        elif phase is Phase.GATE:
+            state = dict(np.load(src.gate(rnd)))
+            if not keep_tolerance:
+                state.pop("agreement_tolerance", None)
+                payload["fta_tolerance"] = None
+            dst.gate(rnd).parent.mkdir(parents=True, exist_ok=True)
+            np.savez(dst.gate(rnd), **state)
+        dst.record(phase, rnd, {**payload, "adopted_from": str(src.root)})
+
+
+def cell_row(cell: Cell, run_dir: RunDir, seconds: float) -> dict[str, Any]:
+    """A finished cell's result row (ledger, takeovers, success with its 95 % Wilson interval)."""
+    from scipy.stats import binomtest
+
+    coll, ev, base = run_dir.done(Phase.COLLECT, 0), run_dir.done(Phase.EVALUATE, 0), run_dir.done(Phase.EVALUATE, None)
+    steps = takeover_steps(run_dir)
+    n = int(ev["episodes_per_condition"]["ood"])
+    k = int(ev["successes"]["ood"])
+    ci = binomtest(k, n).proportion_ci(method="wilson")
+    return {
+        "task": cell.task,
+        "kind": get_task(cell.task).kind,
+        "seed": cell.seed,
+        "rule": cell.rule,
+        "budget": cell.budget,
+        "part": cell.part,
+        "retained": coll["ledger"]["retained"],
+        "wasted": coll["ledger"]["wasted"],
+        "episodes": coll["episodes"],
+        "takeovers": coll["takeovers"],
+        "mean_takeover_step": round(float(np.mean(steps)), 2) if steps else "",
+        "success_ood": k / n,
+        "ood_successes": k,
+        "ood_episodes": n,
+        "ci_low": round(float(ci.low), 4),
+        "ci_high": round(float(ci.high), 4),
+        "success_id": ev["success"].get("id", ""),
+        "base_success_ood": base["success"].get("ood", "") if base else "",
+        "filled": coll.get("filled", True),
+        "seconds": round(seconds, 1),
+        "takeover_steps": " ".join(str(s) for s in steps),
+    }
+
+
+def takeover_steps(run_dir: RunDir) -> list[int]:
+    """Takeover steps of round 0's retained corrections."""
+    with EpisodeStore.open(run_dir.store) as store:
+        return [int(m["takeover_step"]) for m in store.metadata(source="correction", round=0)]
+
+
+def iter_rows(path: Path) -> Iterator[dict[str, Any]]:
+    """Rows of an ``acquisition.csv``."""
+    with path.open(newline="") as f:
+        yield from csv.DictReader(f)

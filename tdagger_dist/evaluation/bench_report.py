@@ -1,0 +1,211 @@
+"""The acquisition benchmark's report: ``results/results.md`` and its figures, from ``results/acquisition.csv`` alone.
+
+Success of a (task, rule, budget) point pools its seeds: k OOD successes out of n evaluation episodes over all
+seeds, with a 95 % Wilson interval (each seed's policy is a different draw, so the pooled interval understates the
+seed-to-seed spread; the per-seed values are in the CSV). The area under a success-vs-budget curve is the
+trapezoid over log2(B), divided by the log2 range: the mean success over the sweep on a log-budget axis.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import binomtest
+
+PARTS = ("sweep", "timing", "table")
+
+
+def read_rows(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """``acquisition.csv`` as dicts with numbers parsed."""
+    with Path(path).open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for key in ("seed", "budget", "retained", "wasted", "episodes", "takeovers", "ood_successes", "ood_episodes"):
+            r[key] = int(r[key])
+        for key in ("success_ood", "ci_low", "ci_high", "seconds"):
+            r[key] = float(r[key])
+        r["mean_takeover_step"] = float(r["mean_takeover_step"]) if r["mean_takeover_step"] != "" else math.nan
+        r["success_id"] = float(r["success_id"]) if r["success_id"] != "" else math.nan
+    return rows
+
+
+def pooled(rows: list[dict[str, Any]]) -> tuple[float, float, float, int]:
+    """(success, ci_low, ci_high, seeds) pooled over ``rows``."""
+    k, n = sum(r["ood_successes"] for r in rows), sum(r["ood_episodes"] for r in rows)
+    ci = binomtest(k, n).proportion_ci(method="wilson")
+    return k / n, float(ci.low), float(ci.high), len(rows)
+
+
+def _points(rows: list[dict[str, Any]]) -> dict[tuple[str, str, int], list[dict[str, Any]]]:
+    """Rows per (task, rule, budget), one row per seed (a cell in two parts counts once)."""
+    out: dict[tuple[str, str, int], dict[int, dict[str, Any]]] = defaultdict(dict)
+    for r in rows:
+        out[(r["task"], r["rule"], r["budget"])][r["seed"]] = r
+    return {k: list(v.values()) for k, v in out.items()}
+
+
+def curve_area(budgets: list[int], success: list[float]) -> float:
+    """Normalised area under success-vs-log2(B); a single budget gives its success."""
+    if len(budgets) == 1:
+        return float(success[0])
+    x = np.log2(np.asarray(budgets, dtype=float))
+    return float(np.trapezoid(success, x) / (x[-1] - x[0]))
+
+
+def _fmt(p: tuple[float, float, float, int]) -> str:
+    s, lo, hi, n = p
+    return f"{100 * s:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={n})"
+
+
+def write_bench_report(root: str | os.PathLike[str]) -> Path:
+    """Write ``<root>/results/results.md`` and ``<root>/results/*.png`` from ``<root>/results/acquisition.csv``."""
+    out = Path(root) / "results"
+    csv_path = out / "acquisition.csv"
+    if not csv_path.exists():
+        raise ValueError(f"{csv_path} does not exist: no finished cell to report")
+    rows = read_rows(csv_path)
+    points = _points(rows)
+    rules = list(dict.fromkeys(r["rule"] for r in rows if not r["rule"].startswith("fixed_k")))
+    lines = [f"# Acquisition benchmark ({len(rows)} cells)", "", "OOD success in % [95 % Wilson interval] (seeds)."]
+    lines += _table_section(rows, points, rules)
+    lines += _sweep_section(rows, points, rules, out)
+    lines += _timing_section(rows, points, out)
+    lines += _fta_section(rows, points)
+    lines += _takeover_section(rows, out)
+    path = out / "results.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _table_section(rows: list[dict[str, Any]], points: dict, rules: list[str]) -> list[str]:
+    table = [r for r in rows if r["part"] == "table"]
+    if not table:
+        return ["", "## Table I", "", "(no table cells yet)"]
+    budget = table[0]["budget"]
+    tasks = list(dict.fromkeys(r["task"] for r in table))
+    lines = ["", f"## Table I (B = {budget} retained expert actions)", ""]
+    lines += ["| task | base | " + " | ".join(rules) + " |", "|---|---|" + "---|" * len(rules)]
+    for t in tasks:
+        base = [r for r in table if r["task"] == t]
+        base_ood = np.mean([float(r["base_success_ood"]) for r in base if r["base_success_ood"] != ""])
+        cells = [_fmt(pooled(points[(t, rule, budget)])) if (t, rule, budget) in points else "-" for rule in rules]
+        lines.append(f"| {t} | {100 * base_ood:.0f} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _sweep_section(rows: list[dict[str, Any]], points: dict, rules: list[str], out: Path) -> list[str]:
+    sweep = [r for r in rows if r["part"] == "sweep"]
+    if not sweep:
+        return []
+    tasks = list(dict.fromkeys(r["task"] for r in sweep))
+    budgets = sorted({r["budget"] for r in sweep})
+    lines = ["", "## Success against budget (sweep)", "", f"Budgets {budgets}; area = mean success over log2 B.", ""]
+    lines += [
+        "| task | rule | " + " | ".join(f"B={b}" for b in budgets) + " | area |",
+        "|---|---|" + "---|" * (len(budgets) + 1),
+    ]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, t in zip(axes[0], tasks, strict=True):
+        for rule in rules:
+            have = [b for b in budgets if (t, rule, b) in points]
+            if not have:
+                continue
+            ps = [pooled(points[(t, rule, b)]) for b in have]
+            s = [p[0] for p in ps]
+            area = curve_area(have, s)
+            cells = [_fmt(pooled(points[(t, rule, b)])) if b in have else "-" for b in budgets]
+            lines.append(f"| {t} | {rule} | " + " | ".join(cells) + f" | {100 * area:.1f} |")
+            ax.errorbar(have, s, yerr=[[p[0] - p[1] for p in ps], [p[2] - p[0] for p in ps]], marker="o", capsize=2,
+                        label=f"{rule} ({100 * area:.0f})")  # fmt: skip
+        ax.set_xscale("log", base=2)
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel("retained expert actions B")
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("OOD success")
+    fig.tight_layout()
+    fig.savefig(out / "success_vs_budget.png", dpi=110)
+    plt.close(fig)
+    return [*lines, "", "![success vs budget](success_vs_budget.png)"]
+
+
+def _timing_section(rows: list[dict[str, Any]], points: dict, out: Path) -> list[str]:
+    timing = [r for r in rows if r["rule"].startswith("fixed_k")]
+    if not timing:
+        return []
+    tasks = list(dict.fromkeys(r["task"] for r in timing))
+    budget = timing[0]["budget"]
+    ks = sorted({int(r["rule"][len("fixed_k") :]) for r in timing})
+    lines = ["", f"## Timing study (fixed takeover step k, B = {budget})", ""]
+    lines += ["| task | " + " | ".join(f"k={k}" for k in ks) + " |", "|---|" + "---|" * len(ks)]
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for t in tasks:
+        have = [k for k in ks if (t, f"fixed_k{k}", budget) in points]
+        ps = [pooled(points[(t, f"fixed_k{k}", budget)]) for k in have]
+        lines.append(f"| {t} | " + " | ".join(_fmt(p) for p in ps) + " |")
+        ax.plot(have, [p[0] for p in ps], marker="o", label=t)
+    ax.set_xlabel("takeover step k")
+    ax.set_ylabel("OOD success")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "timing.png", dpi=110)
+    plt.close(fig)
+    return [*lines, "", "![timing](timing.png)"]
+
+
+def _fta_section(rows: list[dict[str, Any]], points: dict) -> list[str]:
+    names = [n for n in ("timely_no_fta", "timely", "timely_ref_tol") if any(r["rule"] == n for r in rows)]
+    if len(names) < 2:
+        return []
+    lines = ["", "## FTA ablation (per task and budget: success, mean takeover step)", ""]
+    lines += ["| task | B | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    keys = sorted({(r["task"], r["budget"]) for r in rows if r["rule"] in names})
+    for t, b in keys:
+        cells = []
+        for n in names:
+            pts = points.get((t, n, b))
+            if pts is None:
+                cells.append("-")
+                continue
+            step = np.nanmean([r["mean_takeover_step"] for r in pts]) if pts else math.nan
+            cells.append(f"{100 * pooled(pts)[0]:.0f} %, step {step:.1f}")
+        lines.append(f"| {t} | {b} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _takeover_section(rows: list[dict[str, Any]], out: Path) -> list[str]:
+    by_rule: dict[str, list[float]] = defaultdict(list)
+    for r in rows:
+        by_rule[r["rule"]].extend(int(s) for s in str(r.get("takeover_steps") or "").split())
+    by_rule = {k: v for k, v in by_rule.items() if v}
+    if not by_rule:
+        return []
+    lines = ["", "## Takeover step per rule (every retained correction of every cell)", ""]
+    lines += ["| rule | corrections | mean | q10 | median | q90 |", "|---|---|---|---|---|---|"]
+    for rule, v in by_rule.items():
+        q10, q50, q90 = np.quantile(v, [0.1, 0.5, 0.9])
+        lines.append(f"| {rule} | {len(v)} | {np.mean(v):.1f} | {q10:.0f} | {q50:.0f} | {q90:.0f} |")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(5, 0.8 * len(by_rule)), 3.4))
+    ax.boxplot(list(by_rule.values()), tick_labels=list(by_rule))
+    ax.set_ylabel("takeover step")
+    ax.tick_params(axis="x", labelrotation=45, labelsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "takeover_steps.png", dpi=110)
+    plt.close(fig)
+    return [*lines, "", "![takeover steps](takeover_steps.png)"]

@@ -1,0 +1,60 @@
+"""The bench's grid, its config errors, the fine-tune scaling and the Table I budget (no simulator)."""
+
+import pytest
+
+from tdagger_dist.campaign.bench import DEFAULT_RULES, Bench, FinetuneScaling, cell_config, load_bench_config
+
+
+def test_default_grid_is_the_sweep_the_timing_study_and_the_table():
+    config = load_bench_config("configs/bench.yaml")
+    bench = Bench(config, "/nonexistent")
+    sweep = bench.sweep_cells()
+    assert len(sweep) == 4 * 3 * len(DEFAULT_RULES) * 4 + 4 * 3 * 4
+    assert {c.budget for c in sweep if c.part == "timing"} == {400}
+    assert len(bench.table_cells(100)) == 11 * 3 * len(DEFAULT_RULES)
+
+
+def test_every_default_rule_builds_a_valid_one_round_campaign():
+    config = load_bench_config("configs/bench.yaml")
+    bench = Bench(config, "/nonexistent")
+    for cell in bench.sweep_cells()[:: len(config.budgets)]:
+        c = cell_config(config, cell)
+        assert c.rounds == 1 and c.collection.budget == cell.budget and c.wandb.mode == "disabled"
+        assert c.finetune.steps == config.finetune.steps(cell.budget)
+    assert cell_config(config, bench.sweep_cells()[-1]).acquisition.rule == "fixed_step"
+
+
+def test_finetune_steps_scale_with_the_budget_within_bounds():
+    s = FinetuneScaling(steps_per_action=2.5, min_steps=250, max_steps=1000)
+    assert [s.steps(b) for b in (50, 100, 200, 400, 1000)] == [250, 250, 500, 1000, 1000]
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("budgets=[0,100]", r"budgets=\[0, 100\] must be positive"),
+        ("timing_steps=[-1]", r"timing_steps=\[-1\]"),
+        ("sweep_tasks=[Nope]", r"unknown task 'Nope'"),
+        ("seeds=[]", r"seeds"),
+        ("rules={fixed_k3: {}}", r"'fixed_k\*' are the timing study's"),
+        ("rules={mine: {acquisition: {rule: offline_bc}}}", r"(?s)bench rule 'mine' .* does not use FTA"),
+        ("campaign.nope=1", r"(?s)bench rule .*\bnope"),
+        ("colour=red", r"colour"),
+    ],
+)
+def test_bad_bench_configs_are_refused_with_the_value(override, match):
+    with pytest.raises(ValueError, match=match):
+        load_bench_config(None, [override])
+
+
+def test_table_budget_is_the_largest_sweep_budget_with_no_rule_above_the_threshold():
+    config = load_bench_config(None, ["budgets=[50,100,200,400]", "rules={a: {}, b: {}}"])
+    bench = Bench(config, "/nonexistent")
+    success = {("a", 50): 0.2, ("b", 50): 0.3, ("a", 100): 0.5, ("b", 100): 0.9, ("a", 200): 0.6, ("b", 200): 0.95}
+    success |= {("a", 400): 0.8, ("b", 400): 0.85}  # not monotone: 400 is under the threshold again
+    rows = [{"rule": r, "budget": b, "success_ood": s, "part": "sweep"} for (r, b), s in success.items()]
+    assert bench.table_budget(rows) == 400
+    rows = [r for r in rows if r["budget"] != 400]
+    assert bench.table_budget(rows) == 100  # 0.9 is not *above* 0.9; 200 has b at 0.95
+    fixed = Bench(load_bench_config(None, ["table_budget=123"]), "/nonexistent")
+    assert fixed.table_budget(rows) == 123

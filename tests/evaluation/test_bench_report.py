@@ -1,0 +1,65 @@
+"""The bench report from a hand-made acquisition.csv: pooled intervals, curve areas, every section."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from tdagger_dist.campaign.bench import FIELDS
+from tdagger_dist.evaluation.bench_report import curve_area, pooled, write_bench_report
+
+
+def test_curve_area_is_the_mean_success_over_log2_budget():
+    # log2 B = 5.64, 6.64, 7.64: two unit steps; trapezoids (0.2+0.4)/2 + (0.4+1.0)/2 = 1.0 over a range of 2
+    assert curve_area([50, 100, 200], [0.2, 0.4, 1.0]) == pytest.approx(0.5)
+    assert curve_area([100], [0.7]) == 0.7
+
+
+def test_pooled_success_sums_seeds_and_gives_a_wilson_interval():
+    s, lo, hi, n = pooled([{"ood_successes": 30, "ood_episodes": 100}, {"ood_successes": 50, "ood_episodes": 100}])
+    assert (s, n) == (0.4, 2)
+    # Wilson by hand, p = 0.4, n = 200, z = 1.96: centre 0.40189, half-width 0.06728
+    assert lo == pytest.approx(0.3346, abs=1e-3) and hi == pytest.approx(0.4692, abs=1e-3)
+
+
+def _row(task, rule, budget, part, k, steps="3 4", seed=0):
+    row = dict.fromkeys(FIELDS, "")
+    row.update(task=task, kind="static", seed=seed, rule=rule, budget=budget, part=part, retained=budget, wasted=1,
+               episodes=5, takeovers=2, mean_takeover_step=3.5 if steps else "", success_ood=k / 10,
+               ood_successes=k, ood_episodes=10, ci_low=0, ci_high=1, success_id=1.0, base_success_ood=0.1,
+               filled=True, seconds=1.0, takeover_steps=steps)  # fmt: skip
+    return row
+
+
+def test_report_has_every_section_and_the_pooled_numbers(tmp_path):
+    rows = [
+        _row("T", r, b, "sweep", k)
+        for r, k0 in (("offline_bc", 2), ("timely", 4))
+        for b, k in ((50, k0), (100, k0 + 2))
+    ]
+    rows += [_row("T", "timely_no_fta", b, "sweep", 3, steps="0 0") for b in (50, 100)]
+    rows += [_row("T", f"fixed_k{k}", 100, "timing", k // 10 + 1) for k in (0, 10, 20)]
+    rows += [_row("U", "timely", 100, "table", 7), _row("U", "offline_bc", 100, "table", 1, steps="0")]
+    rows += [_row("T", "timely", 100, "table", 6)]  # the same cell in two parts counts once (seed 0)
+    (tmp_path / "results").mkdir()
+    with (tmp_path / "results" / "acquisition.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    text = write_bench_report(tmp_path).read_text()
+    assert "## Table I (B = 100" in text
+    assert "| U | 10 | 10 [" in text  # base 10 %, offline_bc 1/10
+    assert "| T | timely | 40 [" in text and "60 [" in text
+    area = 100 * np.mean([0.4, 0.6])  # two budgets one log2 unit apart
+    assert f"| {area:.1f} |" in text
+    assert "## Timing study (fixed takeover step k, B = 100)" in text
+    assert "## FTA ablation" in text and "## Takeover step per rule" in text
+    for png in ("success_vs_budget.png", "timing.png", "takeover_steps.png"):
+        assert (tmp_path / "results" / png).stat().st_size > 1000
+    assert math.isclose(pooled([{"ood_successes": 6, "ood_episodes": 10}])[0], 0.6)
+
+
+def test_report_without_results_says_so(tmp_path):
+    with pytest.raises(ValueError, match="no finished cell"):
+        write_bench_report(tmp_path)

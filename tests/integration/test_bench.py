@@ -1,0 +1,98 @@
+"""`tdagger bench` end to end on the local backend: a tiny grid, shared preparation, exact budgets, a resume."""
+
+import hashlib
+
+import pytest
+
+from tdagger_dist.campaign.bench import Bench, load_bench_config
+from tdagger_dist.evaluation.bench_report import read_rows
+from tdagger_dist.storage import EpisodeStore
+from tdagger_dist.storage.run_dir import Phase, RunDir
+
+SMOKE = [
+    "name=smoke",
+    "sweep_tasks=[PickCube-Goal]",
+    "table_tasks=[PickCube-Yaw]",
+    "seeds=[0]",
+    "budgets=[30,60]",
+    "timing_steps=[5]",
+    "finetune.min_steps=20",
+    "finetune.max_steps=40",
+    "campaign.demos.episodes=30",
+    "campaign.base.steps=300",
+    "campaign.gate.rank=8",
+    "campaign.gate.calibration_rollouts=6",
+    "campaign.collection.max_episodes=40",
+    "campaign.evaluation.episodes=4",
+    "campaign.evaluation.id_episodes=2",
+    "campaign.resources.backend=local",
+    "campaign.resources.collectors=1",
+    "campaign.wandb.mode=disabled",
+]
+RULES = {
+    "offline_bc": {"acquisition": {"rule": "offline_bc"}, "fta": {"enabled": False}},
+    "hg_dagger": {"acquisition": {"rule": "milestone"}, "fta": {"enabled": False}},
+    "timely": {"acquisition": {"rule": "timely"}},
+}
+
+
+def _digest(path):
+    return hashlib.sha256((path / "weights.safetensors").read_bytes()).hexdigest()
+
+
+@pytest.fixture(scope="module")
+def smoke_bench(tmp_path_factory):
+    config = load_bench_config(None, SMOKE).model_copy(update={"rules": RULES})
+    root = tmp_path_factory.mktemp("bench")
+    rows = Bench(config, root).run()
+    return config, root, rows
+
+
+def test_bench_runs_every_cell_once_on_shared_preparation(smoke_bench):
+    config, root, rows = smoke_bench
+    keys = [(r["task"], r["rule"], int(r["budget"]), r["part"]) for r in rows]
+    assert len(keys) == len(set(keys))
+    sweep = {(t, r, b) for t, r, b, p in keys if p == "sweep"}
+    assert sweep == {("PickCube-Goal", rule, b) for rule in RULES for b in (30, 60)}
+    assert {(t, r, b) for t, r, b, p in keys if p == "timing"} == {("PickCube-Goal", "fixed_k5", 60)}
+    table_budget = {b for _, _, b, p in keys if p == "table"}
+    assert len(table_budget) == 1 and table_budget <= {30, 60}
+    # the table point on the sweep task is the sweep's cell (not rerun); the table task runs every rule
+    assert {(t, r) for t, r, _, p in keys if p == "table"} == {("PickCube-Yaw", rule) for rule in RULES}
+    # one base policy for the family, adopted by both variants' preparations and by every cell
+    base = _digest(RunDir(root / "prep" / "pick_cube-s0").checkpoint(0))
+    for row in rows:
+        cell = RunDir(root / "cells" / row["task"] / "s0" / row["rule"] / f"B{row['budget']}")
+        assert _digest(cell.checkpoint(0)) == base
+        assert cell.done(Phase.DEMOS, None)["adopted_from"].endswith(f"prep/{row['task']}-s0")
+        assert cell.done(Phase.FINETUNE, 0)["steps"] == config.finetune.steps(int(row["budget"]))
+
+
+def test_every_cell_retains_exactly_its_budget_and_rules_take_over_where_they_should(smoke_bench):
+    config, root, rows = smoke_bench
+    for row in read_rows(root / "results" / "acquisition.csv"):
+        assert row["retained"] == row["budget"], row  # B filled exactly (truncate)
+        steps = [int(s) for s in str(row["takeover_steps"]).split()]
+        cell = RunDir(root / "cells" / row["task"] / "s0" / row["rule"] / f"B{row['budget']}")
+        with EpisodeStore.open(cell.store) as store:
+            records = store.metadata(source="correction", round=0)
+            assert sum(m["decision"]["retain_steps"] for m in records) == row["budget"]
+            assert sum(bool(m["truncated"]) for m in records) <= 1  # only the episode at the budget edge is cut
+        if row["rule"] == "offline_bc":
+            assert set(steps) == {0}  # whole OOD oracle demos
+        if row["rule"] == "fixed_k5":
+            assert steps and min(steps) >= 5
+        if row["rule"] == "hg_dagger":
+            by_step = {"PickCube-Goal": 45, "PickCube-Yaw": 35}[row["task"]]
+            assert steps and min(steps) >= by_step  # never before the milestone's step
+        assert 0 <= row["success_ood"] <= 1 and row["ood_episodes"] == 4
+
+
+def test_bench_writes_its_report_and_resumes_without_rerunning(smoke_bench):
+    config, root, rows = smoke_bench
+    text = (root / "results" / "results.md").read_text()
+    for section in ("## Table I", "## Success against budget", "## Timing study", "## Takeover step per rule"):
+        assert section in text
+    assert (root / "results" / "success_vs_budget.png").stat().st_size > 1000
+    again = Bench(config, root).run()
+    assert len(again) == len(rows)
