@@ -20,6 +20,8 @@ Layout under the bench's run directory::
     prep/<task>-s<seed>/      + pi_0's evaluation and round 0's gate on that variant
     cells/<task>/s<seed>/<rule>/B<budget>/   one campaign round per cell
     results/acquisition.csv   one row per finished cell (written as cells finish: a rerun skips them)
+    results/table.json        the Table I budget and tasks (once the sweep is done)
+    results/results.md, *.png the report (``evaluation.bench_report``)
 
 A rerun resumes cell by cell (a cell that was interrupted resumes inside, like any campaign).
 """
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import json
 import logging
 import shutil
 import time
@@ -282,6 +285,9 @@ class Bench:
         try:
             self._run_cells(self.sweep_cells())
             budget = self.table_budget(self.rows())
+            tasks = list(dict.fromkeys([*self.config.sweep_tasks, *self.config.table_tasks]))
+            self.results_path.parent.mkdir(parents=True, exist_ok=True)
+            (self.results_path.parent / "table.json").write_text(json.dumps({"budget": budget, "tasks": tasks}))
             self._run_cells(self.table_cells(budget))
             self.publish()
         finally:

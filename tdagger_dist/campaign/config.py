@@ -23,6 +23,7 @@ from pydantic import (
     Field,
     ValidationError,
     ValidationInfo,
+    create_model,
     field_validator,
     model_validator,
 )
@@ -70,7 +71,15 @@ class GateConfig(_Frozen):
     calibration_rollouts: int = Field(default=30, ge=1)
 
 
-class PolicySection(_Frozen):
+#: ``PolicyConfig``'s shape fields (all but the env's ``obs_dim`` / ``act_dim``), with their defaults and bounds.
+_PolicyShape = create_model(  # type: ignore[call-overload]
+    "_PolicyShape",
+    __base__=_Frozen,
+    **{k: (f.annotation, f) for k, f in PolicyConfig.model_fields.items() if k not in ("obs_dim", "act_dim")},
+)
+
+
+class PolicySection(_PolicyShape):  # type: ignore[misc,valid-type]
     """The policy every collector and the learner build: a registered architecture and its shape.
 
     ``execute`` is Δ: actions executed per query, the gate's scoring period *and* FTA's block (the expert actions
@@ -80,15 +89,6 @@ class PolicySection(_Frozen):
     """
 
     name: str = "vla_flow"
-    chunk: int = Field(default=10, ge=1)
-    execute: int = Field(default=5, ge=1)
-    flow_steps: int = Field(default=10, ge=1)
-    d_model: int = Field(default=128, ge=1)
-    n_layers: int = Field(default=2, ge=1)
-    n_heads: int = Field(default=4, ge=1)
-    n_obs_tokens: int = Field(default=4, ge=1)
-    instruction_dim: int = Field(default=64, ge=1)
-    dropout: float = Field(default=0.0, ge=0.0, lt=1.0)
 
     @field_validator("name")
     @classmethod

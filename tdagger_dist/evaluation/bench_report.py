@@ -9,6 +9,7 @@ trapezoid over log2(B), divided by the log2 range: the mean success over the swe
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 from collections import defaultdict
@@ -73,7 +74,9 @@ def write_bench_report(root: str | os.PathLike[str]) -> Path:
     points = _points(rows)
     rules = list(dict.fromkeys(r["rule"] for r in rows if not r["rule"].startswith("fixed_k")))
     lines = [f"# Acquisition benchmark ({len(rows)} cells)", "", "OOD success in % [95 % Wilson interval] (seeds)."]
-    lines += _table_section(rows, points, rules)
+    spec_path = out / "table.json"
+    spec = json.loads(spec_path.read_text()) if spec_path.exists() else None
+    lines += _table_section(rows, points, rules, spec)
     lines += _sweep_section(rows, points, rules, out)
     lines += _timing_section(rows, points, out)
     lines += _fta_section(rows, points)
@@ -83,17 +86,18 @@ def write_bench_report(root: str | os.PathLike[str]) -> Path:
     return path
 
 
-def _table_section(rows: list[dict[str, Any]], points: dict, rules: list[str]) -> list[str]:
-    table = [r for r in rows if r["part"] == "table"]
-    if not table:
-        return ["", "## Table I", "", "(no table cells yet)"]
-    budget = table[0]["budget"]
-    tasks = list(dict.fromkeys(r["task"] for r in table))
+def _table_section(rows: list[dict[str, Any]], points: dict, rules: list[str], spec: dict | None) -> list[str]:
+    if spec is None:
+        return ["", "## Table I", "", "(the sweep has not finished: no Table I budget yet)"]
+    budget, tasks = int(spec["budget"]), list(spec["tasks"])
+    table = [r for r in rows if r["budget"] == budget and r["task"] in tasks]
     lines = ["", f"## Table I (B = {budget} retained expert actions)", ""]
     lines += ["| task | base | " + " | ".join(rules) + " |", "|---|---|" + "---|" * len(rules)]
     for t in tasks:
-        base = [r for r in table if r["task"] == t]
-        base_ood = np.mean([float(r["base_success_ood"]) for r in base if r["base_success_ood"] != ""])
+        base = [float(r["base_success_ood"]) for r in table if r["task"] == t and r["base_success_ood"] != ""]
+        if not base:
+            continue
+        base_ood = np.mean(base)
         cells = [_fmt(pooled(points[(t, rule, budget)])) if (t, rule, budget) in points else "-" for rule in rules]
         lines.append(f"| {t} | {100 * base_ood:.0f} | " + " | ".join(cells) + " |")
     return lines

@@ -185,17 +185,20 @@ def test_the_milestone_rule_reads_the_tasks_milestone():
     assert cfg.acquisition.rule == "milestone" and cfg.acquisition.milestone_stage is None
 
 
-def test_the_milestone_rule_on_a_task_without_one_needs_both_overrides(monkeypatch):
+def test_the_milestone_rule_on_a_task_without_one_needs_both_overrides(tmp_path):
     """Without a task milestone both overrides are required; the error names the task and the missing value."""
-
-    class NoMilestone:  # a TaskSpec without the ``milestone`` attribute (before the sim change, or none defined)
-        pass
-
-    monkeypatch.setattr("tdagger_dist.campaign.config.get_task", lambda name: NoMilestone())
-    overrides = ["acquisition.rule=milestone", "fta.enabled=false"]
-    with pytest.raises(ValueError, match=r"task='PickCube-Goal': acquisition rule 'milestone' needs a milestone"):
-        load_config(CONFIGS / "tiny.yaml", overrides)
+    variant = tmp_path / "v.yaml"
+    variant.write_text(
+        "- {name: No-Milestone, family: pick_cube, change: goal further, affected_phases: [transport], horizon: 80,\n"
+        "   ood: {goal_site: {region: [[-0.05, 0.2], [0.05, 0.3]]}}}\n"
+    )
+    overrides = ["task=No-Milestone", "acquisition.rule=milestone", "fta.enabled=false"]
+    with pytest.raises(ValueError, match=r"task='No-Milestone': acquisition rule 'milestone' needs a milestone"):
+        load_config(CONFIGS / "tiny.yaml", overrides, variant_files=[str(variant)])
     with pytest.raises(ValueError, match=r"milestone_stage='grasp', milestone_step=None"):
-        load_config(CONFIGS / "tiny.yaml", [*overrides, "acquisition.milestone_stage=grasp"])
+        load_config(CONFIGS / "tiny.yaml", [*overrides, "acquisition.milestone_stage=grasp"], [str(variant)])
+    with pytest.raises(ValueError, match=r"milestone_stage='pair' is not a stage of No-Milestone"):
+        load_config(CONFIGS / "tiny.yaml", [*overrides, "acquisition.milestone_stage=pair"], [str(variant)])
     both = [*overrides, "acquisition.milestone_stage=grasp", "acquisition.milestone_step=40"]
-    assert load_config(CONFIGS / "tiny.yaml", both).acquisition.milestone_step == 40
+    config = load_config(CONFIGS / "tiny.yaml", both, [str(variant)])
+    assert config.acquisition.milestone_step == 40 and config.variants[0].name == "No-Milestone"

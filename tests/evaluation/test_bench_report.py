@@ -41,8 +41,8 @@ def test_report_has_every_section_and_the_pooled_numbers(tmp_path):
     rows += [_row("T", "timely_no_fta", b, "sweep", 3, steps="0 0") for b in (50, 100)]
     rows += [_row("T", f"fixed_k{k}", 100, "timing", k // 10 + 1) for k in (0, 10, 20)]
     rows += [_row("U", "timely", 100, "table", 7), _row("U", "offline_bc", 100, "table", 1, steps="0")]
-    rows += [_row("T", "timely", 100, "table", 6)]  # the same cell in two parts counts once (seed 0)
     (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "table.json").write_text('{"budget": 100, "tasks": ["T", "U"]}')
     with (tmp_path / "results" / "acquisition.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, FIELDS)
         w.writeheader()
@@ -50,6 +50,7 @@ def test_report_has_every_section_and_the_pooled_numbers(tmp_path):
     text = write_bench_report(tmp_path).read_text()
     assert "## Table I (B = 100" in text
     assert "| U | 10 | 10 [" in text  # base 10 %, offline_bc 1/10
+    assert "| T | 10 | 40 [" in text  # a sweep task's Table I row is its sweep cells at the Table I budget
     assert "| T | timely | 40 [" in text and "60 [" in text
     area = 100 * np.mean([0.4, 0.6])  # two budgets one log2 unit apart
     assert f"| {area:.1f} |" in text

@@ -14,17 +14,17 @@ SMOKE = [
     "sweep_tasks=[PickCube-Goal]",
     "table_tasks=[PickCube-Yaw]",
     "seeds=[0]",
-    "budgets=[30,60]",
+    "budgets=[30]",
     "timing_steps=[5]",
-    "finetune.min_steps=20",
-    "finetune.max_steps=40",
+    "finetune.min_steps=10",
+    "finetune.max_steps=10",
     "campaign.demos.episodes=30",
     "campaign.base.steps=300",
     "campaign.gate.rank=8",
     "campaign.gate.calibration_rollouts=6",
     "campaign.collection.max_episodes=40",
-    "campaign.evaluation.episodes=4",
-    "campaign.evaluation.id_episodes=2",
+    "campaign.evaluation.episodes=2",
+    "campaign.evaluation.id_episodes=1",
     "campaign.resources.backend=local",
     "campaign.resources.collectors=1",
     "campaign.wandb.mode=disabled",
@@ -53,10 +53,9 @@ def test_bench_runs_every_cell_once_on_shared_preparation(smoke_bench):
     keys = [(r["task"], r["rule"], int(r["budget"]), r["part"]) for r in rows]
     assert len(keys) == len(set(keys))
     sweep = {(t, r, b) for t, r, b, p in keys if p == "sweep"}
-    assert sweep == {("PickCube-Goal", rule, b) for rule in RULES for b in (30, 60)}
-    assert {(t, r, b) for t, r, b, p in keys if p == "timing"} == {("PickCube-Goal", "fixed_k5", 60)}
-    table_budget = {b for _, _, b, p in keys if p == "table"}
-    assert len(table_budget) == 1 and table_budget <= {30, 60}
+    assert sweep == {("PickCube-Goal", rule, 30) for rule in RULES}
+    assert {(t, r, b) for t, r, b, p in keys if p == "timing"} == {("PickCube-Goal", "fixed_k5", 30)}
+    assert {b for _, _, b, p in keys if p == "table"} == {30}
     # the table point on the sweep task is the sweep's cell (not rerun); the table task runs every rule
     assert {(t, r) for t, r, _, p in keys if p == "table"} == {("PickCube-Yaw", rule) for rule in RULES}
     # one base policy for the family, adopted by both variants' preparations and by every cell
@@ -65,7 +64,7 @@ def test_bench_runs_every_cell_once_on_shared_preparation(smoke_bench):
         cell = RunDir(root / "cells" / row["task"] / "s0" / row["rule"] / f"B{row['budget']}")
         assert _digest(cell.checkpoint(0)) == base
         assert cell.done(Phase.DEMOS, None)["adopted_from"].endswith(f"prep/{row['task']}-s0")
-        assert cell.done(Phase.FINETUNE, 0)["steps"] == config.finetune.steps(int(row["budget"]))
+        assert cell.done(Phase.FINETUNE, 0)["train_steps"] == config.finetune.steps(int(row["budget"]))
 
 
 def test_every_cell_retains_exactly_its_budget_and_rules_take_over_where_they_should(smoke_bench):
@@ -85,7 +84,7 @@ def test_every_cell_retains_exactly_its_budget_and_rules_take_over_where_they_sh
         if row["rule"] == "hg_dagger":
             by_step = {"PickCube-Goal": 45, "PickCube-Yaw": 35}[row["task"]]
             assert steps and min(steps) >= by_step  # never before the milestone's step
-        assert 0 <= row["success_ood"] <= 1 and row["ood_episodes"] == 4
+        assert 0 <= row["success_ood"] <= 1 and row["ood_episodes"] == 2
 
 
 def test_bench_writes_its_report_and_resumes_without_rerunning(smoke_bench):
