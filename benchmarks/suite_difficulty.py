@@ -196,17 +196,19 @@ def plot(out: Path, labels: list[str]) -> Path:
     for label in labels:
         with (out / f"suite_difficulty_{label}.csv").open() as f:
             rows += list(csv.DictReader(f))
-    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    for r in rows:  # the first suite's variants carry a "-Narrow" suffix: one panel per variant, both suites in it
+        r["variant"] = r["task"].removesuffix("-Narrow")
+    tasks = list(dict.fromkeys(r["variant"] for r in rows))
     cols = 4
     fig, axes = plt.subplots((len(tasks) + cols - 1) // cols, cols, figsize=(4 * cols, 3 * ((len(tasks) + 3) // 4)))
     for ax, task in zip(np.atleast_1d(axes).ravel(), tasks, strict=False):
-        for label in labels:
+        for i, label in enumerate(labels):
             pts = sorted((int(r["retained"]), float(r["success_ood"]), float(r["ci_low"]), float(r["ci_high"]))
-                         for r in rows if r["task"] == task and r["label"] == label)  # fmt: skip
+                         for r in rows if r["variant"] == task and r["label"] == label)  # fmt: skip
             if not pts:
                 continue
             x, y, lo, hi = map(np.array, zip(*pts, strict=True))
-            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=2, label=label)
+            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", capsize=2, color=f"C{i}")
         ax.axhline(0.9, color="grey", ls=":", lw=1)
         ax.axvline(800, color="grey", ls=":", lw=1)
         ax.set_title(task, fontsize=9)
@@ -214,12 +216,37 @@ def plot(out: Path, labels: list[str]) -> Path:
         ax.set_xlabel("retained expert actions", fontsize=8)
     for ax in np.atleast_1d(axes).ravel()[len(tasks) :]:
         ax.axis("off")
-    np.atleast_1d(axes).ravel()[0].legend(fontsize=8)
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=f"C{i}", marker="o", label=label) for i, label in enumerate(labels)]
+    fig.legend(handles=handles, loc="upper right", fontsize=8)
     fig.suptitle("Offline BC: OOD success against retained expert actions (95 % Wilson intervals)")
     fig.tight_layout()
     path = out / f"suite_difficulty_{'_'.join(labels)}.png"
     fig.savefig(path, dpi=110)
     return path
+
+
+def table(out: Path, labels: list[str]) -> str:
+    """Markdown: per variant and label, OOD success (%) at each retained budget (B = 0 is the base policy)."""
+    rows = []
+    for label in labels:
+        with (out / f"suite_difficulty_{label}.csv").open() as f:
+            rows += list(csv.DictReader(f))
+    budgets = sorted({int(r["budget"]) for r in rows})
+    lines = ["| variant | suite | oracle | " + " | ".join("base" if b == 0 else f"B={b}" for b in budgets) + " |"]
+    lines.append("|---|---|---|" + "---|" * len(budgets))
+    for task in dict.fromkeys(r["task"].removesuffix("-Narrow") for r in rows):
+        for label in labels:
+            mine = {
+                int(r["budget"]): r for r in rows if r["task"].removesuffix("-Narrow") == task and r["label"] == label
+            }
+            if not mine:
+                continue
+            oracle = float(next(iter(mine.values()))["oracle_success_ood"])
+            cells = [f"{100 * float(mine[b]['success_ood']):.0f}" if b in mine else "" for b in budgets]
+            lines.append(f"| {task} | {label} | {100 * oracle:.0f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -235,8 +262,12 @@ def main() -> None:
     parser.add_argument("--finetune-steps", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--plot", nargs="*", default=None, help="only plot these labels' CSVs")
+    parser.add_argument("--table", nargs="*", default=None, help="only print these labels' CSVs as markdown")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if args.table is not None:
+        print(table(Path(args.out), args.table or [args.label]))  # noqa: T201
+        return
     if args.plot is not None:
         print(plot(Path(args.out), args.plot or [args.label]))  # noqa: T201
         return

@@ -4,7 +4,7 @@ import hashlib
 
 import pytest
 
-from tdagger_dist.campaign.bench import Bench, load_bench_config
+from tdagger_dist.campaign.bench import Bench, adopt, load_bench_config
 from tdagger_dist.evaluation.bench_report import read_rows
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import Phase, RunDir
@@ -18,7 +18,7 @@ SMOKE = [
     "timing_steps=[5]",
     "finetune.min_steps=10",
     "finetune.max_steps=10",
-    "campaign.demos.episodes=30",
+    "campaign.demos.episodes=20",
     "campaign.base.steps=300",
     "campaign.gate.rank=8",
     "campaign.gate.calibration_rollouts=6",
@@ -41,9 +41,11 @@ def _digest(path):
 
 
 @pytest.fixture(scope="module")
-def smoke_bench(tmp_path_factory):
+def smoke_bench(tmp_path_factory, tiny_base):
+    """The grid on the session's tiny base (the family's D_ID and pi_0 adopted, as the bench's own prep would)."""
     config = load_bench_config(None, SMOKE).model_copy(update={"rules": RULES})
     root = tmp_path_factory.mktemp("bench")
+    adopt(tiny_base, RunDir(root / "prep" / "pick_cube-s0"), [(Phase.DEMOS, None), (Phase.BASE, None)])
     rows = Bench(config, root).run()
     return config, root, rows
 

@@ -85,9 +85,10 @@ def check_campaign(run_dir: Path, config, *, killed: bool = False) -> None:
 
 
 @pytest.mark.timeout(600)
-def test_two_round_campaign_has_exact_budgets_unique_ids_and_a_replayable_gamma(local_ray, tmp_path):
-    """Integration: 2 collectors, 2 rounds, tiny budget."""
+def test_two_round_campaign_has_exact_budgets_unique_ids_and_a_replayable_gamma(local_ray, tmp_path, adopt_tiny_base):
+    """Integration: 2 collectors, 2 rounds, tiny budget (on the session's shared base policy)."""
     config = load_config(TINY, OVERRIDES)
+    adopt_tiny_base(tmp_path / "run")
     Campaign(config, tmp_path / "run").run()
     check_campaign(tmp_path / "run", config)
     log = read_log(tmp_path / "run" / "threshold_log.jsonl")
@@ -112,9 +113,10 @@ class _StopAt(Progress):
 
 
 @pytest.mark.timeout(600)
-def test_campaign_interrupted_between_phases_resumes_to_the_same_result(tmp_path):
+def test_campaign_interrupted_between_phases_resumes_to_the_same_result(tmp_path, adopt_tiny_base):
     """Stop before round 0's fine-tune, rerun: the recorded phases are skipped, the rest runs once (local backend)."""
     config = load_config(TINY, [*LOCAL, "rounds=1"])
+    adopt_tiny_base(tmp_path / "run")
     with pytest.raises(KeyboardInterrupt):
         Campaign(config, tmp_path / "run", progress=_StopAt("finetune", 0)).run()
     before = RunDir(tmp_path / "run").phases
