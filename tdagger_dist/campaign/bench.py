@@ -172,7 +172,8 @@ def load_bench_config(path: str | Path | None, overrides: list[str] | tuple[str,
     register_variants(config.variants)
     for task in [*config.sweep_tasks, *config.table_tasks]:
         get_task(task)  # unknown names raise with the choices
-    cell_config(config, Cell(config.sweep_tasks[0], config.seeds[0], next(iter(config.rules)), 1, "sweep"))
+    for rule in [*config.rules, *(f"fixed_k{k}" for k in config.timing_steps)]:  # every rule's campaign, now
+        cell_config(config, Cell(config.sweep_tasks[0], config.seeds[0], rule, min(config.budgets), "sweep"))
     return config
 
 
