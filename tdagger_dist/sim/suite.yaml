@@ -10,7 +10,7 @@
   family: stack_cube
   change: red (picked) cube anywhere in a 14 x 23 cm box 8-22 cm nearer the robot, any yaw
   affected_phases: [reach, descend, grasp]
-  horizon: 100
+  horizon: 120    # the oracle needs up to ~55 steps here: room for a late takeover
   ood:
     cubeA: {region: [[-0.22, -0.25], [-0.08, -0.02]], yaw_deg: [-45, 45]}
   milestone: {stage: grasp, by_step: 30}
@@ -26,7 +26,7 @@
   family: stack_cube
   change: red cube 2.2-3.2 cm wide instead of 4 cm (identity), any yaw
   affected_phases: [descend, grasp, lower, release]
-  horizon: 100
+  horizon: 120    # the oracle needs up to ~55 steps here: room for a late takeover
   ood:
     cubeA: {half_size: [0.011, 0.016], yaw_deg: [-45, 45]}
   milestone: {stage: grasp, by_step: 30}

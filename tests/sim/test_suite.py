@@ -109,7 +109,7 @@ def _stage_active(env):
 
 @pytest.mark.parametrize("task", TRIGGERED)
 @pytest.mark.parametrize("condition", ["id", "ood"])
-def test_stage_triggered_change_happens_exactly_when_the_stage_begins(task, condition, env_cache):
+def test_stage_triggered_change_happens_its_drawn_delay_after_the_stage_begins(task, condition, env_cache):
     env = env_cache(task, condition)
     raw = env.raw
     for seed in range(2):
@@ -130,7 +130,7 @@ def test_stage_triggered_change_happens_exactly_when_the_stage_begins(task, cond
         if condition == "id":
             assert fired_at is None and raw.shift_step == -1
         else:
-            assert fired_at == first_active, (fired_at, first_active)
+            assert fired_at == first_active + raw.shift_delay, (fired_at, first_active, raw.shift_delay)
             np.testing.assert_allclose(jump, raw.shift_offset, atol=0.01)
         assert success, f"oracle failed {task}/{condition} seed {seed}"
 
