@@ -278,8 +278,7 @@ class Bench:
     # -- running ---------------------------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
         """The sweep, then the table at its budget; finished cells are skipped."""
-        self.root.mkdir(parents=True, exist_ok=True)
-        (self.root / "bench.yaml").write_text(yaml.safe_dump(self.config.model_dump(mode="json"), sort_keys=False))
+        self.save_config()
         owns = self.backend is None
         if self.backend is None:
             self.backend = make_backend(self.config.campaign.get("resources", {}).get("backend", "ray"))
@@ -318,6 +317,16 @@ class Bench:
         finally:
             self.backend.stop([log])
         return report
+
+    def save_config(self) -> Path:
+        """Write ``bench.yaml``; a run dir holding another bench's config is refused (its cells would mix)."""
+        path = self.root / "bench.yaml"
+        mine = self.config.model_dump(mode="json")
+        if path.exists() and yaml.safe_load(path.read_text()) != mine:
+            raise ValueError(f"{path} holds another bench config: use a new --run-dir (or the same config to resume)")
+        self.root.mkdir(parents=True, exist_ok=True)
+        path.write_text(yaml.safe_dump(mine, sort_keys=False))
+        return path
 
     def rows(self) -> list[dict[str, Any]]:
         """Every finished cell's result row."""

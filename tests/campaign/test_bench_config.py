@@ -58,3 +58,11 @@ def test_table_budget_is_the_largest_sweep_budget_with_no_rule_above_the_thresho
     assert bench.table_budget(rows) == 100  # 0.9 is not *above* 0.9; 200 has b at 0.95
     fixed = Bench(load_bench_config(None, ["table_budget=123"]), "/nonexistent")
     assert fixed.table_budget(rows) == 123
+
+
+def test_a_run_dir_keeps_its_bench_config(tmp_path):
+    config = load_bench_config(None, ["budgets=[50]"])
+    Bench(config, tmp_path).save_config()
+    Bench(config, tmp_path).save_config()  # the same config resumes
+    with pytest.raises(ValueError, match="holds another bench config"):
+        Bench(load_bench_config(None, ["budgets=[60]"]), tmp_path).save_config()
