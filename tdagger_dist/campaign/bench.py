@@ -34,7 +34,7 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +45,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tdagger_dist.actors.backend import Backend, make_backend
-from tdagger_dist.campaign.config import CampaignConfig, resolve_variant_entries
+from tdagger_dist.campaign.config import CampaignConfig, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.sim import get_task, register_variants
@@ -151,20 +151,7 @@ class Cell:
 
 def load_bench_config(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> BenchConfig:
     """Read a bench YAML (None: defaults) with ``key.sub=value`` overrides; variant files are read here."""
-    from tdagger_dist.campaign.config import _set_dotted
-
-    tree: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ValueError(f"bench config={str(p)!r} does not exist")
-        tree = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
-        if not isinstance(tree, dict):
-            raise ValueError(f"bench config={str(p)!r} must be a YAML mapping")
-    for assignment in overrides:
-        _set_dotted(tree, assignment)
-    base = Path(path).parent if path is not None else Path.cwd()
-    tree["variants"] = resolve_variant_entries(tree.get("variants") or [], base)
+    tree = read_config_tree(path, overrides, kind="bench config")
     try:
         config = BenchConfig.model_validate(tree)
     except ValidationError as err:
@@ -319,11 +306,21 @@ class Bench:
         return report
 
     def save_config(self) -> Path:
-        """Write ``bench.yaml``; a run dir holding another bench's config is refused (its cells would mix)."""
+        """Write ``bench.yaml``. A run dir holding a bench whose cells differ is refused (its cells would mix): the
+        grid may grow or shrink (tasks, seeds, budgets, timing steps, rules added or dropped), but what a cell *is*
+        (``name``, ``variants``, ``campaign``, ``finetune`` and the definition of every rule kept) may not change."""
         path = self.root / "bench.yaml"
         mine = self.config.model_dump(mode="json")
-        if path.exists() and yaml.safe_load(path.read_text()) != mine:
-            raise ValueError(f"{path} holds another bench config: use a new --run-dir (or the same config to resume)")
+        if path.exists():
+            saved = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+            changed = [k for k in CELL_FIELDS if saved.get(k) != mine[k]]
+            old_rules = saved.get("rules") or {}
+            changed += [f"rules.{r}" for r in mine["rules"] if r in old_rules and old_rules[r] != mine["rules"][r]]
+            if changed:
+                raise ValueError(
+                    f"{path} holds a bench whose cells differ in {', '.join(changed)}: use a new --run-dir "
+                    "(only the grid's lists may change on a resume)"
+                )
         self.root.mkdir(parents=True, exist_ok=True)
         path.write_text(yaml.safe_dump(mine, sort_keys=False))
         return path
@@ -388,6 +385,9 @@ class Bench:
                 w.writeheader()
             w.writerow(row)
 
+
+#: What defines a cell's content (see :meth:`Bench.save_config`); the other fields only choose which cells run.
+CELL_FIELDS = ("name", "variants", "campaign", "finetune")
 
 #: The phases a cell adopts from its variant's preparation.
 ADOPTED = [(Phase.DEMOS, None), (Phase.BASE, None), (Phase.EVALUATE, None), (Phase.GATE, 0)]
@@ -457,8 +457,3 @@ def takeover_steps(run_dir: RunDir) -> list[int]:
     with EpisodeStore.open(run_dir.store) as store:
         return [int(m["takeover_step"]) for m in store.metadata(source="correction", round=0)]
 
-
-def iter_rows(path: Path) -> Iterator[dict[str, Any]]:
-    """Rows of an ``acquisition.csv``."""
-    with path.open(newline="") as f:
-        yield from csv.DictReader(f)

@@ -337,6 +337,32 @@ def _set_dotted(tree: dict[str, Any], assignment: str) -> None:
     node[parts[-1]] = yaml.safe_load(raw) if raw.strip() else ""
 
 
+def read_config_tree(
+    path: str | os.PathLike[str] | None,
+    overrides: list[str] | tuple[str, ...] = (),
+    variant_files: list[str] | tuple[str, ...] = (),
+    *,
+    kind: str = "config",
+) -> dict[str, Any]:
+    """The YAML tree of ``path`` (None: empty) with ``key.sub=value`` overrides applied in order and ``variants:``
+    resolved: entries may be variant mappings or variant-file paths (relative to the file's directory), and
+    ``variant_files`` (relative to the working directory) adds more. ``kind`` names the file in errors."""
+    tree: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ValueError(f"{kind}={str(p)!r} does not exist")
+        loaded = yaml.safe_load(p.read_text(encoding="utf-8"))
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ValueError(f"{kind}={str(p)!r} must be a YAML mapping, got {type(loaded).__name__}")
+        tree = loaded or {}
+    for assignment in overrides:
+        _set_dotted(tree, assignment)
+    base = Path(path).parent if path is not None else Path.cwd()
+    variants = resolve_variant_entries(tree.get("variants") or [], base)
+    return {**tree, "variants": variants + resolve_variant_entries(list(variant_files), Path.cwd())}
+
+
 def load_config(
     path: str | os.PathLike[str] | None = None,
     overrides: list[str] | tuple[str, ...] = (),
@@ -347,20 +373,7 @@ def load_config(
     ``variants:`` entries in the file may be variant mappings or paths of variant files (relative to the config's
     directory); ``variant_files`` adds more. Files are read here, so the resolved tree holds the variants inline.
     """
-    tree: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ValueError(f"config={str(p)!r} does not exist")
-        loaded = yaml.safe_load(p.read_text(encoding="utf-8"))
-        if loaded is not None and not isinstance(loaded, dict):
-            raise ValueError(f"config={str(p)!r} must be a YAML mapping, got {type(loaded).__name__}")
-        tree = loaded or {}
-    for assignment in overrides:
-        _set_dotted(tree, assignment)
-    base = Path(path).parent if path is not None else Path.cwd()
-    tree = {**tree, "variants": resolve_variant_entries(tree.get("variants") or [], base) + list(variant_files)}
-    tree["variants"] = resolve_variant_entries(tree["variants"], Path.cwd())
+    tree = read_config_tree(path, overrides, variant_files)
     try:
         return CampaignConfig.model_validate(tree)
     except ValidationError as err:

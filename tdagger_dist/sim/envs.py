@@ -127,14 +127,15 @@ class SuiteEnvMixin:
     def _object_z(self, name: str) -> float:
         return 0.02
 
-    def _stage_reached(self, stage: str) -> bool:
+    def _stage_reached(self, stage: str, info: dict[str, Any]) -> bool:
+        """Whether ``stage`` holds now; ``info`` is this step's evaluation (reuse it rather than evaluate again)."""
         raise NotImplementedError
 
     def step(self, action: Any) -> Any:
         """Step the task, latch the stages reached and, in a stage-triggered OOD episode, apply the change when due."""
         obs, reward, terminated, truncated, info = super().step(action)  # type: ignore[misc]
         for i, stage in enumerate(self._stages):
-            if not self._reached[i] and self._stage_reached(stage):
+            if not self._reached[i] and self._stage_reached(stage, info):
                 self._reached[i] = True
         if self.stage_triggered and not self.shift_fired and self._trigger_due():
             actor = getattr(self, self.shift_object)  # type: ignore[arg-type]
@@ -256,10 +257,10 @@ class SuiteStackCubeEnv(SuiteEnvMixin, StackCubeEnv):
         obs["cube_half_sizes"] = torch.tensor([[self.half_a, self.half_size_b]])
         return obs
 
-    def _stage_reached(self, stage: str) -> bool:
+    def _stage_reached(self, stage: str, info: dict[str, Any]) -> bool:
         if stage == "grasp":
-            return bool(self.agent.is_grasping(self.cubeA)[0])
-        return bool(self.evaluate()["is_cubeA_on_cubeB"][0])  # "placed"
+            return bool(info["is_cubeA_grasped"][0])
+        return bool(info["is_cubeA_on_cubeB"][0])  # "placed"
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -290,7 +291,7 @@ class SuitePickCubeEnv(SuiteEnvMixin, PickCubeEnv):
     def _object_z(self, name: str) -> float:
         return float(self.cube_half_size)
 
-    def _stage_reached(self, stage: str) -> bool:
+    def _stage_reached(self, stage: str, info: dict[str, Any]) -> bool:
         if stage == "at_goal":
             return bool(torch.linalg.norm(self.goal_site.pose.p - self.cube.pose.p, axis=1)[0] <= self.goal_thresh)
         grasped = bool(self.agent.is_grasping(self.cube)[0])
@@ -337,7 +338,7 @@ class SuiteStackPyramidEnv(SuiteEnvMixin, StackPyramidEnv):
         near = bool(torch.linalg.norm(a[:2] - slot) <= 0.015) and abs(float(a[2]) - 0.02) <= 0.01
         return near and not bool(self.agent.is_grasping(self.cubeA)[0])
 
-    def _stage_reached(self, stage: str) -> bool:
+    def _stage_reached(self, stage: str, info: dict[str, Any]) -> bool:
         if stage == "grasp_a":
             return bool(self.agent.is_grasping(self.cubeA)[0])
         if stage == "grasp_c":

@@ -1,6 +1,7 @@
 """The bench's grid, its config errors, the fine-tune scaling and the Table I budget (no simulator)."""
 
 import pytest
+import yaml
 
 from tdagger_dist.campaign.bench import DEFAULT_RULES, Bench, FinetuneScaling, cell_config, load_bench_config
 
@@ -64,5 +65,10 @@ def test_a_run_dir_keeps_its_bench_config(tmp_path):
     config = load_bench_config(None, ["budgets=[50]"])
     Bench(config, tmp_path).save_config()
     Bench(config, tmp_path).save_config()  # the same config resumes
-    with pytest.raises(ValueError, match="holds another bench config"):
-        Bench(load_bench_config(None, ["budgets=[60]"]), tmp_path).save_config()
+    grown = load_bench_config(None, ["budgets=[50, 60]", "seeds=[0, 1, 2, 3]", "timing_steps=[5]"])
+    Bench(grown, tmp_path).save_config()  # the grid may grow: new cells, the old ones kept
+    assert yaml.safe_load((tmp_path / "bench.yaml").read_text())["budgets"] == [50, 60]
+    with pytest.raises(ValueError, match=r"differ in campaign"):
+        Bench(load_bench_config(None, ["budgets=[50]", "campaign.evaluation.episodes=7"]), tmp_path).save_config()
+    with pytest.raises(ValueError, match=r"differ in rules\.timely"):
+        Bench(load_bench_config(None, ["rules.timely.fta.enabled=false"]), tmp_path).save_config()
