@@ -350,7 +350,9 @@ class Bench:
         fam_dir = RunDir(self.root / "prep" / f"{family}-s{seed}")
         config = _prep_config(self.config, task, seed)
         if fam_dir.done(Phase.BASE, None) is None:
-            Campaign(config, fam_dir.root, progress=self.progress, backend=self.backend).prepare(gate=False)
+            Campaign(config, fam_dir.root, progress=self.progress, backend=self.backend).prepare(
+                evaluate=False, gate=False
+            )
             fam_dir.reload()
         task_dir = RunDir(self.root / "prep" / f"{task}-s{seed}")
         if task_dir.done(Phase.GATE, 0) is None:

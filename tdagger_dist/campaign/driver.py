@@ -83,15 +83,16 @@ class Campaign:
 
         return self._with_actors(body)
 
-    def prepare(self, *, gate: bool = True) -> list[dict[str, Any]]:
-        """Only what precedes round 0's collection: D_ID, pi_0 and its evaluation, and (``gate``) round 0's gate.
+    def prepare(self, *, evaluate: bool = True, gate: bool = True) -> list[dict[str, Any]]:
+        """Only what precedes round 0's collection: D_ID, pi_0, (``evaluate``) its evaluation and (``gate``) round
+        0's gate.
 
         A benchmark prepares once and lets many one-round campaigns adopt the result (``campaign.bench``).
         """
 
         def body() -> None:
             self.collect_demos()
-            self.train_base()
+            self.train_base(evaluate=evaluate)
             if gate:
                 self.publish(version=0)
                 self.construct_gate(0)
@@ -166,15 +167,16 @@ class Campaign:
         """Demo ``k``'s id: its own campaign-id namespace, never equal to a collector episode's id."""
         return EpisodeId(f"{self.config.name}.demos", 0, 0, 0, k)
 
-    def train_base(self) -> None:
-        """pi_0: behaviour cloning on D_ID, then its autonomous ID/OOD success."""
+    def train_base(self, *, evaluate: bool = True) -> None:
+        """pi_0: behaviour cloning on D_ID, then (``evaluate``) its autonomous ID/OOD success."""
 
         def train() -> dict[str, Any]:
             with self.progress.phase("base", None, None):
                 return self.learner.call("train", 0, self.config.base.model_dump(mode="json"), seed=self.config.seed)
 
         self._once(Phase.BASE, None, train)
-        self.evaluate(None, version=0)
+        if evaluate:
+            self.evaluate(None, version=0)
 
     def construct_gate(self, r: int) -> float:
         """Fit Bridge-PCA on pi_r's bridge features of D_ID, calibrate gamma_B (and what else calibrates), install it.
