@@ -352,15 +352,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     if backend.dashboard_url:
         console.print(f"Ray dashboard: http://{backend.dashboard_url}")
-    done = [len(bench.rows())]
+    planned, done, spent = bench.planned(), [len(bench.rows())], []
+    console.print(f"{planned} cells, {done[0]} already finished")
 
     def on_cell(cell, row) -> None:
         done[0] += 1
+        spent.append(float(row["seconds"]))
+        eta = max(planned - done[0], 0) * sum(spent) / len(spent) / 3600
         console.print(
-            f"[{done[0]}] {cell.task} s{cell.seed} {cell.rule} B={cell.budget} ({cell.part}): OOD "
+            f"[{done[0]}/{planned}] {cell.task} s{cell.seed} {cell.rule} B={cell.budget} ({cell.part}): OOD "
             f"{row['ood_successes']}/{row['ood_episodes']} (base {row['base_success_ood']}), "
             f"{row['takeovers']} takeovers in {row['episodes']} episodes, retained {row['retained']}, "
-            f"{row['seconds']:.0f} s"
+            f"{row['seconds']:.0f} s; about {eta:.1f} h of cells left"
         )
 
     bench.on_cell = on_cell

@@ -248,6 +248,11 @@ class Bench:
         tasks = list(dict.fromkeys([*c.sweep_tasks, *c.table_tasks]))
         return [Cell(t, s, r, budget, "table") for t in tasks for s in c.seeds for r in c.rules]
 
+    def planned(self) -> int:
+        """How many distinct cells the grid has (the Table I point counted at the budget it will most likely be)."""
+        budget = self.config.table_budget or max(self.config.budgets)
+        return len({c.key for c in [*self.sweep_cells(), *self.table_cells(budget)]})
+
     def table_budget(self, rows: list[dict[str, Any]]) -> int:
         """The largest sweep budget at which no rule's mean OOD success (over seeds) is above the threshold."""
         if self.config.table_budget is not None:

@@ -151,16 +151,28 @@ def _timing_section(rows: list[dict[str, Any]], points: dict, out: Path) -> list
     tasks = list(dict.fromkeys(r["task"] for r in timing))
     budget = timing[0]["budget"]
     ks = sorted({int(r["rule"][len("fixed_k") :]) for r in timing})
+
+    def key(t: str, k: int) -> tuple[str, str, Any] | None:
+        # takeover at step 0 of every OOD episode is Offline BC: its cell is the k = 0 point unless one was run
+        for rule in (f"fixed_k{k}", "offline_bc") if k == 0 else (f"fixed_k{k}",):
+            if (t, rule, budget) in points:
+                return (t, rule, budget)
+        return None
+
+    if 0 not in ks and any(key(t, 0) for t in tasks):
+        ks = [0, *ks]
     lines = ["", f"## Timing study (fixed takeover step k, B = {budget})", ""]
+    if 0 in ks and not any(r["rule"] == "fixed_k0" for r in timing):
+        lines += ["k = 0 is the Offline-BC cell (takeover at step 0 of every OOD episode).", ""]
     lines += ["| task | " + " | ".join(f"k={k}" for k in ks) + " |", "|---|" + "---|" * len(ks)]
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5, 3.4))
     for t in tasks:
-        have = [k for k in ks if (t, f"fixed_k{k}", budget) in points]
-        ps = [pooled(points[(t, f"fixed_k{k}", budget)]) for k in have]
-        lines.append(f"| {t} | " + " | ".join(_fmt(p) for p in ps) + " |")
-        ax.plot(have, [p[0] for p in ps], marker="o", label=t)
+        cells = {k: key(t, k) for k in ks}
+        ps = {k: pooled(points[c]) for k, c in cells.items() if c is not None}
+        lines.append(f"| {t} | " + " | ".join(_fmt(ps[k]) if k in ps else "–" for k in ks) + " |")
+        ax.plot(list(ps), [p[0] for p in ps.values()], marker="o", label=t)
     ax.set_xlabel("takeover step k")
     ax.set_ylabel("OOD success")
     ax.set_ylim(-0.02, 1.02)

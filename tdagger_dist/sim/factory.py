@@ -19,6 +19,7 @@ SIM_KWARGS = {
     "control_mode": "pd_ee_delta_pose",
     "sim_backend": "cpu",
     "render_backend": "none",
+    "reward_mode": "sparse",  # nothing reads the reward; the dense one costs ~7 % of a step
 }
 
 

@@ -10,9 +10,20 @@ def test_default_grid_is_the_sweep_the_timing_study_and_the_table():
     config = load_bench_config("configs/bench.yaml")
     bench = Bench(config, "/nonexistent")
     sweep = bench.sweep_cells()
-    assert len(sweep) == 4 * 3 * len(DEFAULT_RULES) * 4 + 4 * 3 * 4
+    assert len(sweep) == 3 * 3 * len(DEFAULT_RULES) * 2 + 3 * 3 * 3
     assert {c.budget for c in sweep if c.part == "timing"} == {400}
+    assert len(bench.table_cells(400)) == 3 * 3 * len(DEFAULT_RULES)
+    assert bench.planned() == len(sweep) == 135  # the table point is the sweep's B = 400 cells
+
+
+def test_full_grid_extends_the_default_one(tmp_path):
+    default, full = load_bench_config("configs/bench.yaml"), load_bench_config("configs/bench_full.yaml")
+    Bench(default, tmp_path).save_config()
+    Bench(full, tmp_path).save_config()  # the same cells where they overlap: one run dir grows into the other
+    bench = Bench(full, tmp_path)
     assert len(bench.table_cells(100)) == 11 * 3 * len(DEFAULT_RULES)
+    full_keys = {c.key for c in [*bench.sweep_cells(), *bench.table_cells(400)]}
+    assert {c.key for c in Bench(default, tmp_path).sweep_cells()} <= full_keys  # every default cell is reused
 
 
 def test_every_default_rule_builds_a_valid_one_round_campaign():

@@ -64,3 +64,18 @@ def test_report_has_every_section_and_the_pooled_numbers(tmp_path):
 def test_report_without_results_says_so(tmp_path):
     with pytest.raises(ValueError, match="no finished cell"):
         write_bench_report(tmp_path)
+
+
+def test_timing_study_takes_offline_bc_as_k0_and_marks_missing_points(tmp_path):
+    rows = [_row("T", "offline_bc", 100, "sweep", 2, steps="0"), _row("T", "fixed_k20", 100, "timing", 6)]
+    rows += [_row("V", "fixed_k10", 100, "timing", 5), _row("V", "fixed_k20", 100, "timing", 7)]
+    (tmp_path / "results").mkdir()
+    with (tmp_path / "results" / "acquisition.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    text = write_bench_report(tmp_path).read_text()
+    assert "k = 0 is the Offline-BC cell" in text
+    assert "| task | k=0 | k=10 | k=20 |" in text
+    assert "| T | 20 [6, 51] (n=1) | – | 60 [" in text  # no k=10 cell on T
+    assert "| V | – | 50 [" in text  # V has no Offline-BC cell
