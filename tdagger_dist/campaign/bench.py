@@ -311,9 +311,11 @@ class Bench:
         return report
 
     def save_config(self) -> Path:
-        """Write ``bench.yaml``. A run dir holding a bench whose cells differ is refused (its cells would mix): the
-        grid may grow or shrink (tasks, seeds, budgets, timing steps, rules added or dropped), but what a cell *is*
-        (``name``, ``variants``, ``campaign``, ``finetune`` and the definition of every rule kept) may not change."""
+        """Write ``bench.yaml``; a run dir holding a bench whose cells differ is refused (its cells would mix).
+
+        The grid may grow or shrink (tasks, seeds, budgets, timing steps, rules added or dropped), but what a cell
+        *is* (``name``, ``variants``, ``campaign``, ``finetune`` and the definition of every rule kept) may not.
+        """
         path = self.root / "bench.yaml"
         mine = self.config.model_dump(mode="json")
         if path.exists():
@@ -463,4 +465,3 @@ def takeover_steps(run_dir: RunDir) -> list[int]:
     """Takeover steps of round 0's retained corrections."""
     with EpisodeStore.open(run_dir.store) as store:
         return [int(m["takeover_step"]) for m in store.metadata(source="correction", round=0)]
-

@@ -344,9 +344,11 @@ def read_config_tree(
     *,
     kind: str = "config",
 ) -> dict[str, Any]:
-    """The YAML tree of ``path`` (None: empty) with ``key.sub=value`` overrides applied in order and ``variants:``
-    resolved: entries may be variant mappings or variant-file paths (relative to the file's directory), and
-    ``variant_files`` (relative to the working directory) adds more. ``kind`` names the file in errors."""
+    """The YAML tree of ``path`` (None: empty), ``key.sub=value`` overrides applied in order, variants resolved.
+
+    ``variants:`` entries may be variant mappings or variant-file paths (relative to the file's directory), and
+    ``variant_files`` (relative to the working directory) adds more. ``kind`` names the file in errors.
+    """
     tree: dict[str, Any] = {}
     if path is not None:
         p = Path(path)

@@ -84,8 +84,9 @@ class Campaign:
         return self._with_actors(body)
 
     def prepare(self, *, evaluate: bool = True, gate: bool = True) -> list[dict[str, Any]]:
-        """Only what precedes round 0's collection: D_ID, pi_0, (``evaluate``) its evaluation and (``gate``) round
-        0's gate.
+        """Only what precedes round 0's collection: D_ID, pi_0, its evaluation and round 0's gate.
+
+        ``evaluate=False`` skips pi_0's evaluation, ``gate=False`` the gate.
 
         A benchmark prepares once and lets many one-round campaigns adopt the result (``campaign.bench``).
         """

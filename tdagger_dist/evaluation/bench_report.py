@@ -81,6 +81,7 @@ def write_bench_report(root: str | os.PathLike[str]) -> Path:
     lines += _timing_section(rows, points, out)
     lines += _fta_section(rows, points)
     lines += _takeover_section(rows, out)
+    lines += _targets_section(rows, points, rules, spec)
     path = out / "results.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -225,3 +226,61 @@ def _takeover_section(rows: list[dict[str, Any]], out: Path) -> list[str]:
     fig.savefig(out / "takeover_steps.png", dpi=110)
     plt.close(fig)
     return [*lines, "", "![takeover steps](takeover_steps.png)"]
+
+
+def _targets_section(rows: list[dict[str, Any]], points: dict, rules: list[str], spec: dict | None) -> list[str]:
+    """The paper's claims as checks on the numbers: what holds, what does not, and on how many tasks."""
+    lines = ["", "## The paper's claims on these numbers", ""]
+    if spec is not None and "timely" in rules:
+        budget = int(spec["budget"])
+        for other in ("offline_bc", "hg_dagger"):
+            tasks = [t for t in spec["tasks"] if (t, "timely", budget) in points and (t, other, budget) in points]
+            if not tasks:
+                continue
+            above = [
+                t for t in tasks if pooled(points[(t, "timely", budget)])[0] > pooled(points[(t, other, budget)])[0]
+            ]
+            apart = [
+                t for t in above if pooled(points[(t, "timely", budget)])[1] > pooled(points[(t, other, budget)])[2]
+            ]
+            lines.append(
+                f"- TimelyDAgger above {other} at B = {budget}: on {len(above)} of {len(tasks)} tasks, with intervals "
+                f"that do not overlap on {len(apart)}" + (f" ({', '.join(apart)})" if apart else "") + "."
+            )
+    sweep = [r for r in rows if r["part"] == "sweep"]
+    for t in dict.fromkeys(r["task"] for r in sweep):
+        budgets = sorted({r["budget"] for r in sweep if r["task"] == t})
+        areas = {
+            rule: curve_area(budgets, [pooled(points[(t, rule, b)])[0] for b in budgets])
+            for rule in rules
+            if all((t, rule, b) in points for b in budgets)
+        }
+        if len(areas) > 1:
+            best = max(areas, key=lambda k: areas[k])
+            lines.append(f"- Largest area under success-vs-budget on {t}: {best} ({100 * areas[best]:.1f}).")
+    timing = [r for r in rows if r["rule"].startswith("fixed_k")]
+    for t in dict.fromkeys(r["task"] for r in timing):
+        budget = next(r["budget"] for r in timing if r["task"] == t)
+        ks = sorted({int(r["rule"][len("fixed_k") :]) for r in timing if r["task"] == t})
+        curve = {k: pooled(points[(t, f"fixed_k{k}", budget)])[0] for k in ks}
+        if 0 not in curve and (t, "offline_bc", budget) in points:
+            curve = {0: pooled(points[(t, "offline_bc", budget)])[0], **curve}
+        best = max(curve, key=lambda k: curve[k])
+        shape = ", ".join(f"k={k}: {100 * v:.0f}" for k, v in curve.items())
+        lines.append(f"- Timing on {t}: best fixed takeover step k = {best} ({shape}).")
+    static = {r["task"] for r in rows if r["kind"] == "static"}
+    pairs = [
+        (np.nanmean([r["mean_takeover_step"] for r in points[(t, "timely", b)]]),
+         np.nanmean([r["mean_takeover_step"] for r in points[(t, "timely_no_fta", b)]]))
+        for (t, rule, b) in points
+        if rule == "timely" and t in static and (t, "timely_no_fta", b) in points
+    ]  # fmt: skip
+    pairs = [(a, b) for a, b in pairs if np.isfinite(a) and np.isfinite(b)]
+    if pairs:
+        later = sum(a > b for a, b in pairs)
+        mean = float(np.mean([a - b for a, b in pairs]))
+        lines.append(
+            f"- FTA moves takeovers later than the gate alone on static shifts: on {later} of {len(pairs)} "
+            f"(task, budget) points; mean shift {mean:+.1f} steps."
+        )
+    return lines if len(lines) > 3 else []

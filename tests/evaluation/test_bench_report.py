@@ -79,3 +79,25 @@ def test_timing_study_takes_offline_bc_as_k0_and_marks_missing_points(tmp_path):
     assert "| task | k=0 | k=10 | k=20 |" in text
     assert "| T | 20 [6, 51] (n=1) | – | 60 [" in text  # no k=10 cell on T
     assert "| V | – | 50 [" in text  # V has no Offline-BC cell
+
+
+def test_claims_section_counts_wins_areas_timing_and_fta_shifts(tmp_path):
+    rows = [_row("T", "offline_bc", b, "sweep", k, steps="0") for b, k in ((50, 1), (100, 2))]
+    rows += [_row("T", "timely", b, "sweep", k) for b, k in ((50, 9), (100, 10))]
+    rows += [_row("T", "timely_no_fta", b, "sweep", 5) for b in (50, 100)]
+    for row in rows:
+        row["ood_episodes"], row["ood_successes"] = 100, 10 * int(row["ood_successes"])
+    rows[-1]["mean_takeover_step"] = rows[-2]["mean_takeover_step"] = 1.0  # gate alone earlier than timely's 3.5
+    rows += [_row("T", "fixed_k10", 100, "timing", 6), _row("T", "fixed_k20", 100, "timing", 4)]
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "table.json").write_text('{"budget": 100, "tasks": ["T"]}')
+    with (tmp_path / "results" / "acquisition.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    text = write_bench_report(tmp_path).read_text().split("## The paper's claims on these numbers")[1]
+    assert "above offline_bc at B = 100: on 1 of 1 tasks, with intervals that do not overlap on 1 (T)" in text
+    assert "hg_dagger" not in text  # no HG-DAgger cells: no claim made about it
+    assert "Largest area under success-vs-budget on T: timely (95.0)" in text
+    assert "best fixed takeover step k = 10 (k=0: 20, k=10: 60, k=20: 40)" in text
+    assert "on 2 of 2 (task, budget) points; mean shift +2.5 steps" in text
