@@ -314,13 +314,14 @@ class Bench:
         """Write ``bench.yaml``; a run dir holding a bench whose cells differ is refused (its cells would mix).
 
         The grid may grow or shrink (tasks, seeds, budgets, timing steps, rules added or dropped), but what a cell
-        *is* (``name``, ``variants``, ``campaign``, ``finetune`` and the definition of every rule kept) may not.
+        *is* (``name``, ``variants``, ``campaign``, ``finetune`` and the definition of every rule kept) may not;
+        ``campaign.resources`` and ``campaign.wandb`` say where and how cells run, so they may change too.
         """
         path = self.root / "bench.yaml"
         mine = self.config.model_dump(mode="json")
         if path.exists():
             saved = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-            changed = [k for k in CELL_FIELDS if saved.get(k) != mine[k]]
+            changed = [k for k in CELL_FIELDS if _content(k, saved.get(k)) != _content(k, mine[k])]
             old_rules = saved.get("rules") or {}
             changed += [f"rules.{r}" for r in mine["rules"] if r in old_rules and old_rules[r] != mine["rules"][r]]
             if changed:
@@ -397,6 +398,13 @@ class Bench:
 
 #: What defines a cell's content (see :meth:`Bench.save_config`); the other fields only choose which cells run.
 CELL_FIELDS = ("name", "variants", "campaign", "finetune")
+
+def _content(field: str, value: Any) -> Any:
+    """What of a bench-config field defines cells: all of it, but for the campaign's resources and W&B settings."""
+    if field == "campaign" and isinstance(value, dict):
+        return {k: v for k, v in value.items() if k not in ("resources", "wandb")}
+    return value
+
 
 #: The phases a cell adopts from its variant's preparation.
 ADOPTED = [(Phase.DEMOS, None), (Phase.BASE, None), (Phase.EVALUATE, None), (Phase.GATE, 0)]

@@ -407,12 +407,14 @@ def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str]) -> Path
     """Write the resolved tree to ``run_dir/config.yaml``; a different tree already there is an error.
 
     Resuming a campaign with another config would mix two experiments in one store, so the saved tree must match;
-    the one exception is ``rounds``, which may grow (extend a finished campaign with more rounds), never shrink.
+    the exceptions: ``rounds`` may grow (extend a finished campaign with more rounds), never shrink, and
+    ``resources`` and ``wandb`` (where and how it runs: resume on a bigger cluster) may change.
     """
     out = RunDir(run_dir).config
     text = config_to_yaml(config)
     if out.is_file():
         saved = CampaignConfig.model_validate(yaml.safe_load(out.read_text(encoding="utf-8")))
+        saved = saved.model_copy(update={"resources": config.resources, "wandb": config.wandb})
         if config.rounds > saved.rounds and saved.model_copy(update={"rounds": config.rounds}) == config:
             saved = config  # more rounds of the same campaign: the saved tree is rewritten below
         elif saved != config:
@@ -421,7 +423,7 @@ def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str]) -> Path
                 f"run dir {str(out.parent)!r} holds a campaign with another config ({'; '.join(diff)}): "
                 "resume with the same config (rounds may only grow) or use a new --run-dir"
             )
-        else:
+        elif yaml.safe_load(out.read_text(encoding="utf-8")) == yaml.safe_load(text):
             return out
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")

@@ -79,6 +79,8 @@ def test_a_run_dir_keeps_its_bench_config(tmp_path):
     grown = load_bench_config(None, ["budgets=[50, 60]", "seeds=[0, 1, 2, 3]", "timing_steps=[5]"])
     Bench(grown, tmp_path).save_config()  # the grid may grow: new cells, the old ones kept
     assert yaml.safe_load((tmp_path / "bench.yaml").read_text())["budgets"] == [50, 60]
+    where = ["budgets=[50]", "campaign.resources.collectors=5", "campaign.resources.learner_threads=1"]
+    Bench(load_bench_config(None, where), tmp_path).save_config()  # where cells run is not what they are
     with pytest.raises(ValueError, match=r"differ in campaign"):
         Bench(load_bench_config(None, ["budgets=[50]", "campaign.evaluation.episodes=7"]), tmp_path).save_config()
     with pytest.raises(ValueError, match=r"differ in rules\.timely"):

@@ -88,6 +88,16 @@ def test_saved_tree_is_complete_and_guards_the_run_dir(tmp_path):
     assert yaml.safe_load(config_to_yaml(cfg)) == saved
 
 
+def test_where_a_campaign_runs_may_change_on_resume(tmp_path):
+    """Resources and W&B settings are not the experiment: a resume may change them, and the tree records the new."""
+    save_config(load_config(CONFIGS / "tiny.yaml"), tmp_path)
+    moved = load_config(CONFIGS / "tiny.yaml", ["resources.collectors=4", "resources.learner_threads=1"])
+    path = save_config(moved, tmp_path)
+    assert yaml.safe_load(path.read_text())["resources"]["collectors"] == 4
+    with pytest.raises(ValueError, match=r"collection\.budget"):  # with anything else changed, still refused
+        save_config(load_config(CONFIGS / "tiny.yaml", ["resources.collectors=3", "collection.budget=61"]), tmp_path)
+
+
 def test_rounds_may_grow_on_resume_but_not_shrink(tmp_path):
     """Extending a campaign with more rounds rewrites the saved tree; fewer rounds is another campaign."""
     save_config(load_config(CONFIGS / "tiny.yaml"), tmp_path)
