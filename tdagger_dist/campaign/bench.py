@@ -343,12 +343,13 @@ class Bench:
     def _run_cells(self, cells: list[Cell]) -> None:
         done = {(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in self.rows()}
         todo = [c for c in cells if c.key not in done]
-        for task, seed in dict.fromkeys((c.task, c.seed) for c in todo):
-            self._prepare(task, seed)
         if self.config.concurrent_cells == 1:
-            for cell in todo:
+            for cell in todo:  # each (task, seed) is prepared when its first cell comes: results arrive early
+                self._prepare(cell.task, cell.seed)
                 self._run_cell(cell)
         else:
+            for task, seed in dict.fromkeys((c.task, c.seed) for c in todo):  # before the threads share them
+                self._prepare(task, seed)
             with ThreadPoolExecutor(self.config.concurrent_cells) as pool:
                 list(pool.map(self._run_cell, todo))
 
