@@ -1,0 +1,55 @@
+"""Detection rollouts on a real env with a small untrained policy: shapes, horizon, reproducibility, phases."""
+
+import numpy as np
+import pytest
+import torch
+
+from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner
+from tdagger_dist.policy.model import VLAFlowPolicy
+from tdagger_dist.rollouts.recorded import record_rollout, sample_seed
+from tdagger_dist.sim.factory import make_env, task_dims
+from tdagger_dist.sim.oracle import make_oracle
+
+TASK = "PickCube-Goal"
+
+
+@pytest.fixture(scope="module")
+def setup():
+    dims = task_dims(TASK)
+    obs_dim, act_dim = dims["obs_dim"], dims["act_dim"]
+    config = PolicyConfig(obs_dim=obs_dim, act_dim=act_dim, d_model=32, n_heads=2, instruction_dim=16, flow_steps=2)
+    torch.manual_seed(0)
+    policy = VLAFlowPolicy(config).eval()
+    rng = np.random.default_rng(0)
+    normalizer = Normalizer().fit(rng.normal(size=(50, obs_dim)), rng.uniform(-0.5, 0.5, size=(50, act_dim)))
+    env = make_env(TASK, "ood")
+    yield env, PolicyRunner(policy, normalizer, "pick"), config
+    env.close()
+
+
+def test_a_detection_rollout_runs_to_the_horizon_and_records_every_query(setup):
+    env, runner, config = setup
+    r = record_rollout(env, runner, 3, condition="ood", execute=config.execute, samples=3)
+    q = -(-env.horizon // config.execute)
+    assert r.length == env.horizon and r.query_steps.tolist() == list(range(0, env.horizon, config.execute))
+    assert r.obs.shape == (q, config.obs_dim) and r.bridge.shape == (q, config.d_model)
+    assert r.chunk.shape == (q, config.chunk, config.act_dim)
+    assert r.samples.shape == (q, 3, config.chunk, config.act_dim)
+    assert r.tokens.shape == (q, config.n_tokens, config.d_model)
+    assert r.loss.shape == (q,) and np.all(r.loss >= 0)
+    assert not np.allclose(r.samples[:, 0], r.samples[:, 1])  # stochastic samples differ from each other
+    phases = set(make_oracle(env.spec.family, env.raw).phases)
+    assert len(r.phase) == q and set(r.phase) <= phases
+    assert r.stop_length == (r.success_step if r.success else env.horizon)
+    again = record_rollout(env, runner, 3, condition="ood", execute=config.execute, samples=3)
+    np.testing.assert_array_equal(again.samples, r.samples)  # seeded per (episode, query)
+    np.testing.assert_array_equal(again.loss, r.loss)
+    assert sample_seed(3, 1) != sample_seed(3, 2) != sample_seed(4, 1)
+
+
+def test_a_rollout_without_samples_records_none_and_refuses_bad_arguments(setup):
+    env, runner, config = setup
+    r = record_rollout(env, runner, 1, condition="id", execute=config.execute)
+    assert r.samples.shape[1] == 0
+    with pytest.raises(ValueError, match="execute=0"):
+        record_rollout(env, runner, 1, condition="id", execute=0)
