@@ -27,6 +27,9 @@ from dataclasses import dataclass
 import numpy as np
 from sklearn.metrics import average_precision_score, roc_auc_score
 
+from tdagger_dist.evaluation.monitors import QueryRecord
+from tdagger_dist.rollouts.recorded import RecordedRollout
+
 #: Names of the reference rows of a detection table.
 LENGTH_ONLY, IS_OOD, RANDOM = "length_only", "is_ood", "random"
 
@@ -45,6 +48,24 @@ class Detection:
     def chance(self) -> float:
         """The AUPRC of an uninformative score: the share of failures."""
         return self.failures / (self.n_id + self.n_ood)
+
+
+def query_record(rollout: RecordedRollout, key: str, execute: int) -> QueryRecord:
+    """The monitors' view of a recorded detection rollout (fewer than 2 stochastic samples: no ``samples``)."""
+    return QueryRecord(
+        key=key,
+        condition=rollout.condition,
+        success=rollout.success,
+        length=rollout.length,
+        execute=execute,
+        query_steps=rollout.query_steps,
+        obs=rollout.obs,
+        bridge=rollout.bridge,
+        chunk=rollout.chunk,
+        samples=rollout.samples if rollout.samples.shape[1] >= 2 else None,
+        loss=rollout.loss,
+        tokens=rollout.tokens,
+    )
 
 
 def window_scores(per_query: Sequence[np.ndarray], window: int) -> np.ndarray:

@@ -53,3 +53,18 @@ def test_a_rollout_without_samples_records_none_and_refuses_bad_arguments(setup)
     assert r.samples.shape[1] == 0
     with pytest.raises(ValueError, match="execute=0"):
         record_rollout(env, runner, 1, condition="id", execute=0)
+
+
+def test_every_monitor_scores_a_recorded_rollout(setup):
+    """The recorder gives each registered monitor what it needs (reference: the rollout's own queries)."""
+    from tdagger_dist.evaluation.detection import query_record
+    from tdagger_dist.evaluation.monitors import Reference, make_monitor, monitor_names
+
+    env, runner, config = setup
+    recorded = record_rollout(env, runner, 2, condition="ood", execute=config.execute, samples=2)
+    rec = query_record(recorded, "k", config.execute)
+    ref = Reference(obs=rec.obs, bridge=rec.bridge, chunk=rec.chunk, tokens=rec.tokens)
+    small = {"bridge_pca": {"rank": 4}, "pca_input": {"rank": 4}, "pca_action": {"rank": 4}, "crsail": {"k": 2}}
+    for name in monitor_names():
+        scores = make_monitor(name, **small.get(name, {})).fit(ref).score(rec)
+        assert scores.shape == (rec.query_steps.shape[0],) and np.all(np.isfinite(scores)), name
