@@ -126,3 +126,24 @@ def tasr(matches: Sequence[SuffixMatch]) -> float:
     """Matched in-target steps over all retained expert actions (NaN with no retained action)."""
     total = sum(m.steps for m in matches)
     return sum(m.in_target for m in matches) / total if total else float("nan")
+
+
+def reference(
+    states: np.ndarray, phase_ids: np.ndarray, phases: Sequence[str], affected: Sequence[str]
+) -> TasrReference:
+    """A reference from an oracle demonstration's states (T, s) and per-step phase ids (T,) into ``phases``."""
+    unknown = sorted(set(affected) - set(phases))
+    if unknown:
+        raise ValueError(f"affected phases {unknown} are not oracle phases {list(phases)}")
+    ids = [phases.index(p) for p in affected]
+    return TasrReference(np.asarray(states, dtype=np.float64), np.isin(np.asarray(phase_ids), ids))
+
+
+def cell_tasr(
+    suffixes: Sequence[np.ndarray], references: Sequence[TasrReference], *, quantile: float = DEFAULT_QUANTILE
+) -> tuple[float, float, list[SuffixMatch]]:
+    """(TASR, tolerance, per-suffix matches) of one cell's retained suffixes (each (n_i, s) states)."""
+    tolerance = calibrate_tolerance(references, quantile=quantile)
+    scale = standardiser(references)
+    matches = [match_suffix(s, references, tolerance, scale) for s in suffixes]
+    return tasr(matches), tolerance, matches

@@ -74,3 +74,16 @@ def test_alignment_cost_is_the_minimum_over_every_monotone_map():
         brute = min(sum(cost[j, m[j]] for j in range(3)) for m in combinations_with_replacement(range(5), 3))
         m, d = align(x, r)
         assert np.all(np.diff(m) >= 0) and d.sum() == pytest.approx(brute)
+
+
+def test_a_cell_pools_its_suffixes_and_references_come_from_phase_ids():
+    from tdagger_dist.evaluation.tasr import cell_tasr, reference
+
+    phases = ("reach", "grasp", "transport")
+    ids = np.array([0] * 8 + [1] * 4 + [2] * 8)  # 20 steps: reach, grasp, transport
+    refs = [reference(_line(20), ids, phases, ["transport"]), reference(_line(20, 0.1), ids, phases, ["transport"])]
+    assert refs[0].in_target.tolist() == [False] * 12 + [True] * 8
+    value, tol, matches = cell_tasr([refs[0].states[12:20], refs[0].states[0:4]], refs)
+    assert value == pytest.approx(8 / 12) and [m.in_target for m in matches] == [8, 0] and tol > 0
+    with pytest.raises(ValueError, match=r"\['lift'\] are not oracle phases"):
+        reference(_line(20), ids, phases, ["lift"])
