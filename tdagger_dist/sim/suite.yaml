@@ -39,11 +39,11 @@
   milestone: {stage: placed, by_step: 55}
 - name: PickCube-Goal
   family: pick_cube
-  change: goal anywhere in a 24 x 17 cm box 5-22 cm beyond the ID box, 5-30 cm high
+  change: goal anywhere in a 30 x 24 cm box 2-26 cm beyond the ID box, 4-36 cm high
   affected_phases: [transport]
   horizon: 80
   ood:
-    goal_site: {region: [[-0.12, 0.15], [0.12, 0.32]], height: [0.05, 0.30]}
+    goal_site: {region: [[-0.15, 0.12], [0.15, 0.36]], height: [0.04, 0.36]}
   milestone: {stage: at_goal, by_step: 45}
 - name: PickCube-Yaw
   family: pick_cube
@@ -55,10 +55,10 @@
   milestone: {stage: grasp, by_step: 35}
 - name: PickCube-Goal-Late
   family: pick_cube
-  change: goal moves 15-30 cm (y), up to 10 cm sideways and -3..+8 cm in height, 0-8 steps after the cube is first grasped
+  change: goal moves 15-32 cm (y), up to 12 cm sideways and -4..+14 cm in height, 0-8 steps after the cube is first grasped
   affected_phases: [transport]
   horizon: 80
-  trigger: {object: goal_site, stage: grasp, offset: {x: [-0.10, 0.10], y: [0.15, 0.30], z: [-0.03, 0.08]}, delay: [0, 8]}
+  trigger: {object: goal_site, stage: grasp, offset: {x: [-0.12, 0.12], y: [0.15, 0.32], z: [-0.04, 0.14]}, delay: [0, 8]}
   milestone: {stage: at_goal, by_step: 45}
 - name: StackPyramid-Red
   family: stack_pyramid
