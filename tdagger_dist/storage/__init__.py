@@ -5,6 +5,7 @@ from tdagger_dist.storage.store import (
     CommitResult,
     EpisodeIdCollisionError,
     EpisodeStore,
+    StoreCorruptError,
     StoreLockedError,
     StoreReadOnlyError,
 )
@@ -14,6 +15,7 @@ __all__ = [
     "CommitResult",
     "EpisodeIdCollisionError",
     "EpisodeStore",
+    "StoreCorruptError",
     "StoreLockedError",
     "StoreReadOnlyError",
 ]

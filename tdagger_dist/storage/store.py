@@ -15,6 +15,7 @@ import json
 import logging
 import math
 import os
+import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,8 @@ DEFAULT_TIME_CHUNK: Final = 1024
 DEFAULT_BUDGETED_SOURCES: Final = ("correction",)
 _INDEX_CHUNK: Final = 4096
 _RECORDS_FILE: Final = "meta/records.jsonl"
+# Fields a record line carries for integrity only (see ``_on_disk``); never part of the in-memory record.
+_DISK_ONLY: Final = ("batch", "crc")
 _LOCK_FILE: Final = "writer.lock"
 # Arrays and metadata fields covered by a record's ``data_hash`` (see :func:`episode_data_hash`).
 _HASH_ARRAYS: Final = ("obs", "action", "expert")
@@ -62,6 +65,10 @@ class StoreReadOnlyError(PermissionError):
 
 class StoreLockedError(RuntimeError):
     """Another process holds the store's single-writer lock."""
+
+
+class StoreCorruptError(ValueError):
+    """The store is damaged somewhere other than its last entry: it is refused, never cut (the message says where)."""
 
 
 class EpisodeIdCollisionError(ValueError):
@@ -175,11 +182,17 @@ class EpisodeStore:
     ``LocalStore`` writes every chunk and metadata file to a temporary file and renames it, so a kill leaves
     each file either old or new, never half-written; an append therefore never damages rows already indexed.
     On open, index entry ``i`` is valid only if it is >= the previous end, its data rows exist in every
-    data array, and record line ``i`` exists, parses, and names the same end; the first invalid entry and
-    everything after it is a torn tail (a fill value -1, a stale value left past a shrink, or a record whose
-    index entry was never written). Mode ``"a"`` repairs it: drops those entries and record bytes, truncates
+    data array, and record line ``i`` exists, parses, matches its checksum (``crc``, CRC-32 of the line's other
+    fields) and names the same end. The first invalid entry and everything after it is a *torn tail* only when
+    a killed writer can have left it: the invalid entry is the last index entry, or every index entry from it on
+    is still the fill value -1 and the record lines past the valid prefix all belong to one final commit (each
+    line carries ``batch``, the first index of its commit). Anything else — a garbled or edited record, a
+    missing index chunk, with intact entries after it — raises :class:`StoreCorruptError` naming the entry,
+    line and byte, in both modes, and changes nothing: cutting there would delete every later episode. Mode
+    ``"a"`` repairs a torn tail: resets and drops those index entries first, then the record bytes, truncates
     data past the last valid end and removes leftover temporary files. Mode ``"r"`` never writes: it presents
-    the same repaired view.
+    the same repaired view. ``crc`` and ``batch`` live on disk only (not in :meth:`records`); records written
+    before them are accepted without (a missing index chunk under them reads as a torn tail).
     """
 
     # ---------------------------------------------------------------- construction
@@ -263,12 +276,15 @@ class EpisodeStore:
         group = zarr.open_group(store=LocalStore(root, read_only=True), mode="r")
         _check_schema(root, dict(group.attrs))  # before taking the lock: never touch a foreign directory
         lock_fd = _take_lock(root) if mode == "a" else None
+        store: EpisodeStore | None = None
         try:
             if mode == "a":
                 group = zarr.open_group(store=LocalStore(root), mode="r+")
             store = cls(root, group, mode, lock_fd)
             store._load()
         except BaseException:
+            if store is not None:
+                store._lock_fd = None  # closed here, not again (maybe a reused descriptor) by its __del__
             if lock_fd is not None:
                 os.close(lock_fd)
             raise
@@ -312,22 +328,67 @@ class EpisodeStore:
         data_len = {key: int(arr.shape[0]) for key, arr in self._data.items()}
         max_end = min(data_len.values())
         records: list[dict[str, Any]] = []
-        offset, prev = 0, 0
+        offset, prev, why = 0, 0, ""
         for i, end in enumerate(ends.tolist()):
+            why = _entry_problem(raw, offset, i, end, prev, max_end)
+            if why:
+                break
             newline = raw.find(b"\n", offset)
-            if newline < 0:
-                break
-            try:
-                rec = json.loads(raw[offset:newline])
-            except ValueError:
-                break
-            ok = isinstance(rec, dict) and rec.get("index") == i and rec.get("end") == end
-            if not ok or not prev <= end <= max_end or rec.get("start") != prev or rec.get("n_steps") != end - prev:
-                break
+            rec = json.loads(raw[offset:newline])
+            for key in _DISK_ONLY:  # checked above; the in-memory record is what was committed
+                rec.pop(key, None)
             records.append(rec)
             offset, prev = newline + 1, end
         partial = [p for p in self._root.rglob("*.partial") if p.is_file()]
-        return _Scan(records, offset, len(ends), len(raw), data_len, partial)
+        scan = _Scan(records, offset, len(ends), len(raw), data_len, partial)
+        self._refuse_damage_before_the_tail(scan, ends, why)
+        return scan
+
+    def _refuse_damage_before_the_tail(self, scan: _Scan, ends: NDArray[np.int64], why: str) -> None:
+        """Raise :class:`StoreCorruptError` unless what failed the scan is a torn tail (DESIGN §4).
+
+        An append writes rows, then record lines, then index entries, and a repair resets index entries before it
+        cuts records; so a killed writer leaves either a damaged *last* index entry or index entries that are all
+        still the fill value -1 from the first invalid one on. Anything else (a garbled record or a missing index
+        chunk with valid entries after it) is damage, and cutting there would delete every later episode.
+        """
+        i = len(scan.records)
+        if i >= len(ends) - 1:
+            return
+        if bool(np.all(ends[i:] == -1)):
+            why = self._unindexed_problem(scan.records_bytes, i)
+            if not why:
+                return
+        later = int(np.count_nonzero(ends[i + 1 :] != -1)) or len(ends) - i - 1
+        raise StoreCorruptError(
+            f"store {self._root} is damaged at index entry {i} of {len(ends)} (meta/episode_ends[{i}] = "
+            f"{int(ends[i])}; {_RECORDS_FILE} line {i + 1}, byte {scan.records_bytes}): {why}. {later} later "
+            "entries look intact, so this is not a torn tail and nothing was cut; restore the store from a copy "
+            "(`tdagger verify` lists what is readable)"
+        )
+
+    def _unindexed_problem(self, offset: int, i: int) -> str:
+        """Why the records from entry ``i`` on are not one unindexed final commit ("" when they are).
+
+        Index entries that are all the fill value past a valid prefix are a torn tail only when their record lines
+        are the last commit's (every complete line names ``batch`` = ``i``; a final line may be half-written): a
+        missing index chunk under older, committed records is damage. Records written before ``batch`` existed
+        cannot tell, and are taken as a torn tail.
+        """
+        raw = (self._root / _RECORDS_FILE).read_bytes()[offset:]
+        lines = raw.split(b"\n")[:-1]  # complete lines only; what follows the last newline is a torn write
+        for j, line in enumerate(lines):
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                return f"record line {i + j + 1} is not JSON, and complete lines follow its index entry"
+            batch = rec.get("batch") if isinstance(rec, dict) else None
+            if batch is not None and batch != i:
+                return (
+                    f"the index entries from {i} on are missing (fill value -1) but record line {i + j + 1} was "
+                    f"committed before them (commit starting at {batch})"
+                )
+        return ""
 
     def _load(self) -> None:
         """Scan, repair (mode ``"a"``) and rebuild the in-memory index and ledgers."""
@@ -352,13 +413,14 @@ class EpisodeStore:
     def _repair(self, scan: _Scan) -> None:
         """Drop the torn tail found by ``scan``; each step is idempotent, so a kill during repair is safe."""
         n, n_steps = len(scan.records), scan.n_steps
-        with open(self._root / _RECORDS_FILE, "r+b") as f:
-            f.truncate(scan.records_bytes)
         if scan.disk_index_len > n:
-            # Overwrite dropped entries with the fill value first: Zarr keeps stale values in a chunk that is
+            # Index first (a kill after it leaves fill values past the prefix: still a torn tail), and each dropped
+            # entry overwritten with the fill value before the shrink: Zarr keeps stale values in a chunk that is
             # only partly cut by a shrink, and they would reappear when the array grows again.
             self._ends_arr[n:] = -1
             self._ends_arr.resize((n,))
+        with open(self._root / _RECORDS_FILE, "r+b") as f:
+            f.truncate(scan.records_bytes)
         for arr in self._data.values():
             if arr.shape[0] > n_steps:
                 arr.resize((n_steps, *arr.shape[1:]))
@@ -573,7 +635,7 @@ class EpisodeStore:
         n_records, n_steps = self.n_records, self.n_steps
         rows = [ep for ep, _ in plans if ep is not None]
         records = [rec for _, rec in plans]
-        lines = b"".join(json.dumps(rec, allow_nan=False).encode() + b"\n" for rec in records)
+        lines = b"".join(json.dumps(_on_disk(rec, n_records), allow_nan=False).encode() + b"\n" for rec in records)
         try:
             if rows:
                 values = {key: np.concatenate([getattr(ep, key) for ep in rows]) for key in DATA_KEYS}
@@ -727,6 +789,40 @@ async def _write_rows(targets: list[tuple[Any, NDArray[Any]]], start: int) -> No
         await aa.setitem(slice(start, stop), values)  # resize updated the shared metadata in place
 
     await asyncio.gather(*(one(arr, values) for arr, values in targets))
+
+
+def _record_crc(rec: dict[str, Any]) -> str:
+    """CRC-32 (8 hex digits) of a record's canonical JSON without its ``crc`` field."""
+    body = {k: v for k, v in rec.items() if k != "crc"}
+    return f"{zlib.crc32(json.dumps(body, sort_keys=True, separators=(',', ':')).encode()):08x}"
+
+
+def _on_disk(rec: dict[str, Any], batch: int) -> dict[str, Any]:
+    """A record as its line stores it: plus ``batch`` (the first index of its commit) and its ``crc``."""
+    line = {**rec, "batch": batch}
+    return {**line, "crc": _record_crc(line)}
+
+
+def _entry_problem(raw: bytes, offset: int, i: int, end: int, prev: int, max_end: int) -> str:
+    """Why index entry ``i`` (its record line at byte ``offset``) is invalid, or "" when it is valid."""
+    newline = raw.find(b"\n", offset)
+    if newline < 0:
+        return "its record line is missing or incomplete"
+    try:
+        rec = json.loads(raw[offset:newline])
+    except ValueError as err:
+        return f"its record line is not JSON ({err})"
+    if not isinstance(rec, dict):
+        return "its record line is not a JSON object"
+    if "crc" in rec and rec["crc"] != _record_crc(rec):
+        return f"its record's checksum {rec['crc']!r} does not match its content ({_record_crc(rec)!r})"
+    if rec.get("index") != i or rec.get("end") != end:
+        return f"its record names index {rec.get('index')!r} and end {rec.get('end')!r}, the index says {i} and {end}"
+    if not prev <= end <= max_end:
+        return f"its end {end} is outside [{prev}, {max_end}] (the previous end and the stored rows)"
+    if rec.get("start") != prev or rec.get("n_steps") != end - prev:
+        return f"its record's start {rec.get('start')!r} / n_steps {rec.get('n_steps')!r} do not follow {prev}"
+    return ""
 
 
 def _append_bytes(path: Path, data: bytes) -> None:

@@ -14,8 +14,14 @@ from storage_helpers import ACT_DIM, OBS_DIM, STATE_DIM, make_episode, stored_fo
 
 from tdagger_dist.core.budget import DecisionStatus, WasteReason
 from tdagger_dist.core.episode import DATA_KEYS
-from tdagger_dist.storage import EpisodeIdCollisionError, EpisodeStore, StoreLockedError, StoreReadOnlyError
-from tdagger_dist.storage.store import episode_data_hash
+from tdagger_dist.storage import (
+    EpisodeIdCollisionError,
+    EpisodeStore,
+    StoreCorruptError,
+    StoreLockedError,
+    StoreReadOnlyError,
+)
+from tdagger_dist.storage.store import _record_crc, episode_data_hash
 
 S = DecisionStatus
 
@@ -239,11 +245,11 @@ def test_collision_within_one_batch_raises_and_writes_nothing(tmp_path):
 
 
 def _strip_new_fields(root: Path) -> None:
-    """Rewrite records.jsonl as a store older than ``data_hash`` and ``truncated`` wrote it."""
+    """Rewrite records.jsonl as a store older than ``data_hash``, ``truncated`` and ``crc`` wrote it."""
     path = root / "meta" / "records.jsonl"
     recs = [json.loads(line) for line in path.read_text().splitlines()]
     for rec in recs:
-        del rec["data_hash"], rec["truncated"]
+        del rec["data_hash"], rec["truncated"], rec["crc"]
     path.write_text("".join(json.dumps(rec) + "\n" for rec in recs))
 
 
@@ -304,7 +310,10 @@ def test_inconsistent_truncated_field_is_corruption(tmp_path):
     store.commit(make_episode(0))
     store.close()
     path = tmp_path / "store" / "meta" / "records.jsonl"
-    path.write_text(path.read_text().replace('"truncated": false', '"truncated": true'))
+    rec = json.loads(path.read_text())
+    rec["truncated"] = True  # written so, checksum and all, by a faulty writer (a hand edit fails the checksum)
+    rec["crc"] = _record_crc(rec)
+    path.write_text(json.dumps(rec) + "\n")
     with pytest.raises(ValueError, match="'camp/r0/a1/i0/e0' has truncated=True but status='committed'"):
         EpisodeStore.open(tmp_path / "store")
 
@@ -591,3 +600,61 @@ def test_storage_and_core_import_no_ray_or_torch():
         env={**os.environ, "PYTHONPATH": str(Path(__file__).parents[2])},
     )
     assert out.stdout.strip() == "[]"
+
+
+# ---------------------------------------------------------------- damage that is not a torn tail
+def _thirty(tmp_path):
+    """A store of 30 demos (one commit each) and a round-0 budget, closed; returns its root."""
+    store = _create(tmp_path)
+    for i in range(30):
+        store.add_episode(make_episode(i, source="id_demo"))
+    store.close()
+    return tmp_path / "store"
+
+
+def _refused_untouched(root, match):
+    """Both modes refuse with ``match`` and leave every byte of the store as it was."""
+    before = _snapshot(root)
+    for mode in ("r", "a"):
+        with pytest.raises(StoreCorruptError, match=match):
+            EpisodeStore.open(root, mode=mode)
+    assert _snapshot(root) == before
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "why"),
+    [(b'"length": 12', b'"length": 13', "checksum"), (b'"source": "id', b'"source"; "id', "not JSON")],
+    ids=["still-json", "garbled"],
+)
+def test_a_damaged_record_in_the_middle_is_refused_never_cut(tmp_path, old, new, why):
+    root = _thirty(tmp_path)
+    path = root / "meta" / "records.jsonl"
+    lines = path.read_bytes().split(b"\n")
+    assert old in lines[4]
+    lines[4] = lines[4].replace(old, new, 1)  # a 1-2 byte flip in record 5 of 30
+    path.write_bytes(b"\n".join(lines))
+    _refused_untouched(root, rf"damaged at index entry 4 of 30 .*line 5, byte \d+\): .*{why}.* 25 later entries")
+
+
+def test_a_missing_index_chunk_under_committed_records_is_refused(tmp_path):
+    root = _thirty(tmp_path)
+    chunk = root / "meta" / "episode_ends" / "c" / "0"
+    assert chunk.is_file()
+    chunk.unlink()  # every entry reads as the fill value -1
+    _refused_untouched(root, r"index entries from 0 on are missing .* record line 2 was committed before them")
+
+
+def test_a_batch_killed_before_its_index_is_a_torn_tail(tmp_path):
+    """One commit of three demos whose index entries were never written: dropped, the rest kept."""
+    store = _create(tmp_path)
+    for i in range(2):
+        store.add_episode(make_episode(i, source="id_demo"))
+    store.commit_many([make_episode(i, source="id_demo") for i in range(2, 5)])
+    store.close()
+    root = tmp_path / "store"
+    zarr.open_group(root, mode="r+")["meta/episode_ends"][2:] = -1  # killed after the records, before the index
+    again = EpisodeStore.open(root, mode="a")
+    assert again.n_records == 2 and again.repaired["index_entries"] == 3
+    assert again.commit_many([make_episode(i, source="id_demo") for i in range(2, 5)])[0].stored
+    again.close()
+    assert EpisodeStore.open(root).n_records == 5
