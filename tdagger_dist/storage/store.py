@@ -363,8 +363,7 @@ class EpisodeStore:
         raise StoreCorruptError(
             f"store {self._root} is damaged at index entry {i} of {len(ends)} (meta/episode_ends[{i}] = "
             f"{int(ends[i])}; {_RECORDS_FILE} line {i + 1}, byte {scan.records_bytes}): {why}. {later} later "
-            "entries look intact, so this is not a torn tail and nothing was cut; restore the store from a copy "
-            "(`tdagger verify` lists what is readable)"
+            "entries look intact, so this is not a torn tail and nothing was cut: restore the store from a copy"
         )
 
     def _unindexed_problem(self, offset: int, i: int) -> str:
