@@ -269,7 +269,11 @@ class Bench:
 
     # -- running ---------------------------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
-        """The sweep, then the table at its budget; finished cells are skipped."""
+        """The sweep, then the table at its budget; finished cells are skipped (one bench per run dir at a time)."""
+        with RunDir(self.root).lock():
+            return self._run()
+
+    def _run(self) -> list[dict[str, Any]]:
         self.save_config()
         owns = self.backend is None
         if self.backend is None:
@@ -399,6 +403,7 @@ class Bench:
 
 #: What defines a cell's content (see :meth:`Bench.save_config`); the other fields only choose which cells run.
 CELL_FIELDS = ("name", "variants", "campaign", "finetune")
+
 
 def _content(field: str, value: Any) -> Any:
     """What of a bench-config field defines cells: all of it, but for the campaign's resources and W&B settings."""

@@ -101,6 +101,10 @@ class Campaign:
         return self._with_actors(body)
 
     def _with_actors(self, body: Callable[[], None]) -> list[dict[str, Any]]:
+        with self.run_dir.lock():  # a second campaign on this run dir stops here, before it touches anything
+            return self._locked(body)
+
+    def _locked(self, body: Callable[[], None]) -> list[dict[str, Any]]:
         save_config(self.config, self.run_dir.root)
         register_variants(self.config.variants)
         self.run_dir.reload()  # after save_config accepted the run dir

@@ -4,6 +4,7 @@ Every other module asks a :class:`RunDir` for a path instead of spelling a file 
 
     <run_dir>/
       config.yaml            the resolved config tree (a rerun must match it)
+      run.lock               flock held by the one campaign (or bench) running here; holds its pid
       phases.jsonl           one line per completed phase (the resume points), fsynced
       incarnations.jsonl     one line per collector start or restart (episode ids never collide)
       threshold_log.jsonl    the threshold server's log (gamma per task, every FTA update)
@@ -21,7 +22,10 @@ file and the line.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
@@ -62,10 +66,15 @@ def read_phases(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     return read_jsonl(path, _phase_entry)
 
 
+class RunDirLockedError(RuntimeError):
+    """Another campaign holds the run directory (``RunDir.lock``)."""
+
+
 class RunDir:
     """Paths of one run directory and its completed-phase records (``phases.jsonl``)."""
 
     CONFIG: Final = "config.yaml"
+    LOCK: Final = "run.lock"
     PHASES: Final = "phases.jsonl"
     INCARNATIONS: Final = "incarnations.jsonl"
     THRESHOLD_LOG: Final = "threshold_log.jsonl"
@@ -83,6 +92,31 @@ class RunDir:
 
     def __repr__(self) -> str:
         return f"RunDir({str(self.root)!r})"
+
+    # -- the one runner --------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold ``run.lock`` for the block: a second campaign on this run dir is refused at once.
+
+        An ``flock``, so the OS releases it when the holder dies (a killed driver leaves nothing to clean up).
+        """
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.root / self.LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunDirLockedError(
+                f"run dir {str(self.root)!r} is in use by another campaign (pid {holder}): wait for it to end, "
+                "or use another --run-dir"
+            ) from None
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            yield
+        finally:
+            os.close(fd)  # releases the flock
 
     # -- paths -----------------------------------------------------------------------------------------
     @property

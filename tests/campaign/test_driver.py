@@ -1,5 +1,7 @@
 """The driver's phase bookkeeping with stand-in actors (no sim, no Ray): one place decides "done?", aggregation."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -134,3 +136,12 @@ def test_a_rule_that_calibrates_nothing_requests_no_scores(tmp_path):
     assert "rule_threshold" not in campaign.run_dir.done(Phase.GATE, 0)
     assert "rule_threshold" not in np.load(campaign.run_dir.gate(0))
     assert collector.gates == [(None, None)]
+
+
+def test_a_second_campaign_is_refused_before_it_touches_the_run_dir(tmp_path):
+    from tdagger_dist.storage.run_dir import RunDir, RunDirLockedError
+
+    config = load_config(Path(__file__).resolve().parents[2] / "configs" / "tiny.yaml", ["resources.backend=local"])
+    with RunDir(tmp_path / "run").lock(), pytest.raises(RunDirLockedError, match="in use by another campaign"):
+        Campaign(config, tmp_path / "run").run()
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["run.lock"]  # no config, no store, no demos

@@ -1,6 +1,7 @@
 """RunDir: every path of a run directory in one place, and the phase records the driver resumes on."""
 
 import json
+import os
 
 import pytest
 
@@ -49,3 +50,16 @@ def test_incarnations_count_per_collector(tmp_path):
     rd = RunDir(tmp_path)
     assert [rd.next_incarnation(0), rd.next_incarnation(1), rd.next_incarnation(0)] == [0, 0, 1]
     assert RunDir(tmp_path).next_incarnation(0) == 2
+
+
+def test_one_runner_per_run_dir_and_the_lock_is_released(tmp_path):
+    from tdagger_dist.storage.run_dir import RunDirLockedError
+
+    run = RunDir(tmp_path / "run")
+    with run.lock():
+        assert (tmp_path / "run" / "run.lock").read_text().strip() == str(os.getpid())
+        busy = pytest.raises(RunDirLockedError, match=rf"in use by another campaign \(pid {os.getpid()}\)")
+        with busy, RunDir(tmp_path / "run").lock():
+            pass
+    with run.lock():  # released at the end of the block
+        pass
