@@ -32,6 +32,17 @@ def _row(task, rule, budget, part, k, steps="3 4", seed=0):
     return row
 
 
+def _write(root, rows, table=None):
+    """A bench run dir's ``results/acquisition.csv`` (and ``table.json`` when given) from hand-made rows."""
+    (root / "results").mkdir()
+    if table is not None:
+        (root / "results" / "table.json").write_text(table)
+    with (root / "results" / "acquisition.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+
+
 def test_report_has_every_section_and_the_pooled_numbers(tmp_path):
     rows = [
         _row("T", r, b, "sweep", k)
@@ -41,12 +52,7 @@ def test_report_has_every_section_and_the_pooled_numbers(tmp_path):
     rows += [_row("T", "timely_no_fta", b, "sweep", 3, steps="0 0") for b in (50, 100)]
     rows += [_row("T", f"fixed_k{k}", 100, "timing", k // 10 + 1) for k in (0, 10, 20)]
     rows += [_row("U", "timely", 100, "table", 7), _row("U", "offline_bc", 100, "table", 1, steps="0")]
-    (tmp_path / "results").mkdir()
-    (tmp_path / "results" / "table.json").write_text('{"budget": 100, "tasks": ["T", "U"]}')
-    with (tmp_path / "results" / "acquisition.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, FIELDS)
-        w.writeheader()
-        w.writerows(rows)
+    _write(tmp_path, rows, '{"budget": 100, "tasks": ["T", "U"]}')
     text = write_bench_report(tmp_path).read_text()
     assert "## Table I (B = 100" in text
     assert "| U | 10 | 10 [" in text  # base 10 %, offline_bc 1/10
@@ -69,11 +75,7 @@ def test_report_without_results_says_so(tmp_path):
 def test_timing_study_takes_offline_bc_as_k0_and_marks_missing_points(tmp_path):
     rows = [_row("T", "offline_bc", 100, "sweep", 2, steps="0"), _row("T", "fixed_k20", 100, "timing", 6)]
     rows += [_row("V", "fixed_k10", 100, "timing", 5), _row("V", "fixed_k20", 100, "timing", 7)]
-    (tmp_path / "results").mkdir()
-    with (tmp_path / "results" / "acquisition.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, FIELDS)
-        w.writeheader()
-        w.writerows(rows)
+    _write(tmp_path, rows)
     text = write_bench_report(tmp_path).read_text()
     assert "k = 0 is the Offline-BC cell" in text
     assert "| task | k=0 | k=10 | k=20 |" in text
@@ -89,12 +91,7 @@ def test_claims_section_counts_wins_areas_timing_and_fta_shifts(tmp_path):
         row["ood_episodes"], row["ood_successes"] = 100, 10 * int(row["ood_successes"])
     rows[-1]["mean_takeover_step"] = rows[-2]["mean_takeover_step"] = 1.0  # gate alone earlier than timely's 3.5
     rows += [_row("T", "fixed_k10", 100, "timing", 6), _row("T", "fixed_k20", 100, "timing", 4)]
-    (tmp_path / "results").mkdir()
-    (tmp_path / "results" / "table.json").write_text('{"budget": 100, "tasks": ["T"]}')
-    with (tmp_path / "results" / "acquisition.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, FIELDS)
-        w.writeheader()
-        w.writerows(rows)
+    _write(tmp_path, rows, '{"budget": 100, "tasks": ["T"]}')
     text = write_bench_report(tmp_path).read_text().split("## The paper's claims on these numbers")[1]
     assert "above offline_bc at B = 100: on 1 of 1 tasks, with intervals that do not overlap on 1 (T)" in text
     assert "hg_dagger" not in text  # no HG-DAgger cells: no claim made about it
