@@ -3,7 +3,7 @@
 # and their variant's gate (see tdagger_dist/campaign/bench.py); a rerun resumes cell by cell.
 #
 # Sized for about 6 hours of a 2-core machine (measured 2026-12-15: a cell costs 110-200 s, most of it the 130
-# evaluation episodes and fine-tuning; preparation ~4 min per family and seed plus ~3 min per variant and seed):
+# evaluation episodes and fine-tuning; preparation ~3 min per variant and seed plus, per family and seed, 150 s of demos and a 1,500-step base (not timed alone)):
 # 3 variants x 3 seeds x (6 rules x 2 budgets + 3 timing steps) = 135 cells. configs/bench_full.yaml is the larger
 # grid (4 sweep variants, 4 budgets, Table I on all eleven; ~21 h, resumable across sessions).
 name: bench

@@ -51,6 +51,13 @@ def open_unit(name: str, value: float) -> float:
     return v
 
 
+def non_negative_int(name: str, value: int) -> int:
+    """Return ``value`` if it is an int (not bool) >= 0."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+        raise ValueError(f"{name}={value!r} must be an integer >= 0")
+    return int(value)
+
+
 def positive_int(name: str, value: int) -> int:
     """Return ``value`` if it is an int (not bool) >= 1."""
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from sklearn.metrics import average_precision_score, roc_auc_score
 
+from tdagger_dist.core._validate import positive_int
 from tdagger_dist.evaluation.monitors import QueryRecord
 from tdagger_dist.rollouts.recorded import RecordedRollout
 
@@ -70,8 +71,7 @@ def query_record(rollout: RecordedRollout, key: str, execute: int) -> QueryRecor
 
 def window_scores(per_query: Sequence[np.ndarray], window: int) -> np.ndarray:
     """(n,) the maximum of each rollout's first ``window`` per-query scores; every rollout needs that many."""
-    if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
-        raise ValueError(f"window={window!r} must be an integer >= 1")
+    window = positive_int("window", window)
     out = np.empty(len(per_query))
     for i, scores in enumerate(per_query):
         s = np.asarray(scores, dtype=np.float64)

@@ -39,7 +39,7 @@ from scipy.spatial.distance import cdist, pdist
 from sklearn.neighbors import NearestNeighbors
 
 from tdagger_dist.core import DEFAULT_ALPHA, BridgePCA
-from tdagger_dist.core._validate import FloatArray, finite_array, open_unit, positive, positive_int
+from tdagger_dist.core._validate import FloatArray, finite_array, non_negative_int, open_unit, positive, positive_int
 
 #: Rollout conditions a :class:`QueryRecord` may carry.
 CONDITIONS = frozenset({"id", "ood"})
@@ -62,12 +62,6 @@ def _rows(owner: str, name: str, value: Any, ndim: int, rows: int | None = None)
     if rows is not None and arr.shape[0] != rows:
         raise ValueError(f"{owner}.{name} has {arr.shape[0]} rows (shape {arr.shape}), expected {rows}")
     return arr
-
-
-def _non_negative_int(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-        raise ValueError(f"{name}={value!r} must be an integer >= 0")
-    return int(value)
 
 
 @dataclass(frozen=True)
@@ -96,7 +90,7 @@ class QueryRecord:
             raise ValueError(f"{owner}.condition={self.condition!r} must be one of {sorted(CONDITIONS)}")
         if not isinstance(self.success, bool | np.bool_):
             raise ValueError(f"{owner}.success={self.success!r} must be a bool")
-        _non_negative_int(f"{owner}.length", self.length)
+        non_negative_int(f"{owner}.length", self.length)
         positive_int(f"{owner}.execute", self.execute)
         steps = np.asarray(self.query_steps)
         if steps.ndim != 1 or steps.shape[0] == 0 or not np.issubdtype(steps.dtype, np.integer):

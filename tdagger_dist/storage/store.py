@@ -330,21 +330,20 @@ class EpisodeStore:
         records: list[dict[str, Any]] = []
         offset, prev, why = 0, 0, ""
         for i, end in enumerate(ends.tolist()):
-            why = _entry_problem(raw, offset, i, end, prev, max_end)
+            rec, why = _entry_problem(raw, offset, i, end, prev, max_end)
             if why:
                 break
             newline = raw.find(b"\n", offset)
-            rec = json.loads(raw[offset:newline])
             for key in _DISK_ONLY:  # checked above; the in-memory record is what was committed
                 rec.pop(key, None)
             records.append(rec)
             offset, prev = newline + 1, end
         partial = [p for p in self._root.rglob("*.partial") if p.is_file()]
         scan = _Scan(records, offset, len(ends), len(raw), data_len, partial)
-        self._refuse_damage_before_the_tail(scan, ends, why)
+        self._refuse_damage_before_the_tail(scan, raw, ends, why)
         return scan
 
-    def _refuse_damage_before_the_tail(self, scan: _Scan, ends: NDArray[np.int64], why: str) -> None:
+    def _refuse_damage_before_the_tail(self, scan: _Scan, raw: bytes, ends: NDArray[np.int64], why: str) -> None:
         """Raise :class:`StoreCorruptError` unless what failed the scan is a torn tail (DESIGN §4).
 
         An append writes rows, then record lines, then index entries, and a repair resets index entries before it
@@ -356,7 +355,7 @@ class EpisodeStore:
         if i >= len(ends) - 1:
             return
         if bool(np.all(ends[i:] == -1)):
-            why = self._unindexed_problem(scan.records_bytes, i)
+            why = _unindexed_problem(raw[scan.records_bytes :], i)
             if not why:
                 return
         later = int(np.count_nonzero(ends[i + 1 :] != -1)) or len(ends) - i - 1
@@ -365,29 +364,6 @@ class EpisodeStore:
             f"{int(ends[i])}; {_RECORDS_FILE} line {i + 1}, byte {scan.records_bytes}): {why}. {later} later "
             "entries look intact, so this is not a torn tail and nothing was cut: restore the store from a copy"
         )
-
-    def _unindexed_problem(self, offset: int, i: int) -> str:
-        """Why the records from entry ``i`` on are not one unindexed final commit ("" when they are).
-
-        Index entries that are all the fill value past a valid prefix are a torn tail only when their record lines
-        are the last commit's (every complete line names ``batch`` = ``i``; a final line may be half-written): a
-        missing index chunk under older, committed records is damage. Records written before ``batch`` existed
-        cannot tell, and are taken as a torn tail.
-        """
-        raw = (self._root / _RECORDS_FILE).read_bytes()[offset:]
-        lines = raw.split(b"\n")[:-1]  # complete lines only; what follows the last newline is a torn write
-        for j, line in enumerate(lines):
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                return f"record line {i + j + 1} is not JSON, and complete lines follow its index entry"
-            batch = rec.get("batch") if isinstance(rec, dict) else None
-            if batch is not None and batch != i:
-                return (
-                    f"the index entries from {i} on are missing (fill value -1) but record line {i + j + 1} was "
-                    f"committed before them (commit starting at {batch})"
-                )
-        return ""
 
     def _load(self) -> None:
         """Scan, repair (mode ``"a"``) and rebuild the in-memory index and ledgers."""
@@ -802,25 +778,49 @@ def _on_disk(rec: dict[str, Any], batch: int) -> dict[str, Any]:
     return {**line, "crc": _record_crc(line)}
 
 
-def _entry_problem(raw: bytes, offset: int, i: int, end: int, prev: int, max_end: int) -> str:
-    """Why index entry ``i`` (its record line at byte ``offset``) is invalid, or "" when it is valid."""
+def _entry_problem(raw: bytes, offset: int, i: int, end: int, prev: int, max_end: int) -> tuple[dict[str, Any], str]:
+    """Index entry ``i``'s record (its line at byte ``offset``) and why it is invalid ("" when it is valid)."""
     newline = raw.find(b"\n", offset)
     if newline < 0:
-        return "its record line is missing or incomplete"
+        return {}, "its record line is missing or incomplete"
     try:
         rec = json.loads(raw[offset:newline])
     except ValueError as err:
-        return f"its record line is not JSON ({err})"
+        return {}, f"its record line is not JSON ({err})"
     if not isinstance(rec, dict):
-        return "its record line is not a JSON object"
+        return {}, "its record line is not a JSON object"
     if "crc" in rec and rec["crc"] != _record_crc(rec):
-        return f"its record's checksum {rec['crc']!r} does not match its content ({_record_crc(rec)!r})"
+        return rec, f"its record's checksum {rec['crc']!r} does not match its content ({_record_crc(rec)!r})"
     if rec.get("index") != i or rec.get("end") != end:
-        return f"its record names index {rec.get('index')!r} and end {rec.get('end')!r}, the index says {i} and {end}"
+        named = f"index {rec.get('index')!r} and end {rec.get('end')!r}"
+        return rec, f"its record names {named}, the index says {i} and {end}"
     if not prev <= end <= max_end:
-        return f"its end {end} is outside [{prev}, {max_end}] (the previous end and the stored rows)"
+        return rec, f"its end {end} is outside [{prev}, {max_end}] (the previous end and the stored rows)"
     if rec.get("start") != prev or rec.get("n_steps") != end - prev:
-        return f"its record's start {rec.get('start')!r} / n_steps {rec.get('n_steps')!r} do not follow {prev}"
+        return rec, f"its record's start {rec.get('start')!r} / n_steps {rec.get('n_steps')!r} do not follow {prev}"
+    return rec, ""
+
+
+def _unindexed_problem(raw: bytes, i: int) -> str:
+    """Why the record bytes ``raw`` from entry ``i`` on are not one unindexed final commit ("" when they are).
+
+    Index entries that are all the fill value past a valid prefix are a torn tail only when their record lines
+    are the last commit's (every complete line names ``batch`` = ``i``; a final line may be half-written): a
+    missing index chunk under older, committed records is damage. Records written before ``batch`` existed
+    cannot tell, and are taken as a torn tail.
+    """
+    lines = raw.split(b"\n")[:-1]  # complete lines only; what follows the last newline is a torn write
+    for j, line in enumerate(lines):
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            return f"record line {i + j + 1} is not JSON, and complete lines follow its index entry"
+        batch = rec.get("batch") if isinstance(rec, dict) else None
+        if batch is not None and batch != i:
+            return (
+                f"the index entries from {i} on are missing (fill value -1) but record line {i + j + 1} was "
+                f"committed before them (commit starting at {batch})"
+            )
     return ""
 
 
