@@ -1,8 +1,10 @@
 """The acquisition benchmark's report: ``results/results.md`` and its figures, from ``results/acquisition.csv`` alone.
 
 Success of a (task, rule, budget) point pools its seeds: k OOD successes out of n evaluation episodes over all
-seeds, with a 95 % Wilson interval (each seed's policy is a different draw, so the pooled interval understates the
-seed-to-seed spread; the per-seed values are in the CSV). The area under a success-vs-budget curve is the
+seeds, with a 95 % Wilson interval. Each seed's policy is a different draw, so the pooled interval understates the
+seed-to-seed spread: with two or more seeds a point also shows the standard deviation of its per-seed successes
+(``sd``), and the claim checks count on how many seeds one rule beat another (the cells of a seed share its base
+checkpoint and evaluation seeds, so they pair). The area under a success-vs-budget curve is the
 trapezoid over log2(B), divided by the log2 range: the mean success over the sweep on a log-budget axis.
 """
 
@@ -43,6 +45,20 @@ def pooled(rows: list[dict[str, Any]]) -> tuple[float, float, float, int]:
     return k / n, float(ci.low), float(ci.high), len(rows)
 
 
+def seed_sd(rows: list[dict[str, Any]]) -> float:
+    """Sample standard deviation of the per-seed OOD successes of a point; NaN below two seeds."""
+    if len(rows) < 2:
+        return math.nan
+    return float(np.std([r["success_ood"] for r in rows], ddof=1))
+
+
+def paired_wins(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> tuple[int, int]:
+    """(seeds on which ``a`` has the higher OOD success than ``b``, seeds both have)."""
+    sa, sb = {r["seed"]: r["success_ood"] for r in a}, {r["seed"]: r["success_ood"] for r in b}
+    common = sorted(set(sa) & set(sb))
+    return sum(sa[s] > sb[s] for s in common), len(common)
+
+
 def _points(rows: list[dict[str, Any]]) -> dict[tuple[str, str, int], list[dict[str, Any]]]:
     """Rows per (task, rule, budget), one row per seed (a cell in two parts counts once)."""
     out: dict[tuple[str, str, int], dict[int, dict[str, Any]]] = defaultdict(dict)
@@ -59,9 +75,17 @@ def curve_area(budgets: list[int], success: list[float]) -> float:
     return float(np.trapezoid(success, x) / (x[-1] - x[0]))
 
 
-def _fmt(p: tuple[float, float, float, int]) -> str:
+def _fmt(p: tuple[float, float, float, int], sd: float = math.nan) -> str:
     s, lo, hi, n = p
-    return f"{100 * s:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={n})"
+    spread = f" sd {100 * sd:.0f}" if math.isfinite(sd) else ""
+    return f"{100 * s:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]{spread} (n={n})"
+
+
+def _cell(points: dict, key: tuple[str, str, int]) -> str:
+    """A point as ``success [interval] sd (seeds)``, or ``-`` when it was not run."""
+    if key not in points:
+        return "-"
+    return _fmt(pooled(points[key]), seed_sd(points[key]))
 
 
 def write_bench_report(root: str | os.PathLike[str]) -> Path:
@@ -73,7 +97,8 @@ def write_bench_report(root: str | os.PathLike[str]) -> Path:
     rows = read_rows(csv_path)
     points = _points(rows)
     rules = list(dict.fromkeys(r["rule"] for r in rows if not r["rule"].startswith("fixed_k")))
-    lines = [f"# Acquisition benchmark ({len(rows)} cells)", "", "OOD success in % [95 % Wilson interval] (seeds)."]
+    lines = [f"# Acquisition benchmark ({len(rows)} cells)", ""]
+    lines += ["OOD success in % [95 % Wilson interval over the pooled episodes], sd of the per-seed successes (seeds)."]
     spec_path = out / "table.json"
     spec = json.loads(spec_path.read_text()) if spec_path.exists() else None
     lines += _table_section(rows, points, rules, spec)
@@ -99,7 +124,7 @@ def _table_section(rows: list[dict[str, Any]], points: dict, rules: list[str], s
         if not base:
             continue
         base_ood = np.mean(base)
-        cells = [_fmt(pooled(points[(t, rule, budget)])) if (t, rule, budget) in points else "-" for rule in rules]
+        cells = [_cell(points, (t, rule, budget)) for rule in rules]
         lines.append(f"| {t} | {100 * base_ood:.0f} | " + " | ".join(cells) + " |")
     return lines
 
@@ -129,7 +154,7 @@ def _sweep_section(rows: list[dict[str, Any]], points: dict, rules: list[str], o
             ps = [pooled(points[(t, rule, b)]) for b in have]
             s = [p[0] for p in ps]
             area = curve_area(have, s)
-            cells = [_fmt(pooled(points[(t, rule, b)])) if b in have else "-" for b in budgets]
+            cells = [_cell(points, (t, rule, b)) for b in budgets]
             lines.append(f"| {t} | {rule} | " + " | ".join(cells) + f" | {100 * area:.1f} |")
             ax.errorbar(have, s, yerr=[[p[0] - p[1] for p in ps], [p[2] - p[0] for p in ps]], marker="o", capsize=2,
                         label=f"{rule} ({100 * area:.0f})")  # fmt: skip
@@ -172,7 +197,8 @@ def _timing_section(rows: list[dict[str, Any]], points: dict, out: Path) -> list
     for t in tasks:
         cells = {k: key(t, k) for k in ks}
         ps = {k: pooled(points[c]) for k, c in cells.items() if c is not None}
-        lines.append(f"| {t} | " + " | ".join(_fmt(ps[k]) if k in ps else "–" for k in ks) + " |")
+        row = [_cell(points, c) if c is not None else "–" for c in cells.values()]
+        lines.append(f"| {t} | " + " | ".join(row) + " |")
         ax.plot(list(ps), [p[0] for p in ps.values()], marker="o", label=t)
     ax.set_xlabel("takeover step k")
     ax.set_ylabel("OOD success")
@@ -243,9 +269,12 @@ def _targets_section(rows: list[dict[str, Any]], points: dict, rules: list[str],
             apart = [
                 t for t in above if pooled(points[(t, "timely", budget)])[1] > pooled(points[(t, other, budget)])[2]
             ]
+            wins = [paired_wins(points[(t, "timely", budget)], points[(t, other, budget)]) for t in tasks]
             lines.append(
                 f"- TimelyDAgger above {other} at B = {budget}: on {len(above)} of {len(tasks)} tasks, with intervals "
-                f"that do not overlap on {len(apart)}" + (f" ({', '.join(apart)})" if apart else "") + "."
+                f"that do not overlap on {len(apart)}"
+                + (f" ({', '.join(apart)})" if apart else "")
+                + f"; higher on {sum(w for w, _ in wins)} of {sum(n for _, n in wins)} (task, seed) pairs."
             )
     sweep = [r for r in rows if r["part"] == "sweep"]
     for t in dict.fromkeys(r["task"] for r in sweep):

@@ -98,3 +98,21 @@ def test_claims_section_counts_wins_areas_timing_and_fta_shifts(tmp_path):
     assert "Largest area under success-vs-budget on T: timely (95.0)" in text
     assert "best fixed takeover step k = 10 (k=0: 20, k=10: 60, k=20: 40)" in text
     assert "on 2 of 2 (task, budget) points; mean shift +2.5 steps" in text
+
+
+def test_points_with_several_seeds_show_the_seed_spread_and_paired_wins(tmp_path):
+    # seeds 0, 1, 2: timely 6/10, 8/10, 4/10 against offline_bc 5/10, 5/10, 5/10 -> higher on 2 of 3 seeds
+    rows = [_row("T", "timely", 100, "table", k, seed=s) for s, k in enumerate((6, 8, 4))]
+    rows += [_row("T", "offline_bc", 100, "table", 5, steps="0", seed=s) for s in range(3)]
+    _write(tmp_path, rows, '{"budget": 100, "tasks": ["T"]}')
+    text = write_bench_report(tmp_path).read_text()
+    sd = 100 * np.std([0.6, 0.8, 0.4], ddof=1)  # 20 points
+    assert "60 [" in text and f"] sd {sd:.0f} (n=3)" in text
+    assert "] sd 0 (n=3)" in text  # the same success on every seed
+    assert "higher on 2 of 3 (task, seed) pairs" in text
+
+
+def test_a_single_seed_shows_no_spread(tmp_path):
+    _write(tmp_path, [_row("T", "timely", 100, "table", 6)], '{"budget": 100, "tasks": ["T"]}')
+    text = write_bench_report(tmp_path).read_text()
+    assert "60 [" in text and " sd " not in text.split("## Table I")[1]
