@@ -130,8 +130,14 @@ def cmd_demos(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if (out / "zarr.json").exists():
         store = EpisodeStore.open(out, mode="a")
+        try:
+            store.check_task(spec.name, spec.family)
+        except BaseException:
+            store.close()
+            raise
     else:
-        store = EpisodeStore.create(out, **task_dims(spec.name, args.condition))
+        dims = task_dims(spec.name, args.condition)
+        store = EpisodeStore.create(out, **dims, task=spec.name, family=spec.family)
     source = "id_demo" if args.condition == "id" else "offline_bc"
     stored = duplicates = 0
     with store, _progress() as progress:
@@ -161,10 +167,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Behaviour cloning on the store's ID demos (or fine-tuning with corrections) -> a checkpoint."""
     from tdagger_dist.learner import TrainConfig, train_policy
     from tdagger_dist.policy import PolicyConfig, load_checkpoint, save_checkpoint
+    from tdagger_dist.sim import get_task
     from tdagger_dist.storage import EpisodeStore
 
+    spec = get_task(args.task)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     with EpisodeStore.open(args.store, mode="r") as store:
+        store.check_task(spec.name, spec.family)
         init, normalizer, version = None, None, 0
         if args.init:
             base, policy_config, normalizer, meta = load_checkpoint(args.init, obs_dim=store.dims["obs_dim"])
@@ -239,6 +248,102 @@ def cmd_rollout(args: argparse.Namespace) -> int:
             f"{r.task} ({r.condition}): {r.successes}/{r.episodes} = {100 * r.success_rate:.0f}% success "
             f"(policy version {meta['version']}, mean length {r.mean_length:.1f}, {r.seconds:.0f} s)"
         )
+    return 0
+
+
+def cmd_rollouts(args: argparse.Namespace) -> int:
+    """Detection rollouts of a checkpoint: N ID and N OOD to the horizon, every query recorded -> a rollout set."""
+    from tdagger_dist.policy import load_runner
+    from tdagger_dist.rollouts.recorded import record_rollouts
+    from tdagger_dist.sim import get_task
+    from tdagger_dist.sim.factory import task_dims
+    from tdagger_dist.storage.rollout_set import write_rollout_set
+
+    spec = get_task(args.task)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes={args.episodes} must be >= 1")
+    if args.samples < 0 or args.samples == 1:
+        raise ValueError(f"--samples={args.samples} must be 0 or >= 2 (STAC compares sample sets)")
+    out = Path(args.out)
+    if out.exists():
+        raise ValueError(f"--out={str(out)!r} already exists: a rollout set is written once (choose a new path)")
+    dims = task_dims(spec.name)
+    runner, meta = load_runner(args.ckpt, spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"])
+    conditions = ("id", "ood") if args.condition == "both" else (args.condition,)
+    with _progress() as progress:
+        bar = progress.add_task(f"{spec.name} rollouts", total=args.episodes * len(conditions), info="")
+        wins = {c: 0 for c in conditions}
+
+        def tick(r) -> None:
+            wins[r.condition] += r.success
+            progress.update(bar, advance=1, info=", ".join(f"{c} {n} ok" for c, n in wins.items()))
+
+        rollouts = record_rollouts(
+            runner, spec.name, args.episodes, conditions=conditions, seed=args.seed, samples=args.samples,
+            on_rollout=tick,
+        )  # fmt: skip
+    written = write_rollout_set(
+        out, rollouts, task=spec.name, family=spec.family, checkpoint=str(args.ckpt),
+        policy_version=int(meta["version"]), execute=runner.config.execute, samples=args.samples,
+    )  # fmt: skip
+    for c in conditions:
+        rs = [r for r in rollouts if r.condition == c]
+        first = [r.success_step for r in rs if r.success]
+        earliest = f", earliest success at step {min(first)}" if first else ""
+        _console().print(f"{spec.name} ({c}): {wins[c]}/{len(rs)} succeeded{earliest}")
+    queries = sum(len(r.query_steps) for r in rollouts)
+    _console().print(f"{len(written)} rollouts, {queries} queries -> {out}")
+    return 0
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    """Every failure monitor on one rollout set -> detection.csv, scores.csv, auprc_vs_window.csv."""
+    import csv
+
+    from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, detect, policy_reference
+    from tdagger_dist.evaluation.monitors import monitor_names
+    from tdagger_dist.policy import load_runner
+    from tdagger_dist.sim import get_task
+    from tdagger_dist.storage import EpisodeStore
+    from tdagger_dist.storage.rollout_set import RolloutSet
+
+    rollout_set = RolloutSet(args.rollouts)
+    spec = get_task(rollout_set.task)
+    unknown = sorted(set(args.monitors or []) - set(monitor_names()))
+    if unknown:
+        raise ValueError(f"--monitors {unknown}: unknown; choose from {monitor_names()}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out={str(out)!r} is a file; it must be a directory")
+    with EpisodeStore.open(args.store, mode="r") as store:
+        store.check_task(spec.name, spec.family)
+        runner, _ = load_runner(
+            args.ckpt, spec.instruction, obs_dim=store.dims["obs_dim"], act_dim=store.dims["act_dim"]
+        )
+        reference = policy_reference(runner, store)
+    result = detect(rollout_set, reference, monitors=args.monitors, window=args.window)
+    out.mkdir(parents=True, exist_ok=True)
+    tables = {
+        "detection.csv": (DETECTION_FIELDS, result.rows),
+        "scores.csv": (SCORE_FIELDS, result.scores),
+        "auprc_vs_window.csv": (
+            ("monitor", "window", "auprc"),
+            [{"monitor": m, "window": w, "auprc": a} for m, curve in result.curves.items() for w, a in curve],
+        ),
+    }
+    for name, (fields, rows) in tables.items():
+        with (out / name).open("w", newline="") as f:
+            w = csv.DictWriter(f, fields, extrasaction="ignore")
+            w.writeheader()
+            w.writerows({"task": spec.name, "seed": args.seed, **r} for r in rows)
+    console = _console()
+    console.print(f"{spec.name}: {len(rollout_set)} rollouts, window W = {result.window} queries")
+    for r in result.rows:
+        console.print(f"  {r['monitor']:<12} AUPRC {r['auprc']:.3f}  AUROC {r['auroc']:.3f}  ({r['kind']})")
+    console.print(f"  chance (share of failures) {result.rows[0]['chance']:.3f}")
+    for name, why in result.skipped.items():
+        console.print(f"  {name} skipped: {why}")
+    console.print(f"-> {out}")
     return 0
 
 
@@ -385,6 +490,29 @@ class _QuietProgress(_RichProgress):
         pass
 
 
+def cmd_verify(args: argparse.Namespace) -> int:
+    """Check run directories' invariants; exit 1 when any is violated."""
+    from tdagger_dist.campaign.verify import run_dirs, verify_run_dir
+
+    console = _console()
+    bad = checked = 0
+    for root in args.run_dir:
+        for path in run_dirs(root):
+            result = verify_run_dir(path)
+            checked += 1
+            violations = result.violations
+            bad += bool(violations)
+            status = "[green]ok[/green]" if not violations else f"[red]{len(violations)} violated[/red]"
+            console.print(f"{path}: {status} ({len(result.findings)} checks)")
+            for f in result.findings:
+                if not f.ok:
+                    console.print(f"  [red]violated[/red] {f.check}: {f.detail}", markup=True, highlight=False)
+                elif f.note or args.all:
+                    console.print(f"  {'note' if f.note else 'ok'} {f.check}: {f.detail}", highlight=False)
+    console.print(f"{checked} run dirs checked, {bad} with violations")
+    return 1 if bad else 0
+
+
 _FORWARDED_ENV = ("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "HF_HUB_OFFLINE", "WANDB_MODE", "WANDB_API_KEY", "VK_ICD_FILENAMES")
 
 
@@ -440,6 +568,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0, help="first evaluation seed")
     p.set_defaults(func=cmd_rollout)
+    p = sub.add_parser("rollouts", help="detection rollouts of a checkpoint (every query recorded) -> a rollout set")
+    p.add_argument("--ckpt", required=True)
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=30, help="rollouts per condition")
+    p.add_argument("--condition", choices=["id", "ood", "both"], default="both")
+    p.add_argument("--samples", type=int, default=0, help="extra stochastic chunks per query (STAC: >= 2)")
+    p.add_argument("--seed", type=int, default=0, help="seed offset (detection seeds start at 2,000,000)")
+    p.add_argument("--out", required=True, help="rollout set directory (must not exist)")
+    p.set_defaults(func=cmd_rollouts)
+    p = sub.add_parser("detect", help="score every failure monitor on a rollout set (AUPRC, AUROC, per-rollout)")
+    p.add_argument("--rollouts", required=True, help="a rollout set (tdagger rollouts --out)")
+    p.add_argument("--store", required=True, help="the store whose ID demos the monitors are fitted on")
+    p.add_argument("--ckpt", required=True, help="the checkpoint the rollouts ran (its features at the demo states)")
+    p.add_argument("--out", required=True, help="directory for detection.csv, scores.csv, auprc_vs_window.csv")
+    p.add_argument("--monitors", nargs="+", help="default: every registered monitor")
+    p.add_argument("--window", type=int, help="queries per rollout score (default: before the earliest ID success)")
+    p.add_argument("--seed", type=int, default=0, help="the seed column of the CSVs (the base policy's seed)")
+    p.set_defaults(func=cmd_detect)
     p = sub.add_parser("campaign", help="run or resume a multi-round TimelyDAgger campaign (Ray or local)")
     p.add_argument("--config", help="campaign YAML (configs/quickstart.yaml); omitted: all defaults")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config value, e.g. rounds=3")
@@ -454,6 +600,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", help="where everything is written (default runs/<name>); rerun to resume")
     p.add_argument("--address", help="Ray cluster address (campaign.resources.backend ray)")
     p.set_defaults(func=cmd_bench)
+    p = sub.add_parser("verify", help="check a run directory's invariants (budget, ids, threshold log, files)")
+    p.add_argument("run_dir", nargs="+", help="campaign run dir, or a bench run dir (every cell under it)")
+    p.add_argument("--all", action="store_true", help="print every check, not only violations and notes")
+    p.set_defaults(func=cmd_verify)
     return parser
 
 

@@ -44,6 +44,22 @@ def test_demos_fill_a_store_and_a_rerun_adds_nothing(capsys, tmp_path):
         assert ep.env_state.shape[0] == ep.length
 
 
+def test_demos_and_train_refuse_a_store_of_another_task(capsys, tmp_path):
+    store_dir = tmp_path / "store"
+    assert main(["demos", "--task", "PickCube-Goal", "--episodes", "1", "--out", str(store_dir)]) == 0
+    capsys.readouterr()
+    assert main(["demos", "--task", "PickCube-Yaw", "--episodes", "1", "--out", str(store_dir)]) == 2
+    assert "holds episodes of task 'PickCube-Goal', not task='PickCube-Yaw'" in capsys.readouterr().err
+    args = ["train", "--store", str(store_dir), "--out", str(tmp_path / "ckpt"), "--steps", "1"]
+    assert main([*args, "--task", "StackCube-Red"]) == 2
+    assert "cannot take task='StackCube-Red' of family 'stack_cube'" in capsys.readouterr().err
+    assert main([*args, "--task", "Bogus"]) == 2
+    assert "unknown task 'Bogus'" in capsys.readouterr().err
+    assert not (tmp_path / "ckpt").exists()
+    with EpisodeStore.open(store_dir) as store:
+        assert store.n_episodes == 1 and store.task == "PickCube-Goal"
+
+
 def test_train_then_rollout_then_fine_tune_init(capsys, tmp_path):
     store_dir, ckpt = tmp_path / "store", tmp_path / "ckpt"
     assert main(["demos", "--task", "PickCube-Goal", "--episodes", "3", "--out", str(store_dir)]) == 0
@@ -72,6 +88,17 @@ def test_train_then_rollout_then_fine_tune_init(capsys, tmp_path):
         main(["rollout", "--ckpt", str(ckpt), "--task", "PickCube-Goal", "--condition", "id", "--episodes", "1"]) == 0
     )
     assert "PickCube-Goal (id): " in capsys.readouterr().out
+    rollouts = ["rollouts", "--ckpt", str(ckpt), "--task", "PickCube-Goal", "--episodes", "1", "--samples", "2"]
+    assert main([*rollouts, "--out", str(tmp_path / "set")]) == 0
+    out = capsys.readouterr().out
+    assert "PickCube-Goal (ood): " in out and "2 rollouts, " in out
+    assert main([*rollouts, "--out", str(tmp_path / "set")]) == 2  # written once
+    assert "already exists" in capsys.readouterr().err
+    assert main([*rollouts[:-1], "1", "--out", str(tmp_path / "other")]) == 2
+    assert "--samples=1 must be 0 or >= 2" in capsys.readouterr().err
+    detect = ["detect", "--rollouts", str(tmp_path / "set"), "--store", str(store_dir), "--ckpt", str(ckpt)]
+    assert main([*detect, "--out", str(tmp_path / "det"), "--monitors", "nope"]) == 2
+    assert "--monitors ['nope']: unknown" in capsys.readouterr().err
     tuned = tmp_path / "tuned"
     assert (
         main(

@@ -67,7 +67,9 @@ class Backend(abc.ABC):
         """One collector; ``kwargs`` go to ``actors.collector.Collector`` (its threshold client is ``server``)."""
 
     @abc.abstractmethod
-    def store_writer(self, path: str, *, dims: dict[str, int] | None) -> Handle:
+    def store_writer(
+        self, path: str, *, dims: dict[str, int] | None, task: str | None = None, family: str | None = None
+    ) -> Handle:
         """The single writer of the episode store."""
 
     @abc.abstractmethod
@@ -136,11 +138,13 @@ class LocalBackend(Backend):
 
         return Handle(self, Collector(threshold_client=server.target, **kwargs), f"collector {kwargs['actor_id']}")
 
-    def store_writer(self, path: str, *, dims: dict[str, int] | None) -> Handle:
+    def store_writer(
+        self, path: str, *, dims: dict[str, int] | None, task: str | None = None, family: str | None = None
+    ) -> Handle:
         """A :class:`~tdagger_dist.actors.store_writer.StoreWriter` object."""
         from tdagger_dist.actors.store_writer import StoreWriter
 
-        return Handle(self, StoreWriter(path, dims=dims), "store_writer")
+        return Handle(self, StoreWriter(path, dims=dims, task=task, family=family), "store_writer")
 
     def learner(
         self,

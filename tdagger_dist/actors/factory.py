@@ -63,9 +63,11 @@ def server_name(run_dir: str) -> str:
     return f"tdagger-threshold-{digest}"
 
 
-def store_writer_actor(path: str, *, dims: dict[str, int] | None = None) -> Any:
+def store_writer_actor(
+    path: str, *, dims: dict[str, int] | None = None, task: str | None = None, family: str | None = None
+) -> Any:
     """The store writer as a Ray actor (single writer of the store)."""
-    return ray.remote(num_cpus=0)(StoreWriter).remote(path, dims=dims)
+    return ray.remote(num_cpus=0)(StoreWriter).remote(path, dims=dims, task=task, family=family)
 
 
 def collector_actor(server_name: str, *, max_restarts: int = 2, num_cpus: float = 1.0, **kwargs: Any) -> Any:

@@ -63,9 +63,11 @@ class RayBackend(Backend):
         actor = collector_actor(self._server_name, max_restarts=max_restarts, num_cpus=num_cpus, **kwargs)
         return Handle(self, actor, f"collector {kwargs['actor_id']}")
 
-    def store_writer(self, path: str, *, dims: dict[str, int] | None) -> Handle:
+    def store_writer(
+        self, path: str, *, dims: dict[str, int] | None, task: str | None = None, family: str | None = None
+    ) -> Handle:
         """The store-writer actor."""
-        return Handle(self, store_writer_actor(path, dims=dims), "store_writer")
+        return Handle(self, store_writer_actor(path, dims=dims, task=task, family=family), "store_writer")
 
     def learner(
         self,

@@ -12,11 +12,27 @@ from tdagger_dist.storage import EpisodeStore
 class StoreWriter:
     """Owns an :class:`EpisodeStore` opened for appending; commits whole episodes under the round budgets."""
 
-    def __init__(self, path: str | os.PathLike[str], *, dims: dict[str, int] | None = None) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        dims: dict[str, int] | None = None,
+        task: str | None = None,
+        family: str | None = None,
+    ) -> None:
         exists = os.path.exists(os.path.join(path, "zarr.json"))
         if not exists and dims is None:
             raise ValueError(f"no store at {path} and no dims given to create one")
-        self.store = EpisodeStore.open(path, mode="a") if exists else EpisodeStore.create(path, **dims)
+        if exists:
+            self.store = EpisodeStore.open(path, mode="a")
+            if task is not None and family is not None:
+                try:
+                    self.store.check_task(task, family)
+                except BaseException:
+                    self.store.close()
+                    raise
+        else:
+            self.store = EpisodeStore.create(path, **dims, task=task, family=family)
 
     def set_round_budget(self, round: int, budget: int, policy: str = "truncate") -> None:
         """Fix round ``round``'s retained expert-action budget B."""

@@ -370,7 +370,7 @@ class Bench:
         task_dir = RunDir(self.root / "prep" / f"{task}-s{seed}")
         if task_dir.done(Phase.GATE, 0) is None:
             if task_dir.done(Phase.BASE, None) is None:
-                adopt(fam_dir, task_dir, [(Phase.DEMOS, None), (Phase.BASE, None)])
+                adopt(fam_dir, task_dir, [(Phase.DEMOS, None), (Phase.BASE, None)], task=task)
             Campaign(config, task_dir.root, progress=self.progress, backend=self.backend).prepare(gate=True)
             task_dir.reload()
         return task_dir
@@ -416,10 +416,19 @@ def _content(field: str, value: Any) -> Any:
 ADOPTED = [(Phase.DEMOS, None), (Phase.BASE, None), (Phase.EVALUATE, None), (Phase.GATE, 0)]
 
 
-def adopt(src: RunDir, dst: RunDir, phases: list[tuple[Phase, int | None]], *, keep_tolerance: bool = True) -> None:
+def adopt(
+    src: RunDir,
+    dst: RunDir,
+    phases: list[tuple[Phase, int | None]],
+    *,
+    keep_tolerance: bool = True,
+    task: str | None = None,
+) -> None:
     """Copy ``phases`` (records and their files: the store's D_ID, pi_0, round 0's gate) from ``src`` to ``dst``.
 
     ``keep_tolerance=False`` drops FTA's calibrated tolerance from the gate (a cell with a fixed tolerance).
+    ``task`` makes the copied store a store of that task (a variant adopting its family's ID demos; the store
+    refuses a task of another family).
     """
     dst.root.mkdir(parents=True, exist_ok=True)
     for phase, rnd in phases:
@@ -429,6 +438,9 @@ def adopt(src: RunDir, dst: RunDir, phases: list[tuple[Phase, int | None]], *, k
         payload = {k: v for k, v in record.items() if k not in ("phase", "round", "at")}
         if phase is Phase.DEMOS:
             shutil.copytree(src.store, dst.store)
+            if task is not None:
+                with EpisodeStore.open(dst.store, mode="a") as store:
+                    store.retag(task, get_task(task).family)
         elif phase is Phase.BASE:
             shutil.copytree(src.checkpoint(0), dst.checkpoint(0))
         elif phase is Phase.GATE:

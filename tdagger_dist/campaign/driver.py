@@ -31,8 +31,9 @@ from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
-from tdagger_dist.sim import register_variants
+from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.sim.demos import DEMO_SEED_BASE
+from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import Phase, RunDir
 
 logger = logging.getLogger(__name__)
@@ -108,6 +109,7 @@ class Campaign:
         save_config(self.config, self.run_dir.root)
         register_variants(self.config.variants)
         self.run_dir.reload()  # after save_config accepted the run dir
+        self._check_store()
         owns_backend = self.backend is None
         if self.backend is None:
             self.backend = make_backend(self.config.resources.backend)
@@ -121,6 +123,13 @@ class Campaign:
             if owns_backend:
                 self.backend.shutdown()
         return self.run_dir.phases
+
+    def _check_store(self) -> None:
+        """A store already in the run dir must be intact and of this campaign's task: checked before any actor."""
+        if not self.run_dir.has_store:
+            return
+        with EpisodeStore.open(self.run_dir.store, mode="r") as store:
+            store.check_task(self.config.task, get_task(self.config.task).family)
 
     def run_round(self, r: int) -> dict[str, Any]:
         """Algorithm 1, round ``r``: gate construction, threshold reset, collection, policy update, evaluation, log."""
@@ -422,7 +431,9 @@ class Campaign:
             backend, self.collectors, max_in_flight=cfg.collection.max_in_flight, on_restart=self._reinstall
         )
         dims = None if self.run_dir.has_store else self.collectors[0].call("dims")
-        self.writer = backend.store_writer(str(self.run_dir.store), dims=dims)
+        self.writer = backend.store_writer(
+            str(self.run_dir.store), dims=dims, task=cfg.task, family=get_task(cfg.task).family
+        )
         self.learner = backend.learner(
             run_dir,
             cfg.task,

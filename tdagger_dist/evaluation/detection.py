@@ -30,6 +30,7 @@ from sklearn.metrics import average_precision_score, roc_auc_score
 from tdagger_dist.core._validate import positive_int
 from tdagger_dist.evaluation.monitors import QueryRecord
 from tdagger_dist.rollouts.recorded import RecordedRollout
+from tdagger_dist.storage.rollout_set import StoredRollout
 
 #: Names of the reference rows of a detection table.
 LENGTH_ONLY, IS_OOD, RANDOM = "length_only", "is_ood", "random"
@@ -66,6 +67,25 @@ def query_record(rollout: RecordedRollout, key: str, execute: int) -> QueryRecor
         samples=rollout.samples if rollout.samples.shape[1] >= 2 else None,
         loss=rollout.loss,
         tokens=rollout.tokens,
+    )
+
+
+def stored_query_record(rollout: StoredRollout, execute: int) -> QueryRecord:
+    """The monitors' view of a rollout read back from a :class:`~tdagger_dist.storage.rollout_set.RolloutSet`."""
+    a = rollout.arrays
+    return QueryRecord(
+        key=rollout.key,
+        condition=rollout.condition,
+        success=rollout.success,
+        length=rollout.length,
+        execute=execute,
+        query_steps=a["query_steps"],
+        obs=a["obs"],
+        bridge=a["bridge"],
+        chunk=a["chunk"],
+        samples=a["samples"] if a["samples"].shape[1] >= 2 else None,
+        loss=a["loss"],
+        tokens=a["tokens"],
     )
 
 

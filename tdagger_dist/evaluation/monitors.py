@@ -181,10 +181,17 @@ class Monitor(ABC):
             )
         return scores
 
-    def calibrate(self, rollouts: Sequence[QueryRecord], *, alpha: float = DEFAULT_ALPHA) -> float:
+    def calibrate(
+        self,
+        rollouts: Sequence[QueryRecord],
+        *,
+        alpha: float = DEFAULT_ALPHA,
+        scores: Sequence[FloatArray] | None = None,
+    ) -> float:
         """Set ``threshold_`` to the (1-alpha) quantile (method="higher") of per-rollout maximum scores.
 
-        Only successful ID rollouts are allowed (the paper calibrates on them alone). Returns the threshold.
+        Only successful ID rollouts are allowed (the paper calibrates on them alone). ``scores``, one per rollout,
+        are this monitor's :meth:`score` of ``rollouts`` when the caller has them already. Returns the threshold.
         """
         alpha = open_unit("alpha", alpha)
         if len(rollouts) == 0:
@@ -192,7 +199,10 @@ class Monitor(ABC):
         bad = [f"{r.key} (condition={r.condition}, success={r.success})" for r in rollouts if not _is_id_success(r)]
         if bad:
             raise ValueError(f"calibration takes successful ID rollouts only, got {bad}")
-        maxima = np.array([self.score(r).max() for r in rollouts])
+        if scores is not None and len(scores) != len(rollouts):
+            raise ValueError(f"got {len(scores)} score arrays for {len(rollouts)} calibration rollouts")
+        per_rollout = scores if scores is not None else [self.score(r) for r in rollouts]
+        maxima = np.array([np.max(s) for s in per_rollout])
         self.threshold_ = float(np.quantile(maxima, 1.0 - alpha, method="higher"))
         return self.threshold_
 

@@ -13,6 +13,7 @@ noise from ``DIFF_DAGGER_NOISE_SEED`` as the Diff-DAgger rule does, so a recorde
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +21,7 @@ import numpy as np
 from tdagger_dist.policy import PolicyRunner
 from tdagger_dist.policy.taps import BridgeTap
 from tdagger_dist.rollouts.acquisition import DIFF_DAGGER_NOISE_SEED
-from tdagger_dist.sim.factory import TaskEnv
+from tdagger_dist.sim.factory import TaskEnv, make_env
 from tdagger_dist.sim.oracle import make_oracle
 
 
@@ -107,3 +108,41 @@ def record_rollout(
         tokens=np.asarray(rec["tokens"], dtype=np.float32),
         phase=tuple(rec["phase"]),
     )
+
+
+#: First seed of the detection rollouts: held out from evaluation (0...), calibration (500,000...) and demos
+#: (1,000,000...) seeds.
+DETECTION_SEED_BASE = 2_000_000
+
+
+def record_rollouts(
+    runner: PolicyRunner,
+    task: str,
+    episodes: int,
+    *,
+    conditions: tuple[str, ...] = ("id", "ood"),
+    seed: int = 0,
+    samples: int = 0,
+    on_rollout: Callable[[RecordedRollout], None] | None = None,
+) -> list[RecordedRollout]:
+    """``episodes`` recorded rollouts per condition, one env per condition.
+
+    Seeds are ``DETECTION_SEED_BASE + seed + i``, the same for every condition.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    out: list[RecordedRollout] = []
+    for condition in conditions:
+        env = make_env(task, condition)
+        try:
+            for i in range(episodes):
+                r = record_rollout(
+                    env, runner, DETECTION_SEED_BASE + seed + i, condition=condition,
+                    execute=runner.config.execute, samples=samples,
+                )  # fmt: skip
+                out.append(r)
+                if on_rollout is not None:
+                    on_rollout(r)
+        finally:
+            env.close()
+    return out

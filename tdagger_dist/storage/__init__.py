@@ -8,6 +8,7 @@ from tdagger_dist.storage.store import (
     StoreCorruptError,
     StoreLockedError,
     StoreReadOnlyError,
+    StoreTaskError,
 )
 
 __all__ = [
@@ -18,4 +19,5 @@ __all__ = [
     "StoreCorruptError",
     "StoreLockedError",
     "StoreReadOnlyError",
+    "StoreTaskError",
 ]

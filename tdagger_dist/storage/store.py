@@ -71,6 +71,10 @@ class StoreCorruptError(ValueError):
     """The store is damaged somewhere other than its last entry: it is refused, never cut (the message says where)."""
 
 
+class StoreTaskError(ValueError):
+    """The store was made for another task (or family) than the command that opened it."""
+
+
 class EpisodeIdCollisionError(ValueError):
     """A commit reused an episode id that already names a different episode (in the store or the same batch).
 
@@ -142,7 +146,8 @@ class EpisodeStore:
 
         <root>/
           zarr.json                  root attributes: format, schema_version, obs_dim, act_dim, state_dim,
-                                     time_chunk, budgeted_sources, round_budgets {round: {budget, policy}}
+                                     time_chunk, budgeted_sources, round_budgets {round: {budget, policy}},
+                                     task and family (the task it was made for; absent in older stores)
           writer.lock                flock held by the one writer (mode "a")
           data/
             obs         (T_total, obs_dim)   float32   } time-first, every stored episode's rows
@@ -205,6 +210,8 @@ class EpisodeStore:
         attrs: dict[str, Any] = dict(group.attrs)
         self._dims = {name: int(attrs[name]) for name in ("obs_dim", "act_dim", "state_dim")}
         self._time_chunk = int(attrs["time_chunk"])
+        self._task: str | None = attrs.get("task")
+        self._family: str | None = attrs.get("family")
         self._budgeted = tuple(str(s) for s in attrs["budgeted_sources"])
         self._round_budgets: dict[int, tuple[int, BudgetPolicy]] = {
             int(r): (int(v["budget"]), BudgetPolicy(v["policy"])) for r, v in attrs["round_budgets"].items()
@@ -229,8 +236,14 @@ class EpisodeStore:
         state_dim: int,
         budgeted_sources: Sequence[str] = DEFAULT_BUDGETED_SOURCES,
         time_chunk: int = DEFAULT_TIME_CHUNK,
+        task: str | None = None,
+        family: str | None = None,
     ) -> EpisodeStore:
-        """Create an empty store at ``path`` (which must not exist) and return it open for appending."""
+        """Create an empty store at ``path`` (which must not exist) and return it open for appending.
+
+        ``task`` and ``family`` name what the store holds episodes of; :meth:`check_task` refuses a command for
+        another one.
+        """
         root = Path(path)
         if root.exists():
             raise ValueError(f"path={str(root)!r} already exists; use EpisodeStore.open(path, mode='a')")
@@ -241,10 +254,15 @@ class EpisodeStore:
         unknown = [s for s in budgeted_sources if s not in SOURCES]
         if unknown:
             raise ValueError(f"budgeted_sources={list(budgeted_sources)!r}: {unknown} not in {list(SOURCES)}")
+        for name, value in (("task", task), ("family", family)):
+            if value is not None and (not isinstance(value, str) or not value):
+                raise ValueError(f"{name}={value!r} must be a non-empty string or None")
         attrs: dict[str, Any] = {
             **dims,
             "budgeted_sources": list(dict.fromkeys(budgeted_sources)),
             "round_budgets": {},
+            **({"task": task} if task is not None else {}),
+            **({"family": family} if family is not None else {}),
         }
         group = zarr.open_group(store=LocalStore(root), mode="w-", attributes=attrs)
         widths = {"obs_dim": obs_dim, "act_dim": act_dim, "state_dim": state_dim}
@@ -449,6 +467,40 @@ class EpisodeStore:
     def dims(self) -> dict[str, int]:
         """``{"obs_dim", "act_dim", "state_dim"}``."""
         return dict(self._dims)
+
+    @property
+    def task(self) -> str | None:
+        """The task the store holds episodes of (None in a store made before stores recorded it)."""
+        return self._task
+
+    @property
+    def family(self) -> str | None:
+        """The task's family (None in a store made before stores recorded it)."""
+        return self._family
+
+    def check_task(self, task: str, family: str) -> None:
+        """Raise :class:`StoreTaskError` unless the store is for ``task`` (of ``family``), or records neither."""
+        if self._family is not None and self._family != family:
+            raise StoreTaskError(
+                f"store {self._root} holds episodes of {self._task!r} (family {self._family!r}); it cannot take "
+                f"task={task!r} of family {family!r}: use another store path"
+            )
+        if self._task is not None and self._task != task:
+            raise StoreTaskError(
+                f"store {self._root} holds episodes of task {self._task!r}, not task={task!r}: use another store "
+                f"path (variants of one family share ID demos only through `tdagger bench`)"
+            )
+
+    def retag(self, task: str, family: str) -> None:
+        """Make the store a store of ``task``: allowed within the family it records (bench cells share ID demos)."""
+        self._require_writable()
+        if self._family is not None and self._family != family:
+            raise StoreTaskError(
+                f"store {self._root} is of family {self._family!r}; it cannot become a store of task={task!r} "
+                f"(family {family!r})"
+            )
+        self._group.update_attributes({"task": task, "family": family})
+        self._task, self._family = task, family
 
     @property
     def budgeted_sources(self) -> tuple[str, ...]:

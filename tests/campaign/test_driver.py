@@ -145,3 +145,28 @@ def test_a_second_campaign_is_refused_before_it_touches_the_run_dir(tmp_path):
     with RunDir(tmp_path / "run").lock(), pytest.raises(RunDirLockedError, match="in use by another campaign"):
         Campaign(config, tmp_path / "run").run()
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["run.lock"]  # no config, no store, no demos
+
+
+class _CountingBackend(LocalBackend):
+    def __init__(self):
+        super().__init__()
+        self.started = []
+
+    def collector(self, *args, **kwargs):
+        self.started.append("collector")
+        return super().collector(*args, **kwargs)
+
+
+def test_a_store_of_another_task_is_refused_before_any_actor_starts(tmp_path):
+    from tdagger_dist.storage import EpisodeStore, StoreTaskError
+
+    config = load_config(Path(__file__).resolve().parents[2] / "configs" / "tiny.yaml", ["resources.backend=local"])
+    run = tmp_path / "run"
+    run.mkdir()
+    EpisodeStore.create(
+        run / "store", obs_dim=3, act_dim=2, state_dim=1, task="PickCube-Yaw", family="pick_cube"
+    ).close()
+    backend = _CountingBackend()
+    with pytest.raises(StoreTaskError, match=f"holds episodes of task 'PickCube-Yaw', not task='{config.task}'"):
+        Campaign(config, run, backend=backend).run()
+    assert backend.started == []

@@ -5,7 +5,9 @@ All use ``configs/tiny.yaml`` (PickCube-Goal, 2 rounds, B = 60): the numbers are
 adds nothing to what a test proves (resume after an interruption or a kill), it runs on the local backend.
 """
 
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,6 +22,7 @@ ray = pytest.importorskip("ray")
 from tdagger_dist.actors.threshold_server import read_log, replay  # noqa: E402
 from tdagger_dist.campaign.config import load_config  # noqa: E402
 from tdagger_dist.campaign.driver import Campaign, Progress  # noqa: E402
+from tdagger_dist.campaign.verify import verify_run_dir  # noqa: E402
 from tdagger_dist.core.budget import DecisionStatus  # noqa: E402
 from tdagger_dist.storage import EpisodeStore  # noqa: E402
 from tdagger_dist.storage.run_dir import RunDir  # noqa: E402
@@ -82,6 +85,8 @@ def check_campaign(run_dir: Path, config, *, killed: bool = False) -> None:
         assert correction_keys == set(feedback_ids)  # no intervention lost silently (e.g. as a "duplicate")
     for v in range(config.rounds + 1):
         assert (run_dir / "checkpoints" / f"v{v}" / "meta.json").is_file()
+    result = verify_run_dir(run_dir)  # `tdagger verify` agrees with every check above
+    assert result.ok, result.violations
 
 
 @pytest.mark.timeout(600)
@@ -184,6 +189,72 @@ def test_campaign_killed_mid_collection_resumes_with_exact_budgets_and_never_imp
     report = (run_dir / "report.md").read_text()
     assert "150 / 150" in report
     assert load_config(run_dir / "config.yaml") == config
+
+
+# ----------------------------------------------------------------------------------- `tdagger verify` finds damage
+def _rewrite_jsonl(path: Path, change) -> None:
+    lines = [json.loads(x) for x in path.read_text().splitlines()]
+    path.write_text("".join(json.dumps(x) + "\n" for x in change(lines)))
+
+
+def _ledger_off_by_one(run: Path) -> None:
+    def change(lines):
+        collect = next(x for x in lines if x["phase"] == "collect" and x["round"] == 0)
+        collect["ledger"]["retained"] += 1
+        return lines
+
+    _rewrite_jsonl(run / "phases.jsonl", change)
+
+
+def _gamma_edited(run: Path) -> None:
+    def change(lines):
+        fb = next(x for x in lines if x["kind"] == "feedback" and x["round"] == 0)
+        fb["gamma_after"] *= 1.01
+        return lines
+
+    _rewrite_jsonl(run / "threshold_log.jsonl", change)
+
+
+def _feedback_dropped(run: Path) -> None:
+    with EpisodeStore.open(run / "store") as store:
+        key = next(x["key"] for x in store.records() if x["source"] == "correction" and x["round"] == 0)
+    _rewrite_jsonl(run / "threshold_log.jsonl", lambda lines: [x for x in lines if x.get("episode_id") != key])
+
+
+def _checkpoint_missing(run: Path) -> None:
+    shutil.rmtree(run / "checkpoints" / "v1")
+
+
+def _record_garbled(run: Path) -> None:
+    path = run / "store" / "meta" / "records.jsonl"
+    data = bytearray(path.read_bytes())
+    i = data.index(b'"round": 0')  # the first correction's record, far from the last line
+    data[i + 9] = ord("7")
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    ("damage", "check", "detail"),
+    [
+        (_ledger_off_by_one, "round 0 ledger", "collect record vs store"),
+        (_gamma_edited, "threshold replay", "gamma_after"),
+        (_feedback_dropped, "round 0 feedback", "corrections without exactly one feedback"),
+        (_checkpoint_missing, "finetune round 0 files", "is missing"),
+        (_record_garbled, "store", "records.jsonl"),
+    ],
+    ids=["ledger", "gamma", "feedback", "checkpoint", "record"],
+)
+def test_verify_names_each_kind_of_damage_and_exits_1(killed_local_campaign, tmp_path, capsys, damage, check, detail):
+    from tdagger_dist.cli import main
+
+    run = tmp_path / "run"
+    shutil.copytree(killed_local_campaign[0], run)
+    damage(run)
+    violated = {f.check: f.detail for f in verify_run_dir(run).violations}
+    assert check in violated and detail in violated[check], violated
+    assert main(["verify", str(run)]) == 1
+    out = capsys.readouterr().out
+    assert f"violated {check}:" in out and "1 run dirs checked, 1 with violations" in out
 
 
 # ----------------------------------------------------------------------------------- the two backends agree

@@ -68,3 +68,46 @@ def test_every_monitor_scores_a_recorded_rollout(setup):
     for name in monitor_names():
         scores = make_monitor(name, **small.get(name, {})).fit(ref).score(rec)
         assert scores.shape == (rec.query_steps.shape[0],) and np.all(np.isfinite(scores)), name
+
+
+def test_a_rollout_set_round_trips_every_query_and_is_written_once(setup, tmp_path):
+    from tdagger_dist.evaluation.detection import query_record, stored_query_record
+    from tdagger_dist.storage.rollout_set import RolloutSet, write_rollout_set
+
+    env, runner, config = setup
+    recorded = [record_rollout(env, runner, s, condition="ood", execute=config.execute, samples=2) for s in (5, 6)]
+    kw = dict(task=TASK, family="pick_cube", checkpoint="ck", policy_version=0, execute=config.execute, samples=2)
+    written = write_rollout_set(tmp_path / "set", recorded, **kw)
+    assert len(written) == 2 and not (tmp_path / "set.partial").exists()
+    back = RolloutSet(tmp_path / "set").rollouts("ood")
+    assert [r.key for r in back] == [f"{TASK}/ood/5", f"{TASK}/ood/6"] and RolloutSet(tmp_path / "set").rollouts(
+        "id"
+    ) == []
+    for got, want in zip(back, recorded, strict=True):
+        assert got.phase == want.phase and (got.success, got.success_step, got.length) == (
+            want.success, want.success_step, want.length
+        )  # fmt: skip
+        a, b = stored_query_record(got, config.execute), query_record(want, got.key, config.execute)
+        for name in ("query_steps", "obs", "bridge", "chunk", "samples", "loss", "tokens"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    with pytest.raises(ValueError, match="already exists: a rollout set is written once"):
+        write_rollout_set(tmp_path / "set", recorded, **kw)
+
+
+def test_a_rollout_set_refuses_non_finite_values_and_an_unfinished_write(setup, tmp_path):
+    import dataclasses
+
+    from tdagger_dist.storage.rollout_set import RolloutSet, write_rollout_set
+
+    env, runner, config = setup
+    r = record_rollout(env, runner, 7, condition="id", execute=config.execute)
+    bad = dataclasses.replace(r, loss=np.where(np.arange(r.loss.shape[0]) == 1, np.nan, r.loss))
+    kw = dict(task=TASK, family="pick_cube", checkpoint="ck", policy_version=0, execute=config.execute, samples=0)
+    with pytest.raises(ValueError, match=f"rollout {TASK}/id/7: loss has non-finite values"):
+        write_rollout_set(tmp_path / "set", [r, bad], **kw)
+    assert not (tmp_path / "set").exists()
+    (tmp_path / "set.partial").mkdir(exist_ok=True)
+    with pytest.raises(ValueError, match="is an unfinished write"):
+        RolloutSet(tmp_path / "set")
+    with pytest.raises(ValueError, match="share a \\(condition, seed\\)"):
+        write_rollout_set(tmp_path / "set", [r, r], **kw)

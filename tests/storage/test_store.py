@@ -20,6 +20,7 @@ from tdagger_dist.storage import (
     StoreCorruptError,
     StoreLockedError,
     StoreReadOnlyError,
+    StoreTaskError,
 )
 from tdagger_dist.storage.store import _record_crc, episode_data_hash
 
@@ -658,3 +659,38 @@ def test_a_batch_killed_before_its_index_is_a_torn_tail(tmp_path):
     assert again.commit_many([make_episode(i, source="id_demo") for i in range(2, 5)])[0].stored
     again.close()
     assert EpisodeStore.open(root).n_records == 5
+
+
+def test_a_store_records_its_task_and_refuses_another(tmp_path):
+    store = _create(tmp_path, task="PickCube-Goal", family="pick_cube")
+    store.commit(make_episode(0, source="id_demo", takeover_step=0))
+    store.close()
+    before = _snapshot(tmp_path / "store")
+    with EpisodeStore.open(tmp_path / "store") as ro:
+        assert (ro.task, ro.family) == ("PickCube-Goal", "pick_cube")
+        ro.check_task("PickCube-Goal", "pick_cube")
+        with pytest.raises(StoreTaskError, match="holds episodes of task 'PickCube-Goal', not task='PickCube-Yaw'"):
+            ro.check_task("PickCube-Yaw", "pick_cube")
+        with pytest.raises(StoreTaskError, match="cannot take task='StackCube-Red' of family 'stack_cube'"):
+            ro.check_task("StackCube-Red", "stack_cube")
+        with pytest.raises(StoreReadOnlyError):
+            ro.retag("PickCube-Yaw", "pick_cube")
+    assert _snapshot(tmp_path / "store") == before  # refusing wrote nothing
+
+
+def test_retag_stays_within_the_family_and_survives_reopen(tmp_path):
+    with _create(tmp_path, task="PickCube-Goal", family="pick_cube") as store:
+        with pytest.raises(StoreTaskError, match="is of family 'pick_cube'"):
+            store.retag("StackCube-Red", "stack_cube")
+        store.retag("PickCube-Yaw", "pick_cube")
+    with EpisodeStore.open(tmp_path / "store") as store:
+        assert store.task == "PickCube-Yaw"
+        store.check_task("PickCube-Yaw", "pick_cube")
+
+
+def test_a_store_without_a_task_accepts_any_and_bad_names_are_refused(tmp_path):
+    with _create(tmp_path) as store:  # a store made before stores recorded their task
+        assert store.task is None and store.family is None
+        store.check_task("Anything", "any_family")
+    with pytest.raises(ValueError, match="task='' must be a non-empty string or None"):
+        _create(tmp_path, name="bad", task="")

@@ -1,0 +1,155 @@
+"""Scoring every failure monitor on one rollout set: the detection table, per-rollout scores, AUPRC against W.
+
+One setting is one (task, checkpoint) and its :class:`~tdagger_dist.storage.rollout_set.RolloutSet` (ID and OOD
+rollouts run to the horizon). Every monitor is fitted on the same :class:`~tdagger_dist.evaluation.monitors.Reference`
+(the policy at every ID-demo state of the store), calibrated on the set's successful ID rollouts, and scored on
+every rollout of the set. Choices this module makes (the paper leaves them open):
+
+- the window ``W`` defaults to :func:`~tdagger_dist.evaluation.detection.default_window` of the set's successful
+  ID rollouts: the queries strictly before the earliest of their first successes. Only ID outcomes choose it.
+- the per-rollout score is the maximum of the first ``W`` per-query scores; AUPRC/AUROC with failure as the
+  positive class, over ID and OOD rollouts together (both conditions hold successes and failures);
+- the reference rows (length alone under stop-on-success, a perfect "is OOD" label, a seeded random score) are
+  computed on the same rollouts, not assumed;
+- a monitor whose input the set lacks (STAC without stochastic samples) is skipped and named in ``skipped``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from tdagger_dist.evaluation.detection import (
+    default_window,
+    detection_metrics,
+    reference_scores,
+    stored_query_record,
+    window_scores,
+)
+from tdagger_dist.evaluation.monitors import Monitor, QueryRecord, Reference, make_monitor, monitor_names
+from tdagger_dist.policy import PolicyRunner
+from tdagger_dist.policy.taps import BridgeTap
+from tdagger_dist.storage import EpisodeStore
+from tdagger_dist.storage.rollout_set import RolloutSet
+
+#: Detection-table columns (``results/detection.csv``); ``kind`` is ``monitor`` or ``reference``.
+DETECTION_FIELDS = (
+    "task",
+    "seed",
+    "monitor",
+    "kind",
+    "window",
+    "auprc",
+    "auroc",
+    "chance",
+    "n_id",
+    "n_ood",
+    "failures",
+)
+#: Per-rollout score columns (``results/scores.csv``).
+SCORE_FIELDS = ("task", "seed", "rollout", "condition", "success", "length", "monitor", "score")
+
+
+@dataclass
+class SetDetection:
+    """What :func:`detect` finds on one rollout set."""
+
+    window: int
+    rows: list[dict[str, Any]]  # DETECTION_FIELDS (task and seed left for the caller)
+    scores: list[dict[str, Any]]  # SCORE_FIELDS
+    curves: dict[str, list[tuple[int, float]]]  # monitor -> [(W, AUPRC)] for W = 1 .. max
+    per_query: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # monitor -> rollout key -> (Q,)
+    thresholds: dict[str, float] = field(default_factory=dict)  # monitor -> calibrated threshold
+    skipped: dict[str, str] = field(default_factory=dict)  # monitor -> why
+
+
+def policy_reference(runner: PolicyRunner, store: EpisodeStore, *, batch: int = 512) -> Reference:
+    """The policy at every ID-demo state of ``store``: observation, bridge feature, chunk and trunk tokens."""
+    index = store.episode_indices(source=["id_demo"])
+    if len(index) == 0:
+        raise ValueError(f"the store at {store.path} has no id_demo episodes to fit the monitors on")
+    obs = np.concatenate([store.episode(int(i)).obs for i in index]).astype(np.float32)
+    bridges, chunks, tokens = [], [], []
+    with BridgeTap(runner.policy, "trunk") as tap:
+        for lo in range(0, obs.shape[0], batch):
+            chunk, bridge = runner.act_chunk(obs[lo : lo + batch])
+            chunks.append(chunk)
+            bridges.append(bridge)
+            tokens.append(tap.last.numpy().copy())
+    return Reference(
+        obs=obs, bridge=np.concatenate(bridges), chunk=np.concatenate(chunks), tokens=np.concatenate(tokens)
+    )
+
+
+def detect(
+    rollout_set: RolloutSet,
+    reference: Reference,
+    *,
+    monitors: Sequence[str] | None = None,
+    params: Mapping[str, Mapping[str, Any]] | None = None,
+    window: int | None = None,
+    alpha: float = 0.05,
+) -> SetDetection:
+    """Fit, calibrate and score ``monitors`` (default: every registered one) on ``rollout_set``."""
+    records = [stored_query_record(r, rollout_set.execute) for r in rollout_set.rollouts()]
+    calibration = [r for r in records if r.condition == "id" and r.success]
+    if not calibration:
+        raise ValueError(f"{rollout_set.path}: no successful ID rollout to calibrate the monitors and the window on")
+    if window is None:
+        window = default_window([r.query_steps for r in calibration], _success_steps(rollout_set, calibration))
+    failed = np.asarray([not r.success for r in records])
+    conditions = [r.condition for r in records]
+    out = SetDetection(window=int(window), rows=[], scores=[], curves={})
+    q_min = min(r.query_steps.shape[0] for r in records)
+    for name in list(monitors) if monitors is not None else monitor_names():
+        monitor = make_monitor(name, **dict((params or {}).get(name, {})))
+        missing = _missing(monitor, records[0])
+        if missing:
+            out.skipped[name] = f"the rollout set has no {missing} (record them: tdagger rollouts --samples M >= 2)"
+            continue
+        monitor.fit(reference)
+        per_query = [monitor.score(r) for r in records]
+        out.per_query[name] = {r.key: s for r, s in zip(records, per_query, strict=True)}
+        own = [out.per_query[name][r.key] for r in calibration]
+        out.thresholds[name] = monitor.calibrate(calibration, alpha=alpha, scores=own)
+        scores = window_scores(per_query, out.window)
+        out.rows.append(_row(name, "monitor", out.window, detection_metrics(failed, scores, conditions)))
+        out.scores += _score_rows(records, name, scores)
+        out.curves[name] = [
+            (w, detection_metrics(failed, window_scores(per_query, w), conditions).auprc) for w in range(1, q_min + 1)
+        ]
+    stop = np.asarray([_stop_length(rollout_set, r) for r in records], dtype=np.float64)
+    for name, scores in reference_scores(stop, conditions).items():
+        out.rows.append(_row(name, "reference", out.window, detection_metrics(failed, scores, conditions)))
+        out.scores += _score_rows(records, name, scores)
+    return out
+
+
+def _missing(monitor: Monitor, record: QueryRecord) -> str:
+    return ", ".join(sorted(n for n in monitor.needs if getattr(record, n, None) is None))
+
+
+def _success_steps(rollout_set: RolloutSet, records: Sequence[QueryRecord]) -> list[int]:
+    steps = {r["key"]: int(r["success_step"]) for r in rollout_set.records}
+    return [steps[r.key] for r in records]
+
+
+def _stop_length(rollout_set: RolloutSet, record: QueryRecord) -> int:
+    step = next(int(r["success_step"]) for r in rollout_set.records if r["key"] == record.key)
+    return step if record.success else record.length
+
+
+def _row(monitor: str, kind: str, window: int, d: Any) -> dict[str, Any]:
+    return {"monitor": monitor, "kind": kind, "window": window, "auprc": d.auprc, "auroc": d.auroc,
+            "chance": d.chance, "n_id": d.n_id, "n_ood": d.n_ood, "failures": d.failures}  # fmt: skip
+
+
+def _score_rows(records: Sequence[QueryRecord], monitor: str, scores: np.ndarray) -> list[dict[str, Any]]:
+    return [
+        {"rollout": r.key, "condition": r.condition, "success": r.success, "length": r.length, "monitor": monitor,
+         "score": float(s)}
+        for r, s in zip(records, scores, strict=True)
+    ]  # fmt: skip

@@ -1,0 +1,76 @@
+"""Every monitor scored on one hand-made rollout set: the window, the table, the reference rows, skips."""
+
+import numpy as np
+import pytest
+
+from tdagger_dist.evaluation.detect import detect
+from tdagger_dist.evaluation.monitors import Reference
+from tdagger_dist.rollouts.recorded import RecordedRollout
+from tdagger_dist.storage.rollout_set import write_rollout_set
+
+Q, D, OBS, H, A, T, W = 8, 6, 5, 4, 2, 3, 6
+EXECUTE = 2
+
+
+def _rollout(seed, condition, success, success_step, shift, rng, samples=0):
+    """ID-like states plus ``shift`` along a direction the reference never varies in."""
+    off = np.zeros(D)
+    off[-1] = shift
+    steps = np.arange(Q) * EXECUTE
+    return RecordedRollout(
+        seed=seed, condition=condition, success=success, success_step=success_step, length=Q * EXECUTE,
+        query_steps=steps, obs=rng.normal(size=(Q, OBS)).astype(np.float32),
+        bridge=(np.pad(rng.normal(size=(Q, D - 1)), ((0, 0), (0, 1))) + off).astype(np.float32),
+        chunk=rng.normal(scale=0.1, size=(Q, H, A)).astype(np.float32),
+        samples=rng.normal(scale=0.1, size=(Q, samples, H, A)).astype(np.float32),
+        loss=rng.random(Q), tokens=rng.normal(size=(Q, T, D)).astype(np.float32),
+        phase=("reach",) * Q,
+    )  # fmt: skip
+
+
+@pytest.fixture
+def rollout_set(tmp_path):
+    rng = np.random.default_rng(0)
+    # ID: 6 successes (first at step 12 -> W = 6 queries before it) and 2 failures; OOD: 6 failures, 2 successes
+    rollouts = [_rollout(s, "id", True, 12 + s // 3, 0.0, rng) for s in range(6)]
+    rollouts += [_rollout(s, "id", False, -1, 5.0, rng) for s in (6, 7)]  # ID failures are off-manifold too
+    rollouts += [_rollout(s, "ood", False, -1, 5.0 + s, rng) for s in range(6)]
+    rollouts += [_rollout(s, "ood", True, 14, 0.0, rng) for s in (6, 7)]
+    kw = dict(task="T", family="pick_cube", checkpoint="c", policy_version=0, execute=EXECUTE, samples=0)
+    return write_rollout_set(tmp_path / "set", rollouts, **kw)
+
+
+def _reference():
+    rng = np.random.default_rng(1)
+    n = 200
+    return Reference(
+        obs=rng.normal(size=(n, OBS)), bridge=np.pad(rng.normal(size=(n, D - 1)), ((0, 0), (0, 1))),
+        chunk=rng.normal(scale=0.1, size=(n, H, A)), tokens=rng.normal(size=(n, T, D)),
+    )  # fmt: skip
+
+
+def test_detect_scores_every_monitor_on_the_same_rollouts_with_the_default_window(rollout_set):
+    params = {"bridge_pca": {"rank": 3}, "pca_input": {"rank": 3}, "pca_action": {"rank": 3}, "crsail": {"k": 2},
+              "fidel": {"n_ref": 8}}  # fmt: skip
+    result = detect(rollout_set, _reference(), params=params)
+    assert result.window == W  # queries at steps 0, 2, ..., 10 precede the earliest ID success (step 12)
+    rows = {r["monitor"]: r for r in result.rows}
+    assert rows["bridge_pca"]["auprc"] == pytest.approx(1.0)  # the failures' bridge leaves the ID subspace
+    assert rows["is_ood"]["kind"] == "reference" and rows["is_ood"]["auprc"] < 1.0  # 2 ID failures, 2 OOD successes
+    assert {"length_only", "random"} <= set(rows) and rows["bridge_pca"]["chance"] == pytest.approx(0.5)
+    # length alone under stop-on-success: every failure ran to the horizon, every success stopped earlier
+    assert rows["length_only"]["auprc"] == pytest.approx(1.0)
+    assert result.skipped.keys() == {"stac"} and "samples" in result.skipped["stac"]
+    assert len(result.scores) == 16 * (len(rows)) and result.curves["bridge_pca"][0][0] == 1
+    assert len(result.curves["bridge_pca"]) == Q
+    for name, per_rollout in result.per_query.items():
+        assert all(s.shape == (Q,) for s in per_rollout.values()), name
+
+
+def test_detect_refuses_a_set_without_a_successful_id_rollout(tmp_path):
+    rng = np.random.default_rng(0)
+    rollouts = [_rollout(0, "id", False, -1, 1.0, rng), _rollout(0, "ood", False, -1, 1.0, rng)]
+    kw = dict(task="T", family="pick_cube", checkpoint="c", policy_version=0, execute=EXECUTE, samples=0)
+    s = write_rollout_set(tmp_path / "set", rollouts, **kw)
+    with pytest.raises(ValueError, match="no successful ID rollout"):
+        detect(s, _reference())
