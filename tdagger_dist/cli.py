@@ -351,7 +351,7 @@ def _phase_label(name: str, round: int | None) -> str:
     """``demos``, ``train base``, ``evaluate base``, ``round 0 collect``, ..."""
     if round is not None:
         return f"round {round} {name}"
-    return name if name == "demos" else f"{'train' if name == 'base' else name} base"
+    return name if name in ("demos", "detection rollouts") else f"{'train' if name == 'base' else name} base"
 
 
 class _RichProgress:
@@ -382,6 +382,9 @@ class _RichProgress:
 
     def skipped(self, name: str, round: int | None, record: dict) -> None:
         self.console.print(f"[dim]{_phase_label(name, round)}: done at {record.get('at', '?')} (resumed)[/dim]")
+
+    def note(self, text: str) -> None:
+        self.console.print(text, highlight=False)
 
     def round_done(self, s: dict) -> None:
         success = s["success"] or {}

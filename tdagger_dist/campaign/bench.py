@@ -32,6 +32,7 @@ import copy
 import csv
 import json
 import logging
+import os
 import shutil
 import time
 from collections.abc import Callable
@@ -47,6 +48,14 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from tdagger_dist.actors.backend import Backend, make_backend
 from tdagger_dist.campaign.config import CampaignConfig, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
+from tdagger_dist.campaign.quality import (
+    QualityConfig,
+    detect_setting,
+    detection_done,
+    gather_detection,
+    tasr_of_cell,
+    tasr_references,
+)
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.storage import EpisodeStore
@@ -69,7 +78,7 @@ DEFAULT_RULES: dict[str, dict[str, Any]] = {
 FIELDS = [
     "task", "kind", "seed", "rule", "budget", "part", "retained", "wasted", "episodes", "takeovers",
     "mean_takeover_step", "success_ood", "ood_successes", "ood_episodes", "ci_low", "ci_high", "success_id",
-    "base_success_ood", "filled", "seconds", "takeover_steps",
+    "base_success_ood", "filled", "seconds", "takeover_steps", "tasr", "tasr_tolerance",
 ]  # fmt: skip
 
 
@@ -107,6 +116,7 @@ class BenchConfig(_Frozen):
     timing_steps: list[int] = Field(default_factory=lambda: [0, 10, 20, 30])
     timing_budget: int | None = Field(default=None, ge=1)
     finetune: FinetuneScaling = FinetuneScaling()
+    quality: QualityConfig = QualityConfig()
     concurrent_cells: int = Field(default=1, ge=1)
 
     @model_validator(mode="after")
@@ -279,12 +289,14 @@ class Bench:
         if self.backend is None:
             self.backend = make_backend(self.config.campaign.get("resources", {}).get("backend", "ray"))
         try:
+            self._backfill_tasr()
             self._run_cells(self.sweep_cells())
             budget = self.table_budget(self.rows())
             tasks = list(dict.fromkeys([*self.config.sweep_tasks, *self.config.table_tasks]))
             self.results_path.parent.mkdir(parents=True, exist_ok=True)
             (self.results_path.parent / "table.json").write_text(json.dumps({"budget": budget, "tasks": tasks}))
             self._run_cells(self.table_cells(budget))
+            self._gather_detection()
             self.publish()
         finally:
             if owns:
@@ -350,10 +362,12 @@ class Bench:
         if self.config.concurrent_cells == 1:
             for cell in todo:  # each (task, seed) is prepared when its first cell comes: results arrive early
                 self._prepare(cell.task, cell.seed)
+                self._detect(cell.task, cell.seed)
                 self._run_cell(cell)
         else:
             for task, seed in dict.fromkeys((c.task, c.seed) for c in todo):  # before the threads share them
                 self._prepare(task, seed)
+                self._detect(task, seed)
             with ThreadPoolExecutor(self.config.concurrent_cells) as pool:
                 list(pool.map(self._run_cell, todo))
 
@@ -375,6 +389,53 @@ class Bench:
             task_dir.reload()
         return task_dir
 
+    def _detect(self, task: str, seed: int) -> None:
+        """The setting's failure-detection tables (once per variant and seed; see ``campaign.quality``)."""
+        prep = RunDir(self.root / "prep" / f"{task}-s{seed}")
+        if not self.config.quality.detection or detection_done(prep):
+            return
+        start = time.perf_counter()
+        q = self.config.quality
+        with self.progress.phase("detection rollouts", None, 2 * q.rollouts) as advance:
+            summary = detect_setting(prep, task, seed, q, on_rollout=lambda r: advance(1))
+        self._gather_detection()
+        best = summary["best"]
+        line = f"best {best['monitor']} AUPRC {best['auprc']:.2f}" if best else "no AUPRC (see skipped)"
+        logger.info("detection %s s%d: W = %d, %s (%.0f s)", task, seed, summary["window"], line,
+                    time.perf_counter() - start)  # fmt: skip
+        self.progress.note(f"detection {task} s{seed}: window {summary['window']}, {line}")
+
+    def _gather_detection(self) -> None:
+        preps = sorted(p.parent.parent for p in (self.root / "prep").glob("*/detection/detection.csv"))
+        gather_detection(self.root, [RunDir(p) for p in preps])
+
+    def _tasr(self, cell: Cell, run_dir: RunDir) -> dict[str, Any]:
+        if not self.config.quality.tasr:
+            return {"tasr": "", "tasr_tolerance": ""}
+        references = tasr_references(self.root, cell.task, self.config.quality.references)
+        value, tolerance = tasr_of_cell(run_dir, references)
+        return {"tasr": round(value, 4), "tasr_tolerance": round(tolerance, 4)}
+
+    def _backfill_tasr(self) -> None:
+        """Rows finished before TASR existed (or with it off) get it; the CSV is rewritten whole, in order."""
+        rows = self.rows()
+        if not rows or not self.config.quality.tasr:
+            return
+        missing = [r for r in rows if r.get("tasr") in (None, "")]
+        if not missing and list(rows[0]) == FIELDS:
+            return
+        for r in missing:
+            cell = Cell(r["task"], int(r["seed"]), r["rule"], int(r["budget"]), r["part"])
+            run_dir = RunDir(cell.path(self.root))
+            if run_dir.has_store:
+                r.update(self._tasr(cell, run_dir))
+        tmp = self.results_path.with_name(self.results_path.name + ".partial")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, FIELDS, extrasaction="ignore")
+            w.writeheader()
+            w.writerows({k: r.get(k, "") for k in FIELDS} for r in rows)
+        os.replace(tmp, self.results_path)
+
     def _run_cell(self, cell: Cell) -> dict[str, Any]:
         config = cell_config(self.config, cell)
         prep = RunDir(self.root / "prep" / f"{cell.task}-s{cell.seed}")
@@ -385,7 +446,7 @@ class Bench:
             adopt(prep, run_dir, ADOPTED, keep_tolerance=config.fta.tolerance == "calibrated")
         Campaign(config, run_dir.root, progress=self.progress, backend=self.backend).run()
         run_dir.reload()
-        row = cell_row(cell, run_dir, time.perf_counter() - start)
+        row = {**cell_row(cell, run_dir, time.perf_counter() - start), **self._tasr(cell, run_dir)}
         self._append(row)
         if self.on_cell is not None:
             self.on_cell(cell, row)

@@ -53,6 +53,9 @@ class Progress:
     def round_done(self, summary: dict[str, Any]) -> None:
         """One round finished (its summary: gamma, budget, success)."""
 
+    def note(self, text: str) -> None:
+        """A one-line result of work outside the phases (a bench's detection of one setting)."""
+
 
 class Campaign:
     """One campaign in one run directory; :meth:`run` does every remaining phase of every round."""

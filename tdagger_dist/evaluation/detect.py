@@ -35,7 +35,8 @@ from tdagger_dist.policy.taps import BridgeTap
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.rollout_set import RolloutSet
 
-#: Detection-table columns (``results/detection.csv``); ``kind`` is ``monitor`` or ``reference``.
+#: Detection-table columns (``results/detection.csv``); ``kind`` is ``monitor``, ``reference`` or ``skipped`` (then
+#: ``note`` says why and the numbers are empty).
 DETECTION_FIELDS = (
     "task",
     "seed",
@@ -103,6 +104,9 @@ def detect(
     failed = np.asarray([not r.success for r in records])
     conditions = [r.condition for r in records]
     out = SetDetection(window=int(window), rows=[], scores=[], curves={})
+    if failed.all() or not failed.any():  # AUPRC needs both outcomes: nothing to rank
+        out.skipped["every monitor"] = f"{int(failed.sum())} of {len(records)} rollouts failed: AUPRC needs both"
+        return out
     q_min = min(r.query_steps.shape[0] for r in records)
     for name in list(monitors) if monitors is not None else monitor_names():
         monitor = make_monitor(name, **dict((params or {}).get(name, {})))

@@ -28,6 +28,10 @@ SMOKE = [
     "campaign.resources.backend=local",
     "campaign.resources.collectors=1",
     "campaign.wandb.mode=disabled",
+    "quality.rollouts=2",
+    "quality.samples=2",
+    "quality.references=2",
+    "quality.monitors=[bridge_pca,diff_dagger,stac,acc]",
 ]
 RULES = {
     "offline_bc": {"acquisition": {"rule": "offline_bc"}, "fta": {"enabled": False}},
@@ -101,3 +105,49 @@ def test_bench_writes_its_report_and_resumes_without_rerunning(smoke_bench):
     assert again == rows
     assert (root / "results" / "acquisition.csv").read_bytes() == csv_before  # no cell rerun or appended twice
     assert {p: p.read_bytes() for p in root.glob("**/" + RunDir.PHASES)} == phases  # no phase redone anywhere
+
+
+def test_detection_runs_once_per_setting_and_every_cell_has_its_tasr(smoke_bench):
+    import csv
+
+    from tdagger_dist.storage.rollout_set import RolloutSet
+
+    config, root, rows = smoke_bench
+    for task in ("PickCube-Goal", "PickCube-Yaw"):
+        prep = root / "prep" / f"{task}-s0"
+        rollouts = RolloutSet(prep / "rollouts")
+        assert len(rollouts) == 4 and {r["condition"] for r in rollouts.records} == {"id", "ood"}
+        assert (prep / "detection" / "detection.csv").is_file()
+    with (root / "results" / "scores.csv").open() as f:
+        scores = list(csv.DictReader(f))
+    with (root / "results" / "detection.csv").open() as f:
+        detection = list(csv.DictReader(f))
+    assert {r["task"] for r in detection} == {"PickCube-Goal", "PickCube-Yaw"}
+    for task in {r["task"] for r in detection if r["kind"] != "skipped"}:  # rollouts holding both outcomes
+        mine = [r for r in detection if r["task"] == task]
+        assert {r["monitor"] for r in mine} == {"bridge_pca", "diff_dagger", "stac", "acc", "length_only", "is_ood",
+                                                "random"}  # fmt: skip
+        assert all(0 <= float(r["auprc"]) <= 1 for r in mine)
+        assert len([r for r in scores if r["task"] == task]) == 4 * len(mine)  # every rollout, every row
+    for row in read_rows(root / "results" / "acquisition.csv"):
+        assert 0 <= float(row["tasr"]) <= 1 and float(row["tasr_tolerance"]) > 0, row
+    for r in detection:
+        if r["kind"] == "skipped":  # every monitor skipped: all 4 rollouts had the same outcome
+            assert r["monitor"] == "every monitor" and "AUPRC needs both" in r["note"]
+
+
+def test_rows_from_before_tasr_get_it_on_a_resume(smoke_bench):
+    import csv
+
+    config, root, rows = smoke_bench
+    path = root / "results" / "acquisition.csv"
+    before = path.read_bytes()
+    with path.open(newline="") as f:
+        old = list(csv.DictReader(f))
+    fields = [k for k in old[0] if k not in ("tasr", "tasr_tolerance")]
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(old)
+    Bench(config, root).run()
+    assert path.read_bytes() == before  # the same rows, TASR recomputed to the same values

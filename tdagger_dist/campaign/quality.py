@@ -1,0 +1,164 @@
+"""The bench's supervision-quality phases: failure detection per (variant, seed), TASR per cell (DESIGN §6).
+
+**Detection.** For each (variant, seed), the base policy pi_0 of the preparation runs ``rollouts`` ID and
+``rollouts`` OOD detection rollouts to the horizon (``tdagger rollouts``; held-out seeds from 2,000,000, stochastic
+``samples`` per query for STAC), kept as ``prep/<task>-s<seed>/rollouts``; every monitor is fitted on the policy at
+the preparation's ID-demo states and scored on those rollouts (``evaluation.detect``). The setting's tables go to
+``prep/<task>-s<seed>/detection/`` (``detection.csv`` last: it marks the setting done) and are gathered into
+``results/detection.csv``, ``results/scores.csv`` and ``results/auprc_vs_window.csv``. The rollouts run in the
+bench's driver process, not on the collectors.
+
+**TASR.** Per variant, ``references`` successful OOD oracle demonstrations on seeds held out from every other use
+(from 3,000,000) are kept as ``prep/<task>-tasr.npz`` (states, phase ids, phase names). A cell's TASR is
+:func:`~tdagger_dist.evaluation.tasr.cell_tasr` of its round-0 retained expert steps (every budgeted record with
+stored rows: a correction's expert suffix, or an Offline-BC demonstration whole) against them.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, detect, policy_reference
+from tdagger_dist.evaluation.tasr import TasrReference, cell_tasr, reference
+from tdagger_dist.policy import load_runner
+from tdagger_dist.rollouts.recorded import record_rollouts
+from tdagger_dist.sim import get_task
+from tdagger_dist.sim.demos import collect_oracle_demos
+from tdagger_dist.sim.oracle import ORACLES
+from tdagger_dist.storage import EpisodeStore
+from tdagger_dist.storage.rollout_set import RolloutSet, write_rollout_set
+from tdagger_dist.storage.run_dir import RunDir
+
+#: First seed of the TASR reference demonstrations (held out from evaluation, calibration, demos and detection).
+TASR_SEED_BASE = 3_000_000
+CURVE_FIELDS = ("task", "seed", "monitor", "window", "auprc")
+TABLES = {"detection.csv": DETECTION_FIELDS, "scores.csv": SCORE_FIELDS, "auprc_vs_window.csv": CURVE_FIELDS}
+
+
+class QualityConfig(BaseModel):
+    """What the bench measures beyond success: detection (per variant and seed) and TASR (per cell)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    detection: bool = True
+    rollouts: int = Field(default=30, ge=1)  # per condition
+    samples: int = Field(default=4, ge=0)  # stochastic chunks per query (STAC needs >= 2)
+    monitors: list[str] | None = None  # None: every registered monitor
+    params: dict[str, dict[str, Any]] = Field(default_factory=dict)  # monitor name -> constructor arguments
+    tasr: bool = True
+    references: int = Field(default=10, ge=2)  # OOD oracle demonstrations per variant
+
+
+def detection_done(prep: RunDir) -> bool:
+    """The setting's detection tables are written."""
+    return (prep.root / "detection" / "detection.csv").is_file()
+
+
+def detect_setting(
+    prep: RunDir, task: str, seed: int, config: QualityConfig, *, on_rollout: Callable[..., None] | None = None
+) -> dict[str, Any]:
+    """Rollouts (once) and every monitor's tables for one (variant, seed); returns a summary for progress lines.
+
+    ``on_rollout(rollout)`` sees each detection rollout as it finishes.
+    """
+    spec = get_task(task)
+    with EpisodeStore.open(prep.store, mode="r") as store:
+        dims = store.dims
+        runner, meta = load_runner(
+            prep.checkpoint(0), spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"]
+        )
+        set_path = prep.root / "rollouts"
+        if not (set_path / "zarr.json").is_file():
+            rollouts = record_rollouts(runner, task, config.rollouts, samples=config.samples, on_rollout=on_rollout)
+            write_rollout_set(
+                set_path, rollouts, task=task, family=spec.family, checkpoint=str(prep.checkpoint(0)),
+                policy_version=int(meta["version"]), execute=runner.config.execute, samples=config.samples,
+            )  # fmt: skip
+        ref = policy_reference(runner, store)
+    result = detect(RolloutSet(set_path), ref, monitors=config.monitors, params=config.params)
+    out = prep.root / "detection"
+    out.mkdir(parents=True, exist_ok=True)
+    curves = [{"monitor": m, "window": w, "auprc": a} for m, c in result.curves.items() for w, a in c]
+    skipped = [
+        {"monitor": m, "kind": "skipped", "window": result.window, "note": why} for m, why in result.skipped.items()
+    ]
+    tables = (("scores.csv", result.scores), ("auprc_vs_window.csv", curves), ("detection.csv", result.rows + skipped))
+    for name, rows in tables:
+        _write_csv(out / name, TABLES[name], [{"task": task, "seed": seed, **r} for r in rows])  # detection last
+    best = max((r for r in result.rows if r["kind"] == "monitor"), key=lambda r: r["auprc"], default=None)
+    return {"window": result.window, "best": best, "skipped": result.skipped}
+
+
+def gather_detection(root: Path, preps: list[RunDir]) -> None:
+    """``results/{detection,scores,auprc_vs_window}.csv``: every finished setting's tables, in ``preps`` order."""
+    results = root / "results"
+    for name, fields in TABLES.items():
+        rows: list[dict[str, Any]] = []
+        done = [p for p in preps if detection_done(p)]
+        for prep in done:
+            path = prep.root / "detection" / name
+            if path.is_file():
+                with path.open(newline="") as f:
+                    rows += list(csv.DictReader(f))
+        if done:
+            _write_csv(results / name, fields, rows)
+
+
+def tasr_references(root: Path, task: str, n: int) -> list[TasrReference]:
+    """The variant's TASR references (collected once into ``prep/<task>-tasr.npz``)."""
+    spec = get_task(task)
+    path = root / "prep" / f"{task}-tasr.npz"
+    phases = tuple(ORACLES[spec.family].phases)
+    if not path.is_file():
+        demos = list(collect_oracle_demos(task, "ood", n, campaign_id="tasr", seed=TASR_SEED_BASE, source="offline_bc"))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".partial.npz")
+        arrays = {f"states_{i}": d.env_state for i, d in enumerate(demos)}
+        arrays |= {f"phase_{i}": d.phase for i, d in enumerate(demos)}
+        np.savez(tmp, n=len(demos), phases=np.asarray(phases), **arrays)
+        os.replace(tmp, path)
+    with np.load(path) as data:
+        count = int(data["n"])
+        return [reference(data[f"states_{i}"], data[f"phase_{i}"], phases, spec.affected_phases) for i in range(count)]
+
+
+def retained_suffixes(run_dir: RunDir, round: int = 0) -> list[np.ndarray]:
+    """The states (n_i, s) of every retained expert step of ``round``, one array per budgeted record."""
+    with EpisodeStore.open(run_dir.store, mode="r") as store:
+        data = store.load_data(["expert", "env_state"])
+        out = []
+        for r in store.records():
+            if r.get("round") != round or not r.get("budgeted") or r["n_steps"] == 0:
+                continue
+            lo, hi = int(r["start"]), int(r["end"])
+            states = data["env_state"][lo:hi][data["expert"][lo:hi]]
+            if len(states):
+                out.append(states)
+    return out
+
+
+def tasr_of_cell(run_dir: RunDir, references: list[TasrReference]) -> tuple[float, float]:
+    """(TASR, state tolerance) of a finished cell's round-0 supervision."""
+    suffixes = retained_suffixes(run_dir)
+    if not suffixes:
+        return float("nan"), float("nan")
+    value, tolerance, _ = cell_tasr(suffixes, references)
+    return value, tolerance
+
+
+def _write_csv(path: Path, fields: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
+    """Write ``rows`` to ``path`` whole (a temporary file renamed into place)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, list(fields), extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
