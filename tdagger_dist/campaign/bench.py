@@ -296,6 +296,8 @@ class Bench:
             self.results_path.parent.mkdir(parents=True, exist_ok=True)
             (self.results_path.parent / "table.json").write_text(json.dumps({"budget": budget, "tasks": tasks}))
             self._run_cells(self.table_cells(budget))
+            for task, seed in dict.fromkeys((c.task, c.seed) for c in [*self.sweep_cells(), *self.table_cells(budget)]):
+                self._detect(task, seed)  # settings whose cells had all finished before detection existed
             self._gather_detection()
             self.publish()
         finally:

@@ -106,6 +106,8 @@ def write_bench_report(root: str | os.PathLike[str]) -> Path:
     lines += _timing_section(rows, points, out)
     lines += _fta_section(rows, points)
     lines += _takeover_section(rows, out)
+    lines += _detection_section(out)
+    lines += _tasr_section(rows)
     lines += _targets_section(rows, points, rules, spec)
     path = out / "results.md"
     path.write_text("\n".join(lines) + "\n")
@@ -252,6 +254,118 @@ def _takeover_section(rows: list[dict[str, Any]], out: Path) -> list[str]:
     fig.savefig(out / "takeover_steps.png", dpi=110)
     plt.close(fig)
     return [*lines, "", "![takeover steps](takeover_steps.png)"]
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _detection_section(out: Path) -> list[str]:
+    """AUPRC per monitor and task (mean over seeds, with the reference rows), and AUPRC against the window W."""
+    det = _read_csv(out / "detection.csv")
+    if not det:
+        return []
+    tasks = list(dict.fromkeys(r["task"] for r in det))
+    names = list(dict.fromkeys(r["monitor"] for r in det if r["kind"] in ("monitor", "reference")))
+    lines = ["", "## Failure detection (pi_0 of each setting; AUPRC, mean over seeds [min, max])", ""]
+    lines += ["Failure is the positive class; each rollout's score is its maximum over the first W queries (W before "
+              "the earliest ID success); `length_only`, `is_ood` and `random` are the reference rows.", ""]  # fmt: skip
+    lines += ["| monitor | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+    for name in names:
+        cells = []
+        for t in tasks:
+            v = [float(r["auprc"]) for r in det if r["task"] == t and r["monitor"] == name and r["auprc"] != ""]
+            cells.append(f"{np.mean(v):.2f} [{min(v):.2f}, {max(v):.2f}]" if v else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    chance = [f"{t}: {np.mean([float(r['chance']) for r in det if r['task'] == t and r['chance'] != '']):.2f}"
+              for t in tasks if any(r["task"] == t and r["chance"] != "" for r in det)]  # fmt: skip
+    if chance:
+        lines += ["", "Chance (share of failed rollouts): " + ", ".join(chance) + "."]
+    lines += ["", *_detection_claims(det, tasks)]
+    windows = sorted({(r["task"], r["seed"], r["window"]) for r in det})
+    lines.append("Windows W (task, seed, W): " + ", ".join(f"{t} s{s} {w}" for t, s, w in windows) + ".")
+    skipped = sorted({(r["task"], r["seed"], r["monitor"], r["note"]) for r in det if r["kind"] == "skipped"})
+    lines += [f"- skipped on {t} s{s}: {m} ({n})" for t, s, m, n in skipped]
+    curves = _read_csv(out / "auprc_vs_window.csv")
+    if curves:
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+        for ax, t in zip(axes[0], tasks, strict=True):
+            for name in dict.fromkeys(r["monitor"] for r in curves if r["task"] == t):
+                by_w: dict[int, list[float]] = defaultdict(list)
+                for r in curves:
+                    if r["task"] == t and r["monitor"] == name:
+                        by_w[int(r["window"])].append(float(r["auprc"]))
+                ws = sorted(by_w)
+                ax.plot(ws, [np.mean(by_w[w]) for w in ws], label=name)
+            for _, _seed, w in (x for x in windows if x[0] == t):
+                ax.axvline(int(w), color="grey", lw=0.6, ls=":")
+            ax.set_title(t, fontsize=9)
+            ax.set_xlabel("window W (queries)")
+            ax.set_ylim(-0.02, 1.02)
+            ax.legend(fontsize=6)
+        axes[0][0].set_ylabel("AUPRC (mean over seeds)")
+        fig.tight_layout()
+        fig.savefig(out / "auprc_vs_window.png", dpi=110)
+        plt.close(fig)
+        lines += ["", "![AUPRC against W](auprc_vs_window.png)"]
+    return lines
+
+
+def _detection_claims(det: list[dict[str, str]], tasks: list[str]) -> list[str]:
+    """The paper's detection claim per task: Bridge-PCA AUPRC >= 0.9, best or tied, above the reference rows."""
+    out = []
+    for t in tasks:
+        mean = {}
+        for r in det:
+            if r["task"] == t and r["auprc"] != "":
+                mean.setdefault(r["monitor"], []).append(float(r["auprc"]))
+        mean = {k: float(np.mean(v)) for k, v in mean.items()}
+        if "bridge_pca" not in mean:
+            continue
+        monitors = {k: v for k, v in mean.items() if k not in ("length_only", "is_ood", "random")}
+        best = max(monitors.values())
+        bp = mean["bridge_pca"]
+        refs = ", ".join(f"{k} {mean[k]:.2f}" for k in ("length_only", "is_ood") if k in mean)
+        top = max(monitors, key=lambda k: monitors[k])
+        rank = "best or tied" if bp >= best - 1e-9 else f"below the best ({top} {best:.2f})"
+        out.append(
+            f"- {t}: Bridge-PCA AUPRC {bp:.2f} ({'>=' if bp >= 0.9 else '<'} 0.9), {rank}; reference rows {refs}."
+        )
+    return out
+
+
+def _tasr_section(rows: list[dict[str, Any]]) -> list[str]:
+    """TASR per rule (mean over cells) and its Spearman rank correlation with OOD success per (task, budget)."""
+    from scipy.stats import spearmanr
+
+    have = [r for r in rows if str(r.get("tasr", "")) not in ("", "nan")]
+    if not have:
+        return []
+    lines = ["", "## TASR (share of retained expert actions in the shift's target interval)", ""]
+    lines += ["| rule | cells | mean TASR | min | max |", "|---|---|---|---|---|"]
+    for rule in dict.fromkeys(r["rule"] for r in have):
+        v = [float(r["tasr"]) for r in have if r["rule"] == rule]
+        lines.append(f"| {rule} | {len(v)} | {np.mean(v):.3f} | {min(v):.3f} | {max(v):.3f} |")
+    lines += ["", "Spearman(TASR, OOD success) over the rules of each setting (task, seed, budget):", ""]
+    lines += ["| task | seed | B | cells | rho | p |", "|---|---|---|---|---|---|"]
+    positive = total = 0
+    for key in sorted({(r["task"], r["seed"], r["budget"]) for r in have}):
+        pts = [r for r in have if (r["task"], r["seed"], r["budget"]) == key]
+        if len(pts) < 3:
+            continue
+        res = spearmanr([float(r["tasr"]) for r in pts], [r["success_ood"] for r in pts])
+        rho, p = float(res.statistic), float(res.pvalue)
+        total += 1
+        positive += bool(rho > 0)
+        lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(pts)} | {rho:.2f} | {p:.2f} |")
+    if total:
+        lines += ["", f"TASR positively rank-correlated with success in {positive} of {total} settings."]
+    return lines
 
 
 def _targets_section(rows: list[dict[str, Any]], points: dict, rules: list[str], spec: dict | None) -> list[str]:

@@ -38,18 +38,8 @@ from tdagger_dist.storage.rollout_set import RolloutSet
 #: Detection-table columns (``results/detection.csv``); ``kind`` is ``monitor``, ``reference`` or ``skipped`` (then
 #: ``note`` says why and the numbers are empty).
 DETECTION_FIELDS = (
-    "task",
-    "seed",
-    "monitor",
-    "kind",
-    "window",
-    "auprc",
-    "auroc",
-    "chance",
-    "n_id",
-    "n_ood",
-    "failures",
-)
+    "task", "seed", "monitor", "kind", "window", "auprc", "auroc", "chance", "n_id", "n_ood", "failures", "note",
+)  # fmt: skip
 #: Per-rollout score columns (``results/scores.csv``).
 SCORE_FIELDS = ("task", "seed", "rollout", "condition", "success", "length", "monitor", "score")
 

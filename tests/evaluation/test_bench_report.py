@@ -116,3 +116,37 @@ def test_a_single_seed_shows_no_spread(tmp_path):
     _write(tmp_path, [_row("T", "timely", 100, "table", 6)], '{"budget": 100, "tasks": ["T"]}')
     text = write_bench_report(tmp_path).read_text()
     assert "60 [" in text and " sd " not in text.split("## Table I")[1]
+
+
+def test_detection_and_tasr_sections_from_hand_made_tables(tmp_path):
+    from tdagger_dist.campaign.quality import CURVE_FIELDS
+    from tdagger_dist.evaluation.detect import DETECTION_FIELDS
+
+    # three rules on one setting: TASR order equals success order -> Spearman rho = 1
+    rows = [_row("T", r, 100, "table", k) for r, k in (("offline_bc", 2), ("hg_dagger", 5), ("timely", 8))]
+    for row, tasr in zip(rows, (0.1, 0.3, 0.6), strict=True):
+        row["tasr"], row["tasr_tolerance"] = tasr, 1.0
+    _write(tmp_path, rows, '{"budget": 100, "tasks": ["T"]}')
+    det = [
+        {"task": "T", "seed": s, "monitor": m, "kind": k, "window": 6, "auprc": a, "auroc": 0.5, "chance": 0.4}
+        for s in (0, 1)
+        for m, k, a in (("bridge_pca", "monitor", 0.9 + 0.02 * s), ("acc", "monitor", 0.5), ("length_only",
+                        "reference", 0.45), ("is_ood", "reference", 0.8))
+    ]  # fmt: skip
+    det.append({"task": "T", "seed": 1, "monitor": "stac", "kind": "skipped", "window": 6, "note": "no samples"})
+    for name, fields, table in (
+        ("detection.csv", DETECTION_FIELDS, det),
+        ("auprc_vs_window.csv", CURVE_FIELDS, [{"task": "T", "seed": 0, "monitor": "acc", "window": w,
+                                                 "auprc": 0.5} for w in (1, 2, 3)]),
+    ):  # fmt: skip
+        with (tmp_path / "results" / name).open("w", newline="") as f:
+            w = csv.DictWriter(f, fields, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(table)
+    text = write_bench_report(tmp_path).read_text()
+    assert "| bridge_pca | 0.91 [0.90, 0.92] |" in text and "| length_only | 0.45 [0.45, 0.45] |" in text
+    assert "- T: Bridge-PCA AUPRC 0.91 (>= 0.9), best or tied; reference rows length_only 0.45, is_ood 0.80." in text
+    assert "- skipped on T s1: stac (no samples)" in text
+    assert (tmp_path / "results" / "auprc_vs_window.png").stat().st_size > 1000
+    assert "| timely | 1 | 0.600 |" in text
+    assert "| T | 0 | 100 | 3 | 1.00 |" in text and "positively rank-correlated with success in 1 of 1" in text
