@@ -25,7 +25,9 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, detect, policy_reference
+from tdagger_dist.core import BridgePCA
+from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, alarm_summary, detect, policy_reference
+from tdagger_dist.evaluation.detection import detection_metrics, stored_query_record, window_scores
 from tdagger_dist.evaluation.tasr import TasrReference, cell_tasr, reference
 from tdagger_dist.policy import load_runner
 from tdagger_dist.rollouts.recorded import record_rollouts
@@ -34,7 +36,7 @@ from tdagger_dist.sim.demos import collect_oracle_demos
 from tdagger_dist.sim.oracle import ORACLES
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.rollout_set import RolloutSet, write_rollout_set
-from tdagger_dist.storage.run_dir import RunDir
+from tdagger_dist.storage.run_dir import Phase, RunDir
 
 #: First seed of the TASR reference demonstrations (held out from evaluation, calibration, demos and detection).
 TASR_SEED_BASE = 3_000_000
@@ -82,7 +84,12 @@ def detect_setting(
                 policy_version=int(meta["version"]), execute=runner.config.execute, samples=config.samples,
             )  # fmt: skip
         ref = policy_reference(runner, store)
-    result = detect(RolloutSet(set_path), ref, monitors=config.monitors, params=config.params)
+    rollout_set = RolloutSet(set_path)
+    result = detect(rollout_set, ref, monitors=config.monitors, params=config.params)
+    if result.rows and prep.gate(0).is_file():
+        row, scores = gate_row(prep, rollout_set, result.window)
+        result.rows.append(row)
+        result.scores += scores
     out = prep.root / "detection"
     out.mkdir(parents=True, exist_ok=True)
     curves = [{"monitor": m, "window": w, "auprc": a} for m, c in result.curves.items() for w, a in c]
@@ -94,6 +101,39 @@ def detect_setting(
         _write_csv(out / name, TABLES[name], [{"task": task, "seed": seed, **r} for r in rows])  # detection last
     best = max((r for r in result.rows if r["kind"] == "monitor"), key=lambda r: r["auprc"], default=None)
     return {"window": result.window, "best": best, "skipped": result.skipped}
+
+
+def gate_row(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The campaign's own gate on the rollout set: AUPRC at ``window`` and the out-of-sample ID false-alarm rate.
+
+    The gate is round 0's Bridge-PCA with its gamma_B, calibrated on seeds held out from the detection rollouts.
+    Returns its detection row and its per-rollout score rows.
+    """
+    state = dict(np.load(prep.gate(0)))
+    gate = BridgePCA.from_state_dict(
+        {"rank": int(state["rank"]), "mean": state["mean"], "components": state["components"],
+         "threshold": float(state["threshold"])}
+    )  # fmt: skip
+    stored = rollout_set.rollouts()
+    records = [stored_query_record(r, rollout_set.execute) for r in stored]
+    per_query = [gate.score_batch(r.bridge) for r in records]
+    failed = np.asarray([not r.success for r in records])
+    scores = window_scores(per_query, window)
+    metrics = detection_metrics(failed, scores, [r.condition for r in records])
+    onsets = {r.key: r.shift_step for r in stored if r.condition == "ood" and r.shift_step >= 0}
+    steps = {r.key: r.success_step for r in stored if r.condition == "id"}
+    alpha = (prep.done(Phase.GATE, 0) or {}).get("alpha", "")
+    score_rows = [
+        {"rollout": r.key, "condition": r.condition, "success": r.success, "length": r.length,
+         "monitor": "gate_bridge_pca", "score": float(v)}
+        for r, v in zip(records, scores, strict=True)
+    ]  # fmt: skip
+    return {
+        "monitor": "gate_bridge_pca", "kind": "gate", "window": window, "auprc": metrics.auprc,
+        "auroc": metrics.auroc, "chance": metrics.chance, "n_id": metrics.n_id, "n_ood": metrics.n_ood,
+        "failures": metrics.failures, **alarm_summary(records, per_query, float(state["threshold"]), onsets, steps),
+        "note": f"round 0's gate at gamma_B (alpha {alpha})",
+    }, score_rows  # fmt: skip
 
 
 def gather_detection(root: Path, preps: list[RunDir]) -> None:

@@ -269,7 +269,7 @@ def _detection_section(out: Path) -> list[str]:
     if not det:
         return []
     tasks = list(dict.fromkeys(r["task"] for r in det))
-    names = list(dict.fromkeys(r["monitor"] for r in det if r["kind"] in ("monitor", "reference")))
+    names = list(dict.fromkeys(r["monitor"] for r in det if r["kind"] in ("monitor", "gate", "reference")))
     lines = ["", "## Failure detection (pi_0 of each setting; AUPRC, mean over seeds [min, max])", ""]
     lines += ["Failure is the positive class; each rollout's score is its maximum over the first W queries (W before "
               "the earliest ID success); `length_only`, `is_ood` and `random` are the reference rows.", ""]  # fmt: skip
@@ -284,7 +284,7 @@ def _detection_section(out: Path) -> list[str]:
               for t in tasks if any(r["task"] == t and r["chance"] != "" for r in det)]  # fmt: skip
     if chance:
         lines += ["", "Chance (share of failed rollouts): " + ", ".join(chance) + "."]
-    lines += ["", *_detection_claims(det, tasks)]
+    lines += ["", *_detection_claims(det, tasks), *_alarm_section(det, tasks)]
     windows = sorted({(r["task"], r["seed"], r["window"]) for r in det})
     lines.append("Windows W (task, seed, W): " + ", ".join(f"{t} s{s} {w}" for t, s, w in windows) + ".")
     skipped = sorted({(r["task"], r["seed"], r["monitor"], r["note"]) for r in det if r["kind"] == "skipped"})
@@ -313,6 +313,36 @@ def _detection_section(out: Path) -> list[str]:
         fig.savefig(out / "auprc_vs_window.png", dpi=110)
         plt.close(fig)
         lines += ["", "![AUPRC against W](auprc_vs_window.png)"]
+    return lines
+
+
+def _alarm_section(det: list[dict[str, str]], tasks: list[str]) -> list[str]:
+    """False alarms on successful ID rollouts at each threshold, and delays after a stage-triggered shift."""
+    rows = [r for r in det if r["kind"] in ("monitor", "gate") and r.get("threshold", "") != ""]
+    if not rows:
+        return []
+
+    def mean(key: str, sel: list[dict[str, str]]) -> str:
+        v = [float(r[key]) for r in sel if r.get(key, "") != ""]
+        return f"{np.mean(v):.2f}" if v else "-"
+
+    lines = ["", "### Alarms at the calibrated threshold (mean over seeds)", ""]
+    lines += [
+        "`gate_bridge_pca` is the campaign's gate at γ_B, calibrated on seeds held out from these rollouts: its ID "
+        "false-alarm rate is out of sample (compare α). The monitors' thresholds are calibrated on these ID "
+        "rollouts (in sample). Delay: env steps from a stage-triggered shift to the first alarm.",
+        "",
+    ]
+    lines += ["| task | monitor | ID false alarms | shifted rollouts | detected | mean delay | alarms before shift |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for t in tasks:
+        for name in dict.fromkeys(r["monitor"] for r in rows if r["task"] == t):
+            sel = [r for r in rows if r["task"] == t and r["monitor"] == name]
+            onset = sum(int(r["onset_rollouts"] or 0) for r in sel)
+            found = sum(int(r["detected_after_onset"] or 0) for r in sel)
+            shift = (f"{onset} | {found} | {mean('mean_delay', sel)} | {mean('false_alarms_before_onset', sel)}"
+                     if onset else "- | - | - | -")  # fmt: skip
+            lines.append(f"| {t} | {name} | {mean('id_false_alarms', sel)} | {shift} |")
     return lines
 
 
@@ -358,7 +388,11 @@ def _tasr_section(rows: list[dict[str, Any]]) -> list[str]:
         pts = [r for r in have if (r["task"], r["seed"], r["budget"]) == key]
         if len(pts) < 3:
             continue
-        res = spearmanr([float(r["tasr"]) for r in pts], [r["success_ood"] for r in pts])
+        x, y = [float(r["tasr"]) for r in pts], [r["success_ood"] for r in pts]
+        if len(set(x)) < 2 or len(set(y)) < 2:  # a constant side: no rank correlation is defined
+            lines.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(pts)} | – (constant) | – |")
+            continue
+        res = spearmanr(x, y)
         rho, p = float(res.statistic), float(res.pvalue)
         total += 1
         positive += bool(rho > 0)

@@ -24,6 +24,7 @@ import numpy as np
 
 from tdagger_dist.evaluation.detection import (
     default_window,
+    detection_delay,
     detection_metrics,
     reference_scores,
     stored_query_record,
@@ -35,10 +36,15 @@ from tdagger_dist.policy.taps import BridgeTap
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.rollout_set import RolloutSet
 
-#: Detection-table columns (``results/detection.csv``); ``kind`` is ``monitor``, ``reference`` or ``skipped`` (then
-#: ``note`` says why and the numbers are empty).
+#: Detection-table columns (``results/detection.csv``); ``kind`` is ``monitor``, ``reference``, ``gate`` (the
+#: campaign's own Bridge-PCA gate at its gamma_B) or ``skipped`` (then ``note`` says why and the numbers are empty).
+#: ``threshold`` is the calibrated one; ``id_false_alarms`` the share of successful ID rollouts with a query before
+#: their success above it; the onset columns cover OOD rollouts whose stage-triggered shift happened (delay in env
+#: steps from the shift to the first query at or after it above the threshold, over the rollouts detected).
 DETECTION_FIELDS = (
-    "task", "seed", "monitor", "kind", "window", "auprc", "auroc", "chance", "n_id", "n_ood", "failures", "note",
+    "task", "seed", "monitor", "kind", "window", "auprc", "auroc", "chance", "n_id", "n_ood", "failures",
+    "threshold", "id_false_alarms", "onset_rollouts", "detected_after_onset", "mean_delay",
+    "false_alarms_before_onset", "note",
 )  # fmt: skip
 #: Per-rollout score columns (``results/scores.csv``).
 SCORE_FIELDS = ("task", "seed", "rollout", "condition", "success", "length", "monitor", "score")
@@ -108,9 +114,13 @@ def detect(
         per_query = [monitor.score(r) for r in records]
         out.per_query[name] = {r.key: s for r, s in zip(records, per_query, strict=True)}
         own = [out.per_query[name][r.key] for r in calibration]
-        out.thresholds[name] = monitor.calibrate(calibration, alpha=alpha, scores=own)
+        out.thresholds[name] = threshold = monitor.calibrate(calibration, alpha=alpha, scores=own)
         scores = window_scores(per_query, out.window)
-        out.rows.append(_row(name, "monitor", out.window, detection_metrics(failed, scores, conditions)))
+        row = _row(name, "monitor", out.window, detection_metrics(failed, scores, conditions))
+        onsets = {r.key: r.shift_step for r in rollout_set.rollouts("ood") if r.shift_step >= 0}
+        steps = {r.key: r.success_step for r in rollout_set.rollouts("id")}
+        row |= alarm_summary(records, per_query, threshold, onsets, steps)
+        out.rows.append(row)
         out.scores += _score_rows(records, name, scores)
         out.curves[name] = [
             (w, detection_metrics(failed, window_scores(per_query, w), conditions).auprc) for w in range(1, q_min + 1)
@@ -120,6 +130,39 @@ def detect(
         out.rows.append(_row(name, "reference", out.window, detection_metrics(failed, scores, conditions)))
         out.scores += _score_rows(records, name, scores)
     return out
+
+
+def alarm_summary(
+    records: Sequence[QueryRecord],
+    per_query: Sequence[np.ndarray],
+    threshold: float,
+    onsets: Mapping[str, int],
+    success_steps: Mapping[str, int],
+) -> dict[str, Any]:
+    """False alarms on successful ID rollouts and detection delays after a known shift onset, at ``threshold``.
+
+    ``onsets`` maps OOD rollout keys to their shift step; ``success_steps`` ID rollout keys to their first success.
+    """
+    alarms = [
+        bool(np.any(s[r.query_steps < success_steps[r.key]] > threshold))
+        for r, s in zip(records, per_query, strict=True)
+        if r.condition == "id" and r.success and r.key in success_steps
+    ]
+    delays, before = [], []
+    for r, s in zip(records, per_query, strict=True):
+        if r.key in onsets:
+            delay, fa = detection_delay(s, r.query_steps, onsets[r.key], threshold)
+            before.append(fa)
+            if delay is not None:
+                delays.append(delay)
+    return {
+        "threshold": float(threshold),
+        "id_false_alarms": float(np.mean(alarms)) if alarms else "",
+        "onset_rollouts": len(before),
+        "detected_after_onset": len(delays),
+        "mean_delay": float(np.mean(delays)) if delays else "",
+        "false_alarms_before_onset": float(np.mean(before)) if before else "",
+    }
 
 
 def _missing(monitor: Monitor, record: QueryRecord) -> str:

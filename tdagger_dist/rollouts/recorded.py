@@ -47,6 +47,7 @@ class RecordedRollout:
     loss: np.ndarray  # (Q,) the policy's flow-matching loss on its own chunk
     tokens: np.ndarray  # (Q, n_tokens, d_model) the trunk's output tokens
     phase: tuple[str, ...]  # (Q,) the shadow oracle's phase at each query
+    shift_step: int = -1  # step at which a stage-triggered shift happened (-1: none, or a static variant)
 
     @property
     def stop_length(self) -> int:
@@ -107,6 +108,7 @@ def record_rollout(
         loss=np.asarray(rec["loss"], dtype=np.float64),
         tokens=np.asarray(rec["tokens"], dtype=np.float32),
         phase=tuple(rec["phase"]),
+        shift_step=int(getattr(env.raw, "shift_step", -1)),
     )
 
 

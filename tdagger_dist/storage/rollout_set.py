@@ -7,8 +7,9 @@ complete; a killed writer leaves only the ``.partial`` directory, which the next
     <path>/
       zarr.json                 root attributes: format, schema_version, task, family, checkpoint, policy_version,
                                 execute, samples, phase_names
-      meta/rollouts.jsonl       one line per rollout: key, seed, condition, success, success_step, length, and
-                                its query rows [q_start, q_end)
+      meta/rollouts.jsonl       one line per rollout: key, seed, condition, success, success_step, length,
+                                shift_step (a stage-triggered shift's step, -1: none) and its query rows
+                                [q_start, q_end)
       queries/query_steps (Q,) int64      } every rollout's queries concatenated in line order
               obs         (Q, obs_dim)    }
               bridge      (Q, d)          }
@@ -54,6 +55,7 @@ class StoredRollout:
     length: int
     arrays: dict[str, np.ndarray]
     phase: tuple[str, ...]
+    shift_step: int = -1
 
     @property
     def n_queries(self) -> int:
@@ -115,6 +117,7 @@ class RolloutSet:
                     length=int(r["length"]),
                     arrays=arrays,
                     phase=tuple(names[int(i)] for i in data["phase"][lo:hi]),
+                    shift_step=int(r.get("shift_step", -1)),
                 )
             )
         return out
@@ -159,7 +162,8 @@ def write_rollout_set(
             columns[name].append(value)
         records.append(
             {"key": key, "seed": int(r.seed), "condition": r.condition, "success": bool(r.success),
-             "success_step": int(r.success_step), "length": int(r.length), "q_start": q, "q_end": q + n}
+             "success_step": int(r.success_step), "length": int(r.length),
+             "shift_step": int(getattr(r, "shift_step", -1)), "q_start": q, "q_end": q + n}
         )  # fmt: skip
         q += n
     if len({rec["key"] for rec in records}) != len(records):

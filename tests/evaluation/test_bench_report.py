@@ -134,6 +134,9 @@ def test_detection_and_tasr_sections_from_hand_made_tables(tmp_path):
                         "reference", 0.45), ("is_ood", "reference", 0.8))
     ]  # fmt: skip
     det.append({"task": "T", "seed": 1, "monitor": "stac", "kind": "skipped", "window": 6, "note": "no samples"})
+    det.append({"task": "T", "seed": 0, "monitor": "gate_bridge_pca", "kind": "gate", "window": 6, "auprc": 0.7,
+                "auroc": 0.6, "chance": 0.4, "threshold": 3.0, "id_false_alarms": 0.1, "onset_rollouts": 5,
+                "detected_after_onset": 4, "mean_delay": 6.0, "false_alarms_before_onset": 0.2})  # fmt: skip
     for name, fields, table in (
         ("detection.csv", DETECTION_FIELDS, det),
         ("auprc_vs_window.csv", CURVE_FIELDS, [{"task": "T", "seed": 0, "monitor": "acc", "window": w,
@@ -147,6 +150,7 @@ def test_detection_and_tasr_sections_from_hand_made_tables(tmp_path):
     assert "| bridge_pca | 0.91 [0.90, 0.92] |" in text and "| length_only | 0.45 [0.45, 0.45] |" in text
     assert "- T: Bridge-PCA AUPRC 0.91 (>= 0.9), best or tied; reference rows length_only 0.45, is_ood 0.80." in text
     assert "- skipped on T s1: stac (no samples)" in text
+    assert "| T | gate_bridge_pca | 0.10 | 5 | 4 | 6.00 | 0.20 |" in text and "| gate_bridge_pca | 0.70 [" in text
     assert (tmp_path / "results" / "auprc_vs_window.png").stat().st_size > 1000
     assert "| timely | 1 | 0.600 |" in text
     assert "| T | 0 | 100 | 3 | 1.00 |" in text and "positively rank-correlated with success in 1 of 1" in text

@@ -74,3 +74,23 @@ def test_detect_refuses_a_set_without_a_successful_id_rollout(tmp_path):
     s = write_rollout_set(tmp_path / "set", rollouts, **kw)
     with pytest.raises(ValueError, match="no successful ID rollout"):
         detect(s, _reference())
+
+
+def test_alarm_summary_counts_false_alarms_before_success_and_delays_after_the_shift():
+    from tdagger_dist.evaluation.detect import alarm_summary
+    from tdagger_dist.evaluation.monitors import QueryRecord
+
+    def rec(key, condition, success):
+        steps = np.arange(4) * EXECUTE  # queries at steps 0, 2, 4, 6
+        z = np.zeros((4, 2))
+        return QueryRecord(key=key, condition=condition, success=success, length=8, execute=EXECUTE,
+                           query_steps=steps, obs=z, bridge=z, chunk=np.zeros((4, 1, 1)))  # fmt: skip
+
+    records = [rec("a", "id", True), rec("b", "id", True), rec("c", "ood", False), rec("d", "ood", False)]
+    scores = [np.array([0, 0, 5, 5.0]), np.array([0, 5, 0, 0.0]), np.array([5, 0, 0, 5.0]), np.zeros(4)]
+    # a succeeds at step 4: its alarm at step 4 comes at the success, not before; b alarms at step 2 < its success 6
+    out = alarm_summary(records, scores, 1.0, {"c": 3, "d": 1}, {"a": 4, "b": 6})
+    assert out["id_false_alarms"] == 0.5
+    # c: shift at step 3, first alarm at or after it at step 6 (delay 3), one alarm before it; d never alarms
+    assert (out["onset_rollouts"], out["detected_after_onset"], out["mean_delay"]) == (2, 1, 3.0)
+    assert out["false_alarms_before_onset"] == 0.5 and out["threshold"] == 1.0

@@ -126,7 +126,9 @@ def test_detection_runs_once_per_setting_and_every_cell_has_its_tasr(smoke_bench
     for task in {r["task"] for r in detection if r["kind"] != "skipped"}:  # rollouts holding both outcomes
         mine = [r for r in detection if r["task"] == task]
         assert {r["monitor"] for r in mine} == {"bridge_pca", "diff_dagger", "stac", "acc", "length_only", "is_ood",
-                                                "random"}  # fmt: skip
+                                                "random", "gate_bridge_pca"}  # fmt: skip
+        gate = next(r for r in mine if r["kind"] == "gate")  # the campaign's own gate at its gamma_B
+        assert float(gate["threshold"]) > 0 and "gamma_B" in gate["note"]
         assert all(0 <= float(r["auprc"]) <= 1 for r in mine)
         assert len([r for r in scores if r["task"] == task]) == 4 * len(mine)  # every rollout, every row
     for row in read_rows(root / "results" / "acquisition.csv"):
