@@ -289,6 +289,7 @@ def _detection_section(out: Path) -> list[str]:
     lines.append("Windows W (task, seed, W): " + ", ".join(f"{t} s{s} {w}" for t, s, w in windows) + ".")
     skipped = sorted({(r["task"], r["seed"], r["monitor"], r["note"]) for r in det if r["kind"] == "skipped"})
     lines += [f"- skipped on {t} s{s}: {m} ({n})" for t, s, m, n in skipped]
+    lines += _pr_curves(out, tasks)
     curves = _read_csv(out / "auprc_vs_window.csv")
     if curves:
         import matplotlib.pyplot as plt
@@ -314,6 +315,35 @@ def _detection_section(out: Path) -> list[str]:
         plt.close(fig)
         lines += ["", "![AUPRC against W](auprc_vs_window.png)"]
     return lines
+
+
+def _pr_curves(out: Path, tasks: list[str]) -> list[str]:
+    """``pr_curves.png``: precision-recall of every score per task (rollouts of all seeds pooled)."""
+    from sklearn.metrics import precision_recall_curve
+
+    scores = _read_csv(out / "scores.csv")
+    if not scores:
+        return []
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, t in zip(axes[0], tasks, strict=True):
+        for name in dict.fromkeys(r["monitor"] for r in scores if r["task"] == t):
+            sel = [r for r in scores if r["task"] == t and r["monitor"] == name]
+            failed = np.asarray([r["success"] != "True" for r in sel])
+            if failed.all() or not failed.any():
+                continue
+            precision, recall, _ = precision_recall_curve(failed, [float(r["score"]) for r in sel])
+            ax.step(recall, precision, where="post", label=name, lw=1)
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel("recall (failures)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("precision")
+    fig.tight_layout()
+    fig.savefig(out / "pr_curves.png", dpi=110)
+    plt.close(fig)
+    return ["", "![precision-recall per monitor](pr_curves.png)"]
 
 
 def _alarm_section(det: list[dict[str, str]], tasks: list[str]) -> list[str]:

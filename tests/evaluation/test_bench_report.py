@@ -120,7 +120,7 @@ def test_a_single_seed_shows_no_spread(tmp_path):
 
 def test_detection_and_tasr_sections_from_hand_made_tables(tmp_path):
     from tdagger_dist.campaign.quality import CURVE_FIELDS
-    from tdagger_dist.evaluation.detect import DETECTION_FIELDS
+    from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS
 
     # three rules on one setting: TASR order equals success order -> Spearman rho = 1
     rows = [_row("T", r, 100, "table", k) for r, k in (("offline_bc", 2), ("hg_dagger", 5), ("timely", 8))]
@@ -141,6 +141,8 @@ def test_detection_and_tasr_sections_from_hand_made_tables(tmp_path):
         ("detection.csv", DETECTION_FIELDS, det),
         ("auprc_vs_window.csv", CURVE_FIELDS, [{"task": "T", "seed": 0, "monitor": "acc", "window": w,
                                                  "auprc": 0.5} for w in (1, 2, 3)]),
+        ("scores.csv", SCORE_FIELDS, [{"task": "T", "seed": 0, "rollout": f"r{i}", "success": i % 2 == 0,
+                                       "monitor": "acc", "score": i} for i in range(6)]),
     ):  # fmt: skip
         with (tmp_path / "results" / name).open("w", newline="") as f:
             w = csv.DictWriter(f, fields, extrasaction="ignore")
@@ -152,5 +154,6 @@ def test_detection_and_tasr_sections_from_hand_made_tables(tmp_path):
     assert "- skipped on T s1: stac (no samples)" in text
     assert "| T | gate_bridge_pca | 0.10 | 5 | 4 | 6.00 | 0.20 |" in text and "| gate_bridge_pca | 0.70 [" in text
     assert (tmp_path / "results" / "auprc_vs_window.png").stat().st_size > 1000
+    assert (tmp_path / "results" / "pr_curves.png").stat().st_size > 1000
     assert "| timely | 1 | 0.600 |" in text
     assert "| T | 0 | 100 | 3 | 1.00 |" in text and "positively rank-correlated with success in 1 of 1" in text
