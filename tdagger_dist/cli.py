@@ -128,6 +128,8 @@ def cmd_demos(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes={args.episodes} must be >= 1")
     out = Path(args.out)
+    if out.exists() and not (out / "zarr.json").is_file():
+        raise ValueError(f"--out={str(out)!r} exists and is not an episode store: choose a new path or a store")
     if (out / "zarr.json").exists():
         store = EpisodeStore.open(out, mode="a")
         try:
@@ -171,6 +173,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from tdagger_dist.storage import EpisodeStore
 
     spec = get_task(args.task)
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ValueError(f"--out={args.out!r} is a file; a checkpoint is a directory")
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=args.seed)
     with EpisodeStore.open(args.store, mode="r") as store:
         store.check_task(spec.name, spec.family)
@@ -419,6 +423,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     # refuses to merge two runtime envs that set the same variable).
     in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
     runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
+    Campaign(config, run_dir).preflight()  # run dir, saved config, store: refused before Ray starts
     backend = make_backend(kind, address=args.address, runtime_env=runtime_env)
     console.print(
         f"campaign {config.name!r} on {config.task}, {config.rounds} rounds, backend {kind}, run dir {run_dir}"
@@ -450,6 +455,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     kind = config.campaign.get("resources", {}).get("backend", "ray")
     in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
     runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
+    Bench(config, run_dir).preflight()  # run dir and saved bench: refused before Ray starts
     backend = make_backend(kind, address=args.address, runtime_env=runtime_env)
     bench = Bench(config, run_dir, backend=backend, progress=_QuietProgress(console))
     sweep = bench.sweep_cells()
@@ -521,7 +527,12 @@ _FORWARDED_ENV = ("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "HF_HUB_OFFLINE", "WANDB_MODE
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every sub-command."""
-    parser = argparse.ArgumentParser(prog="tdagger", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="tdagger",
+        description="Robot-gated DAgger with timing-aware expert takeover (TimelyDAgger) on ManiSkill3 tasks: collect "
+        "demonstrations, train policies, run multi-round campaigns on Ray or in-process, compare acquisition rules "
+        "(bench), score failure monitors and check run directories.",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     parser.add_argument(
         "--variants",
@@ -624,6 +635,12 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a path the user gave: missing, a file for a directory, not writable
+        if args.verbose:
+            raise
+        where = f" ({err.filename})" if err.filename and str(err.filename) not in str(err) else ""
+        print(f"error: {err.strerror or err}{where}" if err.strerror else f"error: {err}{where}", file=sys.stderr)
         return 2
     except RuntimeError as err:  # a campaign that cannot go on (e.g. no successful calibration rollout)
         print(f"error: {err}", file=sys.stderr)

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from tdagger_dist.cli import main
 from tdagger_dist.storage import EpisodeStore
 
@@ -133,3 +135,55 @@ def test_campaign_config_errors_exit_2_before_anything_runs(capsys, tmp_path):
     assert main(["campaign", "--set", "acquisition.rule=oracle", "--run-dir", str(run)]) == 2
     assert "acquisition.rule='oracle' is not registered" in capsys.readouterr().err
     assert not run.exists()  # nothing written
+
+
+def _write(path, data: bytes):
+    path.write_bytes(data)
+    return str(path)
+
+
+def test_user_mistakes_are_one_message_and_exit_2_before_anything_is_written(capsys, tmp_path, monkeypatch):
+    """Each case of the reliability issue's "found" list that used to end in a traceback or start Ray first."""
+    monkeypatch.chdir(tmp_path)
+    afile = _write(tmp_path / "afile", b"x")
+    cases = [
+        (["campaign", "--config", _write(tmp_path / "bad.yaml", b"rounds: [1\n")],
+         "config '" + str(tmp_path / "bad.yaml") + "' is not valid YAML at line 2, column 1"),
+        (["campaign", "--config", _write(tmp_path / "tab.yaml", b"rounds:\n\t- 1\n")],
+         "(YAML indents with spaces, not tabs)"),
+        (["campaign", "--config", _write(tmp_path / "latin.yaml", b"name: caf\xe9\n")],
+         "is not UTF-8 text (byte 9): save it as UTF-8"),
+        (["campaign", "--set", "rounds=[1"], "--set 'rounds=[1' is not valid YAML at line 1, column 3"),
+        (["campaign", "--set", "gate.rank=999"], "gate.rank=999 must be < policy.d_model=128"),
+        (["campaign", "--set", "rounds=x", "--set", "bogus=1"], "rounds: Input should be a valid integer"),
+        (["campaign", "--run-dir", afile], "is a file, not a directory"),
+        (["bench", "--run-dir", afile], "is a file, not a directory"),
+        (["demos", "--task", "PickCube-Goal", "--episodes", "1", "--out", afile], "exists and is not an episode store"),
+        (["train", "--store", str(tmp_path / "none"), "--task", "PickCube-Goal", "--out", afile],
+         "--out='" + afile + "' is a file; a checkpoint is a directory"),
+        (["rollout", "--ckpt", str(tmp_path / "none"), "--task", "PickCube-Goal", "--episodes", "1"],
+         "no checkpoint in"),
+    ]  # fmt: skip
+    for argv, message in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err, (argv, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.yaml", "latin.yaml", "tab.yaml"]
+
+
+def test_a_ray_address_that_does_not_answer_is_refused_at_once(capsys, tmp_path, monkeypatch):
+    import time
+
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")  # nothing listens on port 1
+    start = time.monotonic()
+    assert main(["campaign", "--run-dir", str(tmp_path / "run")]) == 2
+    assert time.monotonic() - start < 60
+    assert "$RAY_ADDRESS='127.0.0.1:1' does not answer" in capsys.readouterr().err
+    assert main(["campaign", "--address", "nohostport", "--run-dir", str(tmp_path / "run")]) == 2
+    assert "--address='nohostport' must look like host:port" in capsys.readouterr().err
+
+
+def test_help_says_what_the_tool_does(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert capsys.readouterr().out.split("\n\n")[1].startswith("Robot-gated DAgger with timing-aware expert takeover")

@@ -20,6 +20,7 @@ to another (the policy message: under Ray it travels through the object store on
 from __future__ import annotations
 
 import abc
+import socket
 from dataclasses import dataclass
 from typing import Any
 
@@ -204,3 +205,29 @@ def make_backend(kind: str, *, address: str | None = None, runtime_env: dict[str
 
         return RayBackend(address=address, runtime_env=runtime_env)
     raise ValueError(f"backend={kind!r} must be one of ['local', 'ray']")
+
+
+#: Seconds to wait for a Ray cluster's address to accept a connection before giving up.
+CONNECT_TIMEOUT_S = 5.0
+
+
+def check_address(address: str, source: str = "address", timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise ``ValueError`` when ``host:port`` (or ``ray://host:port``) does not accept a TCP connection in time.
+
+    ``auto`` is left to ``ray.init`` (it finds a local cluster or raises). Ray itself retries an unanswered address
+    for a long time, printing warnings; this check turns that into one message.
+    """
+    if address == "auto":
+        return
+    hostport = address.split("://", 1)[-1]
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ValueError(f"{source}={address!r} must look like host:port, ray://host:port or auto")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except OSError as err:
+        raise ValueError(
+            f"{source}={address!r} does not answer ({err.strerror or err}, waited up to {timeout:.0f} s): start the "
+            "cluster (`ray start --head`), fix the address, or unset RAY_ADDRESS for an embedded local instance"
+        ) from None

@@ -18,7 +18,7 @@ from typing import Any
 
 import ray
 
-from tdagger_dist.actors.backend import ActorLost, Backend, Handle
+from tdagger_dist.actors.backend import ActorLost, Backend, Handle, check_address
 from tdagger_dist.actors.factory import (
     collector_actor,
     learner_actor,
@@ -39,9 +39,14 @@ class RayBackend(Backend):
     def __init__(self, *, address: str | None = None, runtime_env: dict[str, Any] | None = None) -> None:
         self._owns_ray = False
         if not ray.is_initialized():
+            source = "--address" if address else "$RAY_ADDRESS"
             address = address or os.environ.get("RAY_ADDRESS") or None
             if address:
-                context = ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
+                check_address(address, source)
+                try:
+                    context = ray.init(address=address, runtime_env=runtime_env, log_to_driver=False)
+                except ConnectionError as err:
+                    raise ValueError(f"{source}={address!r}: no Ray cluster to connect to ({err})") from None
             else:
                 context = ray.init(
                     runtime_env=runtime_env, include_dashboard=True, dashboard_host="127.0.0.1", log_to_driver=False

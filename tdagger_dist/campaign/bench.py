@@ -46,7 +46,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tdagger_dist.actors.backend import Backend, make_backend
-from tdagger_dist.campaign.config import CampaignConfig, read_config_tree
+from tdagger_dist.campaign.config import CampaignConfig, describe_errors, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.quality import (
     QualityConfig,
@@ -57,6 +57,7 @@ from tdagger_dist.campaign.quality import (
     tasr_references,
 )
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
+from tdagger_dist.core.yaml_file import load_yaml
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import Phase, RunDir
@@ -165,7 +166,7 @@ def load_bench_config(path: str | Path | None, overrides: list[str] | tuple[str,
     try:
         config = BenchConfig.model_validate(tree)
     except ValidationError as err:
-        raise ValueError(f"invalid bench config ({path or 'defaults'}): {err}") from None
+        raise ValueError(f"invalid bench config ({path or 'defaults'}):\n  {describe_errors(err)}") from None
     register_variants(config.variants)
     for task in [*config.sweep_tasks, *config.table_tasks]:
         get_task(task)  # unknown names raise with the choices
@@ -193,7 +194,9 @@ def cell_config(config: BenchConfig, cell: Cell) -> CampaignConfig:
     try:
         return CampaignConfig.model_validate(tree)
     except ValidationError as err:
-        raise ValueError(f"bench rule {cell.rule!r} on {cell.task}: invalid campaign config: {err}") from None
+        raise ValueError(
+            f"bench rule {cell.rule!r} on {cell.task}: invalid campaign config:\n  {describe_errors(err)}"
+        ) from None
 
 
 def _prep_config(config: BenchConfig, task: str, seed: int) -> CampaignConfig:
@@ -328,7 +331,14 @@ class Bench:
             self.backend.stop([log])
         return report
 
-    def save_config(self) -> Path:
+    def preflight(self) -> None:
+        """Check the run dir (a writable directory no other bench holds) and its saved bench before a backend starts."""
+        run_dir = RunDir(self.root)
+        run_dir.make()
+        with run_dir.lock():
+            self.save_config(check_only=True)
+
+    def save_config(self, *, check_only: bool = False) -> Path:
         """Write ``bench.yaml``; a run dir holding a bench whose cells differ is refused (its cells would mix).
 
         The grid may grow or shrink (tasks, seeds, budgets, timing steps, rules added or dropped), but what a cell
@@ -338,7 +348,9 @@ class Bench:
         path = self.root / "bench.yaml"
         mine = self.config.model_dump(mode="json")
         if path.exists():
-            saved = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+            saved = load_yaml(path, what="saved bench config") or {}
+            if not isinstance(saved, dict):
+                raise ValueError(f"saved bench config {str(path)!r} is not a YAML mapping: use a new --run-dir")
             changed = [k for k in CELL_FIELDS if _content(k, saved.get(k)) != _content(k, mine[k])]
             old_rules = saved.get("rules") or {}
             changed += [f"rules.{r}" for r in mine["rules"] if r in old_rules and old_rules[r] != mine["rules"][r]]
@@ -347,6 +359,8 @@ class Bench:
                     f"{path} holds a bench whose cells differ in {', '.join(changed)}: use a new --run-dir "
                     "(only the grid's lists may change on a resume)"
                 )
+        if check_only:
+            return path
         self.root.mkdir(parents=True, exist_ok=True)
         path.write_text(yaml.safe_dump(mine, sort_keys=False))
         return path

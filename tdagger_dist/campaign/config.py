@@ -35,6 +35,7 @@ from tdagger_dist.core.fta import (
     DEFAULT_REVERSAL_COSINE_THRESHOLD,
     DEFAULT_TOLERANCE_QUANTILE,
 )
+from tdagger_dist.core.yaml_file import load_yaml, parse_yaml
 from tdagger_dist.policy.config import PolicyConfig, policy_names
 from tdagger_dist.rollouts.acquisition import acquisition_names, get_acquisition, resolve_milestone
 from tdagger_dist.sim import TASKS, VariantSpec, get_task, task_names
@@ -302,6 +303,11 @@ class CampaignConfig(_Frozen):
 
     @model_validator(mode="after")
     def _check(self) -> CampaignConfig:
+        if self.gate.rank >= self.policy.d_model:
+            raise ValueError(
+                f"gate.rank={self.gate.rank} must be < policy.d_model={self.policy.d_model} (the bridge feature's "
+                "dimension: a subspace of full rank leaves no residual to score)"
+            )
         if self.finetune.ratio[1] == 0:
             raise ValueError(f"finetune.ratio={self.finetune.ratio} must give corrections a share (second entry > 0)")
         rule = get_acquisition(self.acquisition.rule)
@@ -334,7 +340,7 @@ def _set_dotted(tree: dict[str, Any], assignment: str) -> None:
         if not isinstance(child, dict):
             raise ValueError(f"--set {assignment!r}: {part!r} is a value, not a section")
         node = child
-    node[parts[-1]] = yaml.safe_load(raw) if raw.strip() else ""
+    node[parts[-1]] = parse_yaml(raw, where=f"--set {assignment!r}") if raw.strip() else ""
 
 
 def read_config_tree(
@@ -352,9 +358,7 @@ def read_config_tree(
     tree: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
-        if not p.is_file():
-            raise ValueError(f"{kind}={str(p)!r} does not exist")
-        loaded = yaml.safe_load(p.read_text(encoding="utf-8"))
+        loaded = load_yaml(p, what=kind)
         if loaded is not None and not isinstance(loaded, dict):
             raise ValueError(f"{kind}={str(p)!r} must be a YAML mapping, got {type(loaded).__name__}")
         tree = loaded or {}
@@ -363,6 +367,17 @@ def read_config_tree(
     base = Path(path).parent if path is not None else Path.cwd()
     variants = resolve_variant_entries(tree.get("variants") or [], base)
     return {**tree, "variants": variants + resolve_variant_entries(list(variant_files), Path.cwd())}
+
+
+def describe_errors(err: ValidationError) -> str:
+    """Pydantic's errors as one line each: ``key.sub: what is wrong (got value)``."""
+    out = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "config"
+        msg = str(e["msg"]).removeprefix("Value error, ")
+        got = "" if e["type"] == "value_error" or not e["loc"] else f" (got {e['input']!r})"
+        out.append(f"{loc}: {msg}{got}")
+    return "\n  ".join(out)
 
 
 def load_config(
@@ -379,7 +394,7 @@ def load_config(
     try:
         return CampaignConfig.model_validate(tree)
     except ValidationError as err:
-        raise ValueError(f"invalid campaign config ({path or 'defaults'}): {err}") from None
+        raise ValueError(f"invalid campaign config ({path or 'defaults'}):\n  {describe_errors(err)}") from None
 
 
 def resolve_variant_entries(entries: Any, base: Path) -> list[Any]:
@@ -403,8 +418,10 @@ def config_to_yaml(config: CampaignConfig) -> str:
     return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)
 
 
-def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str]) -> Path:
+def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str], *, check_only: bool = False) -> Path:
     """Write the resolved tree to ``run_dir/config.yaml``; a different tree already there is an error.
+
+    ``check_only`` raises as a write would but writes nothing.
 
     Resuming a campaign with another config would mix two experiments in one store, so the saved tree must match;
     the exceptions: ``rounds`` may grow (extend a finished campaign with more rounds), never shrink, and
@@ -413,7 +430,11 @@ def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str]) -> Path
     out = RunDir(run_dir).config
     text = config_to_yaml(config)
     if out.is_file():
-        saved = CampaignConfig.model_validate(yaml.safe_load(out.read_text(encoding="utf-8")))
+        tree = load_yaml(out, what="saved config")
+        try:
+            saved = CampaignConfig.model_validate(tree)
+        except ValidationError as err:
+            raise ValueError(f"saved config {str(out)!r} is not a campaign config:\n  {describe_errors(err)}") from None
         saved = saved.model_copy(update={"resources": config.resources, "wandb": config.wandb})
         if config.rounds > saved.rounds and saved.model_copy(update={"rounds": config.rounds}) == config:
             saved = config  # more rounds of the same campaign: the saved tree is rewritten below
@@ -423,8 +444,10 @@ def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str]) -> Path
                 f"run dir {str(out.parent)!r} holds a campaign with another config ({'; '.join(diff)}): "
                 "resume with the same config (rounds may only grow) or use a new --run-dir"
             )
-        elif yaml.safe_load(out.read_text(encoding="utf-8")) == yaml.safe_load(text):
+        elif tree == yaml.safe_load(text):
             return out
+    if check_only:
+        return out
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp")
     tmp.write_text(text, encoding="utf-8")

@@ -104,6 +104,18 @@ class Campaign:
 
         return self._with_actors(body)
 
+    def preflight(self) -> None:
+        """Check what can be checked before a backend starts; raises, and writes nothing but the lock file.
+
+        The run dir must be a writable directory no other campaign holds, its saved config this campaign's and its
+        store intact and of this task.
+        """
+        self.run_dir.make()
+        with self.run_dir.lock():
+            save_config(self.config, self.run_dir.root, check_only=True)
+            register_variants(self.config.variants)
+            self._check_store()
+
     def _with_actors(self, body: Callable[[], None]) -> list[dict[str, Any]]:
         with self.run_dir.lock():  # a second campaign on this run dir stops here, before it touches anything
             return self._locked(body)

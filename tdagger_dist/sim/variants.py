@@ -32,8 +32,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from tdagger_dist.core.yaml_file import load_yaml
 
 Range = tuple[float, float]
 Box = tuple[tuple[float, float], tuple[float, float]]  # ((x_lo, y_lo), (x_hi, y_hi)) in metres, world frame
@@ -291,7 +292,7 @@ def load_variants(paths: str | Path | Iterable[str | Path]) -> list[VariantSpec]
         path = Path(p)
         if not path.is_file():
             raise ValueError(f"variant file {str(path)!r} does not exist")
-        out.extend(parse_variants(yaml.safe_load(path.read_text()), source=str(path)))
+        out.extend(parse_variants(load_yaml(path, what="variants file"), source=str(path)))
     return out
 
 

@@ -93,6 +93,17 @@ class RunDir:
     def __repr__(self) -> str:
         return f"RunDir({str(self.root)!r})"
 
+    def make(self) -> None:
+        """Create the run directory; raise ``ValueError`` naming it when it is a file or cannot be written."""
+        if self.root.exists() and not self.root.is_dir():
+            raise ValueError(f"run dir {str(self.root)!r} is a file, not a directory: choose another --run-dir")
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ValueError(f"cannot create run dir {str(self.root)!r}: {err.strerror}") from None
+        if not os.access(self.root, os.W_OK | os.X_OK):
+            raise ValueError(f"run dir {str(self.root)!r} is not writable: choose another --run-dir")
+
     # -- the one runner --------------------------------------------------------------------------------
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
@@ -100,7 +111,7 @@ class RunDir:
 
         An ``flock``, so the OS releases it when the holder dies (a killed driver leaves nothing to clean up).
         """
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.make()
         fd = os.open(self.root / self.LOCK, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
