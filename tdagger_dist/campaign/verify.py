@@ -1,6 +1,7 @@
 """``tdagger verify``: a run directory's invariants, checked from what is on disk (run it after a crash).
 
-A bench run dir is checked run dir by run dir: every preparation and cell under it.
+A bench run dir is checked run dir by run dir: every preparation and cell under it. A bare episode store is
+checked alone: it opens and every data chunk decodes.
 
 Nothing here writes: the store is opened read-only (a torn tail is reported, not repaired). Each check adds a
 :class:`Finding`; a violation is a broken invariant, a note is something a user should know (a torn tail the next
@@ -75,7 +76,7 @@ class Verification:
 
 
 def run_dirs(root: str | os.PathLike[str]) -> list[Path]:
-    """``root`` itself, or for a bench run dir (``bench.yaml``) every preparation and cell run dir under it."""
+    """``root`` itself (a run dir or a store), or for a bench run dir (``bench.yaml``) every run dir under it."""
     path = Path(root)
     if not (path / "bench.yaml").is_file():
         return [path]
@@ -92,6 +93,10 @@ def verify_run_dir(root: str | os.PathLike[str]) -> Verification:
     run_dir = RunDir(root)
     if not run_dir.root.is_dir():
         raise ValueError(f"run dir {str(run_dir.root)!r} is not a directory")
+    if (run_dir.root / "zarr.json").is_file():  # an episode store on its own
+        out = Verification(str(run_dir.root))
+        _open_store(out, run_dir.root)
+        return out
     if not run_dir.config.is_file() and not run_dir.phases_path.is_file():
         raise ValueError(f"{run_dir.root} is not a campaign run directory (no {RunDir.CONFIG}, no {RunDir.PHASES})")
     out = Verification(str(run_dir.root))
@@ -118,26 +123,41 @@ def verify_run_dir(root: str | os.PathLike[str]) -> Verification:
     return out
 
 
-def _check_store(out: Verification, run_dir: RunDir, config: Any, phases: list[dict[str, Any]]) -> list[dict]:
+def _open_store(out: Verification, path: Path) -> tuple[EpisodeStore, dict[str, Any]] | None:
+    """The store opened read-only with every data chunk decoded, or None with the violation recorded."""
     try:
-        store = EpisodeStore.open(run_dir.store, mode="r")
+        store = EpisodeStore.open(path, mode="r")
     except StoreCorruptError as err:
         out.add("store", False, str(err))
-        return []
+        return None
     except (ValueError, OSError) as err:
-        out.add("store", False, f"{run_dir.store}: {err}")
+        out.add("store", False, f"{path}: {err}")
+        return None
+    try:
+        data = store.load_data()  # every chunk of every array decodes
+    except StoreCorruptError as err:
+        store.close()
+        out.add("store", False, str(err))
+        return None
+    out.add("store", True, f"{store.n_records} records, {store.n_episodes} episodes, {store.n_steps} steps")
+    if store.repaired:
+        out.note("store", f"torn tail (repaired by the next write, nothing indexed is lost): {store.repaired}")
+    return store, data
+
+
+def _check_store(out: Verification, run_dir: RunDir, config: Any, phases: list[dict[str, Any]]) -> list[dict]:
+    opened = _open_store(out, run_dir.store)
+    if opened is None:
         return []
+    store, data = opened
     with store:
-        out.add("store", True, f"{store.n_records} records, {store.n_episodes} episodes, {store.n_steps} steps")
-        if store.repaired:
-            out.note("store", f"torn tail (repaired by the next write, nothing indexed is lost): {store.repaired}")
         if config is not None and store.task is not None:
             out.add("store task", store.task == config.task, f"store of {store.task!r}, config task {config.task!r}")
         records = store.records()
         counts = Counter(r["key"] for r in records)
         twice = sorted(k for k, n in counts.items() if n > 1)
         out.add("episode ids", not twice, "every id once" if not twice else f"recorded more than once: {twice[:5]}")
-        expert = store.load_data(["expert"])["expert"]
+        expert = data["expert"]
         for rec in phases:
             if rec["phase"] != Phase.COLLECT or "ledger" not in rec:
                 continue

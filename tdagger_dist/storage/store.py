@@ -291,8 +291,15 @@ class EpisodeStore:
         root = Path(path)
         if not (root / "zarr.json").is_file():
             raise ValueError(f"path={str(root)!r} is not an episode store (no zarr.json)")
-        group = zarr.open_group(store=LocalStore(root, read_only=True), mode="r")
+        try:
+            group = zarr.open_group(store=LocalStore(root, read_only=True), mode="r")
+        except (ValueError, KeyError, TypeError) as err:  # zarr.json that is not JSON or not a group's metadata
+            raise StoreCorruptError(f"store {root}: zarr.json cannot be read ({type(err).__name__}: {err})") from None
         _check_schema(root, dict(group.attrs))  # before taking the lock: never touch a foreign directory
+        if not (root / _RECORDS_FILE).is_file():
+            raise StoreCorruptError(
+                f"store {root} has no {_RECORDS_FILE}: its episodes cannot be identified; restore it from a copy"
+            )
         lock_fd = _take_lock(root) if mode == "a" else None
         store: EpisodeStore | None = None
         try:
@@ -441,7 +448,7 @@ class EpisodeStore:
             ledgers.setdefault(rnd, BudgetLedger(budget, policy))
         budgeted_stored = [i for i in self._stored if self._records[i]["budgeted"]]
         if budgeted_stored:
-            expert = np.asarray(self._data["expert"][: self.n_steps])
+            expert = self._read("expert", slice(0, self.n_steps))
             for i in budgeted_stored:
                 rec = self._records[i]
                 kept = int(np.count_nonzero(expert[rec["start"] : rec["end"]]))
@@ -716,7 +723,7 @@ class EpisodeStore:
             raise IndexError(f"episode index {i!r} out of range for {self.n_episodes} stored episodes")
         rec = self._records[self._stored[int(i)]]
         sl = slice(rec["start"], rec["end"])
-        arrays = {key: np.asarray(self._data[key][sl]) for key in DATA_KEYS}
+        arrays = {key: self._read(key, sl) for key in DATA_KEYS}
         return _episode_from(rec, arrays)
 
     def episodes(
@@ -744,7 +751,17 @@ class EpisodeStore:
         unknown = [k for k in keys if k not in DATA_KEYS]
         if unknown:
             raise ValueError(f"keys={list(keys)!r}: {unknown} not in {list(DATA_KEYS)}")
-        return {key: np.asarray(self._data[key][: self.n_steps]) for key in keys}
+        return {key: self._read(key, slice(0, self.n_steps)) for key in keys}
+
+    def _read(self, key: str, rows: slice) -> NDArray[Any]:
+        """Rows of ``data/<key>``; a chunk that does not decode raises :class:`StoreCorruptError` naming it."""
+        try:
+            return np.asarray(self._data[key][rows])
+        except Exception as err:  # zarr's codecs raise their own types (e.g. a zstd error) for a damaged chunk
+            raise StoreCorruptError(
+                f"store {self._root}: data/{key} rows {rows.start}..{rows.stop} cannot be read "
+                f"({type(err).__name__}: {err}); restore the store from a copy"
+            ) from None
 
     # ---------------------------------------------------------------- checks
     def _require_writable(self) -> None:

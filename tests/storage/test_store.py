@@ -694,3 +694,30 @@ def test_a_store_without_a_task_accepts_any_and_bad_names_are_refused(tmp_path):
         store.check_task("Anything", "any_family")
     with pytest.raises(ValueError, match="task='' must be a non-empty string or None"):
         _create(tmp_path, name="bad", task="")
+
+
+@pytest.mark.parametrize("damage", ["no_records", "bad_zarr_json", "bad_chunk"])
+def test_damage_outside_the_index_is_refused_naming_the_file(tmp_path, damage):
+    from tdagger_dist.campaign.verify import verify_run_dir
+
+    with _create(tmp_path) as store:
+        store.commit(make_episode(0, source="id_demo", takeover_step=0))
+    root = tmp_path / "store"
+    if damage == "no_records":
+        (root / "meta" / "records.jsonl").unlink()
+        want = "has no meta/records.jsonl"
+    elif damage == "bad_zarr_json":
+        (root / "zarr.json").write_text("{bad")
+        want = "zarr.json cannot be read (JSONDecodeError"
+    else:
+        chunk = next(p for p in (root / "data" / "obs").rglob("*") if p.is_file() and p.name != "zarr.json")
+        chunk.write_bytes(b"garbage")
+        want = "data/obs rows 0..12 cannot be read"
+    before = _snapshot(root)
+    for mode in ("r", "a"):
+        with pytest.raises(StoreCorruptError, match=re.escape(want)):
+            with EpisodeStore.open(root, mode=mode) as s:
+                s.load_data()
+    assert _snapshot(root) == before  # refused, nothing changed
+    result = verify_run_dir(root)  # `tdagger verify STORE` names it too
+    assert not result.ok and want in result.violations[0].detail
