@@ -715,9 +715,8 @@ def test_damage_outside_the_index_is_refused_naming_the_file(tmp_path, damage):
         want = "data/obs rows 0..12 cannot be read"
     before = _snapshot(root)
     for mode in ("r", "a"):
-        with pytest.raises(StoreCorruptError, match=re.escape(want)):
-            with EpisodeStore.open(root, mode=mode) as s:
-                s.load_data()
+        with pytest.raises(StoreCorruptError, match=re.escape(want)), EpisodeStore.open(root, mode=mode) as s:
+            s.load_data()
     assert _snapshot(root) == before  # refused, nothing changed
     result = verify_run_dir(root)  # `tdagger verify STORE` names it too
     assert not result.ok and want in result.violations[0].detail
