@@ -308,12 +308,18 @@ class Campaign:
                 on_result=on_result,
                 on_full=lambda: self.server.call("close_round", task, r),
             )
+        # A resumed round counts what ran before the restart too: every episode seq already used (each collector's
+        # episodes up to its last one on record; later ones without a takeover left no trace) and every takeover
+        # the store decided on.
+        before = sum(start_seq)
+        takeovers_before = sum(ledger0.get("n_by_status", {}).values())
         return {
             "ledger": self.writer.call("ledger", r),
             "filled": stats.filled,
             "max_episodes": cfg.max_episodes,
-            "episodes": stats.episodes,
-            "takeovers": stats.takeovers,
+            "episodes": stats.episodes + before,
+            "takeovers": stats.takeovers + takeovers_before,
+            "episodes_before_resume": before,
             "env_steps": stats.env_steps,
             "lost": stats.lost,
             "skipped": stats.skipped,

@@ -188,6 +188,11 @@ def test_campaign_killed_mid_collection_resumes_with_exact_budgets_and_never_imp
     check_campaign(run_dir, config, killed=True)
     report = (run_dir / "report.md").read_text()
     assert "150 / 150" in report
+    collect = RunDir(run_dir).done("collect", 1)  # killed mid-round: its summary counts both halves
+    with EpisodeStore.open(run_dir / "store") as store:
+        decided = sum(1 for x in store.records() if x["round"] == 1)
+    assert collect["episodes_before_resume"] >= 1 and collect["takeovers"] == decided
+    assert collect["episodes"] >= collect["takeovers"]
     assert load_config(run_dir / "config.yaml") == config
 
 
