@@ -59,6 +59,7 @@ class CollectedEpisode:
     feedback: TimingFeedback | None
     env_steps: int
     seconds: float = 0.0
+    nonfinite: str | None = None  # what was not finite ("policy", "observation", "expert"), see rollouts.gated
 
 
 class Collector:
@@ -195,7 +196,8 @@ class Collector:
         self._steps_per_s.set(ep.length / max(time.perf_counter() - start, 1e-9), {"actor_id": str(self.actor_id)})
         eid = EpisodeId(self.campaign_id, round, self.actor_id, self.incarnation, episode_seq)
         feedback = None
-        if ep.takeover_step is not None and self.use_fta and self.rule_spec.uses_fta:
+        # a takeover forced by a non-finite policy output (or an episode cut by one) teaches FTA nothing about timing
+        if ep.takeover_step is not None and ep.nonfinite is None and self.use_fta and self.rule_spec.uses_fta:
             feedback = ep.timing_feedback(self.feedback_rule())
             self.server.report(
                 self.spec.name, round=round, actor_id=self.actor_id, episode_id=eid.key, feedback=feedback
@@ -210,7 +212,7 @@ class Collector:
             threshold=gamma,
             threshold_version=version,
         )
-        return CollectedEpisode(episode, feedback, ep.length, time.perf_counter() - start)
+        return CollectedEpisode(episode, feedback, ep.length, time.perf_counter() - start, ep.nonfinite)
 
     # -- autonomous rollouts and demos (calibration, evaluation, D_ID) -------------------------------------
     def _fresh_env(self, condition: str) -> TaskEnv:

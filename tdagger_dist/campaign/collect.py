@@ -39,6 +39,7 @@ class CollectionStats:
     skipped: int = 0  # requests that found the round closed and ran nothing
     collector_seconds: float = 0.0  # the collectors' own time on the finished episodes
     next_seq: list[int] = field(default_factory=list)
+    nonfinite: dict[str, int] = field(default_factory=dict)  # episodes with a non-finite value, by what it was
     filled: bool = False  # False: the round ended at max_episodes, short of its budget
 
 
@@ -83,6 +84,9 @@ def collect_round(
             return
         stats.episodes += 1
         stats.env_steps += result.env_steps
+        reason = getattr(result, "nonfinite", None)
+        if reason is not None:
+            stats.nonfinite[reason] = stats.nonfinite.get(reason, 0) + 1
         stats.collector_seconds += result.seconds
         if result.episode.takeover_step is not None:
             stats.takeovers += 1

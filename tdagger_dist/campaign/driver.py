@@ -323,6 +323,7 @@ class Campaign:
             "env_steps": stats.env_steps,
             "lost": stats.lost,
             "skipped": stats.skipped,
+            "nonfinite": stats.nonfinite,
             "seconds": time.perf_counter() - start,
             "gamma_final": float(self.server.call("get", task)[0]),
             "resumed_from_retained": ledger0["retained"],

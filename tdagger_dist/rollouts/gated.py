@@ -5,6 +5,11 @@ policy's chunk and bridge feature and the task's progress, and decides whether t
 takeover a fresh oracle controls the rest of the episode, while the frozen policy also predicts actions at the
 expert's first Δ observations (never executed) for FTA's agreement signal. The acquisition rule
 (``rollouts.acquisition``) is the only thing the baselines change.
+
+Non-finite values fail safe (``GatedEpisode.nonfinite`` says which): a policy query whose bridge feature or chunk
+is not finite hands over to the expert at once (the rule is not asked; the score is NaN, FTA gets no feedback); an
+observation that is not finite, or an expert action that is not finite, ends the episode as failed there, and
+the row holding it is not recorded. So nothing non-finite reaches the store or the threshold.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ class GatedEpisode:
     initial_expert_motion: np.ndarray | None = None  # (3,) TCP displacement over the first expert block
     policy_actions: np.ndarray | None = None  # (k, A), k <= Δ
     expert_actions: np.ndarray | None = None  # (k, A)
+    nonfinite: str | None = None  # "policy", "observation" or "expert": what was not finite (None: nothing)
 
     @property
     def length(self) -> int:
@@ -120,8 +126,12 @@ def run_gated_episode(
     obs = env.reset(seed)
     rows: dict[str, list] = {k: [] for k in _ROW_DTYPES}
     success, takeover, prev_motion, score = False, None, None, float("nan")
-    while not success and env.steps < env.horizon:
+    nonfinite: str | None = None if _finite(obs) else "observation"
+    while nonfinite is None and not success and env.steps < env.horizon:
         chunk, z = policy.act_chunk(obs)
+        if not (_finite(z) and _finite(chunk)):  # fail safe: the expert takes over, the rule is not asked
+            takeover, score, nonfinite = env.steps, float("nan"), "policy"
+            break
         fire, score = rule(Query(env.steps, np.asarray(obs), np.asarray(z), np.asarray(chunk), env_progress(env)))
         if fire:
             takeover = env.steps
@@ -130,15 +140,26 @@ def run_gated_episode(
         for i, a in enumerate(np.asarray(chunk)[:execute]):
             _record(rows, env, obs, a, expert=False, score=score if i == 0 else np.nan, phase=-1)
             obs, success = env.step(a)
+            if not _finite(obs):
+                success, nonfinite = False, "observation"
+                break
             if success or env.steps >= env.horizon:
                 break
         prev_motion = env.tcp_position() - block_start_tcp
-    fta_inputs: dict[str, np.ndarray | None] = {}
+    fta_inputs: dict[str, Any] = {}
     if takeover is not None:
         success, fta_inputs = _expert_suffix(env, policy, obs, rows, execute, score)
         fta_inputs["previous_robot_motion"] = None if takeover == 0 else prev_motion
+        nonfinite = nonfinite or fta_inputs.pop("nonfinite")
+        fta_inputs.pop("nonfinite", None)
     arrays = {k: np.asarray(v, dtype=_ROW_DTYPES[k]) for k, v in rows.items()}
-    return GatedEpisode(seed=seed, **arrays, takeover_step=takeover, success=success, **fta_inputs)
+    return GatedEpisode(
+        seed=seed, **arrays, takeover_step=takeover, success=success, nonfinite=nonfinite, **fta_inputs
+    )
+
+
+def _finite(x: Any) -> bool:
+    return bool(np.all(np.isfinite(np.asarray(x, dtype=np.float64))))
 
 
 def _record(
@@ -164,8 +185,12 @@ def _expert_suffix(
     oracle = make_oracle(env.spec.family, env.raw)
     start_tcp, policy_preds, expert_acts, success = env.tcp_position(), [], [], False
     initial_motion = None
+    nonfinite: str | None = None
     while not success and env.steps < env.horizon:
         a = oracle.act()
+        if not _finite(a):  # the expert failed: the episode ends here, failed, without this row
+            success, nonfinite = False, "expert"
+            break
         first = len(expert_acts) == 0
         if len(expert_acts) < execute:
             policy_preds.append(np.asarray(policy.act_chunk(obs)[0])[0])  # the policy's next action at this obs
@@ -174,11 +199,15 @@ def _expert_suffix(
             rows, env, obs, a, expert=True, score=score if first else np.nan, phase=oracle.phases.index(oracle.phase)
         )
         obs, success = env.step(a)
+        if not _finite(obs):
+            success, nonfinite = False, "observation"
+            break
         if len(expert_acts) == execute and initial_motion is None:
             initial_motion = env.tcp_position() - start_tcp
     if expert_acts and initial_motion is None:  # the episode ended within the first block
         initial_motion = env.tcp_position() - start_tcp
     return success, {
+        "nonfinite": nonfinite,
         "initial_expert_motion": initial_motion,
         "policy_actions": np.asarray(policy_preds, dtype=np.float32).reshape(-1, env.act_dim),
         "expert_actions": np.asarray(expert_acts, dtype=np.float32).reshape(-1, env.act_dim),

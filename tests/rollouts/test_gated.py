@@ -189,3 +189,66 @@ def test_progress_is_empty_for_an_env_without_it():
 
     assert env_progress(NoProgress()) == frozenset()
     assert env_progress(Staged()) == frozenset({"grasp"})
+
+
+class NaNAfter(ConstantPolicy):
+    """ConstantPolicy whose bridge feature is NaN from its ``bad``-th call on."""
+
+    def __init__(self, bad):
+        super().__init__()
+        self.bad = bad
+
+    def act_chunk(self, obs, deterministic=True, rng_seed=None):
+        actions, z = super().act_chunk(obs)
+        return actions, (np.full_like(z, np.nan) if self.calls >= self.bad else z)
+
+
+def _all_finite(ep):
+    return all(np.isfinite(getattr(ep, k)).all() for k in ("obs", "action", "env_state"))
+
+
+def test_a_non_finite_bridge_feature_hands_over_to_the_expert_without_asking_the_rule(env):
+    asked = []
+
+    def rule(query):
+        asked.append(query.step)
+        return False, 1.0
+
+    ep = run_gated_episode(env, NaNAfter(bad=3), rule, seed=3, execute=5)
+    assert asked == [0, 5] and ep.takeover_step == 10 and ep.nonfinite == "policy"
+    assert np.isnan(ep.gate_score[10]) and ep.expert[10:].all() and _all_finite(ep)
+    to_episode(ep, episode_id=EpisodeId("t", 0, 0, 0, 0), task="StackCube-Green", condition="ood",
+               instruction="x", policy_version=0)  # fmt: skip  # the store would take it
+
+
+def test_a_non_finite_observation_or_expert_action_ends_the_episode_failed_unrecorded(env, monkeypatch):
+    real_step = env.step
+
+    def step_nan_at_4(a):
+        obs, success = real_step(a)
+        return (np.full_like(obs, np.nan) if env.steps == 4 else obs), success
+
+    monkeypatch.setattr(env, "step", step_nan_at_4)
+    ep = run_gated_episode(env, ConstantPolicy(), never_rule(), seed=3, execute=5)
+    assert ep.nonfinite == "observation" and not ep.success and ep.length == 4 and _all_finite(ep)
+    monkeypatch.undo()
+
+    import tdagger_dist.rollouts.gated as gated
+
+    real_oracle = gated.make_oracle
+
+    def broken_oracle(family, raw):
+        oracle = real_oracle(family, raw)
+        act, n = oracle.act, [0]
+
+        def act_nan():
+            n[0] += 1
+            a = act()
+            return np.full_like(a, np.nan) if n[0] > 3 else a
+
+        oracle.act = act_nan
+        return oracle
+
+    monkeypatch.setattr(gated, "make_oracle", broken_oracle)
+    ep = run_gated_episode(env, ConstantPolicy(), fixed_step_rule(5), seed=3, execute=5)
+    assert ep.nonfinite == "expert" and not ep.success and ep.length == 5 + 3 and _all_finite(ep)
