@@ -199,3 +199,17 @@ def test_a_round_ends_short_at_max_episodes_counted_over_the_whole_round():
     assert resumed.episodes == 2 and resumed.next_seq == [5]  # 3 used before the resume + 2 = 5 in the round
     with pytest.raises(ValueError, match="max_episodes=0"):
         collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=0)
+
+
+def test_episodes_with_a_non_finite_value_are_counted_by_what_it_was():
+    class Flaky(FakeCollector):
+        def run_episode(self, round, seq):
+            out = super().run_episode(round, seq)
+            out.nonfinite = {0: "policy", 2: "observation"}.get(seq)
+            return out
+
+    backend = LocalBackend()
+    collectors = [Handle(backend, Flaky({"closed": False}), "c0")]
+    writer = Handle(backend, FakeWriter(budget=1000), "writer")
+    stats = collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=4)
+    assert stats.nonfinite == {"policy": 1, "observation": 1} and stats.episodes == 4
