@@ -131,6 +131,28 @@ def _table_section(rows: list[dict[str, Any]], points: dict, rules: list[str], s
     return lines
 
 
+def _task_panels(path: Path, tasks: list[str], draw: Any, *, xlabel: str, ylabel: str, xlog: bool = False) -> None:
+    """One panel per task side by side, ``draw(ax, task)`` filling each; saved as ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
+    for ax, t in zip(axes[0], tasks, strict=True):
+        draw(ax, t)
+        if xlog:
+            ax.set_xscale("log", base=2)
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel(xlabel)
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel(ylabel)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _sweep_section(rows: list[dict[str, Any]], points: dict, rules: list[str], out: Path) -> list[str]:
     sweep = [r for r in rows if r["part"] == "sweep"]
     if not sweep:
@@ -142,13 +164,8 @@ def _sweep_section(rows: list[dict[str, Any]], points: dict, rules: list[str], o
         "| task | rule | " + " | ".join(f"B={b}" for b in budgets) + " | area |",
         "|---|---|" + "---|" * (len(budgets) + 1),
     ]
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-    for ax, t in zip(axes[0], tasks, strict=True):
+    def draw(ax: Any, t: str) -> None:
         for rule in rules:
             have = [b for b in budgets if (t, rule, b) in points]
             if not have:
@@ -160,15 +177,9 @@ def _sweep_section(rows: list[dict[str, Any]], points: dict, rules: list[str], o
             lines.append(f"| {t} | {rule} | " + " | ".join(cells) + f" | {100 * area:.1f} |")
             ax.errorbar(have, s, yerr=[[p[0] - p[1] for p in ps], [p[2] - p[0] for p in ps]], marker="o", capsize=2,
                         label=f"{rule} ({100 * area:.0f})")  # fmt: skip
-        ax.set_xscale("log", base=2)
-        ax.set_title(t, fontsize=9)
-        ax.set_xlabel("retained expert actions B")
-        ax.set_ylim(-0.02, 1.02)
-        ax.legend(fontsize=6)
-    axes[0][0].set_ylabel("OOD success")
-    fig.tight_layout()
-    fig.savefig(out / "success_vs_budget.png", dpi=110)
-    plt.close(fig)
+
+    _task_panels(out / "success_vs_budget.png", tasks, draw, xlabel="retained expert actions B",
+                 ylabel="OOD success", xlog=True)  # fmt: skip
     return [*lines, "", "![success vs budget](success_vs_budget.png)"]
 
 
@@ -292,10 +303,8 @@ def _detection_section(out: Path) -> list[str]:
     lines += _pr_curves(out, tasks)
     curves = _read_csv(out / "auprc_vs_window.csv")
     if curves:
-        import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-        for ax, t in zip(axes[0], tasks, strict=True):
+        def draw(ax: Any, t: str) -> None:
             for name in dict.fromkeys(r["monitor"] for r in curves if r["task"] == t):
                 by_w: dict[int, list[float]] = defaultdict(list)
                 for r in curves:
@@ -305,14 +314,9 @@ def _detection_section(out: Path) -> list[str]:
                 ax.plot(ws, [np.mean(by_w[w]) for w in ws], label=name)
             for _, _seed, w in (x for x in windows if x[0] == t):
                 ax.axvline(int(w), color="grey", lw=0.6, ls=":")
-            ax.set_title(t, fontsize=9)
-            ax.set_xlabel("window W (queries)")
-            ax.set_ylim(-0.02, 1.02)
-            ax.legend(fontsize=6)
-        axes[0][0].set_ylabel("AUPRC (mean over seeds)")
-        fig.tight_layout()
-        fig.savefig(out / "auprc_vs_window.png", dpi=110)
-        plt.close(fig)
+
+        _task_panels(out / "auprc_vs_window.png", tasks, draw, xlabel="window W (queries)",
+                     ylabel="AUPRC (mean over seeds)")  # fmt: skip
         lines += ["", "![AUPRC against W](auprc_vs_window.png)"]
     return lines
 
@@ -324,10 +328,8 @@ def _pr_curves(out: Path, tasks: list[str]) -> list[str]:
     scores = _read_csv(out / "scores.csv")
     if not scores:
         return []
-    import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.4), squeeze=False)
-    for ax, t in zip(axes[0], tasks, strict=True):
+    def draw(ax: Any, t: str) -> None:
         for name in dict.fromkeys(r["monitor"] for r in scores if r["task"] == t):
             sel = [r for r in scores if r["task"] == t and r["monitor"] == name]
             failed = np.asarray([r["success"] != "True" for r in sel])
@@ -335,14 +337,8 @@ def _pr_curves(out: Path, tasks: list[str]) -> list[str]:
                 continue
             precision, recall, _ = precision_recall_curve(failed, [float(r["score"]) for r in sel])
             ax.step(recall, precision, where="post", label=name, lw=1)
-        ax.set_title(t, fontsize=9)
-        ax.set_xlabel("recall (failures)")
-        ax.set_ylim(-0.02, 1.02)
-        ax.legend(fontsize=6)
-    axes[0][0].set_ylabel("precision")
-    fig.tight_layout()
-    fig.savefig(out / "pr_curves.png", dpi=110)
-    plt.close(fig)
+
+    _task_panels(out / "pr_curves.png", tasks, draw, xlabel="recall (failures)", ylabel="precision")
     return ["", "![precision-recall per monitor](pr_curves.png)"]
 
 

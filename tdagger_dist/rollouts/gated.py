@@ -153,9 +153,7 @@ def run_gated_episode(
         nonfinite = nonfinite or fta_inputs.pop("nonfinite")
         fta_inputs.pop("nonfinite", None)
     arrays = {k: np.asarray(v, dtype=_ROW_DTYPES[k]) for k, v in rows.items()}
-    return GatedEpisode(
-        seed=seed, **arrays, takeover_step=takeover, success=success, nonfinite=nonfinite, **fta_inputs
-    )
+    return GatedEpisode(seed=seed, **arrays, takeover_step=takeover, success=success, nonfinite=nonfinite, **fta_inputs)
 
 
 def _finite(x: Any) -> bool:
