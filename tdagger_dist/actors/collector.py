@@ -8,6 +8,7 @@ paper's sequential loop. The episode is returned to the caller (who hands it to 
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -35,6 +36,8 @@ from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.sim.demos import oracle_to_episode
 from tdagger_dist.sim.factory import TaskEnv, env_dims, make_env, run_oracle_episode
 
+logger = logging.getLogger(__name__)
+
 
 class ThresholdClient(Protocol):
     """What a collector needs of the threshold server (in-process: the server itself)."""
@@ -60,6 +63,29 @@ class CollectedEpisode:
     env_steps: int
     seconds: float = 0.0
     nonfinite: str | None = None  # what was not finite ("policy", "observation", "expert"), see rollouts.gated
+    errors: tuple[str, ...] = ()  # simulator exceptions met on this seed (each attempt after one ran it again)
+    skipped_seed: int | None = None  # the seed, when every attempt raised: the episode was given up, not run
+
+
+class InjectedFault(RuntimeError):
+    """A simulator exception raised on purpose (``faults.sim_error_p``)."""
+
+
+def inject_sim_faults(env: TaskEnv, p: float, rng: np.random.Generator) -> None:
+    """Make ``env.step`` and ``env.reset`` raise :class:`InjectedFault` with probability ``p`` per call."""
+    step, reset = env.step, env.reset
+
+    def faulty_step(action: Any) -> Any:
+        if rng.random() < p:
+            raise InjectedFault(f"injected simulator fault in step at env step {env.steps}")
+        return step(action)
+
+    def faulty_reset(seed: int) -> Any:
+        if rng.random() < p:
+            raise InjectedFault(f"injected simulator fault in reset (seed {seed})")
+        return reset(seed)
+
+    env.step, env.reset = faulty_step, faulty_reset  # type: ignore[method-assign]
 
 
 class Collector:
@@ -88,14 +114,22 @@ class Collector:
         use_fta: bool = True,
         fta: dict[str, float] | None = None,
         variants: list[dict[str, Any]] | None = None,
+        sim_retries: int = 2,
+        faults: dict[str, Any] | None = None,
     ) -> None:
         register_variants(variants or [])  # a user's variants (the campaign config's), in this worker too
+        if isinstance(sim_retries, bool) or not isinstance(sim_retries, int) or sim_retries < 0:
+            raise ValueError(f"sim_retries={sim_retries!r} must be an integer >= 0")
+        self.sim_retries = sim_retries
+        self.faults = dict(faults or {})
         self.spec = get_task(task)
         self.acquisition, self.acquisition_params = acquisition, dict(acquisition_params or {})
         self.rule_spec = _check_acquisition(self.spec, acquisition, self.acquisition_params)  # before the env
-        self.env = make_env(task, condition)
         self.condition = condition
         self.actor_id, self.incarnation = actor_id, incarnation
+        seed = [int(self.faults.get("seed", 0)), actor_id, incarnation]
+        self._fault_rng = np.random.default_rng(seed)  # one stream of injected faults per collector incarnation
+        self.env = self._make_gated_env()
         self.campaign_id, self.campaign_seed = campaign_id, campaign_seed
         self.server = threshold_client
         self.use_fta = use_fta
@@ -191,8 +225,22 @@ class Collector:
             return CollectedEpisode(None, None, 0)
         seed = episode_seed(self.campaign_seed, round, self.actor_id, episode_seq)
         start = time.perf_counter()
-        rule = make_rule(self.acquisition, self.rule_context(gamma))
-        ep = run_gated_episode(self.env, self.runner, rule, seed, execute=self.runner.config.execute)
+        errors: list[str] = []
+        while True:  # a simulator exception discards the attempt; the same seed runs again on a fresh env
+            rule = make_rule(self.acquisition, self.rule_context(gamma))
+            try:
+                ep = run_gated_episode(self.env, self.runner, rule, seed, execute=self.runner.config.execute)
+                break
+            except Exception as err:  # noqa: BLE001 - whatever the simulator raises; our own errors re-raise below
+                if isinstance(err, ValueError | TypeError):
+                    raise  # a bug or bad input, not a simulator crash
+                errors.append(f"{type(err).__name__}: {err}")
+                logger.warning("collector %d: seed %d raised %s (attempt %d)", self.actor_id, seed, errors[-1],
+                               len(errors))  # fmt: skip
+                self._replace_env()
+                if len(errors) > self.sim_retries:
+                    return CollectedEpisode(None, None, 0, time.perf_counter() - start, errors=tuple(errors),
+                                            skipped_seed=seed)  # fmt: skip
         self._steps_per_s.set(ep.length / max(time.perf_counter() - start, 1e-9), {"actor_id": str(self.actor_id)})
         eid = EpisodeId(self.campaign_id, round, self.actor_id, self.incarnation, episode_seq)
         feedback = None
@@ -212,7 +260,24 @@ class Collector:
             threshold=gamma,
             threshold_version=version,
         )
-        return CollectedEpisode(episode, feedback, ep.length, time.perf_counter() - start, ep.nonfinite)
+        return CollectedEpisode(
+            episode, feedback, ep.length, time.perf_counter() - start, ep.nonfinite, errors=tuple(errors)
+        )
+
+    def _make_gated_env(self) -> TaskEnv:
+        env = make_env(self.spec.name, self.condition)
+        p = float(self.faults.get("sim_error_p", 0.0))
+        if p > 0:  # injected simulator faults (``faults:`` in the campaign config)
+            inject_sim_faults(env, p, self._fault_rng)
+        return env
+
+    def _replace_env(self) -> None:
+        """A fresh gated env after a simulator exception (the old one may be in any state)."""
+        try:
+            self.env.close()
+        except Exception:  # noqa: BLE001 - a crashed simulator may not close cleanly; it is dropped either way
+            logger.warning("collector %d: the crashed env did not close cleanly", self.actor_id)
+        self.env = self._make_gated_env()
 
     # -- autonomous rollouts and demos (calibration, evaluation, D_ID) -------------------------------------
     def _fresh_env(self, condition: str) -> TaskEnv:

@@ -40,6 +40,8 @@ class CollectionStats:
     collector_seconds: float = 0.0  # the collectors' own time on the finished episodes
     next_seq: list[int] = field(default_factory=list)
     nonfinite: dict[str, int] = field(default_factory=dict)  # episodes with a non-finite value, by what it was
+    sim_errors: int = 0  # simulator exceptions (each one cost an attempt; the seed ran again)
+    skipped_seeds: list[dict[str, Any]] = field(default_factory=list)  # seeds given up, with the reason
     filled: bool = False  # False: the round ended at max_episodes, short of its budget
 
 
@@ -79,6 +81,11 @@ def collect_round(
         return Request("run_episode", (round, next_seq[i] - 1))
 
     def handle(i: int, request: Request, result: Any) -> None:
+        errors = tuple(getattr(result, "errors", ()))
+        stats.sim_errors += len(errors)
+        if getattr(result, "skipped_seed", None) is not None:  # the simulator raised on every attempt
+            stats.skipped_seeds.append({"seed": result.skipped_seed, "actor": i, "reason": errors[-1]})
+            return
         if result.episode is None:  # queued when the round closed: never ran
             stats.skipped += 1
             return

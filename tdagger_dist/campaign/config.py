@@ -190,6 +190,16 @@ class CollectionConfig(_Frozen):
     max_episodes: int = Field(default=2000, ge=1)
     #: Corrections a round's fine-tune sees: ``all`` rounds so far (DAgger aggregation) or this ``round`` only.
     aggregate: Literal["all", "round"] = "all"
+    #: A seed whose simulator raises runs again on a fresh env this many times, then is skipped (recorded).
+    sim_retries: int = Field(default=2, ge=0)
+
+
+class FaultsConfig(_Frozen):
+    """Faults injected on purpose (off by default; seeded, so a run is reproducible)."""
+
+    #: Probability that a collector's simulator step or reset raises (per call).
+    sim_error_p: float = Field(default=0.0, ge=0, lt=1)
+    seed: int = 0
 
 
 class EvalConfig(_Frozen):
@@ -242,6 +252,7 @@ class CampaignConfig(_Frozen):
     rounds: int = Field(default=2, ge=1)
     demos: DemoConfig = DemoConfig()
     policy: PolicySection = PolicySection()
+    faults: FaultsConfig = FaultsConfig()
     base: TrainingConfig = TrainingConfig()
     finetune: TrainingConfig = TrainingConfig()
     gate: GateConfig = GateConfig()

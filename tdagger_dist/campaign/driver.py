@@ -324,6 +324,8 @@ class Campaign:
             "lost": stats.lost,
             "skipped": stats.skipped,
             "nonfinite": stats.nonfinite,
+            "sim_errors": stats.sim_errors,
+            "skipped_seeds": stats.skipped_seeds,
             "seconds": time.perf_counter() - start,
             "gamma_final": float(self.server.call("get", task)[0]),
             "resumed_from_retained": ledger0["retained"],
@@ -446,6 +448,8 @@ class Campaign:
                 use_fta=cfg.fta.enabled,
                 fta=fta,
                 variants=variants,
+                sim_retries=cfg.collection.sim_retries,
+                faults=cfg.faults.model_dump(),
             )
             for i in range(cfg.resources.collectors)
         ]

@@ -60,8 +60,8 @@ def policy_message():
     return (0, weights_to_numpy(policy), config.model_dump(mode="json"), normalizer.state_dict()), gate.state_dict()
 
 
-def _ready(rule, message, params=None, rule_threshold=None):
-    collector = _collector(rule, params)
+def _ready(rule, message, params=None, rule_threshold=None, **kwargs):
+    collector = _collector(rule, params, **kwargs)
     policy, gate = message
     collector.set_policy(*policy)
     collector.set_gate(gate, None, rule_threshold)
@@ -139,3 +139,18 @@ def test_timely_reports_its_fta_feedback(policy_message):
     result = collector.run_episode(0, 0)
     assert result.episode.takeover_step == 0 and result.feedback is not None
     assert [r["episode_id"] for r in collector.server.reports] == [result.episode.episode_id.key]
+
+
+def test_a_simulator_that_raises_is_retried_on_a_fresh_env_then_the_seed_is_skipped(policy_message):
+    # offline_bc: the oracle runs the whole episode (about 40 steps), so p = 0.02 per call often raises once
+    collector = _ready("offline_bc", policy_message, faults={"sim_error_p": 0.02, "seed": 1}, sim_retries=10)
+    results = [collector.run_episode(0, seq) for seq in range(4)]
+    assert all(r.episode is not None and r.skipped_seed is None for r in results)
+    assert sum(len(r.errors) for r in results) >= 1  # at least one attempt raised and ran again
+    assert all(e.startswith("InjectedFault: injected simulator fault") for r in results for e in r.errors)
+    doomed = _ready("offline_bc", policy_message, faults={"sim_error_p": 0.9, "seed": 0}, sim_retries=1)
+    result = doomed.run_episode(0, 0)
+    assert result.episode is None and result.skipped_seed is not None and len(result.errors) == 2
+    assert doomed.server.reports == []  # nothing reached the threshold
+    with pytest.raises(ValueError, match="sim_retries=-1"):
+        _collector("offline_bc", sim_retries=-1)

@@ -213,3 +213,21 @@ def test_episodes_with_a_non_finite_value_are_counted_by_what_it_was():
     writer = Handle(backend, FakeWriter(budget=1000), "writer")
     stats = collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=4)
     assert stats.nonfinite == {"policy": 1, "observation": 1} and stats.episodes == 4
+
+
+def test_a_seed_the_simulator_always_crashes_on_is_skipped_with_its_reason():
+    class Crashy(FakeCollector):
+        def run_episode(self, round, seq):
+            if seq == 1:
+                return SimpleNamespace(episode=None, errors=("RuntimeError: boom", "RuntimeError: boom"),
+                                       skipped_seed=1234)  # fmt: skip
+            out = super().run_episode(round, seq)
+            out.errors = ("RuntimeError: once",) if seq == 2 else ()
+            return out
+
+    backend = LocalBackend()
+    collectors = [Handle(backend, Crashy({"closed": False}), "c0")]
+    writer = Handle(backend, FakeWriter(budget=1000), "writer")
+    stats = collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=4)
+    assert stats.skipped_seeds == [{"seed": 1234, "actor": 0, "reason": "RuntimeError: boom"}]
+    assert stats.sim_errors == 3 and stats.episodes == 3 and stats.skipped == 0
