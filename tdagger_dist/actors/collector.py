@@ -9,6 +9,8 @@ paper's sequential loop. The episode is returned to the caller (who hands it to 
 from __future__ import annotations
 
 import logging
+import os
+import signal
 import time
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -127,6 +129,7 @@ class Collector:
         self.rule_spec = _check_acquisition(self.spec, acquisition, self.acquisition_params)  # before the env
         self.condition = condition
         self.actor_id, self.incarnation = actor_id, incarnation
+        self._first_incarnation = incarnation  # what Ray passes again to a restart, before set_incarnation
         seed = [int(self.faults.get("seed", 0)), actor_id, incarnation]
         self._fault_rng = np.random.default_rng(seed)  # one stream of injected faults per collector incarnation
         self.env = self._make_gated_env()
@@ -169,6 +172,7 @@ class Collector:
     def set_incarnation(self, incarnation: int) -> None:
         """A restarted collector is a new incarnation: its episode ids never collide with the old one's."""
         self.incarnation = int(incarnation)
+        self._fault_rng = np.random.default_rng([int(self.faults.get("seed", 0)), self.actor_id, self.incarnation])
 
     def dims(self) -> dict[str, int]:
         """``obs_dim``, ``act_dim``, ``state_dim`` of this collector's env (the store's shapes)."""
@@ -223,6 +227,7 @@ class Collector:
         gamma, version, is_open = self.server.start_episode(self.spec.name, round)
         if not is_open:
             return CollectedEpisode(None, None, 0)
+        self._maybe_kill(episode_seq)
         seed = episode_seed(self.campaign_seed, round, self.actor_id, episode_seq)
         start = time.perf_counter()
         errors: list[str] = []
@@ -263,6 +268,14 @@ class Collector:
         return CollectedEpisode(
             episode, feedback, ep.length, time.perf_counter() - start, ep.nonfinite, errors=tuple(errors)
         )
+
+    def _maybe_kill(self, episode_seq: int) -> None:
+        """Injected collector death (``faults.collector_kill_p`` / ``collector_kill_at``): SIGKILL this process."""
+        at = episode_seq in self.faults.get("collector_kill_at", ()) and self.incarnation == self._first_incarnation
+        p = float(self.faults.get("collector_kill_p", 0.0))
+        if at or (p > 0 and self._fault_rng.random() < p):
+            logger.warning("collector %d: injected kill at episode seq %d", self.actor_id, episode_seq)
+            os.kill(os.getpid(), signal.SIGKILL)
 
     def _make_gated_env(self) -> TaskEnv:
         env = make_env(self.spec.name, self.condition)

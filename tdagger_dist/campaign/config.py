@@ -199,7 +199,16 @@ class FaultsConfig(_Frozen):
 
     #: Probability that a collector's simulator step or reset raises (per call).
     sim_error_p: float = Field(default=0.0, ge=0, lt=1)
+    #: Probability that a collector SIGKILLs itself as a gated episode starts (per episode; Ray backend only).
+    collector_kill_p: float = Field(default=0.0, ge=0, lt=1)
+    #: Episode seqs at which each collector's first incarnation SIGKILLs itself (once each; Ray backend only).
+    collector_kill_at: list[int] = Field(default_factory=list)
     seed: int = 0
+
+    @property
+    def kills(self) -> bool:
+        """Whether collectors are to be killed (which only a Ray worker survives)."""
+        return self.collector_kill_p > 0 or bool(self.collector_kill_at)
 
 
 class EvalConfig(_Frozen):
@@ -314,6 +323,11 @@ class CampaignConfig(_Frozen):
 
     @model_validator(mode="after")
     def _check(self) -> CampaignConfig:
+        if self.faults.kills and self.resources.backend != "ray":
+            raise ValueError(
+                "faults.collector_kill_p / collector_kill_at need resources.backend=ray: a local collector runs in "
+                "the driver's process, which the kill would end"
+            )
         if self.gate.rank >= self.policy.d_model:
             raise ValueError(
                 f"gate.rank={self.gate.rank} must be < policy.d_model={self.policy.d_model} (the bridge feature's "
