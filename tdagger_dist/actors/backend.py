@@ -60,7 +60,7 @@ class Backend(abc.ABC):
 
     # -- the actors -------------------------------------------------------------------------------------
     @abc.abstractmethod
-    def threshold_server(self, run_dir: str, *, beta: float) -> Handle:
+    def threshold_server(self, run_dir: str, *, beta: float, kill_after_seq: tuple[int, ...] = ()) -> Handle:
         """The threshold server (gamma per task, sequential FTA updates, persisted log)."""
 
     @abc.abstractmethod
@@ -127,10 +127,12 @@ class LocalBackend(Backend):
 
     name = "local"
 
-    def threshold_server(self, run_dir: str, *, beta: float) -> Handle:
+    def threshold_server(self, run_dir: str, *, beta: float, kill_after_seq: tuple[int, ...] = ()) -> Handle:
         """A :class:`~tdagger_dist.actors.threshold_server.ThresholdServer` object."""
         from tdagger_dist.actors.threshold_server import ThresholdServer
 
+        if kill_after_seq:
+            raise ValueError("an injected threshold-server kill needs the Ray backend (it would end this process)")
         return Handle(self, ThresholdServer(run_dir, beta=beta), "threshold_server")
 
     def collector(self, server: Handle, *, max_restarts: int, num_cpus: float, **kwargs: Any) -> Handle:

@@ -48,13 +48,18 @@ class RemoteThresholdClient:
         )
 
 
-def threshold_server_actor(run_dir: str, *, beta: float, name: str | None = None) -> Any:
+def threshold_server_actor(
+    run_dir: str, *, beta: float, name: str | None = None, kill_after_seq: tuple[int, ...] = ()
+) -> Any:
     """The threshold server as a named Ray actor (no CPU reserved: it does arithmetic and appends a log line).
 
-    ``name`` defaults to one derived from ``run_dir``, so two campaigns on one cluster never share a server.
+    ``name`` defaults to one derived from ``run_dir``, so two campaigns on one cluster never share a server. Ray
+    restarts it after a crash (it restores itself from its log) and retries the calls in flight: every command is
+    idempotent (feedback by episode id, a round's reset once), so a retried call changes nothing twice.
     """
     name = name or server_name(run_dir)
-    return ray.remote(num_cpus=0, max_restarts=-1)(ThresholdServer).options(name=name).remote(run_dir, beta=beta)
+    cls = ray.remote(num_cpus=0, max_restarts=-1, max_task_retries=-1)(ThresholdServer)
+    return cls.options(name=name).remote(run_dir, beta=beta, kill_after_seq=kill_after_seq)
 
 
 def server_name(run_dir: str) -> str:

@@ -56,10 +56,14 @@ class RayBackend(Backend):
         self._server_name: str | None = None
 
     # -- the actors -------------------------------------------------------------------------------------
-    def threshold_server(self, run_dir: str, *, beta: float) -> Handle:
+    def threshold_server(self, run_dir: str, *, beta: float, kill_after_seq: tuple[int, ...] = ()) -> Handle:
         """A named threshold-server actor (collectors find it by name, also after a restart)."""
         self._server_name = server_name(run_dir)
-        return Handle(self, threshold_server_actor(run_dir, beta=beta, name=self._server_name), "threshold_server")
+        return Handle(
+            self,
+            threshold_server_actor(run_dir, beta=beta, name=self._server_name, kill_after_seq=kill_after_seq),
+            "threshold_server",
+        )
 
     def collector(self, server: Handle, *, max_restarts: int, num_cpus: float, **kwargs: Any) -> Handle:
         """A collector actor holding ``num_cpus``; Ray restarts it up to ``max_restarts`` times."""

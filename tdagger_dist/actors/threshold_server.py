@@ -19,6 +19,8 @@ from __future__ import annotations
 import logging
 import math
 import os
+import signal
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 from tdagger_dist.core.fta import DEFAULT_BETA, TimingFeedback
@@ -48,8 +50,14 @@ def _check_gamma(name: str, value: float) -> float:
 class ThresholdServer:
     """Owns gamma per task; sequential FTA updates; persisted append-only log under ``run_dir``."""
 
-    def __init__(self, run_dir: str | os.PathLike[str], *, beta: float = DEFAULT_BETA) -> None:
+    def __init__(
+        self, run_dir: str | os.PathLike[str], *, beta: float = DEFAULT_BETA, kill_after_seq: Sequence[int] = ()
+    ) -> None:
         self.beta = _check_gamma("beta", beta)
+        #: Injected faults (``faults.server_kill_after_seq``): SIGKILL after appending these log entries, before
+        #: the reply. A restart restores them from the log, so each kills once.
+        self.kill_after_seq = frozenset(int(k) for k in kill_after_seq)
+        self._resets: dict[tuple[str, int], ThresholdReading] = {}
         self.path = RunDir(run_dir).threshold_log
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._gamma: dict[str, ThresholdReading] = {}
@@ -63,7 +71,13 @@ class ThresholdServer:
 
     # -- commands ------------------------------------------------------------------------------------
     def reset(self, task: str, gamma: float, *, round: int) -> ThresholdReading:
-        """Start a round for ``task`` at gamma_B (the calibrated threshold)."""
+        """Start a round for ``task`` at gamma_B (the calibrated threshold); once per (task, round).
+
+        A repeated reset of a round (a call retried after a restart) returns the first one's reading and logs nothing.
+        """
+        done = self._resets.get((task, int(round)))
+        if done is not None:
+            return ThresholdReading(done.gamma, done.version, applied=False)
         entry = {
             "seq": self._seq,
             "kind": "reset",
@@ -127,6 +141,9 @@ class ThresholdServer:
     # -- internals -----------------------------------------------------------------------------------
     def _commit(self, entry: dict[str, Any]) -> ThresholdReading:
         append_jsonl(self.path, entry)  # log first (on disk), then memory
+        if entry["seq"] in self.kill_after_seq:
+            logger.warning("threshold server: injected kill after log entry %d", entry["seq"])
+            os.kill(os.getpid(), signal.SIGKILL)
         return self._apply(entry)
 
     def _apply(self, entry: dict[str, Any]) -> ThresholdReading:
@@ -136,6 +153,8 @@ class ThresholdServer:
             self._seen.add(entry["episode_id"])
         reading = ThresholdReading(float(entry["gamma_after"]), int(entry["seq"]))
         self._gamma[entry["task"]] = reading
+        if entry["kind"] == "reset":
+            self._resets.setdefault((entry["task"], int(entry["round"])), reading)
         self._seq += 1
         return reading
 

@@ -203,12 +203,14 @@ class FaultsConfig(_Frozen):
     collector_kill_p: float = Field(default=0.0, ge=0, lt=1)
     #: Episode seqs at which each collector's first incarnation SIGKILLs itself (once each; Ray backend only).
     collector_kill_at: list[int] = Field(default_factory=list)
+    #: Threshold-log entries after whose append (before the reply) the server SIGKILLs itself (Ray backend only).
+    server_kill_after_seq: list[int] = Field(default_factory=list)
     seed: int = 0
 
     @property
     def kills(self) -> bool:
         """Whether collectors are to be killed (which only a Ray worker survives)."""
-        return self.collector_kill_p > 0 or bool(self.collector_kill_at)
+        return self.collector_kill_p > 0 or bool(self.collector_kill_at) or bool(self.server_kill_after_seq)
 
 
 class EvalConfig(_Frozen):
@@ -325,8 +327,8 @@ class CampaignConfig(_Frozen):
     def _check(self) -> CampaignConfig:
         if self.faults.kills and self.resources.backend != "ray":
             raise ValueError(
-                "faults.collector_kill_p / collector_kill_at need resources.backend=ray: a local collector runs in "
-                "the driver's process, which the kill would end"
+                "faults.collector_kill_p / collector_kill_at / server_kill_after_seq need resources.backend=ray: a "
+                "local actor runs in the driver's process, which the kill would end"
             )
         if self.gate.rank >= self.policy.d_model:
             raise ValueError(

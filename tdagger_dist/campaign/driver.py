@@ -427,7 +427,9 @@ class Campaign:
         assert backend is not None  # set by run()
         self._published, self._message, self._gate_state, self._tolerance = None, None, None, None
         self._rule_threshold = None
-        self.server = backend.threshold_server(run_dir, beta=cfg.fta.beta)
+        self.server = backend.threshold_server(
+            run_dir, beta=cfg.fta.beta, kill_after_seq=tuple(cfg.faults.server_kill_after_seq)
+        )
         fta = {"reversal_cosine": cfg.fta.reversal_cosine, "min_motion": cfg.fta.min_motion}
         if cfg.fta.tolerance != "calibrated":
             fta["tolerance"] = float(cfg.fta.tolerance)

@@ -78,3 +78,17 @@ def test_a_closed_round_reads_as_closed_at_episode_start_and_the_next_round_is_o
     server.reset("T", 2.0, round=1)
     assert server.start_episode("T", 1) == (2.0, 1, True)
     assert server.start_episode("T", 0)[2] is False
+
+
+def test_a_repeated_reset_of_a_round_is_a_no_op_across_restarts(tmp_path):
+    """A call Ray retries after a restart must not log twice: a round's reset happens once."""
+    from tdagger_dist.actors.threshold_server import ThresholdServer, read_log
+
+    server = ThresholdServer(tmp_path)
+    first = server.reset("T", 2.0, round=0)
+    again = server.reset("T", 3.0, round=0)
+    assert (again.gamma, again.version, again.applied) == (2.0, first.version, False)
+    restarted = ThresholdServer(tmp_path)  # restores the reset from the log
+    assert restarted.reset("T", 2.0, round=0).applied is False
+    assert restarted.reset("T", 4.0, round=1).applied is True
+    assert [e["round"] for e in read_log(tmp_path / "threshold_log.jsonl")] == [0, 1]

@@ -201,10 +201,12 @@ def test_campaign_killed_mid_collection_resumes_with_exact_budgets_and_never_imp
 def test_collectors_killed_and_a_crashing_simulator_are_survived_with_exact_budgets(
     local_ray, tmp_path, adopt_tiny_base
 ):
-    """Chaos, small: each collector SIGKILLs itself at its episode 1 and at random (p = 0.1 per episode), and the
-    simulator raises now and then; the round still retains exactly B, every id once, gamma replays."""
+    """Chaos, small: each collector SIGKILLs itself at its episode 1 and at random (p = 0.1 per episode), the
+    threshold server after appending its third log entry (before replying), and the simulator raises now and then;
+    the round still retains exactly B, every id once, one reset, gamma replays."""
     faults = ["faults.collector_kill_at=[1]", "faults.collector_kill_p=0.1", "faults.sim_error_p=0.003",
-              "faults.seed=3", "resources.collector_max_restarts=40", "rounds=1"]  # fmt: skip
+              "faults.server_kill_after_seq=[2]", "faults.seed=3", "resources.collector_max_restarts=40",
+              "rounds=1"]  # fmt: skip
     config = load_config(TINY, [*OVERRIDES, *faults])
     adopt_tiny_base(tmp_path / "run")
     Campaign(config, tmp_path / "run").run()
@@ -213,6 +215,10 @@ def test_collectors_killed_and_a_crashing_simulator_are_survived_with_exact_budg
     assert collect["lost"] >= 2  # both collectors' episode 1 at least; each loss ran again after the restart
     incarnations = RunDir(tmp_path / "run").incarnations.read_text().splitlines()
     assert len(incarnations) >= 2 + 2  # the first start of both collectors and at least one restart each
+    restarts = {}
+    for actor in ray._private.state.actors().values():  # the kills happened: Ray restarted the actors
+        restarts[actor["ActorClassName"]] = restarts.get(actor["ActorClassName"], 0) + actor["NumRestarts"]
+    assert restarts["ThresholdServer"] == 1 and restarts["Collector"] >= 2, restarts
 
 
 # ----------------------------------------------------------------------------------- `tdagger verify` finds damage
