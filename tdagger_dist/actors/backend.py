@@ -69,7 +69,13 @@ class Backend(abc.ABC):
 
     @abc.abstractmethod
     def store_writer(
-        self, path: str, *, dims: dict[str, int] | None, task: str | None = None, family: str | None = None
+        self,
+        path: str,
+        *,
+        dims: dict[str, int] | None,
+        task: str | None = None,
+        family: str | None = None,
+        kill_at: dict[str, int] | None = None,
     ) -> Handle:
         """The single writer of the episode store."""
 
@@ -142,11 +148,19 @@ class LocalBackend(Backend):
         return Handle(self, Collector(threshold_client=server.target, **kwargs), f"collector {kwargs['actor_id']}")
 
     def store_writer(
-        self, path: str, *, dims: dict[str, int] | None, task: str | None = None, family: str | None = None
+        self,
+        path: str,
+        *,
+        dims: dict[str, int] | None,
+        task: str | None = None,
+        family: str | None = None,
+        kill_at: dict[str, int] | None = None,
     ) -> Handle:
         """A :class:`~tdagger_dist.actors.store_writer.StoreWriter` object."""
         from tdagger_dist.actors.store_writer import StoreWriter
 
+        if kill_at:
+            raise ValueError("an injected store-writer kill needs the Ray backend (it would end this process)")
         return Handle(self, StoreWriter(path, dims=dims, task=task, family=family), "store_writer")
 
     def learner(

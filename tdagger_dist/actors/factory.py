@@ -69,10 +69,20 @@ def server_name(run_dir: str) -> str:
 
 
 def store_writer_actor(
-    path: str, *, dims: dict[str, int] | None = None, task: str | None = None, family: str | None = None
+    path: str,
+    *,
+    dims: dict[str, int] | None = None,
+    task: str | None = None,
+    family: str | None = None,
+    kill_at: dict[str, int] | None = None,
 ) -> Any:
-    """The store writer as a Ray actor (single writer of the store)."""
-    return ray.remote(num_cpus=0)(StoreWriter).remote(path, dims=dims, task=task, family=family)
+    """The store writer as a Ray actor (single writer of the store).
+
+    Ray restarts it after a crash (reopening the store repairs a torn tail) and retries the calls in flight: a
+    commit is idempotent by episode id, setting a round's budget again changes nothing, the rest only reads.
+    """
+    cls = ray.remote(num_cpus=0, max_restarts=-1, max_task_retries=-1)(StoreWriter)
+    return cls.remote(path, dims=dims, task=task, family=family, kill_at=kill_at)
 
 
 def collector_actor(server_name: str, *, max_restarts: int = 2, num_cpus: float = 1.0, **kwargs: Any) -> Any:

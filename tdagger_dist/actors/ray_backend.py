@@ -73,10 +73,18 @@ class RayBackend(Backend):
         return Handle(self, actor, f"collector {kwargs['actor_id']}")
 
     def store_writer(
-        self, path: str, *, dims: dict[str, int] | None, task: str | None = None, family: str | None = None
+        self,
+        path: str,
+        *,
+        dims: dict[str, int] | None,
+        task: str | None = None,
+        family: str | None = None,
+        kill_at: dict[str, int] | None = None,
     ) -> Handle:
         """The store-writer actor."""
-        return Handle(self, store_writer_actor(path, dims=dims, task=task, family=family), "store_writer")
+        return Handle(
+            self, store_writer_actor(path, dims=dims, task=task, family=family, kill_at=kill_at), "store_writer"
+        )
 
     def learner(
         self,

@@ -2,11 +2,37 @@
 
 from __future__ import annotations
 
+import logging
 import os
+import signal
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from tdagger_dist.core.episode import Episode
 from tdagger_dist.storage import EpisodeStore
+
+logger = logging.getLogger(__name__)
+
+
+def _killer(store: Path, kill_at: dict[str, int]) -> Callable[[str, int], None]:
+    """``after_write`` hook of injected faults: SIGKILL once ``part`` of the append at ``kill_at[part]`` is written.
+
+    Each fault fires once per campaign: a marker file next to the store records it (the retried commit after the
+    restart then goes through).
+    """
+
+    def hook(part: str, first_index: int) -> None:
+        if kill_at.get(part) != first_index:
+            return
+        marker = store.parent / f"fault_writer_{part}_{first_index}.done"
+        if marker.exists():
+            return
+        marker.touch()
+        logger.warning("store writer: injected kill after writing %s of record %d", part, first_index)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    return hook
 
 
 class StoreWriter:
@@ -19,6 +45,7 @@ class StoreWriter:
         dims: dict[str, int] | None = None,
         task: str | None = None,
         family: str | None = None,
+        kill_at: dict[str, int] | None = None,
     ) -> None:
         exists = os.path.exists(os.path.join(path, "zarr.json"))
         if not exists and dims is None:
@@ -33,6 +60,8 @@ class StoreWriter:
                     raise
         else:
             self.store = EpisodeStore.create(path, **dims, task=task, family=family)
+        if kill_at:
+            self.store.after_write = _killer(Path(path), dict(kill_at))
 
     def set_round_budget(self, round: int, budget: int, policy: str = "truncate") -> None:
         """Fix round ``round``'s retained expert-action budget B."""

@@ -205,12 +205,17 @@ class FaultsConfig(_Frozen):
     collector_kill_at: list[int] = Field(default_factory=list)
     #: Threshold-log entries after whose append (before the reply) the server SIGKILLs itself (Ray backend only).
     server_kill_after_seq: list[int] = Field(default_factory=list)
+    #: The store writer SIGKILLs itself once the given part (``data``, ``records`` or ``index``) of the commit
+    #: starting at that record index is on disk, e.g. ``{data: 40}`` (once each; Ray backend only).
+    writer_kill_at: dict[Literal["data", "records", "index"], int] = Field(default_factory=dict)
     seed: int = 0
 
     @property
     def kills(self) -> bool:
         """Whether collectors are to be killed (which only a Ray worker survives)."""
-        return self.collector_kill_p > 0 or bool(self.collector_kill_at) or bool(self.server_kill_after_seq)
+        return bool(
+            self.collector_kill_p > 0 or self.collector_kill_at or self.server_kill_after_seq or self.writer_kill_at
+        )
 
 
 class EvalConfig(_Frozen):
@@ -327,8 +332,8 @@ class CampaignConfig(_Frozen):
     def _check(self) -> CampaignConfig:
         if self.faults.kills and self.resources.backend != "ray":
             raise ValueError(
-                "faults.collector_kill_p / collector_kill_at / server_kill_after_seq need resources.backend=ray: a "
-                "local actor runs in the driver's process, which the kill would end"
+                "faults.collector_kill_p / collector_kill_at / server_kill_after_seq / writer_kill_at need "
+                "resources.backend=ray: a local actor runs in the driver's process, which the kill would end"
             )
         if self.gate.rank >= self.policy.d_model:
             raise ValueError(

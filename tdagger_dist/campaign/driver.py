@@ -460,7 +460,11 @@ class Campaign:
         )
         dims = None if self.run_dir.has_store else self.collectors[0].call("dims")
         self.writer = backend.store_writer(
-            str(self.run_dir.store), dims=dims, task=cfg.task, family=get_task(cfg.task).family
+            str(self.run_dir.store),
+            dims=dims,
+            task=cfg.task,
+            family=get_task(cfg.task).family,
+            kill_at=dict(cfg.faults.writer_kill_at) or None,
         )
         self.learner = backend.learner(
             run_dir,

@@ -16,7 +16,7 @@ import logging
 import math
 import os
 import zlib
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final, Literal
@@ -225,6 +225,9 @@ class EpisodeStore:
         self._keys: dict[str, int] = {}
         self._ledgers: dict[int, BudgetLedger] = {}
         self.repaired: dict[str, Any] = {}
+        #: Called as ``after_write(part, first_index)`` once each part of an append is on disk (``data``,
+        #: ``records``, ``index``): where fault injection kills a writer mid-commit. None in normal use.
+        self.after_write: Callable[[str, int], None] | None = None
 
     @classmethod
     def create(
@@ -670,13 +673,20 @@ class EpisodeStore:
         rows = [ep for ep, _ in plans if ep is not None]
         records = [rec for _, rec in plans]
         lines = b"".join(json.dumps(_on_disk(rec, n_records), allow_nan=False).encode() + b"\n" for rec in records)
+        hook = self.after_write
         try:
             if rows:
                 values = {key: np.concatenate([getattr(ep, key) for ep in rows]) for key in DATA_KEYS}
                 sync(_write_rows([(self._data[k], values[k]) for k in DATA_KEYS], n_steps))
+            if hook is not None:
+                hook("data", n_records)
             _append_bytes(self._root / _RECORDS_FILE, lines)
+            if hook is not None:
+                hook("records", n_records)
             ends = np.asarray([rec["end"] for rec in records], dtype=np.int64)
             sync(_write_rows([(self._ends_arr, ends)], n_records))
+            if hook is not None:
+                hook("index", n_records)
         except BaseException:
             logger.exception("append to %s failed; rolling back to the last indexed episode", self._root)
             with contextlib.suppress(Exception):
