@@ -89,6 +89,7 @@ class Backend(abc.ABC):
         num_cpus: float,
         threads: int,
         variants: list[dict[str, Any]] | None = None,
+        kill_at_step: int | None = None,
     ) -> Handle:
         """The learner (training, gate construction, policy publication)."""
 
@@ -172,10 +173,13 @@ class LocalBackend(Backend):
         num_cpus: float,
         threads: int,
         variants: list[dict[str, Any]] | None = None,
+        kill_at_step: int | None = None,
     ) -> Handle:
         """A :class:`~tdagger_dist.actors.learner.Learner` object."""
         from tdagger_dist.actors.learner import Learner
 
+        if kill_at_step is not None:
+            raise ValueError("an injected learner kill needs the Ray backend (it would end this process)")
         return Handle(self, Learner(run_dir, task, policy=policy, threads=threads, variants=variants), "learner")
 
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:

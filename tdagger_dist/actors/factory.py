@@ -104,11 +104,15 @@ def learner_actor(
     num_cpus: float = 0.0,
     threads: int = 0,
     variants: list[dict[str, Any]] | None = None,
+    kill_at_step: int | None = None,
 ) -> Any:
-    """The learner as a Ray actor; by default it reserves no CPU (it trains while the collectors idle)."""
-    return ray.remote(num_cpus=num_cpus)(Learner).remote(
-        run_dir, task, policy=policy, threads=threads, variants=variants
-    )
+    """The learner as a Ray actor; by default it reserves no CPU (it trains while the collectors idle).
+
+    Ray restarts it after a crash and retries the call in flight: a fine-tune starts again from the previous
+    version's checkpoint on disk (the new version is saved only when it ends).
+    """
+    cls = ray.remote(num_cpus=num_cpus, max_restarts=-1, max_task_retries=-1)(Learner)
+    return cls.remote(run_dir, task, policy=policy, threads=threads, variants=variants, kill_at_step=kill_at_step)
 
 
 def logger_actor(run_dir: str, **kwargs: Any) -> Any:

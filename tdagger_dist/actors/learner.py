@@ -8,7 +8,9 @@ object store once per version and is shared by every collector).
 
 from __future__ import annotations
 
+import logging
 import os
+import signal
 from typing import Any
 
 import numpy as np
@@ -26,6 +28,8 @@ from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
 
+logger = logging.getLogger(__name__)
+
 
 class Learner:
     """Owns the current policy; reads the store (read-only snapshots) to train and to construct the gate.
@@ -42,6 +46,7 @@ class Learner:
         policy: dict[str, Any] | None = None,
         threads: int = 0,
         variants: list[dict[str, Any]] | None = None,
+        kill_at_step: int | None = None,
     ) -> None:
         import torch
 
@@ -53,6 +58,8 @@ class Learner:
         spec = dict(policy or {})
         self.policy_name = str(spec.pop("name", "vla_flow"))
         self.policy_shape = spec
+        #: Injected fault (``faults.learner_kill_at_step``): SIGKILL at this step of the first fine-tune, once.
+        self.kill_at_step = kill_at_step
         self.version = -1
         self.policy: Any = None
         self.config: PolicyConfig | None = None
@@ -91,6 +98,7 @@ class Learner:
                     normalizer=self.normalizer,
                     rounds=rounds,
                     policy_name=self.policy_name,
+                    on_step=self._maybe_kill if self.kill_at_step is not None else None,
                 )
         save_checkpoint(
             self.run_dir.checkpoint(version),
@@ -108,6 +116,13 @@ class Learner:
             "seconds": result.seconds,
             "samples_per_s": result.samples_per_s,
         }
+
+    def _maybe_kill(self, step: int, loss: float) -> None:
+        marker = self.run_dir.root / f"fault_learner_step_{self.kill_at_step}.done"
+        if step == self.kill_at_step and not marker.exists():  # once per campaign: the retried fine-tune goes on
+            marker.touch()
+            logger.warning("learner: injected kill at fine-tune step %d", step)
+            os.kill(os.getpid(), signal.SIGKILL)
 
     def load(self, version: int) -> int:
         """Make the stored checkpoint of ``version`` the current policy (resume); returns the version."""

@@ -95,9 +95,13 @@ class RayBackend(Backend):
         num_cpus: float,
         threads: int,
         variants: list[dict[str, Any]] | None = None,
+        kill_at_step: int | None = None,
     ) -> Handle:
         """The learner actor."""
-        actor = learner_actor(run_dir, task, policy=policy, num_cpus=num_cpus, threads=threads, variants=variants)
+        actor = learner_actor(
+            run_dir, task, policy=policy, num_cpus=num_cpus, threads=threads, variants=variants,
+            kill_at_step=kill_at_step,
+        )  # fmt: skip
         return Handle(self, actor, "learner")
 
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:

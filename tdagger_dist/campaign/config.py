@@ -208,13 +208,19 @@ class FaultsConfig(_Frozen):
     #: The store writer SIGKILLs itself once the given part (``data``, ``records`` or ``index``) of the commit
     #: starting at that record index is on disk, e.g. ``{data: 40}`` (once each; Ray backend only).
     writer_kill_at: dict[Literal["data", "records", "index"], int] = Field(default_factory=dict)
+    #: The learner SIGKILLs itself at this step of the first fine-tune (once; Ray backend only).
+    learner_kill_at_step: int | None = Field(default=None, ge=1)
     seed: int = 0
 
     @property
     def kills(self) -> bool:
         """Whether collectors are to be killed (which only a Ray worker survives)."""
         return bool(
-            self.collector_kill_p > 0 or self.collector_kill_at or self.server_kill_after_seq or self.writer_kill_at
+            self.collector_kill_p > 0
+            or self.collector_kill_at
+            or self.server_kill_after_seq
+            or self.writer_kill_at
+            or self.learner_kill_at_step is not None
         )
 
 
@@ -332,8 +338,9 @@ class CampaignConfig(_Frozen):
     def _check(self) -> CampaignConfig:
         if self.faults.kills and self.resources.backend != "ray":
             raise ValueError(
-                "faults.collector_kill_p / collector_kill_at / server_kill_after_seq / writer_kill_at need "
-                "resources.backend=ray: a local actor runs in the driver's process, which the kill would end"
+                "faults.collector_kill_p / collector_kill_at / server_kill_after_seq / writer_kill_at / "
+                "learner_kill_at_step need resources.backend=ray: a local actor runs in the driver's process, which "
+                "the kill would end"
             )
         if self.gate.rank >= self.policy.d_model:
             raise ValueError(

@@ -473,6 +473,7 @@ class Campaign:
             num_cpus=cfg.resources.learner_cpus,
             threads=cfg.resources.learner_threads,
             variants=variants,
+            kill_at_step=cfg.faults.learner_kill_at_step,
         )
         self.logger = backend.logger(
             run_dir,

@@ -204,11 +204,12 @@ def test_collectors_killed_and_a_crashing_simulator_are_survived_with_exact_budg
     """Chaos, small: each collector SIGKILLs itself at its episode 1 and at random (p = 0.1 per episode), the
     threshold server after appending its third log entry (before replying), the store writer after writing the data
     of record 21 (before its record line and index) and after indexing record 22 (before replying), and the simulator
-    raises now and then; the round still retains exactly B, every id once, one reset, gamma replays.
+    raises now and then, and the learner dies at step 30 of its fine-tune; the round still retains exactly B, every
+    id once, one reset, gamma replays, and the fine-tuned checkpoint exists.
     (The adopted base store holds 20 demos: records 0-19; the round's commits start at record 20.)"""
     faults = ["faults.collector_kill_at=[1]", "faults.collector_kill_p=0.1", "faults.sim_error_p=0.003",
               "faults.server_kill_after_seq=[2]", "faults.writer_kill_at={data: 21, index: 22}", "faults.seed=3",
-              "resources.collector_max_restarts=40", "rounds=1"]  # fmt: skip
+              "faults.learner_kill_at_step=30", "resources.collector_max_restarts=40", "rounds=1"]  # fmt: skip
     config = load_config(TINY, [*OVERRIDES, *faults])
     adopt_tiny_base(tmp_path / "run")
     Campaign(config, tmp_path / "run").run()
@@ -221,7 +222,8 @@ def test_collectors_killed_and_a_crashing_simulator_are_survived_with_exact_budg
     for actor in ray._private.state.actors().values():  # the kills happened: Ray restarted the actors
         restarts[actor["ActorClassName"]] = restarts.get(actor["ActorClassName"], 0) + actor["NumRestarts"]
     assert restarts["ThresholdServer"] == 1 and restarts["Collector"] >= 2, restarts
-    assert restarts["StoreWriter"] == 2, restarts
+    assert restarts["StoreWriter"] == 2 and restarts["Learner"] == 1, restarts
+    assert (tmp_path / "run" / "fault_learner_step_30.done").is_file()  # killed mid fine-tune, then done again
     assert sorted(p.name for p in (tmp_path / "run").glob("fault_writer_*")) == [
         "fault_writer_data_21.done", "fault_writer_index_22.done"
     ]  # fmt: skip
