@@ -75,7 +75,7 @@ class Backend(abc.ABC):
         dims: dict[str, int] | None,
         task: str | None = None,
         family: str | None = None,
-        kill_at: dict[str, int] | None = None,
+        kill_at: dict[str, list[int]] | None = None,
     ) -> Handle:
         """The single writer of the episode store."""
 
@@ -155,7 +155,7 @@ class LocalBackend(Backend):
         dims: dict[str, int] | None,
         task: str | None = None,
         family: str | None = None,
-        kill_at: dict[str, int] | None = None,
+        kill_at: dict[str, list[int]] | None = None,
     ) -> Handle:
         """A :class:`~tdagger_dist.actors.store_writer.StoreWriter` object."""
         from tdagger_dist.actors.store_writer import StoreWriter

@@ -74,7 +74,7 @@ def store_writer_actor(
     dims: dict[str, int] | None = None,
     task: str | None = None,
     family: str | None = None,
-    kill_at: dict[str, int] | None = None,
+    kill_at: dict[str, list[int]] | None = None,
 ) -> Any:
     """The store writer as a Ray actor (single writer of the store).
 

@@ -58,7 +58,7 @@ class Learner:
         spec = dict(policy or {})
         self.policy_name = str(spec.pop("name", "vla_flow"))
         self.policy_shape = spec
-        #: Injected fault (``faults.learner_kill_at_step``): SIGKILL at this step of the first fine-tune, once.
+        #: Injected fault (``faults.learner_kill_at_step``): SIGKILL at this step of each fine-tune, once per version.
         self.kill_at_step = kill_at_step
         self.version = -1
         self.policy: Any = None
@@ -118,8 +118,8 @@ class Learner:
         }
 
     def _maybe_kill(self, step: int, loss: float) -> None:
-        marker = self.run_dir.root / f"fault_learner_step_{self.kill_at_step}.done"
-        if step == self.kill_at_step and not marker.exists():  # once per campaign: the retried fine-tune goes on
+        marker = self.run_dir.root / f"fault_learner_v{self.version + 1}_step_{self.kill_at_step}.done"
+        if step == self.kill_at_step and not marker.exists():  # once per version: the retried fine-tune goes on
             marker.touch()
             logger.warning("learner: injected kill at fine-tune step %d", step)
             os.kill(os.getpid(), signal.SIGKILL)

@@ -79,7 +79,7 @@ class RayBackend(Backend):
         dims: dict[str, int] | None,
         task: str | None = None,
         family: str | None = None,
-        kill_at: dict[str, int] | None = None,
+        kill_at: dict[str, list[int]] | None = None,
     ) -> Handle:
         """The store-writer actor."""
         return Handle(

@@ -15,15 +15,15 @@ from tdagger_dist.storage import EpisodeStore
 logger = logging.getLogger(__name__)
 
 
-def _killer(store: Path, kill_at: dict[str, int]) -> Callable[[str, int], None]:
-    """``after_write`` hook of injected faults: SIGKILL once ``part`` of the append at ``kill_at[part]`` is written.
+def _killer(store: Path, kill_at: dict[str, list[int]]) -> Callable[[str, int], None]:
+    """``after_write`` hook of injected faults: SIGKILL once a listed part of a listed append is on disk.
 
-    Each fault fires once per campaign: a marker file next to the store records it (the retried commit after the
-    restart then goes through).
+    ``kill_at[part]`` lists the first record indices of the appends to kill at. Each fault fires once per campaign:
+    a marker file next to the store records it (the retried commit after the restart then goes through).
     """
 
     def hook(part: str, first_index: int) -> None:
-        if kill_at.get(part) != first_index:
+        if first_index not in kill_at.get(part, ()):
             return
         marker = store.parent / f"fault_writer_{part}_{first_index}.done"
         if marker.exists():
@@ -45,7 +45,7 @@ class StoreWriter:
         dims: dict[str, int] | None = None,
         task: str | None = None,
         family: str | None = None,
-        kill_at: dict[str, int] | None = None,
+        kill_at: dict[str, list[int]] | None = None,
     ) -> None:
         exists = os.path.exists(os.path.join(path, "zarr.json"))
         if not exists and dims is None:

@@ -206,10 +206,19 @@ class FaultsConfig(_Frozen):
     #: Threshold-log entries after whose append (before the reply) the server SIGKILLs itself (Ray backend only).
     server_kill_after_seq: list[int] = Field(default_factory=list)
     #: The store writer SIGKILLs itself once the given part (``data``, ``records`` or ``index``) of the commit
-    #: starting at that record index is on disk, e.g. ``{data: 40}`` (once each; Ray backend only).
-    writer_kill_at: dict[Literal["data", "records", "index"], int] = Field(default_factory=dict)
-    #: The learner SIGKILLs itself at this step of the first fine-tune (once; Ray backend only).
+    #: starting at one of the given record indices is on disk, e.g. ``{data: [40], index: [45, 90]}`` (once each;
+    #: Ray backend only).
+    writer_kill_at: dict[Literal["data", "records", "index"], list[int]] = Field(default_factory=dict)
+    #: The learner SIGKILLs itself at this step of every fine-tune (once per policy version; Ray backend only).
     learner_kill_at_step: int | None = Field(default=None, ge=1)
+
+    @field_validator("writer_kill_at", mode="before")
+    @classmethod
+    def _one_index_is_a_list(cls, value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: [v] if isinstance(v, int) and not isinstance(v, bool) else v for k, v in value.items()}
+        return value
+
     seed: int = 0
 
     @property

@@ -223,7 +223,7 @@ def test_collectors_killed_and_a_crashing_simulator_are_survived_with_exact_budg
         restarts[actor["ActorClassName"]] = restarts.get(actor["ActorClassName"], 0) + actor["NumRestarts"]
     assert restarts["ThresholdServer"] == 1 and restarts["Collector"] >= 2, restarts
     assert restarts["StoreWriter"] == 2 and restarts["Learner"] == 1, restarts
-    assert (tmp_path / "run" / "fault_learner_step_30.done").is_file()  # killed mid fine-tune, then done again
+    assert (tmp_path / "run" / "fault_learner_v1_step_30.done").is_file()  # killed mid fine-tune, then done again
     assert sorted(p.name for p in (tmp_path / "run").glob("fault_writer_*")) == [
         "fault_writer_data_21.done", "fault_writer_index_22.done"
     ]  # fmt: skip
