@@ -473,7 +473,8 @@ def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str], *, chec
 
     Resuming a campaign with another config would mix two experiments in one store, so the saved tree must match;
     the exceptions: ``rounds`` may grow (extend a finished campaign with more rounds), never shrink, and
-    ``resources`` and ``wandb`` (where and how it runs: resume on a bigger cluster) may change.
+    ``resources``, ``wandb`` and ``faults`` (where and how it runs: resume on a bigger cluster, or under other
+    injected faults) may change.
     """
     out = RunDir(run_dir).config
     text = config_to_yaml(config)
@@ -483,7 +484,7 @@ def save_config(config: CampaignConfig, run_dir: str | os.PathLike[str], *, chec
             saved = CampaignConfig.model_validate(tree)
         except ValidationError as err:
             raise ValueError(f"saved config {str(out)!r} is not a campaign config:\n  {describe_errors(err)}") from None
-        saved = saved.model_copy(update={"resources": config.resources, "wandb": config.wandb})
+        saved = saved.model_copy(update={"resources": config.resources, "wandb": config.wandb, "faults": config.faults})
         if config.rounds > saved.rounds and saved.model_copy(update={"rounds": config.rounds}) == config:
             saved = config  # more rounds of the same campaign: the saved tree is rewritten below
         elif saved != config:
