@@ -96,6 +96,14 @@ def test_where_a_campaign_runs_may_change_on_resume(tmp_path):
     assert yaml.safe_load(path.read_text())["resources"]["collectors"] == 4
     with pytest.raises(ValueError, match=r"collection\.budget"):  # with anything else changed, still refused
         save_config(load_config(CONFIGS / "tiny.yaml", ["resources.collectors=3", "collection.budget=61"]), tmp_path)
+    faulty = load_config(CONFIGS / "tiny.yaml", ["faults.sim_error_p=0.01", "faults.writer_kill_at={data: 30}"])
+    path = save_config(faulty, tmp_path)  # injected faults are how it runs, not what it is
+    assert yaml.safe_load(path.read_text())["faults"]["writer_kill_at"] == {"data": [30]}  # one index: a list
+    check_only = load_config(CONFIGS / "tiny.yaml", ["collection.budget=61"])
+    with pytest.raises(ValueError, match=r"collection\.budget"):
+        save_config(check_only, tmp_path, check_only=True)
+    with pytest.raises(ValueError, match="need resources.backend=ray"):
+        load_config(CONFIGS / "tiny.yaml", ["resources.backend=local", "faults.learner_kill_at_step=5"])
 
 
 def test_rounds_may_grow_on_resume_but_not_shrink(tmp_path):
