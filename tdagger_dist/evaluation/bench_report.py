@@ -297,7 +297,7 @@ def _detection_section(out: Path) -> list[str]:
         lines += ["", "Chance (share of failed rollouts): " + ", ".join(chance) + "."]
     lines += ["", *_detection_claims(det, tasks), *_alarm_section(det, tasks)]
     windows = sorted({(r["task"], r["seed"], r["window"]) for r in det})
-    lines.append("Windows W (task, seed, W): " + ", ".join(f"{t} s{s} {w}" for t, s, w in windows) + ".")
+    lines += ["", "Windows W (task, seed, W): " + ", ".join(f"{t} s{s} {w}" for t, s, w in windows) + "."]
     skipped = sorted({(r["task"], r["seed"], r["monitor"], r["note"]) for r in det if r["kind"] == "skipped"})
     lines += [f"- skipped on {t} s{s}: {m} ({n})" for t, s, m, n in skipped]
     lines += _pr_curves(out, tasks)
