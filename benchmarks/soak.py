@@ -8,8 +8,9 @@ the middle of each fine-tune. After every block ``tdagger verify`` must pass. Wr
     python benchmarks/soak.py --run-dir runs/soak --minutes 30
 
 Prints, per fault kind, how many were injected and survived (Ray restarts per actor class, lost episodes,
-simulator errors), the budget error (sum over rounds of |retained - B|, must be 0), the committed episodes lost
-(the store's ledger against what each round recorded, must be 0) and the expert actions and episodes wasted.
+simulator errors), the budget error (sum over the filled rounds of |retained - B|, must be 0; a round that ends
+short at ``max_episodes`` is listed apart), the committed episodes lost (the store's ledger against what each round
+recorded, must be 0) and the expert actions and episodes wasted.
 """
 
 from __future__ import annotations
@@ -84,7 +85,11 @@ def main() -> None:
         ray.shutdown()
     rd = RunDir(run)
     collects = [e for e in rd.phases if e["phase"] == "collect"]
-    budget_error = sum(abs(c["ledger"]["retained"] - c["ledger"]["budget"]) for c in collects)
+    filled = [c for c in collects if c["filled"]]
+    budget_error = sum(abs(c["ledger"]["retained"] - c["ledger"]["budget"]) for c in filled)
+    short = [
+        f"round {c['round']}: {c['ledger']['retained']}/{c['ledger']['budget']}" for c in collects if not c["filled"]
+    ]
     with EpisodeStore.open(rd.store) as store:
         ledger_gap = sum(abs(store.ledger(c["round"]).retained - c["ledger"]["retained"]) for c in collects)
     print(f"{block} blocks ({len(collects)} rounds) in {(time.monotonic() - start) / 60:.1f} min")  # noqa: T201
@@ -92,7 +97,8 @@ def main() -> None:
     print(f"episodes lost with a killed collector: {sum(c['lost'] for c in collects)}")  # noqa: T201
     print(f"simulator errors: {sum(c.get('sim_errors', 0) for c in collects)}, "  # noqa: T201
           f"seeds skipped: {sum(len(c.get('skipped_seeds', [])) for c in collects)}")  # fmt: skip
-    print(f"budget error: {budget_error}; committed expert actions missing from the store: {ledger_gap}")  # noqa: T201
+    print(f"budget error over the filled rounds: {budget_error}; committed expert actions missing from the store: "  # noqa: T201
+          f"{ledger_gap}; rounds that ended short at max_episodes (the ledger says so): {short or 'none'}")  # fmt: skip
     print(f"expert actions wasted: {sum(c['ledger']['wasted'] for c in collects)}, "  # noqa: T201
           f"episodes: {sum(c['episodes'] for c in collects)}")  # fmt: skip
 
