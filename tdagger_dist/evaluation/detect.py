@@ -104,6 +104,13 @@ def detect(
         out.skipped["every monitor"] = f"{int(failed.sum())} of {len(records)} rollouts failed: AUPRC needs both"
         return out
     q_min = min(r.query_steps.shape[0] for r in records)
+    # from the set's records (no array read): shift onsets of OOD rollouts, first successes of ID ones
+    onsets = {
+        r["key"]: int(r.get("shift_step", -1))
+        for r in rollout_set.records
+        if r["condition"] == "ood" and int(r.get("shift_step", -1)) >= 0
+    }
+    id_success_steps = {r["key"]: int(r["success_step"]) for r in rollout_set.records if r["condition"] == "id"}
     for name in list(monitors) if monitors is not None else monitor_names():
         monitor = make_monitor(name, **dict((params or {}).get(name, {})))
         missing = _missing(monitor, records[0])
@@ -117,9 +124,7 @@ def detect(
         out.thresholds[name] = threshold = monitor.calibrate(calibration, alpha=alpha, scores=own)
         scores = window_scores(per_query, out.window)
         row = _row(name, "monitor", out.window, detection_metrics(failed, scores, conditions))
-        onsets = {r.key: r.shift_step for r in rollout_set.rollouts("ood") if r.shift_step >= 0}
-        steps = {r.key: r.success_step for r in rollout_set.rollouts("id")}
-        row |= alarm_summary(records, per_query, threshold, onsets, steps)
+        row |= alarm_summary(records, per_query, threshold, onsets, id_success_steps)
         out.rows.append(row)
         out.scores += _score_rows(records, name, scores)
         out.curves[name] = [
