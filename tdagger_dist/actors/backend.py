@@ -29,19 +29,28 @@ class ActorLost(RuntimeError):
     """The actor behind a reference died (a collector crash); its request did not complete."""
 
 
-class Handle:
-    """One actor, as the driver sees it: ``submit`` / ``call`` / ``tell`` its methods by name."""
+class WaitTimeout(RuntimeError):
+    """A call did not finish within its timeout; the message names the actor and the method waited for."""
 
-    def __init__(self, backend: Backend, target: Any, label: str) -> None:
-        self.backend, self.target, self.label = backend, target, label
+
+class Handle:
+    """One actor, as the driver sees it: ``submit`` / ``call`` / ``tell`` its methods by name.
+
+    ``timeout_s`` bounds every :meth:`call` (None: no bound); past it :class:`WaitTimeout` names this actor and the
+    method. The local backend runs a call to its end when it is submitted, so only the Ray backend can time out.
+    """
+
+    def __init__(self, backend: Backend, target: Any, label: str, timeout_s: float | None = None) -> None:
+        self.backend, self.target, self.label, self.timeout_s = backend, target, label, timeout_s
 
     def submit(self, method: str, *args: Any, **kwargs: Any) -> Any:
         """Start ``method(*args, **kwargs)``; returns a reference for :meth:`Backend.wait` / :meth:`Backend.get`."""
         return self.backend.submit(self, method, args, kwargs)
 
     def call(self, method: str, *args: Any, **kwargs: Any) -> Any:
-        """Run ``method`` and return its value."""
-        return self.backend.get(self.submit(method, *args, **kwargs))
+        """Run ``method`` and return its value (within ``timeout_s``)."""
+        ref = self.submit(method, *args, **kwargs)
+        return self.backend.get(ref, timeout_s=self.timeout_s, what=f"{self.label}.{method}")
 
     def tell(self, method: str, *args: Any, **kwargs: Any) -> None:
         """Run ``method`` without waiting for it (logging)."""
@@ -64,8 +73,19 @@ class Backend(abc.ABC):
         """The threshold server (gamma per task, sequential FTA updates, persisted log)."""
 
     @abc.abstractmethod
-    def collector(self, server: Handle, *, max_restarts: int, num_cpus: float, **kwargs: Any) -> Handle:
-        """One collector; ``kwargs`` go to ``actors.collector.Collector`` (its threshold client is ``server``)."""
+    def collector(
+        self,
+        server: Handle,
+        *,
+        max_restarts: int,
+        num_cpus: float,
+        threshold_timeout_s: float | None = None,
+        **kwargs: Any,
+    ) -> Handle:
+        """One collector; ``kwargs`` go to ``actors.collector.Collector``.
+
+        Its threshold client is ``server``, whose every call it waits for at most ``threshold_timeout_s``.
+        """
 
     @abc.abstractmethod
     def store_writer(
@@ -103,16 +123,24 @@ class Backend(abc.ABC):
         """Start a call on ``handle``'s actor."""
 
     @abc.abstractmethod
-    def wait(self, refs: list[Any]) -> Any:
-        """One reference of ``refs`` that has finished (completion order)."""
+    def wait(self, refs: list[Any], *, timeout_s: float | None = None) -> Any:
+        """One reference of ``refs`` that has finished (completion order); None if none did within ``timeout_s``."""
 
     @abc.abstractmethod
-    def get(self, ref: Any) -> Any:
-        """The value of a finished call; raises :class:`ActorLost` if its actor died, or the call's own error."""
+    def get(self, ref: Any, *, timeout_s: float | None = None, what: str = "a call") -> Any:
+        """The value of a call.
+
+        Raises :class:`ActorLost` if its actor died, :class:`WaitTimeout` (naming ``what``) if it did not finish
+        within ``timeout_s``, or the call's own error.
+        """
 
     def wait_restarted(self, handle: Handle, timeout_s: float = 300.0) -> bool:
         """After :class:`ActorLost`: wait until the actor is back (True) or gone for good (False)."""
         return False
+
+    def restart(self, handle: Handle) -> None:
+        """Kill a hung actor so that it restarts (its calls in flight end in :class:`ActorLost`)."""
+        raise NotImplementedError(f"the {self.name} backend cannot restart {handle.label}")
 
     def stop(self, handles: list[Handle]) -> None:  # noqa: B027 - optional hook: local actors need no release
         """Release the actors (the backend itself stays usable)."""
@@ -142,7 +170,15 @@ class LocalBackend(Backend):
             raise ValueError("an injected threshold-server kill needs the Ray backend (it would end this process)")
         return Handle(self, ThresholdServer(run_dir, beta=beta), "threshold_server")
 
-    def collector(self, server: Handle, *, max_restarts: int, num_cpus: float, **kwargs: Any) -> Handle:
+    def collector(
+        self,
+        server: Handle,
+        *,
+        max_restarts: int,
+        num_cpus: float,
+        threshold_timeout_s: float | None = None,
+        **kwargs: Any,
+    ) -> Handle:
         """A :class:`~tdagger_dist.actors.collector.Collector` reading gamma from the server object itself."""
         from tdagger_dist.actors.collector import Collector
 
@@ -197,14 +233,14 @@ class LocalBackend(Backend):
         except Exception as err:  # re-raised by get(), where the caller waits for it
             return _Done(error=err)
 
-    def wait(self, refs: list[Any]) -> Any:
+    def wait(self, refs: list[Any], *, timeout_s: float | None = None) -> Any:
         """The first reference (every local call is finished, in submission order)."""
         if not refs:
             raise ValueError("wait needs at least one reference")
         return refs[0]
 
-    def get(self, ref: Any) -> Any:
-        """The call's value, or its exception raised again."""
+    def get(self, ref: Any, *, timeout_s: float | None = None, what: str = "a call") -> Any:
+        """The call's value, or its exception raised again (a local call has already finished: no timeout)."""
         if not isinstance(ref, _Done):
             raise TypeError(f"{ref!r} is not a reference of the local backend")
         if ref.error is not None:

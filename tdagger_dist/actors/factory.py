@@ -8,6 +8,7 @@ from typing import Any
 
 import ray
 
+from tdagger_dist.actors.backend import WaitTimeout
 from tdagger_dist.actors.collector import Collector
 from tdagger_dist.actors.learner import Learner
 from tdagger_dist.actors.logger import CampaignLogger
@@ -23,8 +24,8 @@ class RemoteThresholdClient:
     in the object store and a restarted collector finds the server again; ray#53727).
     """
 
-    def __init__(self, name: str) -> None:
-        self.name = name
+    def __init__(self, name: str, timeout_s: float | None = None) -> None:
+        self.name, self.timeout_s = name, timeout_s
         self._handle: Any = None
 
     @property
@@ -35,17 +36,24 @@ class RemoteThresholdClient:
         return self._handle
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"name": self.name, "_handle": None}
+        return {"name": self.name, "timeout_s": self.timeout_s, "_handle": None}
+
+    def _get(self, ref: Any, what: str) -> Any:
+        try:
+            return ray.get(ref, timeout=self.timeout_s)
+        except ray.exceptions.GetTimeoutError:
+            raise WaitTimeout(
+                f"threshold server {self.name}.{what} did not answer within {self.timeout_s:.0f} s"
+            ) from None
 
     def start_episode(self, task: str, round: int) -> Any:
         """(gamma, version, open) of ``task`` at an episode start of ``round``."""
-        return ray.get(self.handle.start_episode.remote(task, round))
+        return self._get(self.handle.start_episode.remote(task, round), "start_episode")
 
     def report(self, task: str, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback) -> Any:
         """Apply feedback on the server and wait for it (so the next episode sees the new gamma)."""
-        return ray.get(
-            self.handle.report.remote(task, round=round, actor_id=actor_id, episode_id=episode_id, feedback=feedback)
-        )
+        ref = self.handle.report.remote(task, round=round, actor_id=actor_id, episode_id=episode_id, feedback=feedback)
+        return self._get(ref, "report")
 
 
 def threshold_server_actor(
@@ -85,7 +93,14 @@ def store_writer_actor(
     return cls.remote(path, dims=dims, task=task, family=family, kill_at=kill_at)
 
 
-def collector_actor(server_name: str, *, max_restarts: int = 2, num_cpus: float = 1.0, **kwargs: Any) -> Any:
+def collector_actor(
+    server_name: str,
+    *,
+    max_restarts: int = 2,
+    num_cpus: float = 1.0,
+    threshold_timeout_s: float | None = None,
+    **kwargs: Any,
+) -> Any:
     """A collector as a Ray actor holding one CPU; ``kwargs`` go to :class:`Collector`.
 
     After a crash Ray restarts it (up to ``max_restarts``) with the same constructor arguments: env, oracle and the
@@ -93,7 +108,7 @@ def collector_actor(server_name: str, *, max_restarts: int = 2, num_cpus: float 
     (see ``campaign.collect``). The constructor arguments are plain values, not object refs (ray#53727).
     """
     cls = ray.remote(num_cpus=num_cpus, max_restarts=max_restarts)(Collector)
-    return cls.remote(threshold_client=RemoteThresholdClient(server_name), **kwargs)
+    return cls.remote(threshold_client=RemoteThresholdClient(server_name, threshold_timeout_s), **kwargs)
 
 
 def learner_actor(

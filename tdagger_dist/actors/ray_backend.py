@@ -18,7 +18,7 @@ from typing import Any
 
 import ray
 
-from tdagger_dist.actors.backend import ActorLost, Backend, Handle, check_address
+from tdagger_dist.actors.backend import ActorLost, Backend, Handle, WaitTimeout, check_address
 from tdagger_dist.actors.factory import (
     collector_actor,
     learner_actor,
@@ -65,11 +65,25 @@ class RayBackend(Backend):
             "threshold_server",
         )
 
-    def collector(self, server: Handle, *, max_restarts: int, num_cpus: float, **kwargs: Any) -> Handle:
+    def collector(
+        self,
+        server: Handle,
+        *,
+        max_restarts: int,
+        num_cpus: float,
+        threshold_timeout_s: float | None = None,
+        **kwargs: Any,
+    ) -> Handle:
         """A collector actor holding ``num_cpus``; Ray restarts it up to ``max_restarts`` times."""
         if self._server_name is None:
             raise RuntimeError("start the threshold server before the collectors")
-        actor = collector_actor(self._server_name, max_restarts=max_restarts, num_cpus=num_cpus, **kwargs)
+        actor = collector_actor(
+            self._server_name,
+            max_restarts=max_restarts,
+            num_cpus=num_cpus,
+            threshold_timeout_s=threshold_timeout_s,
+            **kwargs,
+        )
         return Handle(self, actor, f"collector {kwargs['actor_id']}")
 
     def store_writer(
@@ -113,17 +127,23 @@ class RayBackend(Backend):
         """``actor.method.remote(*args, **kwargs)``."""
         return getattr(handle.target, method).remote(*args, **kwargs)
 
-    def wait(self, refs: list[Any]) -> Any:
-        """The first reference to finish."""
-        [ref], _ = ray.wait(list(refs), num_returns=1)
-        return ref
+    def wait(self, refs: list[Any], *, timeout_s: float | None = None) -> Any:
+        """The first reference to finish, or None when none did within ``timeout_s``."""
+        done, _ = ray.wait(list(refs), num_returns=1, timeout=timeout_s)
+        return done[0] if done else None
 
-    def get(self, ref: Any) -> Any:
-        """``ray.get``; a dead actor raises :class:`ActorLost`."""
+    def get(self, ref: Any, *, timeout_s: float | None = None, what: str = "a call") -> Any:
+        """``ray.get``; a dead actor raises :class:`ActorLost`, a call past ``timeout_s`` :class:`WaitTimeout`."""
         try:
-            return ray.get(ref)
+            return ray.get(ref, timeout=timeout_s)
+        except ray.exceptions.GetTimeoutError:
+            raise WaitTimeout(f"{what} did not answer within {timeout_s:.0f} s") from None
         except ray.exceptions.RayActorError as err:
             raise ActorLost(f"{type(err).__name__}: {err}") from err
+
+    def restart(self, handle: Handle) -> None:
+        """``ray.kill`` with a restart (counts against the actor's ``max_restarts``)."""
+        ray.kill(handle.target, no_restart=False)
 
     def wait_restarted(self, handle: Handle, timeout_s: float = 300.0) -> bool:
         """Poll the actor's ``ready`` until Ray has restarted it (True) or it is out of restarts (False)."""

@@ -211,6 +211,13 @@ class FaultsConfig(_Frozen):
     writer_kill_at: dict[Literal["data", "records", "index"], list[int]] = Field(default_factory=dict)
     #: The learner SIGKILLs itself at this step of every fine-tune (once per policy version; Ray backend only).
     learner_kill_at_step: int | None = Field(default=None, ge=1)
+    #: Probability that the driver SIGKILLs itself at a kill point: a phase's ``start``, each of its finished
+    #: collector requests (``1``, ``2``, ...) and its ``end`` (record written), named ``phase/round/point``, e.g.
+    #: ``collect/1/7`` (round ``-`` for demos, base and the base evaluation). Each point is drawn once from
+    #: ``seed`` and its name and killed at most once, so rerunning the command (a resume) gets past it. Either backend.
+    driver_kill_p: float = Field(default=0.0, ge=0, lt=1)
+    #: Kill points at which the driver SIGKILLs itself (once each), e.g. ``[gate/0/end, collect/1/3]``.
+    driver_kill_at: list[str] = Field(default_factory=list)
 
     @field_validator("writer_kill_at", mode="before")
     @classmethod
@@ -260,7 +267,18 @@ class ResourcesConfig(_Frozen):
     #: Torch threads in the learner (0: all the node's cores).
     learner_threads: int = Field(default=0, ge=0)
     #: Restarts of a crashed collector (a new incarnation; its in-flight episode is lost, nothing partial is kept).
+    #: A collector out of restarts is dropped and the phase goes on with the others; with none left it stops.
     collector_max_restarts: int = Field(default=2, ge=0)
+    # Every wait is bounded (Ray backend; a local call runs to its end). Past a bound the error names what was
+    # waited for; a hung collector is killed for a restart and its request counts as lost.
+    #: Seconds for one call on an actor (a commit, a ledger, the threshold server, installing a policy or a gate).
+    call_timeout_s: float = Field(default=600.0, gt=0)
+    #: Seconds one collector request (an episode, a demo, an evaluation rollout) may run.
+    request_timeout_s: float = Field(default=1800.0, gt=0)
+    #: Seconds for one learner call (a training, a gate construction).
+    learner_timeout_s: float = Field(default=43200.0, gt=0)
+    #: Seconds to wait for a crashed collector to answer again after Ray restarted it.
+    restart_timeout_s: float = Field(default=300.0, gt=0)
 
 
 class WandbConfig(_Frozen):

@@ -25,6 +25,7 @@ import numpy as np
 from tdagger_dist.actors.backend import Backend, Handle, make_backend
 from tdagger_dist.campaign.collect import collect_round
 from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, save_config
+from tdagger_dist.campaign.driver_kill import DriverKill
 from tdagger_dist.campaign.scheduler import Request, Scheduler
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.episode import EpisodeId
@@ -73,6 +74,9 @@ class Campaign:
         self.progress = progress or Progress()
         self.backend = backend
         self._actors_up = False
+        faults = config.faults
+        self._kill = DriverKill(self.run_dir.root, p=faults.driver_kill_p, at=faults.driver_kill_at, seed=faults.seed)
+        self._point, self._finished = "-", 0  # the running phase's kill-point prefix, its finished requests
 
     # -- the campaign ----------------------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
@@ -164,9 +168,18 @@ class Campaign:
         if done is not None:
             self.progress.skipped(phase.value, round, done)
             return done
+        self._point = f"{phase.value}/{'-' if round is None else round}"
+        self._finished = 0
+        self._kill.point(f"{self._point}/start")
         record = self.run_dir.record(phase, round, body())
         self.logger.tell("log", {"event": "phase", **_flat(record)})
+        self._kill.point(f"{self._point}/end")
         return record
+
+    def _request_finished(self) -> None:
+        """A collector request of the current phase finished: a kill point of ``faults.driver_kill_*``."""
+        self._finished += 1
+        self._kill.point(f"{self._point}/{self._finished}")
 
     # -- phases ----------------------------------------------------------------------------------------
     def collect_demos(self) -> dict[str, Any]:
@@ -427,6 +440,7 @@ class Campaign:
         assert backend is not None  # set by run()
         self._published, self._message, self._gate_state, self._tolerance = None, None, None, None
         self._rule_threshold = None
+        res = cfg.resources
         self.server = backend.threshold_server(
             run_dir, beta=cfg.fta.beta, kill_after_seq=tuple(cfg.faults.server_kill_after_seq)
         )
@@ -437,8 +451,9 @@ class Campaign:
         self.collectors: list[Handle] = [
             backend.collector(
                 self.server,
-                max_restarts=cfg.resources.collector_max_restarts,
-                num_cpus=cfg.resources.collector_cpus,
+                max_restarts=res.collector_max_restarts,
+                num_cpus=res.collector_cpus,
+                threshold_timeout_s=res.call_timeout_s,
                 task=cfg.task,
                 condition=cfg.collection.condition,
                 actor_id=i,
@@ -456,7 +471,13 @@ class Campaign:
             for i in range(cfg.resources.collectors)
         ]
         self.scheduler = Scheduler(
-            backend, self.collectors, max_in_flight=cfg.collection.max_in_flight, on_restart=self._reinstall
+            backend,
+            self.collectors,
+            max_in_flight=cfg.collection.max_in_flight,
+            on_restart=self._reinstall,
+            restart_timeout_s=res.restart_timeout_s,
+            request_timeout_s=res.request_timeout_s,
+            on_finished=self._request_finished if self._kill.enabled else None,
         )
         dims = None if self.run_dir.has_store else self.collectors[0].call("dims")
         self.writer = backend.store_writer(
@@ -483,6 +504,9 @@ class Campaign:
             mode=cfg.wandb.mode,
             entity=cfg.wandb.entity,
         )
+        for handle in (self.server, *self.collectors, self.writer, self.logger):
+            handle.timeout_s = res.call_timeout_s
+        self.learner.timeout_s = res.learner_timeout_s
         self._actors_up = True
 
     def _stop_actors(self) -> None:

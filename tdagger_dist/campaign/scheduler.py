@@ -7,11 +7,15 @@ nothing more for that collector, e.g. the budget is full). When a collector dies
 to restart it and calls ``on_restart(i)`` (the driver reinstalls its incarnation, policy and gate); a collector that
 cannot come back is dropped; the phase's ``on_lost`` decides what happens to the request (:meth:`Scheduler.map`
 runs it again, collection counts the episode as lost). When every collector is gone the phase raises.
+
+A request still running ``request_timeout_s`` after its submission is taken for a hung collector (a simulator or
+planner that never returns): the backend kills that collector for a restart, and its requests end as lost.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -43,6 +47,8 @@ class Scheduler:
         max_in_flight: int = 2,
         on_restart: Callable[[int], None] | None = None,
         restart_timeout_s: float = 300.0,
+        request_timeout_s: float | None = None,
+        on_finished: Callable[[], None] | None = None,
     ) -> None:
         if not 1 <= max_in_flight <= 2:
             raise ValueError(f"max_in_flight={max_in_flight} must be 1 or 2 (DESIGN §4)")
@@ -50,7 +56,9 @@ class Scheduler:
             raise ValueError("the scheduler needs at least one collector")
         self.backend, self.collectors, self.max_in_flight = backend, collectors, max_in_flight
         self.on_restart = on_restart
-        self.restart_timeout_s = restart_timeout_s
+        #: Called after every finished request (result or lost): the driver's kill points.
+        self.on_finished = on_finished
+        self.restart_timeout_s, self.request_timeout_s = restart_timeout_s, request_timeout_s
         self.alive = set(range(len(collectors)))
         self._epoch = [0] * len(collectors)  # restarts seen per collector
 
@@ -62,6 +70,7 @@ class Scheduler:
     ) -> None:
         """Keep every live collector busy with ``next_request`` until no request is left in flight."""
         in_flight: dict[Any, tuple[int, Request, int]] = {}
+        started: dict[Any, float] = {}  # submission time per reference
         load = [0] * len(self.collectors)
 
         def top_up() -> None:
@@ -72,11 +81,16 @@ class Scheduler:
                         break
                     ref = self.collectors[i].submit(request.method, *request.args, **request.kwargs)
                     in_flight[ref] = (i, request, self._epoch[i])
+                    started[ref] = time.monotonic()
                     load[i] += 1
 
         top_up()
         while in_flight:
-            ref = self.backend.wait(list(in_flight))
+            ref = self.backend.wait(list(in_flight), timeout_s=self._wait_s(started))
+            if ref is None:  # the oldest request is past its timeout
+                self._restart_hung(in_flight, started)
+                continue
+            started.pop(ref)
             i, request, epoch = in_flight.pop(ref)
             load[i] -= 1
             try:
@@ -88,9 +102,15 @@ class Scheduler:
                         self.alive.discard(i)
                 on_lost(i, request, err)
                 if not self.alive:
-                    raise RuntimeError(f"every collector died; last error: {err}") from err
+                    raise RuntimeError(
+                        f"every collector died and none can come back (out of restarts, see "
+                        f"resources.collector_max_restarts, or not back within {self.restart_timeout_s:.0f} s); "
+                        f"last error: {err}. What was collected is kept: rerun the same command to resume"
+                    ) from err
             else:
                 on_result(i, request, result)
+            if self.on_finished is not None:
+                self.on_finished()
             top_up()
 
     def map(self, requests: list[Request], on_done: Callable[[Any], None] | None = None) -> list[Any]:
@@ -115,6 +135,29 @@ class Scheduler:
 
         self.run(next_request, on_result, on_lost)
         return results
+
+    def _wait_s(self, started: dict[Any, float]) -> float | None:
+        live = [t for t in started.values() if t != float("inf")]  # inf: already killed for a restart
+        if self.request_timeout_s is None or not live:
+            return None
+        return max(0.0, min(live) + self.request_timeout_s - time.monotonic())
+
+    def _restart_hung(self, in_flight: dict[Any, tuple[int, Request, int]], started: dict[Any, float]) -> None:
+        """Kill (for a restart) every collector with a request past ``request_timeout_s``; once per collector."""
+        assert self.request_timeout_s is not None
+        now, hung = time.monotonic(), {}
+        for ref, t0 in started.items():
+            i, request, _ = in_flight[ref]
+            if now - t0 >= self.request_timeout_s:
+                hung.setdefault(i, request)
+        for i, request in hung.items():
+            logger.warning(
+                "collector %d: %s did not finish within %.0f s; killing it for a restart",
+                i, request.method, self.request_timeout_s,
+            )  # fmt: skip
+            for ref in [r for r, (j, _, _) in in_flight.items() if j == i]:
+                started[ref] = float("inf")  # its requests end in ActorLost; do not kill it twice
+            self.backend.restart(self.collectors[i])
 
     def _restart(self, i: int, err: Exception) -> bool:
         logger.warning("collector %d died (%s); waiting for its restart", i, err)

@@ -5,6 +5,7 @@ so completion order differs from submission order, as it does under Ray.
 """
 
 import random
+import time
 from types import SimpleNamespace
 
 import pytest
@@ -30,6 +31,12 @@ class DeferredBackend(Backend):
         self.pending: list[_Ref] = []
         self.max_pending: dict[str, int] = {}
         self.restartable = restartable
+        self.timeouts, self.restarted = [], []
+
+    def restart(self, handle):
+        """Kill a hung collector: its pending calls end in ActorLost."""
+        self.restarted.append(handle.label)
+        handle.target.hung, handle.target.dead = False, True
 
     def threshold_server(self, run_dir, *, beta):  # pragma: no cover - not used here
         raise NotImplementedError
@@ -43,8 +50,14 @@ class DeferredBackend(Backend):
         self.max_pending[handle.label] = max(self.max_pending.get(handle.label, 0), n)
         return ref
 
-    def wait(self, refs):
-        ref = self.rng.choice([r for r in self.pending if r in refs])
+    def wait(self, refs, *, timeout_s=None):
+        ready = [r for r in self.pending if r in refs and not getattr(r.handle.target, "hung", False)]
+        if not ready:  # only hung collectors' calls are left: the timeout passes
+            assert timeout_s is not None, "a wait without a timeout on a hung collector would never return"
+            self.timeouts.append(timeout_s)
+            time.sleep(timeout_s)
+            return None
+        ref = self.rng.choice(ready)
         self.pending.remove(ref)
         try:
             ref.value = getattr(ref.handle.target, ref.method)(*ref.args, **ref.kwargs)
@@ -53,7 +66,7 @@ class DeferredBackend(Backend):
         ref.done = True
         return ref
 
-    def get(self, ref):
+    def get(self, ref, *, timeout_s=None, what="a call"):
         if not ref.done:
             self.pending.remove(ref)
             self.wait([ref])
@@ -118,10 +131,23 @@ def test_a_collector_that_cannot_restart_is_dropped_and_the_rest_finish():
     assert {who for x, who in out if x >= 2} == {"c1"}
 
 
+def test_a_hung_collector_is_killed_for_a_restart_after_the_request_timeout_and_its_request_runs_again():
+    backend = DeferredBackend()
+    collectors = _collectors(backend, (), ())
+    collectors[0].target.hung = True  # its simulator never returns
+    restarts = []
+    sched = Scheduler(backend, collectors, max_in_flight=1, on_restart=restarts.append, request_timeout_s=0.05)
+    out = sched.map([Request("work", (k,)) for k in range(6)])
+    assert [x for x, _ in out] == list(range(6))  # nothing missing, nothing twice
+    assert backend.restarted == ["c0"] and restarts == [0]  # killed once, restarted once
+    assert len(backend.timeouts) == 1 and 0 <= backend.timeouts[0] <= 0.05
+    assert {who for _, who in out} == {"c0", "c1"}  # back after its restart, it works again
+
+
 def test_every_collector_dead_raises():
     backend = DeferredBackend(restartable=False)
     collectors = _collectors(backend, (1,))
-    with pytest.raises(RuntimeError, match="every collector died"):
+    with pytest.raises(RuntimeError, match="every collector died .*collector_max_restarts.*rerun the same command"):
         Scheduler(backend, collectors, max_in_flight=1).map([Request("work", (k,)) for k in range(3)])
 
 

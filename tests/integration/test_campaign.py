@@ -229,6 +229,35 @@ def test_collectors_killed_and_a_crashing_simulator_are_survived_with_exact_budg
     ]  # fmt: skip
 
 
+@pytest.mark.timeout(1200)
+def test_a_driver_that_kills_itself_at_seeded_points_of_every_phase_resumes_to_a_complete_campaign(
+    tmp_path, adopt_tiny_base
+):
+    """``faults.driver_kill_*`` on the local backend: the command is rerun after every SIGKILL, as a user would.
+
+    Seed 31 at p = 0.06 draws gate/0/1, collect/0/23 and evaluate/0/4 of this campaign's kill points; collect/0/3 is
+    listed. Each kill happens once; the campaign then completes with exact budgets and `tdagger verify` clean.
+    """
+    run_dir = tmp_path / "run"
+    sets = [*LOCAL, "rounds=1", "faults.driver_kill_p=0.06", "faults.seed=31", "faults.driver_kill_at=[collect/0/3]"]
+    adopt_tiny_base(run_dir)
+    cmd = [sys.executable, "-m", "tdagger_dist.cli", "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
+    for o in sets:
+        cmd += ["--set", o]
+    env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": ""}
+    codes = []
+    while not codes or codes[-1] != 0:
+        assert len(codes) < 10, f"still failing after {len(codes)} runs: {codes}"
+        done = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert done.returncode in (0, -signal.SIGKILL), done.stderr[-3000:]
+        codes.append(done.returncode)
+    kills = sorted(p.name for p in run_dir.glob("fault_driver_*.done"))
+    assert codes.count(-signal.SIGKILL) == len(kills) >= 3, (codes, kills)  # one run ended per kill point
+    drawn = {"fault_driver_gate_0_1.done", "fault_driver_collect_0_3.done", "fault_driver_evaluate_0_4.done"}
+    assert drawn <= set(kills)
+    check_campaign(run_dir, load_config(TINY, sets), killed=True)  # includes tdagger verify
+
+
 # ----------------------------------------------------------------------------------- `tdagger verify` finds damage
 def _rewrite_jsonl(path: Path, change) -> None:
     lines = [json.loads(x) for x in path.read_text().splitlines()]

@@ -153,3 +153,35 @@ def test_a_killed_collector_restarts_as_a_new_incarnation_and_the_budget_stays_e
         assert len(keys) == len(set(keys))
         assert any(r["actor_id"] == 1 and r["incarnation"] == 1 for r in store.records())  # it came back and worked
         assert store.ledger(0).retained == sum(store.episode(i).n_expert_actions for i in range(store.n_episodes))
+
+
+def test_a_call_past_its_timeout_names_what_it_waited_for_and_a_hung_collector_is_restarted(ray_cluster, tmp_path):
+    from tdagger_dist.actors.backend import Handle, WaitTimeout
+    from tdagger_dist.campaign.scheduler import Request
+
+    class Sleeper:  # defined here: Ray pickles it by value
+        """A collector stand-in whose first call on a path hangs (a simulator that never returns)."""
+
+        def ready(self):
+            return True
+
+        def step(self, path):
+            import os
+            import time
+
+            if not os.path.exists(path):
+                open(path, "w").close()
+                time.sleep(600)
+            return "done"
+
+    backend = RayBackend()
+    actor = ray.remote(num_cpus=0, max_restarts=1)(Sleeper).remote()
+    hung = Handle(backend, actor, "collector 0", timeout_s=1.0)
+    with pytest.raises(WaitTimeout, match=r"collector 0\.step did not answer within 1 s"):
+        hung.call("step", str(tmp_path / "first"))
+    restarts = []
+    scheduler = Scheduler(backend, [hung], on_restart=restarts.append, request_timeout_s=2.0, restart_timeout_s=60)
+    # the first call is still hanging on the actor's only thread; the scheduler's request waits behind it, is taken
+    # for hung after 2 s, the actor is killed and restarted, and the request runs again on the new incarnation
+    assert scheduler.map([Request("step", (str(tmp_path / "first"),))]) == ["done"]
+    assert restarts == [0]
