@@ -105,7 +105,8 @@ class Scheduler:
                     raise RuntimeError(
                         f"every collector died and none can come back (out of restarts, see "
                         f"resources.collector_max_restarts, or not back within {self.restart_timeout_s:.0f} s); "
-                        f"last error: {err}. What was collected is kept: rerun the same command to resume"
+                        f"last error: {str(err).splitlines()[0] if str(err) else type(err).__name__}. What was "
+                        f"collected is kept: rerun the same command to resume"
                     ) from err
             else:
                 on_result(i, request, result)

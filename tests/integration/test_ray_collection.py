@@ -67,14 +67,14 @@ def _kwargs(actor_id):
     }
 
 
-def _system(backend, tmp_path, setup, n, budget=BUDGET, name="ray"):
+def _system(backend, tmp_path, setup, n, budget=BUDGET, name="ray", max_restarts=2):
     """Threshold server (gamma_B set), store writer (budget set) and ``n`` collectors holding the policy and gate."""
     dims, policy_msg, gate_state, gamma = setup
     server = backend.threshold_server(str(tmp_path / f"{name}_run"), beta=BETA)
     writer = backend.store_writer(str(tmp_path / f"{name}_store"), dims=dims)
     server.call("reset", TASK, gamma, round=0)
     writer.call("set_round_budget", 0, budget, "truncate")
-    collectors = [backend.collector(server, max_restarts=2, num_cpus=1, **_kwargs(i)) for i in range(n)]
+    collectors = [backend.collector(server, max_restarts=max_restarts, num_cpus=1, **_kwargs(i)) for i in range(n)]
     for c in collectors:
         c.call("set_policy", *policy_msg)
         c.call("set_gate", gate_state)
@@ -153,6 +153,32 @@ def test_a_killed_collector_restarts_as_a_new_incarnation_and_the_budget_stays_e
         assert len(keys) == len(set(keys))
         assert any(r["actor_id"] == 1 and r["incarnation"] == 1 for r in store.records())  # it came back and worked
         assert store.ledger(0).retained == sum(store.episode(i).n_expert_actions for i in range(store.n_episodes))
+
+
+def test_a_collector_out_of_restarts_is_dropped_the_round_fills_and_with_none_left_one_clear_error(
+    ray_cluster, setup, tmp_path
+):
+    """No restarts: collector 1 killed after the first result, the round fills with collector 0 alone; then
+    collector 0 dies too and the next phase stops with one error that says what happened and what to do."""
+    from tdagger_dist.campaign.scheduler import Request
+
+    backend = RayBackend()
+    _, writer, collectors = _system(backend, tmp_path, setup, 2, budget=2 * BUDGET, max_restarts=0)
+    killed = []
+
+    def kill_once(result, ledger):
+        if not killed:
+            killed.append(result.episode.episode_id.key)
+            ray.kill(collectors[1].target, no_restart=False)  # a crash: Ray would restart it, but may not
+
+    scheduler = Scheduler(backend, collectors, restart_timeout_s=60)
+    collect_round(scheduler, writer, round=0, on_result=kill_once)
+    ledger = writer.call("ledger", 0)
+    assert scheduler.alive == {0} and ledger["retained"] == 2 * BUDGET and ledger["is_full"]
+    ray.kill(collectors[0].target, no_restart=False)
+    with pytest.raises(RuntimeError, match="every collector died .*rerun the same command to resume"):
+        scheduler.map([Request("dims") for _ in range(3)])
+    writer.call("close")
 
 
 def test_a_call_past_its_timeout_names_what_it_waited_for_and_a_hung_collector_is_restarted(ray_cluster, tmp_path):
