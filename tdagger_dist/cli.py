@@ -424,7 +424,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
     runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
     Campaign(config, run_dir).preflight()  # run dir, saved config, store: refused before Ray starts
-    backend = make_backend(kind, address=args.address, runtime_env=runtime_env)
+    backend = make_backend(kind, address=args.address, runtime_env=runtime_env, dashboard_host=args.dashboard_host)
     console.print(
         f"campaign {config.name!r} on {config.task}, {config.rounds} rounds, backend {kind}, run dir {run_dir}"
     )
@@ -456,7 +456,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
     runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
     Bench(config, run_dir).preflight()  # run dir and saved bench: refused before Ray starts
-    backend = make_backend(kind, address=args.address, runtime_env=runtime_env)
+    backend = make_backend(kind, address=args.address, runtime_env=runtime_env, dashboard_host=args.dashboard_host)
     bench = Bench(config, run_dir, backend=backend, progress=_QuietProgress(console))
     sweep = bench.sweep_cells()
     console.print(
@@ -522,6 +522,10 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+DASHBOARD_HELP = (
+    "interface of an embedded Ray instance's dashboard (default 127.0.0.1: this machine only; 0.0.0.0 opens it to "
+    "the network, with no authentication of its own)"
+)
 _FORWARDED_ENV = ("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "HF_HUB_OFFLINE", "WANDB_MODE", "WANDB_API_KEY", "VK_ICD_FILENAMES")
 
 
@@ -607,12 +611,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--address", help="Ray cluster address (backend ray; default $RAY_ADDRESS, else an embedded local instance)"
     )
+    p.add_argument("--dashboard-host", default="127.0.0.1", help=DASHBOARD_HELP)
     p.set_defaults(func=cmd_campaign)
     p = sub.add_parser("bench", help="compare acquisition rules at matched budgets (sweep, timing study, Table I)")
     p.add_argument("--config", help="bench YAML (configs/bench.yaml); omitted: all defaults")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a bench config value")
     p.add_argument("--run-dir", help="where everything is written (default runs/<name>); rerun to resume")
     p.add_argument("--address", help="Ray cluster address (campaign.resources.backend ray)")
+    p.add_argument("--dashboard-host", default="127.0.0.1", help=DASHBOARD_HELP)
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("verify", help="check a run directory's invariants (budget, ids, threshold log, files)")
     p.add_argument("run_dir", nargs="+", help="campaign run dir, or a bench run dir (every cell under it)")

@@ -248,18 +248,25 @@ class LocalBackend(Backend):
         return ref.value
 
 
-def make_backend(kind: str, *, address: str | None = None, runtime_env: dict[str, Any] | None = None) -> Backend:
+def make_backend(
+    kind: str,
+    *,
+    address: str | None = None,
+    runtime_env: dict[str, Any] | None = None,
+    dashboard_host: str = "127.0.0.1",
+) -> Backend:
     """The backend ``kind`` (``local`` or ``ray``); Ray is imported only for ``ray``.
 
     ``address`` names a Ray cluster (None: the connected one, else an embedded local instance with a dashboard on
-    127.0.0.1); ``runtime_env`` is passed to ``ray.init`` when this call connects.
+    ``dashboard_host``, this machine only by default); ``runtime_env`` is passed to ``ray.init`` when this call
+    connects.
     """
     if kind == "local":
         return LocalBackend()
     if kind == "ray":
         from tdagger_dist.actors.ray_backend import RayBackend
 
-        return RayBackend(address=address, runtime_env=runtime_env)
+        return RayBackend(address=address, runtime_env=runtime_env, dashboard_host=dashboard_host)
     raise ValueError(f"backend={kind!r} must be one of ['local', 'ray']")
 
 

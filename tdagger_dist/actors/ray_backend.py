@@ -2,7 +2,8 @@
 
 Connecting: if Ray is already initialised (a test, a Ray job's driver) that connection is used and left open;
 otherwise :class:`RayBackend` calls ``ray.init`` (``address`` or ``$RAY_ADDRESS`` for a cluster, else an embedded
-local instance with its dashboard on 127.0.0.1) and shuts Ray down again in :meth:`RayBackend.shutdown`.
+local instance with its dashboard on ``dashboard_host``, 127.0.0.1 unless asked otherwise) and shuts Ray down again
+in :meth:`RayBackend.shutdown`.
 
 Calls are ``actor.method.remote(...)``; ``wait`` is ``ray.wait(num_returns=1)`` (completion order, never
 ``ray.get`` over a list in submission order); a ``RayActorError`` becomes :class:`ActorLost`. A crashed collector
@@ -36,7 +37,13 @@ class RayBackend(Backend):
 
     name = "ray"
 
-    def __init__(self, *, address: str | None = None, runtime_env: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        address: str | None = None,
+        runtime_env: dict[str, Any] | None = None,
+        dashboard_host: str = "127.0.0.1",
+    ) -> None:
         self._owns_ray = False
         if not ray.is_initialized():
             source = "--address" if address else "$RAY_ADDRESS"
@@ -49,7 +56,7 @@ class RayBackend(Backend):
                     raise ValueError(f"{source}={address!r}: no Ray cluster to connect to ({err})") from None
             else:
                 context = ray.init(
-                    runtime_env=runtime_env, include_dashboard=True, dashboard_host="127.0.0.1", log_to_driver=False
+                    runtime_env=runtime_env, include_dashboard=True, dashboard_host=dashboard_host, log_to_driver=False
                 )
             self._owns_ray = True
             self.dashboard_url = context.dashboard_url or None

@@ -141,6 +141,7 @@ def _feedback_lines(run_dir: Path, round: int) -> int:
     return sum(1 for e in read_log(path) if e["kind"] == "feedback" and e["round"] == round)
 
 
+CANARY = "tdagger-canary-5b8e1f0c2d7a9e64"
 NO_RAY = """
 import sys
 from tdagger_dist.cli import main
@@ -161,7 +162,8 @@ def killed_local_campaign(tmp_path_factory):
     cmd = [sys.executable, "-c", NO_RAY, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
     for o in [*LOCAL, *ONE_COLLECTOR]:
         cmd += ["--set", o]
-    env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": ""}
+    # secrets in the environment (a W&B key, a Ray token): none may reach the run dir or the output
+    env = {**os.environ, "WANDB_MODE": "disabled", "RAY_ADDRESS": "", "WANDB_API_KEY": CANARY, "RAY_AUTH_TOKEN": CANARY}
     proc = subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 600
@@ -194,6 +196,8 @@ def test_campaign_killed_mid_collection_resumes_with_exact_budgets_and_never_imp
     assert collect["episodes_before_resume"] >= 1 and collect["takeovers"] == decided
     assert collect["episodes"] >= collect["takeovers"]
     assert load_config(run_dir / "config.yaml") == config
+    leaked = [str(p) for p in run_dir.rglob("*") if p.is_file() and CANARY.encode() in p.read_bytes()]
+    assert leaked == [] and CANARY not in done.stdout + done.stderr  # no secret in config, log, report or store
 
 
 # ----------------------------------------------------------------------------------- injected faults
