@@ -326,6 +326,11 @@ class Bench:
         try:
             images = {f"bench/{p.stem}": str(p) for p in sorted(report.parent.glob("*.png"))}
             log.call("table", "bench/acquisition", self.rows(), images)
+            for name in ("detection", "auprc_vs_window"):  # the failure-detection tables, when detection ran
+                path = self.root / "results" / f"{name}.csv"
+                if path.is_file():
+                    with path.open(newline="") as f:
+                        log.call("table", f"bench/{name}", list(csv.DictReader(f)))
             log.call("finish")
         finally:
             self.backend.stop([log])

@@ -153,3 +153,20 @@ def test_rows_from_before_tasr_get_it_on_a_resume(smoke_bench):
         w.writerows(old)
     Bench(config, root).run()
     assert path.read_bytes() == before  # the same rows, TASR recomputed to the same values
+
+
+def test_publish_puts_the_acquisition_and_detection_tables_in_the_benchs_wandb_run(smoke_bench, tmp_path):
+    pytest.importorskip("wandb")
+    import shutil
+
+    from tdagger_dist.actors.backend import LocalBackend
+
+    config, root, _ = smoke_bench
+    shutil.copytree(root, tmp_path / "bench")
+    offline = config.model_copy(update={"campaign": {**config.campaign, "wandb": {"mode": "offline"}}})
+    Bench(offline, tmp_path / "bench", backend=LocalBackend()).publish()
+    media = tmp_path / "bench" / "wandb"
+    tables = sorted(p.name.split("_")[0] for p in media.rglob("*.table.json"))  # files/media/table/bench/<key>_..
+    images = sorted(p.name for p in media.rglob("*.png"))
+    assert tables == ["acquisition", "auprc", "detection"], tables
+    assert any(name.startswith("success_vs_budget") for name in images), images
