@@ -1,6 +1,7 @@
 """The `tdagger` command end to end (in-process, through `main`)."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -187,3 +188,24 @@ def test_help_says_what_the_tool_does(capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     assert capsys.readouterr().out.split("\n\n")[1].startswith("Robot-gated DAgger with timing-aware expert takeover")
+
+
+@pytest.mark.parametrize("command", ["campaign", "demos"])
+def test_no_vulkan_device_is_one_message_that_says_how_to_install_one(tmp_path, command):
+    """An ICD list naming no driver hides every Vulkan device from SAPIEN, as on a machine without one."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "VK_ICD_FILENAMES": str(tmp_path / "none.json"), "RAY_ADDRESS": "", "WANDB_MODE": "disabled"}
+    args = {
+        "campaign": ["campaign", "--config", "configs/tiny.yaml", "--run-dir", str(tmp_path / "run")],
+        "demos": ["demos", "--task", "PickCube-Goal", "--episodes", "1", "--out", str(tmp_path / "store")],
+    }
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, "-m", "tdagger_dist.cli", *args[command]], env=env, cwd=root,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "Traceback" not in done.stderr and done.stderr.count("error:") == 1, done.stderr
+    assert "needs a Vulkan device" in done.stderr and "mesa-vulkan-drivers" in done.stderr, done.stderr
+    assert not (tmp_path / "store").exists()  # nothing written

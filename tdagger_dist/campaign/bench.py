@@ -337,11 +337,14 @@ class Bench:
         return report
 
     def preflight(self) -> None:
-        """Check the run dir (a writable directory no other bench holds) and its saved bench before a backend starts."""
+        """Before a backend starts: the run dir (writable, no other bench in it), its saved bench, a Vulkan device."""
+        from tdagger_dist.sim.factory import check_render_device
+
         run_dir = RunDir(self.root)
         run_dir.make()
         with run_dir.lock():
             self.save_config(check_only=True)
+        check_render_device()  # every cell simulates
 
     def save_config(self, *, check_only: bool = False) -> Path:
         """Write ``bench.yaml``; a run dir holding a bench whose cells differ is refused (its cells would mix).

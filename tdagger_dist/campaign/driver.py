@@ -34,6 +34,7 @@ from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.sim.demos import DEMO_SEED_BASE
+from tdagger_dist.sim.factory import check_render_device
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import Phase, RunDir
 
@@ -112,13 +113,14 @@ class Campaign:
         """Check what can be checked before a backend starts; raises, and writes nothing but the lock file.
 
         The run dir must be a writable directory no other campaign holds, its saved config this campaign's and its
-        store intact and of this task.
+        store intact and of this task, and this machine must have a Vulkan device for the simulator.
         """
         self.run_dir.make()
         with self.run_dir.lock():
             save_config(self.config, self.run_dir.root, check_only=True)
             register_variants(self.config.variants)
             self._check_store()
+        check_render_device()  # every phase simulates: no Vulkan device, no campaign (the message says what to do)
 
     def _with_actors(self, body: Callable[[], None]) -> list[dict[str, Any]]:
         with self.run_dir.lock():  # a second campaign on this run dir stops here, before it touches anything

@@ -23,6 +23,30 @@ SIM_KWARGS = {
 }
 
 
+#: What to do when SAPIEN finds no Vulkan device (it needs one even with rendering off).
+VULKAN_HINT = (
+    "ManiSkill's SAPIEN needs a Vulkan device even with rendering off, and none is usable here. Install a Vulkan "
+    "driver: on Debian 12 `apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1` (Mesa >= 25; "
+    "`scripts/setup.sh` does this), elsewhere your distribution's Mesa >= 25 or a GPU driver"
+)
+
+
+class NoRenderDevice(RuntimeError):
+    """SAPIEN found no Vulkan device; the message says how to install one."""
+
+
+def check_render_device() -> None:
+    """Raise :class:`NoRenderDevice` unless SAPIEN can create its render objects (0.5 s; needed before any env)."""
+    import sapien
+
+    try:
+        sapien.render.RenderMaterial()
+    except RuntimeError as err:
+        icd = os.environ.get("VK_ICD_FILENAMES")
+        where = f" (VK_ICD_FILENAMES={icd!r})" if icd else ""
+        raise NoRenderDevice(f"{err}{where}. {VULKAN_HINT}") from None
+
+
 def _quiet_imports() -> None:
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     import torch
@@ -63,7 +87,12 @@ class TaskEnv:
         self.spec: TaskSpec = get_task(task)
         self.condition = check_condition(condition)
         env_class(self.spec)  # registers the variant with ManiSkill on first use
-        self._env = gym.make(self.spec.env_id, condition=condition, **SIM_KWARGS)
+        try:
+            self._env = gym.make(self.spec.env_id, condition=condition, **SIM_KWARGS)
+        except RuntimeError as err:
+            if "rendering device" in str(err):
+                check_render_device()  # raises NoRenderDevice with the install hint
+            raise
         self.raw = self._env.unwrapped
         self.obs_dim = int(self._env.observation_space.shape[-1])
         self.act_dim = int(self._env.action_space.shape[-1])
