@@ -59,6 +59,43 @@ class SuiteEnvMixin:
     task_spec: ClassVar[VariantSpec]
     family: ClassVar[str]
 
+    def _load_agent(self, options: dict[str, Any], *args: Any, **kwargs: Any) -> None:
+        """Build the robot, then memoise its ``is_grasping`` per simulator state (see :meth:`_memoise_grasping`)."""
+        super()._load_agent(options, *args, **kwargs)  # type: ignore[misc]
+        self._memoise_grasping()
+
+    def _memoise_grasping(self) -> None:
+        """``agent.is_grasping(obj)`` computed once per simulator state instead of at every call.
+
+        ManiSkill's ``evaluate`` (every step), the stage latches and the oracle each ask it of the same state; it
+        reads the last physics step's contact forces and finger poses, so between two state changes its value
+        cannot change. The memo is cleared wherever the state changes: a step, a reset, a restored state, the
+        stage-triggered move.
+        """
+        compute = self.agent.is_grasping  # type: ignore[attr-defined]
+        memo: dict[tuple[int, float, float], Any] = {}
+
+        def is_grasping(object: Any, min_force: float = 0.5, max_angle: float = 85) -> Any:  # noqa: A002
+            key = (id(object), min_force, max_angle)
+            value = memo.get(key)
+            if value is None:
+                value = memo[key] = compute(object, min_force, max_angle)
+            return value
+
+        self.agent.is_grasping = is_grasping  # type: ignore[attr-defined]
+        self._grasp_memo = memo
+
+    def reset(self, *args: Any, **kwargs: Any) -> Any:
+        """ManiSkill's reset; the grasp memo starts empty in the new episode."""
+        out = super().reset(*args, **kwargs)  # type: ignore[misc]
+        self._state_changed()
+        return out
+
+    def _state_changed(self) -> None:
+        memo = getattr(self, "_grasp_memo", None)
+        if memo is not None:
+            memo.clear()
+
     def _init_condition(self, condition: str) -> None:
         self.condition = check_condition(condition)
         self._stages = FAMILIES[self.family].stages
@@ -113,6 +150,7 @@ class SuiteEnvMixin:
             yaw = _uniform(d.yaw_deg[0] * DEG, d.yaw_deg[1] * DEG, n) if d.yaw_deg else torch.zeros(n)
             pose = Pose.create_from_pq(p=torch.cat([xy, z[:, None]], dim=1), q=_yaw_quat(yaw))
             getattr(self, name).set_pose(pose)
+        self._state_changed()  # a reset places the objects
         self._reached[:] = False
         self._shift_fired[:] = False
         self._shift_step[:] = -1
@@ -133,6 +171,7 @@ class SuiteEnvMixin:
 
     def step(self, action: Any) -> Any:
         """Step the task, latch the stages reached and, in a stage-triggered OOD episode, apply the change when due."""
+        self._state_changed()
         obs, reward, terminated, truncated, info = super().step(action)  # type: ignore[misc]
         for i, stage in enumerate(self._stages):
             if not self._reached[i] and self._stage_reached(stage, info):
@@ -145,6 +184,7 @@ class SuiteEnvMixin:
                 actor.set_linear_velocity(torch.zeros(1, 3))
             self._shift_fired[:] = True
             self._shift_step[:] = int(self.elapsed_steps[0])
+            self._state_changed()
             info = self.get_info()
             obs = self.get_obs(info)
             terminated = info["success"].clone()
@@ -179,6 +219,7 @@ class SuiteEnvMixin:
         state = dict(state)
         task = state.pop("task", None)
         super().set_state_dict(state, env_idx)  # type: ignore[misc]
+        self._state_changed()
         if task is not None:
             self._elapsed_steps[:] = task["elapsed_steps"].reshape(-1).to(self._elapsed_steps.dtype)
             self._reached[:] = task["reached"].reshape(-1) > 0.5
