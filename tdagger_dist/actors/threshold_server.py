@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 from tdagger_dist.core.fta import DEFAULT_BETA, TimingFeedback
-from tdagger_dist.core.jsonl import append_jsonl, read_jsonl
+from tdagger_dist.core.jsonl import append_jsonl, append_jsonl_many, read_jsonl
 from tdagger_dist.storage.run_dir import RunDir
 
 logger = logging.getLogger(__name__)
@@ -94,9 +94,17 @@ class ThresholdServer:
         current = self.get(task)
         if episode_id in self._seen:
             return ThresholdReading(current.gamma, current.version, applied=False)
-        after = current.gamma * math.exp(-self.beta * feedback.cue)
-        entry = {
-            "seq": self._seq,
+        entry = self._feedback_entry(
+            task, self._seq, current.gamma, round=round, actor_id=actor_id, episode_id=episode_id, feedback=feedback
+        )
+        return self._commit(entry)
+
+    def _feedback_entry(
+        self, task: str, seq: int, gamma: float, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback
+    ) -> dict[str, Any]:
+        """The log entry of one feedback applied to ``gamma`` (FTA: gamma * exp(-beta * cue))."""
+        return {
+            "seq": seq,
             "kind": "feedback",
             "task": task,
             "round": int(round),
@@ -105,10 +113,37 @@ class ThresholdServer:
             "c": feedback.corrective_reversal,
             "u": feedback.policy_expert_agreement,
             "cue": feedback.cue,
-            "gamma_before": current.gamma,
-            "gamma_after": after,
+            "gamma_before": gamma,
+            "gamma_after": gamma * math.exp(-self.beta * feedback.cue),
         }
-        return self._commit(entry)
+
+    def report_many(self, task: str, reports: list[dict[str, Any]]) -> list[ThresholdReading]:
+        """:meth:`report` for several interventions in the given order, logged with one sync (a group commit).
+
+        Each of ``reports`` holds ``round``, ``actor_id``, ``episode_id`` and ``feedback``. Every update sees the
+        gamma the one before it left, exactly as the same reports one at a time would; the readings come back only
+        once all of them are on disk.
+        """
+        readings: list[ThresholdReading] = []
+        entries: list[dict[str, Any]] = []
+        current = self.get(task)
+        seen, gamma, version = set(self._seen), current.gamma, current.version
+        for r in reports:
+            if r["episode_id"] in seen:  # already applied (before, or earlier in this batch)
+                readings.append(ThresholdReading(gamma, version, applied=False))
+                continue
+            entry = self._feedback_entry(task, self._seq + len(entries), gamma, **r)
+            entries.append(entry)
+            seen.add(r["episode_id"])
+            gamma, version = float(entry["gamma_after"]), int(entry["seq"])
+            readings.append(ThresholdReading(gamma, version))
+        append_jsonl_many(self.path, entries)  # log first (on disk), then memory
+        if any(e["seq"] in self.kill_after_seq for e in entries):
+            logger.warning("threshold server: injected kill after a group of log entries")
+            os.kill(os.getpid(), signal.SIGKILL)
+        for entry in entries:
+            self._apply(entry)
+        return readings
 
     def close_round(self, task: str, round: int) -> None:
         """The round's budget is full: episodes that have not started yet are not run (see :meth:`start_episode`).

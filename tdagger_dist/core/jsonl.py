@@ -58,8 +58,18 @@ def _builtin(value: Any) -> Any:
 
 def append_jsonl(path: str | os.PathLike[str], entry: dict[str, Any], *, fsync: bool = True) -> None:
     """Append ``entry`` as one line; with ``fsync`` it is on disk when this returns."""
+    append_jsonl_many(path, [entry], fsync=fsync)
+
+
+def append_jsonl_many(path: str | os.PathLike[str], entries: list[dict[str, Any]], *, fsync: bool = True) -> None:
+    """Append ``entries`` in order, one line each, with one write and (``fsync``) one sync: a group commit.
+
+    A kill mid-write leaves a prefix of them and at most one torn last line, which :func:`read_jsonl` drops.
+    """
+    if not entries:
+        return
     with Path(path).open("a", encoding="utf-8") as f:
-        f.write(json.dumps(entry, default=_builtin) + "\n")
+        f.write("".join(json.dumps(entry, default=_builtin) + "\n" for entry in entries))
         f.flush()
         if fsync:
             os.fsync(f.fileno())

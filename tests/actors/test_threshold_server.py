@@ -92,3 +92,27 @@ def test_a_repeated_reset_of_a_round_is_a_no_op_across_restarts(tmp_path):
     assert restarted.reset("T", 2.0, round=0).applied is False
     assert restarted.reset("T", 4.0, round=1).applied is True
     assert [e["round"] for e in read_log(tmp_path / "threshold_log.jsonl")] == [0, 1]
+
+
+def test_a_group_of_reports_equals_the_same_reports_one_at_a_time(tmp_path):
+    """report_many (one sync for the group): the same readings, the same log, duplicates ignored in and across."""
+    feedbacks = [ADV, POST, POST, KEEP, ADV, ADV, POST]
+    ids = [f"c/r0/a{i % 3}/i0/e{i}" for i in range(len(feedbacks))]
+    ids[4] = ids[1]  # a duplicate inside the group
+    one, many = ThresholdServer(tmp_path / "one", beta=0.1), ThresholdServer(tmp_path / "many", beta=0.1)
+    for server in (one, many):
+        server.reset("T", 2.0, round=0)
+        server.report("T", round=0, actor_id=0, episode_id=ids[0], feedback=ADV)  # already applied before the group
+    singles = [
+        one.report("T", round=0, actor_id=i % 3, episode_id=e, feedback=fb)
+        for i, (e, fb) in enumerate(zip(ids, feedbacks, strict=True))
+    ]
+    reports = [
+        {"round": 0, "actor_id": i % 3, "episode_id": e, "feedback": fb}
+        for i, (e, fb) in enumerate(zip(ids, feedbacks, strict=True))
+    ]
+    grouped = many.report_many("T", reports)
+    assert grouped == singles and [r.applied for r in grouped] == [False, True, True, True, False, True, True]
+    assert many.log() == one.log() and many.get("T") == one.get("T")
+    again = ThresholdServer(tmp_path / "many", beta=0.1)  # a restart restores the group from the log
+    assert again.get("T") == one.get("T") and replay(again.log(), beta=0.1)["T"] == pytest.approx(one.get("T").gamma)
