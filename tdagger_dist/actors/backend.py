@@ -134,6 +134,10 @@ class Backend(abc.ABC):
         within ``timeout_s``, or the call's own error.
         """
 
+    def finished(self, refs: list[Any]) -> list[Any]:
+        """Those of ``refs`` that have finished, without waiting (in the order given)."""
+        return list(refs)
+
     def wait_restarted(self, handle: Handle, timeout_s: float = 300.0) -> bool:
         """After :class:`ActorLost`: wait until the actor is back (True) or gone for good (False)."""
         return False

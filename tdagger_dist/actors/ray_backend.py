@@ -139,6 +139,11 @@ class RayBackend(Backend):
         done, _ = ray.wait(list(refs), num_returns=1, timeout=timeout_s)
         return done[0] if done else None
 
+    def finished(self, refs: list[Any]) -> list[Any]:
+        """The finished ones of ``refs``, without waiting."""
+        done, _ = ray.wait(list(refs), num_returns=len(refs), timeout=0)
+        return done
+
     def get(self, ref: Any, *, timeout_s: float | None = None, what: str = "a call") -> Any:
         """``ray.get``; a dead actor raises :class:`ActorLost`, a call past ``timeout_s`` :class:`WaitTimeout`."""
         try:

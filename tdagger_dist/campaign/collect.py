@@ -54,11 +54,18 @@ def collect_round(
     start_seq: list[int] | None = None,
     on_result: Callable[[Any, dict[str, Any]], None] | None = None,
     on_full: Callable[[], None] | None = None,
+    group_commit: bool = False,
 ) -> CollectionStats:
     """Run gated episodes on every collector until the writer reports the round's budget full.
 
     ``on_result(result, ledger)`` sees every finished episode with the ledger after its commit; ``on_full()`` is
     called once when the budget fills. After ``max_episodes`` episodes of the round the round ends unfilled.
+
+    ``group_commit``: the takeover episodes that have finished by the time one is waited for are committed in one
+    writer call (completion order, each budget decision as if alone), before any new episode is requested. With
+    many collectors that is what lets one writer keep up (``benchmarks/bench_central.py``); with one collector the
+    groups are single episodes on Ray, and on the local backend (where every call in flight has finished) up to
+    ``max_in_flight`` episodes.
     """
     if isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1:
         raise ValueError(f"max_episodes={max_episodes!r} must be an integer >= 1")
@@ -72,6 +79,8 @@ def collect_round(
     if state["full"]:
         stats.next_seq, stats.filled = next_seq, True
         return stats
+
+    pending: list[Any] = []  # finished takeover episodes not committed yet (group commit)
 
     def next_request(i: int) -> Request | None:
         if state["full"] or state["submitted"] >= max_episodes:
@@ -97,19 +106,34 @@ def collect_round(
         stats.collector_seconds += result.seconds
         if result.episode.takeover_step is not None:
             stats.takeovers += 1
-            stats.commits += writer.call("commit", [result.episode])
-            state["ledger"] = writer.call("ledger", round)
-            if state["ledger"]["is_full"] and not state["full"]:
-                state["full"] = True
-                if on_full is not None:
-                    on_full()
+            pending.append(result)
+            if not group_commit:
+                commit()
+            return  # reported with the ledger after its commit
         if on_result is not None:
             on_result(result, state["ledger"])
+
+    def commit() -> None:
+        """Commit the pending takeover episodes in one writer call, then report each with the ledger after it."""
+        if not pending:
+            return
+        group = list(pending)
+        pending.clear()
+        stats.commits += writer.call("commit", [r.episode for r in group])
+        state["ledger"] = writer.call("ledger", round)
+        if state["ledger"]["is_full"] and not state["full"]:
+            state["full"] = True
+            if on_full is not None:
+                on_full()
+        if on_result is not None:
+            for r in group:
+                on_result(r, state["ledger"])
 
     def lost(i: int, request: Request, err: ActorLost) -> None:
         stats.lost += 1
 
-    scheduler.run(next_request, handle, lost)
+    scheduler.run(next_request, handle, lost, on_batch=commit if group_commit else None)
+    commit()  # nothing is left pending (a group is committed before new requests go out)
     stats.next_seq, stats.filled = next_seq, bool(state["full"])
     if not stats.filled:
         logger.warning(

@@ -186,6 +186,9 @@ class CollectionConfig(_Frozen):
     budget_policy: Literal["truncate", "drop"] = "truncate"
     condition: Literal["id", "ood"] = "ood"
     max_in_flight: int = Field(default=2, ge=1, le=2)
+    #: Commit the takeover episodes that finished together in one writer call (completion order, exact budget);
+    #: for many collectors (see ``benchmarks/bench_central.py``). Off: one commit per episode.
+    group_commit: bool = False
     #: A round ends after this many episodes even if its budget is not full (it ends short; the ledger says so).
     max_episodes: int = Field(default=2000, ge=1)
     #: Corrections a round's fine-tune sees: ``all`` rounds so far (DAgger aggregation) or this ``round`` only.

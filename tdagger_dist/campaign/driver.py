@@ -322,6 +322,7 @@ class Campaign:
                 start_seq=start_seq,
                 on_result=on_result,
                 on_full=lambda: self.server.call("close_round", task, r),
+                group_commit=cfg.group_commit,
             )
         # A resumed round counts what ran before the restart too: every episode seq already used (each collector's
         # episodes up to its last one on record; later ones without a takeover left no trace) and every takeover

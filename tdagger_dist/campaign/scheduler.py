@@ -67,8 +67,14 @@ class Scheduler:
         next_request: Callable[[int], Request | None],
         on_result: Callable[[int, Request, Any], None],
         on_lost: Callable[[int, Request, ActorLost], None],
+        on_batch: Callable[[], None] | None = None,
     ) -> None:
-        """Keep every live collector busy with ``next_request`` until no request is left in flight."""
+        """Keep every live collector busy with ``next_request`` until no request is left in flight.
+
+        With ``on_batch``, every request already finished when one is waited for is handled with it (completion
+        order), then ``on_batch()`` runs before new requests go out: a phase can act on the group at once (the
+        collection's group commit). Without it, one result at a time.
+        """
         in_flight: dict[Any, tuple[int, Request, int]] = {}
         started: dict[Any, float] = {}  # submission time per reference
         load = [0] * len(self.collectors)
@@ -90,29 +96,46 @@ class Scheduler:
             if ref is None:  # the oldest request is past its timeout
                 self._restart_hung(in_flight, started)
                 continue
-            started.pop(ref)
-            i, request, epoch = in_flight.pop(ref)
-            load[i] -= 1
-            try:
-                result = self.backend.get(ref)
-            except ActorLost as err:
-                if i in self.alive and epoch == self._epoch[i]:  # the first failure of this incarnation
-                    self._epoch[i] += 1
-                    if not self._restart(i, err):
-                        self.alive.discard(i)
-                on_lost(i, request, err)
-                if not self.alive:
-                    raise RuntimeError(
-                        f"every collector died and none can come back (out of restarts, see "
-                        f"resources.collector_max_restarts, or not back within {self.restart_timeout_s:.0f} s); "
-                        f"last error: {str(err).splitlines()[0] if str(err) else type(err).__name__}. What was "
-                        f"collected is kept: rerun the same command to resume"
-                    ) from err
-            else:
-                on_result(i, request, result)
-            if self.on_finished is not None:
-                self.on_finished()
+            group = [ref]
+            if on_batch is not None:
+                group += [r for r in self.backend.finished(list(in_flight)) if r is not ref]
+            for ref in group:
+                started.pop(ref)
+                i, request, epoch = in_flight.pop(ref)
+                load[i] -= 1
+                self._handle(ref, i, request, epoch, on_result, on_lost)
+            if on_batch is not None:
+                on_batch()
             top_up()
+
+    def _handle(
+        self,
+        ref: Any,
+        i: int,
+        request: Request,
+        epoch: int,
+        on_result: Callable[[int, Request, Any], None],
+        on_lost: Callable[[int, Request, ActorLost], None],
+    ) -> None:
+        try:
+            result = self.backend.get(ref)
+        except ActorLost as err:
+            if i in self.alive and epoch == self._epoch[i]:  # the first failure of this incarnation
+                self._epoch[i] += 1
+                if not self._restart(i, err):
+                    self.alive.discard(i)
+            on_lost(i, request, err)
+            if not self.alive:
+                raise RuntimeError(
+                    f"every collector died and none can come back (out of restarts, see "
+                    f"resources.collector_max_restarts, or not back within {self.restart_timeout_s:.0f} s); "
+                    f"last error: {str(err).splitlines()[0] if str(err) else type(err).__name__}. What was "
+                    f"collected is kept: rerun the same command to resume"
+                ) from err
+        else:
+            on_result(i, request, result)
+        if self.on_finished is not None:
+            self.on_finished()
 
     def map(self, requests: list[Request], on_done: Callable[[Any], None] | None = None) -> list[Any]:
         """Run every request once (a request lost with its collector runs again); results in request order."""

@@ -67,8 +67,7 @@ class DeferredBackend(Backend):
         return ref
 
     def get(self, ref, *, timeout_s=None, what="a call"):
-        if not ref.done:
-            self.pending.remove(ref)
+        if not ref.done:  # run it now (wait picks it: the only candidate)
             self.wait([ref])
         if ref.error is not None:
             raise ref.error
@@ -163,12 +162,13 @@ class FakeWriter:
     """Budget of ``budget`` expert actions; every takeover episode brings 4."""
 
     def __init__(self, budget):
-        self.budget, self.retained, self.commits = budget, 0, []
+        self.budget, self.retained, self.commits, self.calls = budget, 0, [], []
 
     def ledger(self, round):
         return {"retained": self.retained, "is_full": self.retained >= self.budget}
 
     def commit(self, episodes):
+        self.calls.append(len(episodes))
         for ep in episodes:
             self.commits.append(ep.seq)
             self.retained = min(self.budget, self.retained + 4)
@@ -212,6 +212,27 @@ def test_collection_stops_at_the_budget_closes_the_round_once_and_continues_seqs
     assert writer.target.commits == [5, 6, 0, 1, 7, 8]
     assert stats.episodes == 6 and stats.takeovers == 6 and stats.skipped == 0
     assert stats.next_seq == [9, 2]
+
+
+def test_group_commit_commits_what_finished_together_in_one_call_with_the_same_bookkeeping():
+    """Deferred backend (random completion order), three collectors: groups of finished episodes, one call each."""
+    backend = DeferredBackend(seed=3)
+    server = {"closed": False}
+    collectors = [Handle(backend, FakeCollector(server), f"c{i}") for i in range(3)]
+    writer = Handle(backend, FakeWriter(budget=40), "writer")
+    seen, closes = [], []
+
+    def close():
+        closes.append(1)
+        server["closed"] = True
+
+    stats = collect_round(Scheduler(backend, collectors), writer, round=0, on_full=close, group_commit=True,
+                          on_result=lambda result, ledger: seen.append((result.episode.seq, ledger["retained"])))  # fmt: skip
+    calls = writer.target.calls
+    assert max(calls) > 1 and sum(calls) == len(writer.target.commits) == stats.takeovers  # grouped, each once
+    assert writer.target.retained == 40 and closes == [1]
+    assert len(seen) == stats.takeovers  # every episode reported once, with the ledger after its group
+    assert [r for _, r in seen] == sorted(r for _, r in seen)
 
 
 def test_a_round_ends_short_at_max_episodes_counted_over_the_whole_round():

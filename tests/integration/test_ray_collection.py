@@ -211,3 +211,7 @@ def test_a_call_past_its_timeout_names_what_it_waited_for_and_a_hung_collector_i
     # for hung after 2 s, the actor is killed and restarted, and the request runs again on the new incarnation
     assert scheduler.map([Request("step", (str(tmp_path / "first"),))]) == ["done"]
     assert restarts == [0]
+    hanging = hung.submit("step", str(tmp_path / "second"))  # hangs (a new path) on the restarted actor
+    done = Handle(backend, ray.remote(num_cpus=0)(Sleeper).remote(), "other").submit("ready")
+    ray.get(done)
+    assert backend.finished([hanging, done]) == [done]  # without waiting: only what has finished
