@@ -226,8 +226,12 @@ def test_group_commit_commits_what_finished_together_in_one_call_with_the_same_b
         closes.append(1)
         server["closed"] = True
 
-    stats = collect_round(Scheduler(backend, collectors), writer, round=0, on_full=close, group_commit=True,
-                          on_result=lambda result, ledger: seen.append((result.episode.seq, ledger["retained"])))  # fmt: skip
+    def report(result, ledger):
+        seen.append((result.episode.seq, ledger["retained"]))
+
+    stats = collect_round(
+        Scheduler(backend, collectors), writer, round=0, on_full=close, group_commit=True, on_result=report
+    )
     calls = writer.target.calls
     assert max(calls) > 1 and sum(calls) == len(writer.target.commits) == stats.takeovers  # grouped, each once
     assert writer.target.retained == 40 and closes == [1]
