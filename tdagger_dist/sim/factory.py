@@ -104,9 +104,9 @@ class TaskEnv:
     def reset(self, seed: int) -> np.ndarray:
         """Reset with an integer seed (deterministic); returns the first observation."""
         options = {"reconfigure": True} if self.fresh_scene_each_reset else None
-        self._env.reset(seed=int(seed), options=options)
+        obs, _ = self._env.reset(seed=int(seed), options=options)  # the observation of the new state: no 2nd query
         self.steps, self.seed = 0, int(seed)
-        return self.observation()
+        return self._obs(obs)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
         """Apply one action (7,) in [-1, 1]; returns (observation, success)."""

@@ -144,6 +144,13 @@ def test_reset_with_the_same_seed_is_deterministic(env_cache):
     assert not np.array_equal(a, env.reset(124))
 
 
+@pytest.mark.parametrize(("task", "condition"), [("StackPyramid-Red", "id"), ("StackCube-Size", "ood")])
+def test_the_observation_a_reset_returns_is_the_new_states(task, condition, env_cache):
+    env = env_cache(task, condition)  # StackCube-Size OOD rebuilds its scene at every reset
+    for seed in (3, 4):
+        np.testing.assert_array_equal(env.reset(seed), env.observation())
+
+
 @pytest.mark.parametrize("task", ["StackCube-Green-Late", "PickCube-Goal-Late", "StackPyramid-Blue-Late"])
 def test_snapshot_restore_gives_the_identical_trajectory(task, env_cache):
     env = env_cache(task, "ood")
