@@ -107,6 +107,7 @@ def write_bench_report(root: str | os.PathLike[str]) -> Path:
     lines += _fta_section(rows, points)
     lines += _takeover_section(rows, out)
     lines += _detection_section(out)
+    lines += _trace_section(rows, Path(root), out)
     lines += _tasr_section(rows)
     lines += _targets_section(rows, points, rules, spec)
     path = out / "results.md"
@@ -393,6 +394,32 @@ def _detection_claims(det: list[dict[str, str]], tasks: list[str]) -> list[str]:
             f"- {t}: Bridge-PCA AUPRC {bp:.2f} ({'>=' if bp >= 0.9 else '<'} 0.9), {rank}; reference rows {refs}."
         )
     return out
+
+
+def _trace_section(rows: list[dict[str, Any]], root: Path, out: Path) -> list[str]:
+    """``score_traces_<task>.png``: gate scores of a few committed corrections with gamma and the takeover step.
+
+    Per sweep task, the cell of the first timely rule at its largest budget, lowest seed.
+    """
+    from tdagger_dist.evaluation.report import _plot_scores, _score_traces
+
+    lines = ["", "## Gate score traces", ""]
+    drawn = []
+    for t in dict.fromkeys(r["task"] for r in rows if r["part"] == "sweep"):
+        cands = [r for r in rows if r["task"] == t and r["part"] == "sweep" and r["rule"].startswith("timely")]
+        if not cands:
+            continue
+        top = max(int(r["budget"]) for r in cands)
+        pick = min((r for r in cands if int(r["budget"]) == top), key=lambda r: (int(r["seed"]), r["rule"]))
+        cell = root / "cells" / t / f"s{pick['seed']}" / pick["rule"] / f"B{top}"
+        name = f"score_traces_{t}.png"
+        traces = _score_traces(cell / "store", limit=6, statuses=("committed", "truncated"))  # scores whole in both
+        if _plot_scores(traces, out / name):
+            drawn.append(f"{t}: {pick['rule']}, B = {top}, seed {pick['seed']}")
+            lines.append(f"![score traces {t}]({name})")
+    if not drawn:
+        return []
+    return lines[:3] + ["Committed corrections of " + "; ".join(drawn) + " (γ dashed, takeover red).", ""] + lines[3:]
 
 
 def _tasr_section(rows: list[dict[str, Any]]) -> list[str]:

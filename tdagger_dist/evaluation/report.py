@@ -91,17 +91,20 @@ class _ScoreTrace:
     takeover_step: int
 
 
-def _score_traces(store_dir: Path, limit: int = MAX_SCORE_TRACES) -> list[_ScoreTrace]:
+def _score_traces(
+    store_dir: Path, limit: int = MAX_SCORE_TRACES, statuses: tuple[str, ...] = ("committed",)
+) -> list[_ScoreTrace]:
     """Up to ``limit`` corrections of the last round with any, evenly spread in commit order.
 
-    Only status ``committed`` (stored whole); a ``truncated`` one lacks its expert tail, a rejected one has no rows.
+    By default only status ``committed`` (stored whole); a ``truncated`` one lacks the end of its expert tail (its
+    scores up to the takeover are whole), a rejected one has no rows.
     """
     if not (store_dir / "zarr.json").is_file():
         return []
     with EpisodeStore.open(store_dir, mode="r") as store:
         indices = store.episode_indices(source="correction")
         records = store.metadata(source="correction")
-        committed = [(i, rec) for i, rec in zip(indices, records, strict=True) if rec["status"] == "committed"]
+        committed = [(i, rec) for i, rec in zip(indices, records, strict=True) if rec["status"] in statuses]
         if not committed:
             return []
         last = max(rec["round"] for _, rec in committed)

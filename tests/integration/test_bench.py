@@ -99,6 +99,8 @@ def test_bench_writes_its_report_and_resumes_without_rerunning(smoke_bench):
     for section in ("## Table I", "## Success against budget", "## Timing study", "## Takeover step per rule"):
         assert section in text
     assert (root / "results" / "success_vs_budget.png").stat().st_size > 1000
+    assert "## Gate score traces" in text
+    assert (root / "results" / "score_traces_PickCube-Goal.png").stat().st_size > 1000
     csv_before = (root / "results" / "acquisition.csv").read_bytes()
     phases = {p: p.read_bytes() for p in root.glob("**/" + RunDir.PHASES)}
     again = Bench(config, root).run()
