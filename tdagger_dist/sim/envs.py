@@ -76,6 +76,8 @@ class SuiteEnvMixin:
         memo: dict[tuple[int, float, float], Any] = {}
 
         def is_grasping(object: Any, min_force: float = 0.5, max_angle: float = 85) -> Any:  # noqa: A002
+            if self._after_reset:  # contacts are still those of the step before the reset: nothing is held
+                return torch.zeros(self.num_envs, dtype=torch.bool)  # type: ignore[attr-defined]
             key = (id(object), min_force, max_angle)
             value = memo.get(key)
             if value is None:
@@ -86,7 +88,15 @@ class SuiteEnvMixin:
         self._grasp_memo = memo
 
     def reset(self, *args: Any, **kwargs: Any) -> Any:
-        """ManiSkill's reset; the grasp memo starts empty in the new episode."""
+        """ManiSkill's reset, with nothing held until the first step; the grasp memo starts empty.
+
+        A reset places the robot and the objects without a physics step, so the contact forces ``is_grasping``
+        reads are those of the previous episode's last step: after an episode that ended holding an object, the
+        new episode's first observation said "grasped" (PickCube's ``is_grasped`` entry was 1 where a fresh env
+        gives 0). Every initial state of the suite has the gripper away from the objects, so until the first
+        step nothing is grasped.
+        """
+        self._after_reset = True
         out = super().reset(*args, **kwargs)  # type: ignore[misc]
         self._state_changed()
         return out
@@ -97,6 +107,7 @@ class SuiteEnvMixin:
             memo.clear()
 
     def _init_condition(self, condition: str) -> None:
+        self._after_reset = True  # nothing is held before the first step
         self.condition = check_condition(condition)
         self._stages = FAMILIES[self.family].stages
         trigger = self.task_spec.trigger
@@ -172,6 +183,7 @@ class SuiteEnvMixin:
     def step(self, action: Any) -> Any:
         """Step the task, latch the stages reached and, in a stage-triggered OOD episode, apply the change when due."""
         self._state_changed()
+        self._after_reset = False  # this step's physics gives fresh contacts
         obs, reward, terminated, truncated, info = super().step(action)  # type: ignore[misc]
         for i, stage in enumerate(self._stages):
             if not self._reached[i] and self._stage_reached(stage, info):
