@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 from tdagger_dist.core.fta import DEFAULT_BETA, TimingFeedback
-from tdagger_dist.core.jsonl import append_jsonl, append_jsonl_many, read_jsonl
+from tdagger_dist.core.jsonl import append_jsonl_many, read_jsonl
 from tdagger_dist.storage.run_dir import RunDir
 
 logger = logging.getLogger(__name__)
@@ -85,7 +85,7 @@ class ThresholdServer:
             "round": int(round),
             "gamma_after": _check_gamma("gamma", gamma),
         }
-        return self._commit(entry)
+        return self._commit([entry])[0]
 
     def report(
         self, task: str, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback
@@ -97,7 +97,7 @@ class ThresholdServer:
         entry = self._feedback_entry(
             task, self._seq, current.gamma, round=round, actor_id=actor_id, episode_id=episode_id, feedback=feedback
         )
-        return self._commit(entry)
+        return self._commit([entry])[0]
 
     def _feedback_entry(
         self, task: str, seq: int, gamma: float, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback
@@ -137,12 +137,7 @@ class ThresholdServer:
             seen.add(r["episode_id"])
             gamma, version = float(entry["gamma_after"]), int(entry["seq"])
             readings.append(ThresholdReading(gamma, version))
-        append_jsonl_many(self.path, entries)  # log first (on disk), then memory
-        if any(e["seq"] in self.kill_after_seq for e in entries):
-            logger.warning("threshold server: injected kill after a group of log entries")
-            os.kill(os.getpid(), signal.SIGKILL)
-        for entry in entries:
-            self._apply(entry)
+        self._commit(entries)
         return readings
 
     def close_round(self, task: str, round: int) -> None:
@@ -174,12 +169,14 @@ class ThresholdServer:
         return read_log(self.path)
 
     # -- internals -----------------------------------------------------------------------------------
-    def _commit(self, entry: dict[str, Any]) -> ThresholdReading:
-        append_jsonl(self.path, entry)  # log first (on disk), then memory
-        if entry["seq"] in self.kill_after_seq:
-            logger.warning("threshold server: injected kill after log entry %d", entry["seq"])
+    def _commit(self, entries: list[dict[str, Any]]) -> list[ThresholdReading]:
+        """Log ``entries`` with one sync (on disk first), then apply them in memory; their readings."""
+        append_jsonl_many(self.path, entries)
+        killed = [e["seq"] for e in entries if e["seq"] in self.kill_after_seq]
+        if killed:
+            logger.warning("threshold server: injected kill after log entry %d", killed[0])
             os.kill(os.getpid(), signal.SIGKILL)
-        return self._apply(entry)
+        return [self._apply(entry) for entry in entries]
 
     def _apply(self, entry: dict[str, Any]) -> ThresholdReading:
         if entry["seq"] != self._seq:

@@ -161,8 +161,10 @@ class Scheduler:
         return results
 
     def _wait_s(self, started: dict[Any, float]) -> float | None:
+        if self.request_timeout_s is None:  # the default: no scan of the in-flight table per wait
+            return None
         live = [t for t in started.values() if t != float("inf")]  # inf: already killed for a restart
-        if self.request_timeout_s is None or not live:
+        if not live:
             return None
         return max(0.0, min(live) + self.request_timeout_s - time.monotonic())
 
