@@ -179,6 +179,82 @@ def cmd_stop(temp_dir: Path, grace: float) -> int:
     return 0
 
 
+def _flag(cmdline: list[str], name: str) -> str | None:
+    """The value of ``--name=value`` (or ``--name value``) on a command line."""
+    for i, arg in enumerate(cmdline):
+        if arg.startswith(name + "="):
+            return arg.split("=", 1)[1]
+        if arg == name and i + 1 < len(cmdline):
+            return cmdline[i + 1]
+    return None
+
+
+def _raylets(temp_dir: Path) -> list[tuple[psutil.Process, list[str]]]:
+    out = []
+    for proc in cluster_processes(temp_dir):
+        try:
+            if _name(proc) == "raylet":
+                out.append((proc, proc.cmdline()))
+        except psutil.Error:
+            continue
+    return out
+
+
+def nodes(temp_dir: Path) -> dict[str, str]:
+    """The cluster's live nodes: node id -> the temp dir its raylet was started with (the head's or a worker's)."""
+    out = {}
+    for _, cmdline in _raylets(temp_dir):
+        node_id, socket = _flag(cmdline, "--node_id"), _flag(cmdline, "--raylet_socket_name")
+        if node_id and socket:
+            out[node_id] = str(Path(socket).parent.parent.parent)  # <temp dir>/<session>/sockets/raylet
+    return out
+
+
+def node_processes(temp_dir: Path, node_id: str) -> list[psutil.Process]:
+    """The processes of one node of the cluster: its raylet, everything under it, and the rest that names its session.
+
+    The raylet is the one started with ``--node_id``; the rest is any process of the cluster whose command line
+    names the raylet's session directory (its log monitor).
+    """
+    procs = cluster_processes(temp_dir)
+    raylet = next(((p, c) for p, c in _raylets(temp_dir) if _flag(c, "--node_id") == node_id), None)
+    if raylet is None:
+        return []
+    proc, cmdline = raylet
+    socket = _flag(cmdline, "--raylet_socket_name") or ""
+    session = str(Path(socket).parent.parent) if socket else None  # <session>/sockets/raylet
+    found = {proc.pid: proc}
+    with contextlib.suppress(psutil.Error):
+        found.update({c.pid: c for c in proc.children(recursive=True)})
+    for other in procs:
+        try:
+            if session and any(session + "/" in a or a.endswith(session) for a in other.cmdline()):
+                found[other.pid] = other
+                found.update({c.pid: c for c in other.children(recursive=True)})
+        except psutil.Error:
+            continue
+    if any(_name(p) == "gcs_server" for p in found.values()):
+        raise SystemExit(f"node {node_id} is the head (its session runs the GCS server): stop the cluster instead")
+    return sorted(found.values(), key=lambda p: p.pid)
+
+
+def cmd_kill_node(temp_dir: Path, node_id: str) -> int:
+    """SIGKILL one worker node's processes at once, as if its machine had died; exit 1 if it has none."""
+    procs = node_processes(temp_dir, node_id)
+    if not procs:
+        _say(f"no raylet with node id {node_id} in the cluster under {temp_dir}", err=True)
+        return 1
+    for proc in procs:
+        with contextlib.suppress(psutil.Error):
+            proc.kill()
+    _, alive = psutil.wait_procs(procs, timeout=10)
+    _say(f"killed node {node_id[:12]}: {len(procs)} process(es) of the cluster under {temp_dir}")
+    if alive:
+        _say(f"could not kill: {sorted(p.pid for p in alive)}", err=True)
+        return 1
+    return 0
+
+
 def cmd_wait_jobs_api(address: str, timeout: float) -> int:
     """Wait until the dashboard's job API answers an authenticated request (the token is found as usual)."""
     from ray.job_submission import JobSubmissionClient
@@ -197,7 +273,7 @@ def cmd_wait_jobs_api(address: str, timeout: float) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command-line entry: status | stop | wait-jobs-api."""
+    """Command-line entry: status | stop | nodes | kill-node | wait-jobs-api."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("status", help="exit 0 if the cluster's GCS server runs")
@@ -206,6 +282,11 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("stop", help="stop the cluster's processes only")
     p.add_argument("--temp-dir", type=Path, required=True)
     p.add_argument("--grace", type=float, default=10.0, help="seconds between SIGTERM and SIGKILL")
+    p = sub.add_parser("nodes", help="list the live nodes: node id and the temp dir of its raylet")
+    p.add_argument("--temp-dir", type=Path, required=True)
+    p = sub.add_parser("kill-node", help="SIGKILL one worker node (its raylet and everything under it)")
+    p.add_argument("--temp-dir", type=Path, required=True)
+    p.add_argument("--node-id", required=True, help="the node's id (hex), as `ray list nodes` shows it")
     p = sub.add_parser("wait-jobs-api", help="wait until the job submission API answers")
     p.add_argument("--address", required=True, help="http://host:dashboard_port")
     p.add_argument("--timeout", type=float, default=60.0)
@@ -214,6 +295,12 @@ def main(argv: list[str] | None = None) -> int:
         return cmd_status(args.temp_dir.absolute(), args.verbose)
     if args.command == "stop":
         return cmd_stop(args.temp_dir.absolute(), args.grace)
+    if args.command == "nodes":
+        for node_id, where in sorted(nodes(args.temp_dir.absolute()).items(), key=lambda kv: kv[1]):
+            _say(f"{node_id}  {where}")
+        return 0
+    if args.command == "kill-node":
+        return cmd_kill_node(args.temp_dir.absolute(), args.node_id)
     return cmd_wait_jobs_api(args.address, args.timeout)
 
 

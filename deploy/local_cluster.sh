@@ -3,6 +3,8 @@
 #   deploy/local_cluster.sh up       a head (`ray start --head`, dashboard on 127.0.0.1) + NUM_WORKERS worker raylets
 #   deploy/local_cluster.sh status   is it running; processes, `ray status`
 #   deploy/local_cluster.sh down     stop THIS cluster only (every process under its --temp-dir), never `ray stop`
+#   deploy/local_cluster.sh kill-node NODE_ID   SIGKILL one worker node (its raylet and all under it), as if its
+#                                    machine died: a fault drill (node ids: `ray list nodes`, or placement.jsonl)
 #
 # Settings (environment):
 #   VENV=<repo>/.venv        the venv whose ray starts the cluster; its bin/ leads the nodes' PATH, so jobs find
@@ -12,7 +14,9 @@
 #   DASHBOARD_PORT=8265      dashboard and job API, bound to DASHBOARD_HOST=127.0.0.1
 #   RAY_CLIENT_PORT=10001    Ray Client server (ray://) on the head
 #   DASHBOARD_AGENT_PORT=0   head's dashboard agent HTTP port (0: any free port; Ray's own default is 52365)
-#   NUM_CPUS=                CPUs the head advertises (empty: all cores)
+#   NUM_CPUS=                CPUs the head advertises (empty: all cores; 0 keeps collectors off the head)
+#   HEAD_RESOURCES=          custom resources of the head as JSON, e.g. '{"tdagger_head": 1}' for a campaign's
+#                            resources.central=resource:tdagger_head (empty: none)
 #   NUM_WORKERS=0            extra worker raylets on this machine, WORKER_CPUS=1 CPU each
 #   OBJECT_STORE_MB=         object store size per node (empty: Ray's default, 30% of RAM)
 # Token authentication (the installed Ray 2.61 defaults to RAY_AUTH_MODE=token; this script insists on it): the token is
@@ -30,6 +34,7 @@ DASHBOARD_PORT=${DASHBOARD_PORT:-8265}
 RAY_CLIENT_PORT=${RAY_CLIENT_PORT:-10001}
 DASHBOARD_AGENT_PORT=${DASHBOARD_AGENT_PORT:-0}
 NUM_CPUS=${NUM_CPUS:-}
+HEAD_RESOURCES=${HEAD_RESOURCES:-}
 NUM_WORKERS=${NUM_WORKERS:-0}
 WORKER_CPUS=${WORKER_CPUS:-1}
 OBJECT_STORE_MB=${OBJECT_STORE_MB:-}
@@ -40,9 +45,9 @@ log() { printf '[local_cluster] %s\n' "$*"; }
 die() { printf '[local_cluster] error: %s\n' "$*" >&2; exit 1; }
 usage() {
   cat >&2 <<'USAGE'
-usage: deploy/local_cluster.sh up|down|status
+usage: deploy/local_cluster.sh up|down|status|kill-node NODE_ID
   settings via environment: VENV RAY_TMPDIR RAY_PORT DASHBOARD_HOST DASHBOARD_PORT RAY_CLIENT_PORT
-  DASHBOARD_AGENT_PORT NUM_CPUS NUM_WORKERS WORKER_CPUS OBJECT_STORE_MB (see the header of this script)
+  DASHBOARD_AGENT_PORT NUM_CPUS HEAD_RESOURCES NUM_WORKERS WORKER_CPUS OBJECT_STORE_MB (see the header)
 USAGE
 }
 bad() { printf '[local_cluster] error: %s\n' "$*" >&2; usage; exit 2; }
@@ -169,6 +174,7 @@ cmd_up() {
   local head=(--head --port "$RAY_PORT" --dashboard-host "$DASHBOARD_HOST" --dashboard-port "$DASHBOARD_PORT"
     --ray-client-server-port "$RAY_CLIENT_PORT" --dashboard-agent-listen-port "$DASHBOARD_AGENT_PORT")
   [ -z "$NUM_CPUS" ] || head+=(--num-cpus "$NUM_CPUS")
+  [ -z "$HEAD_RESOURCES" ] || head+=(--resources "$HEAD_RESOURCES")
 
   log "starting the head (GCS port $RAY_PORT, dashboard $DASHBOARD_HOST:$DASHBOARD_PORT, temp dir $RAY_TMPDIR)"
   if ! "$RAY" start "${head[@]}" --temp-dir "$RAY_TMPDIR" "${common[@]}" >"$RAY_TMPDIR/ray-start-head.log" 2>&1; then
@@ -208,6 +214,7 @@ cmd_status() {
   load_state
   log "running: GCS $(gcs_address), temp dir $RAY_TMPDIR"
   procs status --temp-dir "$RAY_TMPDIR" | sed 's/^/[local_cluster] /'
+  procs nodes --temp-dir "$RAY_TMPDIR" | sed 's/^/[local_cluster] node /'
   "$RAY" status --address "$(gcs_address)" || true
   print_info
 }
@@ -219,6 +226,18 @@ cmd_down() {
   log "down (logs kept in $RAY_TMPDIR)"
 }
 
+cmd_kill_node() {
+  running || die "not running (temp dir $RAY_TMPDIR)"
+  procs kill-node --temp-dir "$RAY_TMPDIR" --node-id "$1" | sed 's/^/[local_cluster] /'
+}
+
+if [ "${1:-}" = kill-node ]; then
+  [ $# -eq 2 ] || bad "kill-node takes one node id, got '${*:2}'"
+  [[ $2 =~ ^[0-9a-f]+$ ]] || bad "kill-node: '$2' is not a node id (hex)"
+  check_settings
+  cmd_kill_node "$2"
+  exit 0
+fi
 [ $# -eq 1 ] || { [ $# -eq 0 ] && bad "missing command"; bad "expected one command, got '$*'"; }
 case "$1" in
   up) check_settings; check_auth_mode; cmd_up ;;

@@ -117,6 +117,17 @@ class Backend(abc.ABC):
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:
         """The campaign logger (the W&B run, ``metrics.jsonl``)."""
 
+    def place(self, *, central: str = "driver", spread_collectors: bool = True, learner_cpus: float = 0.0) -> None:
+        """Where the actors made after this call go (``ResourcesConfig.central``, ``spread_collectors``).
+
+        Raises ValueError when no node can take the central actors. One process has nowhere else to put them.
+        """
+        return None
+
+    def nodes_of(self, handles: list[Handle]) -> dict[str, str | None]:
+        """The node each actor runs on, by label (None where it is not known)."""
+        return {h.label: "local" for h in handles}
+
     # -- calls -----------------------------------------------------------------------------------------
     @abc.abstractmethod
     def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:

@@ -57,17 +57,23 @@ class RemoteThresholdClient:
 
 
 def threshold_server_actor(
-    run_dir: str, *, beta: float, name: str | None = None, kill_after_seq: tuple[int, ...] = ()
+    run_dir: str,
+    *,
+    beta: float,
+    name: str | None = None,
+    kill_after_seq: tuple[int, ...] = (),
+    options: dict[str, Any] | None = None,
 ) -> Any:
     """The threshold server as a named Ray actor (no CPU reserved: it does arithmetic and appends a log line).
 
     ``name`` defaults to one derived from ``run_dir``, so two campaigns on one cluster never share a server. Ray
     restarts it after a crash (it restores itself from its log) and retries the calls in flight: every command is
     idempotent (feedback by episode id, a round's reset once), so a retried call changes nothing twice.
+    ``options`` (placement: a scheduling strategy or custom resources) go to ``.options``, as for every actor here.
     """
     name = name or server_name(run_dir)
     cls = ray.remote(num_cpus=0, max_restarts=-1, max_task_retries=-1)(ThresholdServer)
-    return cls.options(name=name).remote(run_dir, beta=beta, kill_after_seq=kill_after_seq)
+    return cls.options(name=name, **(options or {})).remote(run_dir, beta=beta, kill_after_seq=kill_after_seq)
 
 
 def server_name(run_dir: str) -> str:
@@ -83,6 +89,7 @@ def store_writer_actor(
     task: str | None = None,
     family: str | None = None,
     kill_at: dict[str, list[int]] | None = None,
+    options: dict[str, Any] | None = None,
 ) -> Any:
     """The store writer as a Ray actor (single writer of the store).
 
@@ -90,7 +97,7 @@ def store_writer_actor(
     commit is idempotent by episode id, setting a round's budget again changes nothing, the rest only reads.
     """
     cls = ray.remote(num_cpus=0, max_restarts=-1, max_task_retries=-1)(StoreWriter)
-    return cls.remote(path, dims=dims, task=task, family=family, kill_at=kill_at)
+    return cls.options(**(options or {})).remote(path, dims=dims, task=task, family=family, kill_at=kill_at)
 
 
 def collector_actor(
@@ -99,6 +106,7 @@ def collector_actor(
     max_restarts: int = 2,
     num_cpus: float = 1.0,
     threshold_timeout_s: float | None = None,
+    options: dict[str, Any] | None = None,
     **kwargs: Any,
 ) -> Any:
     """A collector as a Ray actor holding one CPU; ``kwargs`` go to :class:`Collector`.
@@ -108,7 +116,8 @@ def collector_actor(
     (see ``campaign.collect``). The constructor arguments are plain values, not object refs (ray#53727).
     """
     cls = ray.remote(num_cpus=num_cpus, max_restarts=max_restarts)(Collector)
-    return cls.remote(threshold_client=RemoteThresholdClient(server_name, threshold_timeout_s), **kwargs)
+    client = RemoteThresholdClient(server_name, threshold_timeout_s)
+    return cls.options(**(options or {})).remote(threshold_client=client, **kwargs)
 
 
 def learner_actor(
@@ -120,6 +129,7 @@ def learner_actor(
     threads: int = 0,
     variants: list[dict[str, Any]] | None = None,
     kill_at_step: int | None = None,
+    options: dict[str, Any] | None = None,
 ) -> Any:
     """The learner as a Ray actor; by default it reserves no CPU (it trains while the collectors idle).
 
@@ -127,9 +137,11 @@ def learner_actor(
     version's checkpoint on disk (the new version is saved only when it ends).
     """
     cls = ray.remote(num_cpus=num_cpus, max_restarts=-1, max_task_retries=-1)(Learner)
-    return cls.remote(run_dir, task, policy=policy, threads=threads, variants=variants, kill_at_step=kill_at_step)
+    return cls.options(**(options or {})).remote(
+        run_dir, task, policy=policy, threads=threads, variants=variants, kill_at_step=kill_at_step
+    )
 
 
-def logger_actor(run_dir: str, **kwargs: Any) -> Any:
+def logger_actor(run_dir: str, *, options: dict[str, Any] | None = None, **kwargs: Any) -> Any:
     """The campaign logger as a Ray actor (owns the W&B run); ``kwargs`` go to :class:`CampaignLogger`."""
-    return ray.remote(num_cpus=0)(CampaignLogger).remote(run_dir, **kwargs)
+    return ray.remote(num_cpus=0)(CampaignLogger).options(**(options or {})).remote(run_dir, **kwargs)

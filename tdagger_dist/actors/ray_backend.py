@@ -18,6 +18,7 @@ import time
 from typing import Any
 
 import ray
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from tdagger_dist.actors.backend import ActorLost, Backend, Handle, WaitTimeout, check_address
 from tdagger_dist.actors.factory import (
@@ -30,6 +31,11 @@ from tdagger_dist.actors.factory import (
 )
 
 logger = logging.getLogger(__name__)
+
+
+def _node_id(_actor: Any) -> str:
+    """Run inside an actor (``__ray_call__``): the id of the node it runs on."""
+    return ray.get_runtime_context().get_node_id()
 
 
 class RayBackend(Backend):
@@ -61,6 +67,57 @@ class RayBackend(Backend):
             self._owns_ray = True
             self.dashboard_url = context.dashboard_url or None
         self._server_name: str | None = None
+        self._central: dict[str, Any] = {}
+        self._spread: dict[str, Any] = {}
+
+    # -- placement -------------------------------------------------------------------------------------
+    def place(self, *, central: str = "driver", spread_collectors: bool = True, learner_cpus: float = 0.0) -> None:
+        """Pin the central actors and spread the collectors (or pack them: Ray's default).
+
+        ``central``: ``driver`` pins to the driver's node, ``resource:NAME`` to the node advertising NAME, ``any``
+        nowhere. Raises ValueError when no live node can hold them (none advertises NAME, or too few CPUs for the
+        learner).
+        """
+        self._spread = {"scheduling_strategy": "SPREAD"} if spread_collectors else {}
+        if central == "any":
+            self._central = {}
+            return
+        alive = [n for n in ray.nodes() if n.get("Alive")]
+        if central == "driver":
+            node_id = ray.get_runtime_context().get_node_id()
+            hosts = [n for n in alive if n["NodeID"] == node_id]
+            where, options = (
+                "the driver's node",
+                {"scheduling_strategy": NodeAffinitySchedulingStrategy(node_id, soft=False)},
+            )
+        else:
+            name = central.split(":", 1)[1]
+            hosts = [n for n in alive if n.get("Resources", {}).get(name, 0) > 0]
+            if not hosts:
+                raise ValueError(
+                    f"resources.central={central!r}: no live node of the cluster advertises the resource {name!r} "
+                    f"(start the node that keeps the run directory with ray start --resources '{{\"{name}\": 1}}')"
+                )
+            where, options = f"the node with resource {name!r}", {"resources": {name: 0.001}}
+        cpus = max((n.get("Resources", {}).get("CPU", 0.0) for n in hosts), default=0.0)
+        if learner_cpus > cpus:
+            raise ValueError(
+                f"resources.learner_cpus={learner_cpus:g} but {where}, where resources.central={central!r} puts the "
+                f"learner, has {cpus:g} CPU: lower learner_cpus (0 trains while the collectors idle) or change central"
+            )
+        self._central = options
+
+    def nodes_of(self, handles: list[Handle], timeout_s: float = 60.0) -> dict[str, str | None]:
+        """The node id each actor runs on, asked of the actor itself (None if it does not answer in ``timeout_s``)."""
+        refs = {h.label: h.target.__ray_call__.remote(_node_id) for h in handles}
+        out: dict[str, str | None] = {}
+        for label, ref in refs.items():
+            try:
+                out[label] = ray.get(ref, timeout=timeout_s)
+            except (ray.exceptions.GetTimeoutError, ray.exceptions.RayActorError) as err:
+                logger.warning("where %s runs is not known: %s", label, type(err).__name__)
+                out[label] = None
+        return out
 
     # -- the actors -------------------------------------------------------------------------------------
     def threshold_server(self, run_dir: str, *, beta: float, kill_after_seq: tuple[int, ...] = ()) -> Handle:
@@ -68,7 +125,9 @@ class RayBackend(Backend):
         self._server_name = server_name(run_dir)
         return Handle(
             self,
-            threshold_server_actor(run_dir, beta=beta, name=self._server_name, kill_after_seq=kill_after_seq),
+            threshold_server_actor(
+                run_dir, beta=beta, name=self._server_name, kill_after_seq=kill_after_seq, options=self._central
+            ),
             "threshold_server",
         )
 
@@ -89,6 +148,7 @@ class RayBackend(Backend):
             max_restarts=max_restarts,
             num_cpus=num_cpus,
             threshold_timeout_s=threshold_timeout_s,
+            options=self._spread,
             **kwargs,
         )
         return Handle(self, actor, f"collector {kwargs['actor_id']}")
@@ -104,7 +164,9 @@ class RayBackend(Backend):
     ) -> Handle:
         """The store-writer actor."""
         return Handle(
-            self, store_writer_actor(path, dims=dims, task=task, family=family, kill_at=kill_at), "store_writer"
+            self,
+            store_writer_actor(path, dims=dims, task=task, family=family, kill_at=kill_at, options=self._central),
+            "store_writer",
         )
 
     def learner(
@@ -121,13 +183,13 @@ class RayBackend(Backend):
         """The learner actor."""
         actor = learner_actor(
             run_dir, task, policy=policy, num_cpus=num_cpus, threads=threads, variants=variants,
-            kill_at_step=kill_at_step,
+            kill_at_step=kill_at_step, options=self._central,
         )  # fmt: skip
         return Handle(self, actor, "learner")
 
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:
         """The logger actor."""
-        return Handle(self, logger_actor(run_dir, **kwargs), "logger")
+        return Handle(self, logger_actor(run_dir, options=self._central, **kwargs), "logger")
 
     # -- calls -----------------------------------------------------------------------------------------
     def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:

@@ -282,6 +282,20 @@ class ResourcesConfig(_Frozen):
     learner_timeout_s: float = Field(default=43200.0, gt=0)
     #: Seconds to wait for a crashed collector to answer again after Ray restarted it.
     restart_timeout_s: float = Field(default=300.0, gt=0)
+    #: Where the central actors (threshold server, store writer, learner, logger) run, so that the run directory
+    #: lives on one machine: ``driver`` pins them to the driver's node (on a cluster, the head when the campaign is
+    #: a job or ``--address`` names the head), ``any`` lets Ray place them, ``resource:NAME`` puts them on the node
+    #: that advertises the custom resource NAME (``ray start --resources '{"NAME": 1}'``). Ray backend only.
+    central: str = "driver"
+    #: Spread the collectors over the cluster's nodes (Ray's ``SPREAD`` strategy) instead of packing them.
+    spread_collectors: bool = True
+
+    @field_validator("central")
+    @classmethod
+    def _check_central(cls, value: str) -> str:
+        if value in ("driver", "any") or (value.startswith("resource:") and value[len("resource:") :].strip()):
+            return value
+        raise ValueError(f"central={value!r} must be 'driver', 'any' or 'resource:NAME' (a custom resource's name)")
 
 
 class WandbConfig(_Frozen):

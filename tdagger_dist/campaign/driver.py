@@ -236,8 +236,7 @@ class Campaign:
         self._gate_state = BridgePCA.from_state_dict(state).state_dict()
         self._tolerance = None if tolerance is None else float(tolerance)
         self._rule_threshold = None if rule_threshold is None else float(rule_threshold)
-        for c in self.collectors:
-            c.call("set_gate", self._gate_state, self._tolerance, self._rule_threshold)
+        self.scheduler.broadcast("set_gate", self._gate_state, self._tolerance, self._rule_threshold)
         return float(record["gamma_B"])
 
     def _gate(self, r: int) -> dict[str, Any]:
@@ -424,10 +423,22 @@ class Campaign:
             return
         self.learner.call("load", version)
         message = self.learner.submit("policy_message")  # one shared value (Ray: one object-store entry)
-        installed = [c.call("set_policy_message", message) for c in self.collectors]
-        if installed != [version] * len(self.collectors):
+        self._message = message  # a collector restarted while installing gets this one
+        installed = self.scheduler.broadcast("set_policy_message", message)
+        if set(installed.values()) != {version}:
             raise RuntimeError(f"collectors installed versions {installed}, expected {version}")
-        self._published, self._message = version, message
+        self._published = version
+        if not self._placed:  # every actor has been placed by now: record where
+            self._placed = True
+            live = [self.collectors[i] for i in sorted(self.scheduler.alive)]
+            self._record_placement([self.server, self.writer, self.learner, self.logger, *live], "start")
+
+    def _record_placement(self, handles: list[Handle], event: str) -> None:
+        """``placement.jsonl``: the node of each of ``handles``; logged, so a cluster run says where it ran."""
+        assert self.backend is not None
+        nodes = self.backend.nodes_of(handles)
+        self.run_dir.record_placement(nodes, event)
+        logger.info("placement (%s): %s", event, ", ".join(f"{k} on {(v or '?')[:12]}" for k, v in nodes.items()))
 
     def _reinstall(self, i: int) -> None:
         """State of restarted collector ``i``: a new incarnation, the published policy, the round's gate."""
@@ -437,6 +448,7 @@ class Campaign:
             c.call("set_policy_message", self._message)
         if self._gate_state is not None:
             c.call("set_gate", self._gate_state, self._tolerance, self._rule_threshold)
+        self._record_placement([c], "restart")
 
     def _start_actors(self) -> None:
         cfg, backend, run_dir = self.config, self.backend, str(self.run_dir.root)
@@ -444,6 +456,8 @@ class Campaign:
         self._published, self._message, self._gate_state, self._tolerance = None, None, None, None
         self._rule_threshold = None
         res = cfg.resources
+        backend.place(central=res.central, spread_collectors=res.spread_collectors, learner_cpus=res.learner_cpus)
+        self._placed = False
         self.server = backend.threshold_server(
             run_dir, beta=cfg.fta.beta, kill_after_seq=tuple(cfg.faults.server_kill_after_seq)
         )

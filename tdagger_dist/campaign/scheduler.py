@@ -160,6 +160,30 @@ class Scheduler:
         self.run(next_request, on_result, on_lost)
         return results
 
+    def broadcast(self, method: str, *args: Any) -> dict[int, Any]:
+        """Call ``method`` on every live collector, one after the other (installing a policy or a gate).
+
+        A collector found dead (its node died between two phases, say) is restarted and reinstalled like one lost
+        mid-request, and the call runs again on it (installing is idempotent); one that cannot come back is dropped.
+        Returns the results by collector index.
+        """
+        out: dict[int, Any] = {}
+        for i in sorted(self.alive):
+            try:
+                out[i] = self.collectors[i].call(method, *args)
+            except ActorLost as err:
+                self._epoch[i] += 1
+                if not self._restart(i, err):
+                    self.alive.discard(i)
+                    continue
+                out[i] = self.collectors[i].call(method, *args)
+        if not self.alive:
+            raise RuntimeError(
+                f"every collector died and none can come back (see resources.collector_max_restarts and "
+                f"restart_timeout_s) while installing {method}. What was collected is kept: rerun to resume"
+            )
+        return out
+
     def _wait_s(self, started: dict[Any, float]) -> float | None:
         if self.request_timeout_s is None:  # the default: no scan of the in-flight table per wait
             return None

@@ -7,6 +7,7 @@ Every other module asks a :class:`RunDir` for a path instead of spelling a file 
       run.lock               flock held by the one campaign (or bench) running here; holds its pid
       phases.jsonl           one line per completed phase (the resume points), fsynced
       incarnations.jsonl     one line per collector start or restart (episode ids never collide)
+      placement.jsonl        the node each actor ran on, at the start and after every collector restart
       threshold_log.jsonl    the threshold server's log (gamma per task, every FTA update)
       metrics.jsonl          what the campaign logger recorded (also sent to W&B)
       store/                 the EpisodeStore: D_ID demos and every round's corrections, budget ledgers
@@ -31,7 +32,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any, Final
 
-from tdagger_dist.core.jsonl import append_jsonl, parse_object, read_jsonl
+from tdagger_dist.core.jsonl import append_jsonl, append_jsonl_many, parse_object, read_jsonl
 
 
 class Phase(StrEnum):
@@ -77,6 +78,7 @@ class RunDir:
     LOCK: Final = "run.lock"
     PHASES: Final = "phases.jsonl"
     INCARNATIONS: Final = "incarnations.jsonl"
+    PLACEMENT: Final = "placement.jsonl"
     THRESHOLD_LOG: Final = "threshold_log.jsonl"
     METRICS: Final = "metrics.jsonl"
     STORE: Final = "store"
@@ -144,6 +146,11 @@ class RunDir:
     def incarnations(self) -> Path:
         """One line per collector start or restart."""
         return self.root / self.INCARNATIONS
+
+    @property
+    def placement(self) -> Path:
+        """The node each actor ran on (one line per actor start or restart)."""
+        return self.root / self.PLACEMENT
 
     @property
     def threshold_log(self) -> Path:
@@ -230,3 +237,13 @@ class RunDir:
         self.root.mkdir(parents=True, exist_ok=True)
         append_jsonl(self.incarnations, {"actor_id": int(actor_id), "incarnation": n})
         return n
+
+    def record_placement(self, nodes: dict[str, str | None], event: str) -> None:
+        """Append where each actor runs (label -> node id) for ``event`` (``start``, ``restart``)."""
+        at = datetime.now(UTC).isoformat(timespec="seconds")
+        entries = [{"event": event, "actor": actor, "node": node, "at": at} for actor, node in nodes.items()]
+        append_jsonl_many(self.placement, entries)
+
+    def read_placement(self) -> list[dict[str, Any]]:
+        """The placement records (empty if absent)."""
+        return read_jsonl(self.placement)

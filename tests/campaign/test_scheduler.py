@@ -150,6 +150,28 @@ def test_every_collector_dead_raises():
         Scheduler(backend, collectors, max_in_flight=1).map([Request("work", (k,)) for k in range(3)])
 
 
+def test_broadcast_restarts_a_collector_found_dead_between_phases_and_calls_it_again():
+    backend = DeferredBackend()
+    collectors = _collectors(backend, (), ())
+    collectors[1].target.dead = True  # its node died while the learner trained
+    restarts = []
+    sched = Scheduler(backend, collectors, on_restart=restarts.append)
+    assert sched.broadcast("work", 7) == {0: (7, "c0"), 1: (7, "c1")}
+    assert restarts == [1] and sched.alive == {0, 1}
+
+
+def test_broadcast_drops_a_collector_that_cannot_come_back_and_skips_it_afterwards():
+    backend = DeferredBackend(restartable=False)
+    collectors = _collectors(backend, (1,), ())
+    sched = Scheduler(backend, collectors)
+    assert sched.broadcast("work", 1) == {1: (1, "c1")}
+    assert sched.alive == {1}
+    assert sched.broadcast("work", 2) == {1: (2, "c1")} and collectors[0].target.calls == 1  # not called again
+    collectors[1].target.dead = True
+    with pytest.raises(RuntimeError, match="every collector died .*while installing work"):
+        sched.broadcast("work", 3)
+
+
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="max_in_flight=3"):
         Scheduler(LocalBackend(), _collectors(LocalBackend(), ()), max_in_flight=3)

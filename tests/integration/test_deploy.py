@@ -7,6 +7,7 @@ embedded `ray.init()` of a concurrent test run), and it always stops exactly tha
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import os
@@ -202,22 +203,20 @@ class LocalCluster:
         return Path(self.env["RAY_AUTH_TOKEN_PATH"]).read_text().strip()
 
 
-@pytest.fixture
-def local_cluster() -> Iterator[LocalCluster]:
+@contextlib.contextmanager
+def _cluster(settings: dict[str, str]) -> Iterator[LocalCluster]:
+    """`local_cluster.sh up` with ``settings``, in a temp dir of its own; `down` and checked gone at the end."""
     # A short path: Ray's unix sockets live under it (108-byte limit).
     root = Path(tempfile.mkdtemp(prefix="tdr-", dir="/tmp"))
     temp_dir = root / "ray"
-    env = _isolated_env(
-        temp_dir,
-        {"NUM_CPUS": "1", "NUM_WORKERS": "1", "WORKER_CPUS": "1", "OBJECT_STORE_MB": "256", "WANDB_MODE": "disabled"},
-    )
+    env = _isolated_env(temp_dir, {"OBJECT_STORE_MB": "256", "WANDB_MODE": "disabled", **settings})
     pids: set[int] = set()
     try:
         start = time.monotonic()
         proc = _run(["up"], env)
         up_seconds = time.monotonic() - start
         assert proc.returncode == 0, proc.stdout + proc.stderr
-        assert "up: 2 node(s)" in proc.stdout, proc.stdout
+        assert f"up: {int(settings['NUM_WORKERS']) + 1} node(s)" in proc.stdout, proc.stdout
         pids = {p.pid for p in cluster_procs.cluster_processes(temp_dir)}
         assert len(pids) > 10, pids  # gcs, raylets, dashboard and its modules, agents...
         dashboard = f"http://127.0.0.1:{env['DASHBOARD_PORT']}"
@@ -231,6 +230,13 @@ def local_cluster() -> Iterator[LocalCluster]:
         assert down.returncode == 0, down.stdout + down.stderr
         assert not left, f"processes of the cluster left behind: {[p.pid for p in left]}"
         assert not survivors, f"cluster processes still alive after down: {survivors}"
+
+
+@pytest.fixture
+def local_cluster() -> Iterator[LocalCluster]:
+    """A head and one worker raylet, one CPU each."""
+    with _cluster({"NUM_CPUS": "1", "NUM_WORKERS": "1", "WORKER_CPUS": "1"}) as cluster:
+        yield cluster
 
 
 def _alive(pid: int) -> bool:
@@ -365,3 +371,119 @@ def test_local_cluster_runs_a_submitted_job(local_cluster: LocalCluster):
     ]
     assert phases[-3]["ledger"]["retained"] == 60 and (run_dir / "report.md").is_file()
     print(f"tiny campaign as a Ray job: SUCCEEDED in {time.monotonic() - start:.1f} s")
+
+
+# ------------------------------------------------------------------------- slow: a campaign over three nodes
+
+
+def _wait_for(what: str, check, proc: subprocess.Popen, log: Path, timeout: float = 600.0):
+    """Poll ``check()`` until it returns something truthy; fail if the campaign exits or time runs out first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = check()
+        if value:
+            return value
+        if proc.poll() is not None:
+            pytest.fail(f"the campaign exited ({proc.returncode}) before {what}:\n{log.read_text()[-4000:]}")
+        time.sleep(0.5)
+    pytest.fail(f"no {what} within {timeout:.0f} s:\n{log.read_text()[-4000:]}")
+
+
+def _jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    lines = path.read_text().splitlines()
+    out = []
+    for line in lines:
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:  # a line being written
+            break
+    return out
+
+
+@pytest.mark.timeout(1500)
+def test_a_campaign_over_three_nodes_survives_losing_a_worker_node_mid_round(tmp_path, adopt_tiny_base):
+    """A head with no CPU (the run dir's machine) and two worker raylets; the central actors pinned to the head, the
+    collectors spread over the workers; the node of collector 0 is SIGKILLed during round 0's collection.
+
+    Its collector comes back on the other worker (Ray restarts it; the driver reinstalls the policy from the object
+    store and the gate); the campaign finishes with the budget exact, every episode id once, and `verify` clean.
+    """
+    from tdagger_dist.campaign.config import load_config
+    from tdagger_dist.campaign.verify import verify_run_dir
+    from tdagger_dist.core.budget import DecisionStatus
+    from tdagger_dist.storage import EpisodeStore
+
+    budget = 600
+    overrides = ["rounds=1", "demos.episodes=20", "evaluation.episodes=2", f"collection.budget={budget}",
+                 "resources.restart_timeout_s=180"]  # fmt: skip
+    with _cluster({"NUM_CPUS": "0", "NUM_WORKERS": "2", "WORKER_CPUS": "2"}) as cluster:
+        where = cluster_procs.nodes(cluster.temp_dir)
+        names = {node: Path(d).name if d != str(cluster.temp_dir) else "head" for node, d in where.items()}
+        assert sorted(names.values()) == ["head", "worker-1", "worker-2"], where
+        head = next(n for n, name in names.items() if name == "head")
+
+        run_dir = tmp_path / "multinode"  # outlives the cluster's temp dir
+        adopt_tiny_base(run_dir)  # D_ID and pi_0 from the session's shared base: this test is about round 0
+        gcs = cluster_procs.gcs_address(cluster.temp_dir)
+        log = run_dir.parent / "campaign.log"
+        command = [str(VENV / "bin" / "tdagger"), "campaign", "--config", str(REPO / "configs" / "tiny.yaml"),
+                   "--run-dir", str(run_dir), "--address", gcs]  # fmt: skip
+        for o in overrides:
+            command += ["--set", o]
+        with log.open("w") as out:
+            proc = subprocess.Popen(command, env=cluster.env, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+        try:
+            start = _wait_for("a placement record", lambda: _jsonl(run_dir / "placement.jsonl"), proc, log)
+            placed = {e["actor"]: e["node"] for e in start}
+            for actor in ("threshold_server", "store_writer", "learner", "logger"):
+                assert placed[actor] == head, (actor, names.get(placed[actor]))  # the run dir's machine
+            collectors = [placed["collector 0"], placed["collector 1"]]
+            assert sorted(names[n] for n in collectors) == ["worker-1", "worker-2"]  # spread, one per worker
+
+            def feedback_of_round_0():
+                return [e for e in _jsonl(run_dir / "threshold_log.jsonl")
+                        if e["kind"] == "feedback" and e["round"] == 0]  # fmt: skip
+
+            _wait_for("an intervention of round 0", feedback_of_round_0, proc, log)
+            assert not any(e["phase"] == "collect" for e in _jsonl(run_dir / "phases.jsonl"))  # still collecting
+            killed = _run(["kill-node", collectors[0]], cluster.env)
+            assert killed.returncode == 0, killed.stdout + killed.stderr
+            assert collectors[0] not in cluster_procs.nodes(cluster.temp_dir)
+            rc = proc.wait(timeout=1200)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        text = log.read_text()
+        assert rc == 0, text[-4000:]
+
+    restarts = [e for e in _jsonl(run_dir / "placement.jsonl") if e["event"] == "restart"]
+    assert [e["actor"] for e in restarts] == ["collector 0"], (restarts, text[-4000:])
+    assert restarts[0]["node"] == collectors[1]  # back on the worker left
+    assert "collector 0 died" in text, text[-4000:]
+
+    config = load_config(REPO / "configs" / "tiny.yaml", overrides)
+    phases = [(e["phase"], e["round"]) for e in _jsonl(run_dir / "phases.jsonl")]
+    assert phases[-4:] == [("gate", 0), ("collect", 0), ("finetune", 0), ("evaluate", 0)], phases
+    collect = next(e for e in _jsonl(run_dir / "phases.jsonl") if e["phase"] == "collect")
+    assert collect["ledger"]["retained"] == budget == config.collection.budget
+    with EpisodeStore.open(run_dir / "store") as store:
+        ledger = store.ledger(0)
+        assert ledger.retained == budget and ledger.is_full
+        records = [x for x in store.records() if x["status"] != DecisionStatus.DUPLICATE.value]
+        keys = [x["key"] for x in records]
+        assert len(keys) == len(set(keys))  # every episode id once
+        corrections = store.episode_indices(source=["correction"], round=0)
+        episodes = [store.episode(int(i)) for i in corrections]
+        assert sum(ep.n_expert_actions for ep in episodes) == budget
+        assert {ep.policy_version for ep in episodes} == {0}
+    incarnations = [e["incarnation"] for e in _jsonl(run_dir / "incarnations.jsonl") if e["actor_id"] == 0]
+    assert incarnations[-1] == incarnations[-2] + 1  # the restart on worker 2 is a new incarnation
+    after = sum(f"/a0/i{incarnations[-1]}/" in k for k in keys)  # what it committed (0 if the round filled first)
+    result = verify_run_dir(run_dir)
+    assert result.ok, result.violations
+    print(
+        f"\nthree nodes, worker {names[collectors[0]]} killed mid-round: {collect['episodes']} episodes, "
+        f"lost {collect.get('lost')}, retained {budget}/{budget}; collector 0 back on {names[collectors[1]]}"
+    )
