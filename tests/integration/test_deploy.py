@@ -485,5 +485,6 @@ def test_a_campaign_over_three_nodes_survives_losing_a_worker_node_mid_round(tmp
     assert result.ok, result.violations
     print(
         f"\nthree nodes, worker {names[collectors[0]]} killed mid-round: {collect['episodes']} episodes, "
-        f"lost {collect.get('lost')}, retained {budget}/{budget}; collector 0 back on {names[collectors[1]]}"
+        f"lost {collect.get('lost')}, retained {budget}/{budget}; collector 0 back on {names[collectors[1]]}, "
+        f"{after} episodes committed there"
     )
