@@ -57,6 +57,8 @@ def test_overrides_are_parsed_as_yaml_scalars_and_applied_in_order():
         ("acquisition.milestone_stage=", "milestone_stage"),
         ("resources.backend=spark", "backend"),
         ("collection.aggregate=some", "aggregate"),
+        ("resources.central=head", r"central='head' must be 'driver', 'any' or 'resource:NAME'"),
+        ("resources.central='resource: '", "resource:NAME"),
     ],
 )
 def test_bad_values_raise_naming_the_value(override, message):

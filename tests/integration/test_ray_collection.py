@@ -215,3 +215,17 @@ def test_a_call_past_its_timeout_names_what_it_waited_for_and_a_hung_collector_i
     done = Handle(backend, ray.remote(num_cpus=0)(Sleeper).remote(), "other").submit("ready")
     ray.get(done)
     assert backend.finished([hanging, done]) == [done]  # without waiting: only what has finished
+
+
+def test_placement_refuses_what_no_node_can_hold_and_pins_the_central_actors_to_the_driver(ray_cluster, tmp_path):
+    """resource:NAME needs a node advertising NAME; the learner's CPUs must fit the central node; by default the
+    central actors run on the driver's node (one node here, so this is the bookkeeping, not the spread)."""
+    backend = RayBackend()
+    with pytest.raises(ValueError, match="no live node of the cluster advertises the resource 'tdagger_head'"):
+        backend.place(central="resource:tdagger_head")
+    with pytest.raises(ValueError, match=r"learner_cpus=8 but the driver's node.* has 2 CPU"):
+        backend.place(learner_cpus=8)
+    backend.place()
+    server = backend.threshold_server(str(tmp_path / "run"), beta=0.05)
+    assert backend.nodes_of([server]) == {"threshold_server": ray.get_runtime_context().get_node_id()}
+    backend.stop([server])
