@@ -3,6 +3,7 @@
 #   deploy/local_cluster.sh up       a head (`ray start --head`, dashboard on 127.0.0.1) + NUM_WORKERS worker raylets
 #   deploy/local_cluster.sh status   is it running; processes, `ray status`
 #   deploy/local_cluster.sh down     stop THIS cluster only (every process under its --temp-dir), never `ray stop`
+#   deploy/local_cluster.sh nodes    node id and raylet temp dir of every live node
 #   deploy/local_cluster.sh kill-node NODE_ID   SIGKILL one worker node (its raylet and all under it), as if its
 #                                    machine died: a fault drill (node ids: `ray list nodes`, or placement.jsonl)
 #
@@ -45,7 +46,7 @@ log() { printf '[local_cluster] %s\n' "$*"; }
 die() { printf '[local_cluster] error: %s\n' "$*" >&2; exit 1; }
 usage() {
   cat >&2 <<'USAGE'
-usage: deploy/local_cluster.sh up|down|status|kill-node NODE_ID
+usage: deploy/local_cluster.sh up|down|status|nodes|kill-node NODE_ID
   settings via environment: VENV RAY_TMPDIR RAY_PORT DASHBOARD_HOST DASHBOARD_PORT RAY_CLIENT_PORT
   DASHBOARD_AGENT_PORT NUM_CPUS HEAD_RESOURCES NUM_WORKERS WORKER_CPUS OBJECT_STORE_MB (see the header)
 USAGE
@@ -243,6 +244,7 @@ case "$1" in
   up) check_settings; check_auth_mode; cmd_up ;;
   down) check_settings; cmd_down ;;
   status) check_settings; cmd_status ;;
+  nodes) check_settings; running || die "not running (temp dir $RAY_TMPDIR)"; procs nodes --temp-dir "$RAY_TMPDIR" ;;
   -h | --help) usage; exit 0 ;;
   *) bad "unknown command '$1'" ;;
 esac
