@@ -135,6 +135,8 @@ def test_scripts_reject_bad_arguments_with_exit_2(tmp_path):
         (["local_cluster.sh"], "missing command"),
         (["local_cluster.sh", "sideways"], "sideways"),
         (["local_cluster.sh", "up", "extra"], "up extra"),
+        (["local_cluster.sh", "kill-node"], "kill-node takes one node id"),
+        (["local_cluster.sh", "kill-node", "not-hex"], "'not-hex' is not a node id"),
         (["submit.sh", "--run-dir", "relative/dir"], "relative/dir"),
         (["submit.sh", "--set", "no_equals_sign"], "no_equals_sign"),
         (["submit.sh", "--wat"], "--wat"),
