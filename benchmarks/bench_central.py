@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import tempfile
 import time
 from pathlib import Path
@@ -124,6 +125,56 @@ class Replayer:
         return calls
 
 
+@dataclasses.dataclass
+class StubResult:
+    """What a collector's ``run_episode`` returns, as far as the driver's collection loop reads it."""
+
+    episode: Episode
+    env_steps: int
+    seconds: float = 0.0
+
+
+class StubCollector:
+    """A collector without a simulator: ``run_episode`` returns a recorded takeover episode at once."""
+
+    def __init__(self, actor_id: int, episodes: list[Episode]) -> None:
+        self.actor_id, self.episodes = actor_id, episodes
+
+    def ready(self) -> bool:
+        """Constructed."""
+        return True
+
+    def run_episode(self, round: int, seq: int) -> StubResult:
+        """Episode ``seq`` of this stub: a recorded one under a fresh id."""
+        ep = self.episodes[seq % len(self.episodes)]
+        ep = dataclasses.replace(ep, episode_id=EpisodeId("central", round, self.actor_id, 0, seq))
+        return StubResult(ep, ep.length)
+
+
+def driver_rate(root: Path, episodes: list[Episode], dims: dict[str, int], n: int, group: bool, m: int) -> float:
+    """Episodes/s through the campaign's own loop (``Scheduler`` + ``collect_round`` + the store-writer actor) with
+    ``n`` stub collectors, 2 requests in flight each, until ``m`` episodes; ``group``: ``collection.group_commit``."""
+    from tdagger_dist.actors.backend import Handle
+    from tdagger_dist.actors.ray_backend import RayBackend
+    from tdagger_dist.campaign.collect import collect_round
+    from tdagger_dist.campaign.scheduler import Scheduler
+
+    logging.getLogger("tdagger_dist.campaign.collect").setLevel(logging.ERROR)  # "ended after max_episodes": meant
+    backend = RayBackend()  # the connection this script opened
+    cls = ray.remote(num_cpus=0)(StubCollector)
+    stubs = [Handle(backend, cls.remote(i, episodes), f"stub {i}") for i in range(n)]
+    ray.get([s.target.ready.remote() for s in stubs])
+    writer = Handle(backend, store_writer_actor(str(root / f"store_driver_{n}_{int(group)}"), dims=dims), "writer")
+    writer.call("set_round_budget", 0, 10**9)
+    t0 = time.perf_counter()
+    stats = collect_round(Scheduler(backend, stubs, max_in_flight=2), writer, round=0, max_episodes=m,
+                          group_commit=group)  # fmt: skip
+    rate = stats.episodes / (time.perf_counter() - t0)
+    writer.call("close")
+    backend.stop([*stubs, writer])
+    return rate
+
+
 def _rate(stubs: list[Any], method: str, target: Any, calls: int, batch: int, in_flight: int) -> float:
     """Items per second the central actor took from every stub at once."""
     t0 = time.perf_counter()
@@ -184,6 +235,8 @@ def main() -> None:
     p.add_argument("--in-flight", type=int, default=8, help="outstanding calls per stub")
     p.add_argument("--calls", type=int, default=1500, help="server calls per stub and configuration")
     p.add_argument("--quickstart", default="runs/quickstart", help="run dir whose collection sets the load")
+    p.add_argument("--driver-collectors", default="2,8,32", help="stub collectors through the driver's loop")
+    p.add_argument("--driver-episodes", type=int, default=600, help="episodes per driver configuration")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     root = Path(args.out or tempfile.mkdtemp(prefix="bench_central_"))
@@ -212,6 +265,10 @@ def main() -> None:
         ray.get(writer.close.remote())
         ray.kill(server)
         ray.kill(writer)
+    driver: dict[str, float] = {}
+    for n in (int(x) for x in args.driver_collectors.split(",")):
+        for group in (False, True):
+            driver[f"{n}_{int(group)}"] = driver_rate(root, episodes, dims, n, group, args.driver_episodes)
     ray.shutdown()
 
     b = args.batch
@@ -235,8 +292,15 @@ def main() -> None:
         sustained[k] = {"server": server_n, "writer": writer_n, "pair": min(server_n, writer_n)}
         print(f"{k} per call: the server sustains {server_n:,.0f} collectors, the writer {writer_n:,.0f}: "  # noqa: T201
               f"one pair serves {min(server_n, writer_n):,.0f}")  # fmt: skip
+    print("| the driver's loop (scheduler, collect_round, writer actor): stub collectors | episodes/s, one commit per "  # noqa: T201
+          "episode | with group_commit | collectors sustained (grouped) |")  # fmt: skip
+    print("|---|---|---|---|")  # noqa: T201
+    for key in [k for k in driver if k.endswith("_0")]:
+        n = key.split("_")[0]
+        one, grouped = driver[f"{n}_0"], driver[f"{n}_1"]
+        print(f"| {n} | {one:,.0f} | {grouped:,.0f} | {grouped / load['takeovers_per_s']:,.0f} |")  # noqa: T201
     (root / "bench_central.json").write_text(json.dumps({"load": load, "mb_per_episode": mb, "local": local,
-                                                          "ray": rates, "sustained": sustained,
+                                                          "ray": rates, "sustained": sustained, "driver": driver,
                                                           "args": vars(args)}, indent=1))  # fmt: skip
 
 
