@@ -11,7 +11,10 @@ as the central actors take them. Measured, one configuration after the other in 
   ``report_many`` of ``--batch`` per call (one write and one sync for the group, the same order and readings);
 * the store writer: episodes/s and MB/s committed (budget decisions included), one episode per ``commit`` call
   against ``--batch`` per call (``commit_many``: one append per array, one index write);
-* both again in this process without Ray: what the fsync and the zarr appends cost alone.
+* both again in this process without Ray: what the fsync and the zarr appends cost alone;
+* the driver: the campaign's own collection loop (``Scheduler`` + ``collect_round`` + the store-writer actor) with
+  ``--driver-collectors`` stub collectors that return a recorded takeover episode at once, with and without
+  ``collection.group_commit``: takeover episodes/s one driver handles.
 
 Per-collector load comes from the quickstart run (``--quickstart``, its collect records): each episode asks the
 server for gamma once, each takeover reports one feedback and commits one episode. Collectors sustained =
