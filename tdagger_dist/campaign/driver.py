@@ -435,8 +435,7 @@ class Campaign:
 
     def _record_placement(self, handles: list[Handle], event: str) -> None:
         """``placement.jsonl``: the node of each of ``handles``; logged, so a cluster run says where it ran."""
-        assert self.backend is not None
-        nodes = self.backend.nodes_of(handles)
+        nodes = handles[0].backend.nodes_of(handles)  # one backend made them all
         self.run_dir.record_placement(nodes, event)
         logger.info("placement (%s): %s", event, ", ".join(f"{k} on {(v or '?')[:12]}" for k, v in nodes.items()))
 
