@@ -18,7 +18,9 @@ setup:
 demo: setup
 	$(VENV)/bin/tdagger campaign --config $(CONFIG) --run-dir $(RUN_DIR) $(foreach s,$(SET),--set $(s))
 
-# The layers contract (pyproject.toml [tool.importlinter]) first, then the tests.
+# The layers contract (pyproject.toml [tool.importlinter]) first, then the tests; the lerobot route is installed
+# for them (scripts/setup.sh), so none of its tests are skipped.
+test: export EXTRAS := dev,lerobot
 test: setup
 	$(VENV)/bin/lint-imports --no-cache
 	WANDB_MODE=disabled $(PY) -m pytest -q --timeout=900 $(PYTEST_ARGS)

@@ -3,7 +3,10 @@
 #   1. a Vulkan device for SAPIEN (mesa-vulkan-drivers from bookworm-backports when none is usable),
 #   2. a virtual environment in $VENV (default .venv),
 #   3. torch first ($TORCH_SPEC, default torch==2.13.0, a CPU build), so the package's range installs nothing more,
-#   4. the package itself, editable, with the `dev` extras.
+#   4. the package itself, editable, with the `dev` extras ($EXTRAS),
+#   5. with `lerobot` in $EXTRAS: lerobot ($LEROBOT_SPEC) and torchvision ($TORCHVISION_SPEC) without their
+#      dependencies (lerobot 0.4.4 pins torch < 2.11, which would replace the project's torch with a CUDA build);
+#      the dependencies that fit come with the package's `lerobot` extra. See tdagger_dist/extras/lerobot.py.
 # Each step is skipped when already done. Override: TORCH_SPEC="torch==2.5.1" make setup, or TORCH_SPEC=skip
 # to keep a torch you installed yourself.
 set -euo pipefail
@@ -12,6 +15,8 @@ VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3.11}
 TORCH_SPEC=${TORCH_SPEC:-torch==2.13.0}
 EXTRAS=${EXTRAS:-dev}
+LEROBOT_SPEC=${LEROBOT_SPEC:-lerobot==0.4.4}
+TORCHVISION_SPEC=${TORCHVISION_SPEC:-torchvision==0.28.0}
 log() { printf '[setup] %s\n' "$*"; }
 
 as_root() { if [ "$(id -u)" = 0 ]; then "$@"; elif command -v sudo >/dev/null; then sudo "$@"; else return 1; fi; }
@@ -56,6 +61,24 @@ pip_install() {
   "$VENV/bin/python" -m pip --disable-pip-version-check -q install "$@" 2> >(grep -v "^WARNING: Location" >&2)
 }
 
+covers() {  # covers "<installed extras>" "<wanted extras>": every wanted extra was installed
+  local want
+  for want in ${2//,/ }; do [[ ",$1," == *",$want,"* ]] || return 1; done
+}
+
+setup_lerobot() {
+  local want=${LEROBOT_SPEC#lerobot==}
+  local have
+  have=$("$VENV/bin/python" -c 'from importlib.metadata import version; print(version("lerobot"))' 2>/dev/null || true)
+  if [ "$have" != "$want" ]; then
+    log "lerobot: installing $LEROBOT_SPEC and $TORCHVISION_SPEC without their dependencies (they pin another torch)"
+    pip_install --no-deps "$LEROBOT_SPEC" "$TORCHVISION_SPEC"
+  fi
+  "$VENV/bin/python" -c 'from tdagger_dist.extras.lerobot import import_lerobot; import_lerobot("lerobot.datasets.lerobot_dataset")' \
+    || { log "lerobot: installed but does not import (see above)"; return 1; }
+  log "lerobot: $("$VENV/bin/python" -c 'from importlib.metadata import version; print(version("lerobot"))') imports"
+}
+
 setup_venv() {
   if [ ! -x "$VENV/bin/python" ]; then
     command -v "$PYTHON" >/dev/null || PYTHON=python3
@@ -68,12 +91,13 @@ setup_venv() {
     have=$("$VENV/bin/python" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null || true)
     if [ "$have" != "$want" ]; then log "torch: installing $TORCH_SPEC"; pip_install "$TORCH_SPEC"; fi
   fi
-  local stamp="$VENV/.tdagger-installed"
-  if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  local stamp="$VENV/.tdagger-installed"  # holds the extras it was installed with
+  if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || ! covers "$(cat "$stamp")" "$EXTRAS"; then
     log "package: installing tdagger_dist[$EXTRAS] (editable)"
     pip_install -e ".[$EXTRAS]"
-    touch "$stamp"
+    printf '%s\n' "$EXTRAS" >"$stamp"
   fi
+  if [[ ",$EXTRAS," == *",lerobot,"* ]]; then setup_lerobot; fi
   log "ready: $VENV"
   "$VENV/bin/python" - <<'PY'
 from importlib.metadata import version

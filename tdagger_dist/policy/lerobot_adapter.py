@@ -1,4 +1,4 @@
-"""Bridge taps for lerobot policies (optional extra: ``pip install 'tdagger_dist[lerobot]'``).
+"""Bridge taps for lerobot policies (the lerobot route: ``make setup EXTRAS=dev,lerobot``).
 
 lerobot is imported lazily, only when a tap is requested. Which tensor is the "bridge" (DESIGN §3: what the
 perception part hands to the action generator), read off lerobot's ``modeling_act.py`` / ``modeling_diffusion.py``:
@@ -14,18 +14,18 @@ perception part hands to the action generator), read off lerobot's ``modeling_ac
   Note it concatenates the normalised robot state with the image features: part of this "bridge" is the input.
 
 Both read the features of the query that *built* a chunk; between chunk queries lerobot's ``select_action``
-serves queued actions and the tap's ``.last`` is unchanged. Not verified against an installed lerobot here.
+serves queued actions and the tap's ``.last`` is unchanged. Tested against lerobot 0.4.4 (``make test`` installs it).
 """
 
 from __future__ import annotations
 
-import importlib
 from types import ModuleType
 from typing import Any
 
+from tdagger_dist.extras.lerobot import INSTALL_HINT, import_lerobot
 from tdagger_dist.policy.taps import BridgeTap, MethodTap
 
-INSTALL_HINT = "pip install 'tdagger_dist[lerobot]'"
+__all__ = ["INSTALL_HINT", "LEROBOT_BRIDGES", "lerobot_bridge_tap", "require_lerobot"]
 
 #: lerobot policy name -> (tap kind, dotted path, reduce)
 LEROBOT_BRIDGES: dict[str, tuple[str, str, str | None]] = {
@@ -35,11 +35,8 @@ LEROBOT_BRIDGES: dict[str, tuple[str, str, str | None]] = {
 
 
 def require_lerobot() -> ModuleType:
-    """Import lerobot or raise an ImportError that says how to install it."""
-    try:
-        return importlib.import_module("lerobot")
-    except ImportError as err:
-        raise ImportError(f"lerobot is not installed; the lerobot adapter needs it: {INSTALL_HINT}") from err
+    """Import lerobot (through the route's import) or raise an ImportError that says how to install it."""
+    return import_lerobot()
 
 
 def lerobot_bridge_tap(policy: Any) -> BridgeTap | MethodTap:

@@ -1,4 +1,4 @@
-"""Exports of an ``EpisodeStore``: a plain npz + JSON bundle, and a LeRobotDataset v3 (optional extra).
+"""Exports of an ``EpisodeStore``: a plain npz + JSON bundle, and a LeRobotDataset v3.0 (the lerobot route).
 
 Both export only the *stored* episodes (a rejected decision has no rows); the npz bundle's JSON also carries
 every record and the per-round ledgers, so the budget accounting travels with the data.
@@ -6,7 +6,6 @@ every record and the per-round ledgers, so the budget accounting travels with th
 
 from __future__ import annotations
 
-import importlib
 import json
 import logging
 import os
@@ -16,14 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from tdagger_dist.core.episode import DATA_KEYS
+from tdagger_dist.core.episode import DATA_KEYS, SOURCES
+from tdagger_dist.extras.lerobot import import_lerobot
 from tdagger_dist.storage.store import SCHEMA_VERSION, EpisodeStore
 
 logger = logging.getLogger(__name__)
 
 NPZ_NAME = "episodes.npz"
 JSON_NAME = "episodes.json"
-LEROBOT_INSTALL_HINT = "pip install tdagger_dist[lerobot]"
 
 
 def export_npz(store: EpisodeStore, out_dir: str | os.PathLike[str]) -> Path:
@@ -54,25 +53,39 @@ def export_npz(store: EpisodeStore, out_dir: str | os.PathLike[str]) -> Path:
     return out
 
 
+#: The file under a LeRobot export's ``meta/`` with what LeRobot has no place for: the store's records of the
+#: exported episodes (in ``episode_index`` order), every decision, the per-round budget ledgers.
+LEROBOT_META = "tdagger.json"
+
+
 def _lerobot_dataset_class() -> Any:
-    """Import ``LeRobotDataset`` lazily (v3 path first, then the older ``lerobot.common`` path)."""
-    for module in ("lerobot.datasets.lerobot_dataset", "lerobot.common.datasets.lerobot_dataset"):
-        try:
-            return importlib.import_module(module).LeRobotDataset
-        except ImportError:
-            continue
-    raise ImportError(f"the LeRobot export needs the optional lerobot extra: {LEROBOT_INSTALL_HINT}")
+    """Import ``LeRobotDataset`` through the lerobot route's import (``extras.lerobot``)."""
+    return import_lerobot("lerobot.datasets.lerobot_dataset").LeRobotDataset
+
+
+#: Names of the two per-frame vectors of a LeRobot export (LeRobot's ``names``).
+FRAME_COLUMNS = ("phase", "takeover_step", "source", "round")
+GATE_COLUMNS = ("gate_score", "threshold")
 
 
 def lerobot_features(dims: dict[str, int]) -> dict[str, dict[str, Any]]:
-    """Return the LeRobot feature spec of the exported columns (state observations, no images)."""
+    """The LeRobot feature spec of the exported columns (state observations; camera images are not stored yet).
+
+    Per frame, beside LeRobot's own: ``observation.state`` (obs), ``observation.environment_state`` (the flat
+    simulator state), ``action``, ``expert`` (the oracle acted), and two named vectors: ``tdagger.frame`` (int64:
+    the oracle's ``phase`` id, the episode's ``takeover_step`` with -1 when the expert never acted, its ``source``
+    as an index into :data:`~tdagger_dist.core.episode.SOURCES`, its ``round``) and ``tdagger.gate`` (float32: the
+    ``gate_score``, NaN where the gate did not score, and the episode's ``threshold`` gamma, NaN when none).
+    Vectors, not one-element columns: lerobot 0.4.4 stores a shape-(1,) number as a scalar and converts it with
+    ``float(array)``, which numpy 2.4 refuses (a bool still converts).
+    """
     return {
         "observation.state": {"dtype": "float32", "shape": (dims["obs_dim"],), "names": None},
         "observation.environment_state": {"dtype": "float32", "shape": (dims["state_dim"],), "names": None},
         "action": {"dtype": "float32", "shape": (dims["act_dim"],), "names": None},
         "expert": {"dtype": "bool", "shape": (1,), "names": None},
-        "gate_score": {"dtype": "float32", "shape": (1,), "names": None},
-        "phase": {"dtype": "int64", "shape": (1,), "names": None},
+        "tdagger.frame": {"dtype": "int64", "shape": (len(FRAME_COLUMNS),), "names": list(FRAME_COLUMNS)},
+        "tdagger.gate": {"dtype": "float32", "shape": (len(GATE_COLUMNS),), "names": list(GATE_COLUMNS)},
     }
 
 
@@ -86,18 +99,19 @@ def export_lerobot(
     round: int | Sequence[int] | None = None,
     robot_type: str | None = "panda",
 ) -> Any:
-    """Write the stored episodes (optionally filtered) as a LeRobotDataset v3 at ``root``; return the dataset.
+    """Write the stored episodes (optionally filtered) as a LeRobotDataset v3.0 at ``root``; return the dataset.
 
-    Needs the optional extra (``pip install tdagger_dist[lerobot]``); it is imported only here. Columns:
-    ``observation.state`` (obs), ``observation.environment_state`` (env_state), ``action``, and ``expert``,
-    ``gate_score``, ``phase`` per frame; each frame's ``task`` is the episode's instruction (its task name
-    when the instruction is empty). Written from LeRobot's documented recording API
-    (``LeRobotDataset.create`` / ``add_frame`` / ``save_episode`` / ``finalize``), untested here since lerobot
-    is not installed in this environment.
+    Through LeRobot's recording API (``LeRobotDataset.create``, ``add_frame``, ``save_episode``, ``finalize``); the
+    columns are :func:`lerobot_features`, each frame's ``task`` the episode's instruction (its task name when the
+    instruction is empty). ``meta/tdagger.json`` (:data:`LEROBOT_META`) holds the exported episodes' store records,
+    every record and the budget ledgers. ``LeRobotDataset(repo_id, root=root)`` reads it back offline. Needs the
+    lerobot route (``make setup EXTRAS=dev,lerobot``); ``root`` must not exist yet.
     """
-    dataset_cls = _lerobot_dataset_class()
     if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
         raise ValueError(f"fps={fps!r} must be an integer >= 1")
+    if Path(root).exists():
+        raise ValueError(f"root={str(root)!r} exists: LeRobot writes a new dataset directory")
+    dataset_cls = _lerobot_dataset_class()
     dataset = dataset_cls.create(
         repo_id=repo_id,
         fps=fps,
@@ -106,24 +120,36 @@ def export_lerobot(
         robot_type=robot_type,
         use_videos=False,
     )
-    n = 0
-    for episode in store.episodes(source=source, round=round):
+    exported = []
+    for record, episode in zip(store.metadata(source=source, round=round), store.episodes(source=source, round=round),
+                               strict=True):  # fmt: skip
         task = episode.instruction or episode.task
+        takeover = -1 if episode.takeover_step is None else episode.takeover_step
+        threshold = np.nan if episode.threshold is None else episode.threshold
         for t in range(episode.length):
+            frame = [episode.phase[t], takeover, SOURCES.index(episode.source), episode.episode_id.round]
             dataset.add_frame(
                 {
                     "observation.state": episode.obs[t],
                     "observation.environment_state": episode.env_state[t],
                     "action": episode.action[t],
                     "expert": np.asarray([episode.expert[t]], dtype=bool),
-                    "gate_score": np.asarray([episode.gate_score[t]], dtype=np.float32),
-                    "phase": np.asarray([episode.phase[t]], dtype=np.int64),
+                    "tdagger.frame": np.asarray(frame, dtype=np.int64),
+                    "tdagger.gate": np.asarray([episode.gate_score[t], threshold], dtype=np.float32),
                     "task": task,
                 }
             )
         dataset.save_episode()
-        n += 1
-    if hasattr(dataset, "finalize"):  # v3 writes parquet footers here; older versions have no finalize
-        dataset.finalize()
-    logger.info("exported %d episodes to LeRobotDataset %s at %s", n, repo_id, root)
+        exported.append(record)
+    dataset.finalize()
+    meta = {
+        "schema_version": SCHEMA_VERSION,
+        "dims": store.dims,
+        "sources": list(SOURCES),
+        "episodes": exported,
+        "records": store.records(),
+        "ledgers": {str(r): ledger.summary() for r, ledger in store.ledgers().items()},
+    }
+    (Path(root) / "meta" / LEROBOT_META).write_text(json.dumps(meta, indent=1, allow_nan=False))
+    logger.info("exported %d episodes to LeRobotDataset %s at %s", len(exported), repo_id, root)
     return dataset

@@ -12,11 +12,12 @@ from tdagger_dist.policy.lerobot_adapter import INSTALL_HINT, lerobot_bridge_tap
 HAS_LEROBOT = importlib.util.find_spec("lerobot") is not None
 
 
-@pytest.mark.skipif(HAS_LEROBOT, reason="lerobot is installed")
-def test_absent_lerobot_raises_with_install_hint():
-    with pytest.raises(ImportError, match=r"pip install 'tdagger_dist\[lerobot\]'"):
+def test_absent_lerobot_raises_with_install_hint(monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
+    with pytest.raises(ImportError, match=r"make setup EXTRAS=dev,lerobot"):
         lerobot_bridge_tap(object())
-    assert INSTALL_HINT == "pip install 'tdagger_dist[lerobot]'"
+    assert "EXTRAS=dev,lerobot" in INSTALL_HINT
 
 
 class FakeACTEncoder(nn.Module):  # sequence-first like lerobot's ACTEncoder: (S, B, d) -> (S, B, d)
@@ -72,17 +73,15 @@ def test_selection_logic_with_stand_ins(monkeypatch):
         lerobot_bridge_tap(type("P", (), {"name": "pi0"})())
 
 
+@pytest.mark.skipif(not HAS_LEROBOT, reason="the lerobot route is not installed (make setup EXTRAS=dev,lerobot)")
 def test_act_tap_on_real_lerobot():
-    pytest.importorskip("lerobot")
-    # lerobot moved its modules between releases; try the current layout, then the older one.
-    try:
-        from lerobot.configs.types import FeatureType, PolicyFeature
-        from lerobot.policies.act.configuration_act import ACTConfig
-        from lerobot.policies.act.modeling_act import ACTPolicy
-    except ImportError:
-        from lerobot.common.policies.act.configuration_act import ACTConfig
-        from lerobot.common.policies.act.modeling_act import ACTPolicy
-        from lerobot.configs.types import FeatureType, PolicyFeature
+    from tdagger_dist.extras.lerobot import import_lerobot
+
+    import_lerobot("lerobot.policies.act.modeling_act")  # torchvision's operators first
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
     config = ACTConfig(
         input_features={
             "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(6,)),
@@ -97,6 +96,7 @@ def test_act_tap_on_real_lerobot():
         n_encoder_layers=1,
         n_decoder_layers=1,
         use_vae=False,
+        pretrained_backbone_weights=None,  # no hub download
     )
     policy = ACTPolicy(config).eval()
     batch = {"observation.state": torch.randn(3, 6), "observation.environment_state": torch.randn(3, 10)}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from storage_helpers import ACT_DIM, OBS_DIM, STATE_DIM, make_episode
 
-from tdagger_dist.core.episode import DATA_KEYS
+from tdagger_dist.core.episode import DATA_KEYS, SOURCES
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.export import export_lerobot, export_npz, lerobot_features
 
@@ -39,9 +39,57 @@ def test_npz_bundle_round_trip(store, tmp_path):
 def test_lerobot_features_shape(store):
     feats = lerobot_features(store.dims)
     assert feats["observation.state"]["shape"] == (OBS_DIM,) and feats["action"]["shape"] == (ACT_DIM,)
+    assert feats["tdagger.frame"]["names"] == ["phase", "takeover_step", "source", "round"]
 
 
-@pytest.mark.skipif(importlib.util.find_spec("lerobot") is not None, reason="lerobot is installed")
-def test_lerobot_export_without_extra_names_the_install(store, tmp_path):
-    with pytest.raises(ImportError, match=r"pip install tdagger_dist\[lerobot\]"):
+HAS_LEROBOT = importlib.util.find_spec("lerobot") is not None
+
+
+def test_lerobot_export_without_the_route_names_the_install(store, tmp_path, monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
+    with pytest.raises(ImportError, match=r"make setup EXTRAS=dev,lerobot"):
         export_lerobot(store, "user/ds", tmp_path / "lr", fps=20)
+
+
+def test_lerobot_export_refuses_bad_arguments(store, tmp_path):
+    with pytest.raises(ValueError, match="fps=0 must be an integer >= 1"):
+        export_lerobot(store, "user/ds", tmp_path / "lr", fps=0)
+    (tmp_path / "there").mkdir()
+    with pytest.raises(ValueError, match="exists: LeRobot writes a new dataset directory"):
+        export_lerobot(store, "user/ds", tmp_path / "there", fps=20)
+
+
+@pytest.mark.skipif(not HAS_LEROBOT, reason="the lerobot route is not installed (make setup EXTRAS=dev,lerobot)")
+def test_lerobots_own_loader_returns_exactly_what_the_store_holds(store, tmp_path):
+    """LeRobotDataset(root=...) reads back every stored frame, its episode boundaries and our per-frame columns."""
+    from tdagger_dist.extras.lerobot import import_lerobot
+    from tdagger_dist.storage.export import LEROBOT_META
+
+    root = tmp_path / "lr"
+    export_lerobot(store, "local/roundtrip", root, fps=20)
+    dataset_cls = import_lerobot("lerobot.datasets.lerobot_dataset").LeRobotDataset
+    back = dataset_cls("local/roundtrip", root=root)  # offline: everything is under root
+    episodes = list(store.episodes())
+    assert back.num_episodes == len(episodes) == 3 and len(back) == sum(e.length for e in episodes) == 25
+    i = 0
+    for k, ep in enumerate(episodes):
+        for t in range(ep.length):
+            frame = back[i]
+            assert int(frame["episode_index"]) == k and int(frame["frame_index"]) == t
+            np.testing.assert_array_equal(frame["observation.state"].numpy(), ep.obs[t])
+            np.testing.assert_array_equal(frame["observation.environment_state"].numpy(), ep.env_state[t])
+            np.testing.assert_array_equal(frame["action"].numpy(), ep.action[t])
+            assert bool(frame["expert"]) == bool(ep.expert[t])
+            phase, takeover, source, round_ = frame["tdagger.frame"].tolist()
+            assert phase == int(ep.phase[t]) and round_ == ep.episode_id.round
+            assert takeover == (-1 if ep.takeover_step is None else ep.takeover_step)
+            assert SOURCES[source] == ep.source and frame["task"] == (ep.instruction or ep.task)
+            threshold = np.nan if ep.threshold is None else ep.threshold
+            want = np.asarray([ep.gate_score[t], threshold], dtype=np.float32)
+            np.testing.assert_array_equal(frame["tdagger.gate"].numpy(), want)  # NaN == NaN here
+            i += 1
+    meta = json.loads((root / "meta" / LEROBOT_META).read_text())
+    assert [e["key"] for e in meta["episodes"]] == [m["key"] for m in store.metadata()]
+    assert meta["ledgers"] == {str(r): ledger.summary() for r, ledger in store.ledgers().items()}
+    assert meta["ledgers"]["0"]["retained"] == 12 and len(meta["records"]) == 4
