@@ -522,6 +522,29 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export a store (or a run dir's store) as an npz bundle or a LeRobotDataset v3.0."""
+    from tdagger_dist.storage import EpisodeStore
+    from tdagger_dist.storage.export import export_lerobot, export_npz
+
+    path = Path(args.store)
+    if (path / "store").is_dir() and not (path / "zarr.json").exists():
+        path = path / "store"  # a run dir
+    source = args.source or None
+    with EpisodeStore.open(path, mode="r") as store:
+        if args.format == "npz":
+            out = export_npz(store, args.out)
+        else:
+            try:
+                export_lerobot(store, args.repo_id, args.out, fps=args.fps, source=source, round=args.round)
+            except ImportError as err:
+                raise ValueError(str(err)) from None
+            out = Path(args.out)
+        n = store.n_episodes if args.format == "npz" else len(store.metadata(source=source, round=args.round))
+    print(f"exported {n} episodes of {path} to {out} ({args.format})")  # noqa: T201
+    return 0
+
+
 DASHBOARD_HELP = (
     "interface of an embedded Ray instance's dashboard (default 127.0.0.1: this machine only; 0.0.0.0 opens it to "
     "the network, with no authentication of its own)"
@@ -624,6 +647,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", nargs="+", help="campaign run dir, or a bench run dir (every cell under it)")
     p.add_argument("--all", action="store_true", help="print every check, not only violations and notes")
     p.set_defaults(func=cmd_verify)
+    p = sub.add_parser("export", help="export a store as an npz bundle or a LeRobotDataset v3.0 (lerobot route)")
+    p.add_argument("store", help="an episode store, or a run dir holding one")
+    p.add_argument("--out", required=True, help="directory to write (for lerobot: must not exist)")
+    p.add_argument("--format", choices=["npz", "lerobot"], default="npz")
+    p.add_argument("--repo-id", default="local/tdagger", help="the LeRobotDataset's repo id (nothing is uploaded)")
+    p.add_argument("--fps", type=int, default=20, help="frames per second (pd_ee_delta_pose runs at 20 Hz)")
+    p.add_argument("--source", action="append", help="only this source (id_demo, correction, ...); repeat for more")
+    p.add_argument("--round", type=int, action="append", help="only this round; repeat for more")
+    p.set_defaults(func=cmd_export)
     return parser
 
 

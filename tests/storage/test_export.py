@@ -93,3 +93,20 @@ def test_lerobots_own_loader_returns_exactly_what_the_store_holds(store, tmp_pat
     assert [e["key"] for e in meta["episodes"]] == [m["key"] for m in store.metadata()]
     assert meta["ledgers"] == {str(r): ledger.summary() for r, ledger in store.ledgers().items()}
     assert meta["ledgers"]["0"]["retained"] == 12 and len(meta["records"]) == 4
+
+
+def test_the_export_command_writes_either_format_and_names_a_missing_route(store, tmp_path, capsys, monkeypatch):
+    from tdagger_dist.cli import main
+
+    store.close()
+    assert main(["export", str(tmp_path / "s"), "--out", str(tmp_path / "npz")]) == 0
+    assert "exported 3 episodes" in capsys.readouterr().out and (tmp_path / "npz" / "episodes.npz").is_file()
+    if HAS_LEROBOT:
+        out = tmp_path / "lr"
+        args = ["export", str(tmp_path / "s"), "--out", str(out), "--format", "lerobot", "--source", "correction"]
+        assert main(args) == 0
+        assert "exported 2 episodes" in capsys.readouterr().out and (out / "meta" / "info.json").is_file()
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
+    assert main(["export", str(tmp_path / "s"), "--out", str(tmp_path / "lr2"), "--format", "lerobot"]) == 2
+    assert "make setup EXTRAS=dev,lerobot" in capsys.readouterr().err
