@@ -124,5 +124,6 @@ def make_policy(name: str, config: PolicyConfig, **kwargs: Any) -> nn.Module:
 
 
 def _ensure_loaded() -> None:
-    # Importing the model module registers the built-in policies (it imports torch, so it is deferred).
-    from tdagger_dist.policy import model  # noqa: F401
+    # Importing the model modules registers the built-in policies (they import torch, so it is deferred); the
+    # lerobot ones import lerobot only when built.
+    from tdagger_dist.policy import lerobot_policies, model  # noqa: F401

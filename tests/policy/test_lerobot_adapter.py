@@ -109,3 +109,33 @@ def test_policy_package_does_not_import_ray():
     code = "import sys, tdagger_dist.policy, tdagger_dist.policy.lerobot_adapter; print('ray' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.skipif(not HAS_LEROBOT, reason="the lerobot route is not installed (make setup EXTRAS=dev,lerobot)")
+def test_the_lerobot_act_campaign_policy_keeps_the_policy_protocol():
+    from tdagger_dist.policy import PolicyConfig, make_policy
+
+    policy = make_policy("lerobot_act", PolicyConfig(obs_dim=12, d_model=32, n_heads=2, n_layers=1))
+    obs, instr = torch.randn(5, 12), torch.randn(1, 64)
+    chunk, z = policy.predict_chunk(obs, instr)
+    assert chunk.shape == (5, 10, 7) and z.shape == (5, 32)
+    assert torch.equal(policy.bridge_features(obs, instr), z)  # the tap's feature of the same forward
+    mask = torch.ones(5, 10, dtype=torch.bool)
+    mask[0, 3:] = False
+    target = chunk.detach().clone()
+    target[0, 3:] = float("nan")  # padding: never read
+    loss = policy.flow_loss(obs, instr, target, mask)
+    assert loss.shape == (5,) and torch.allclose(loss, torch.zeros(5), atol=1e-6)  # its own chunk: no error
+    with pytest.raises(ValueError, match=r"chunk must have shape \(B=5, H=10, A=7\)"):
+        policy.flow_loss(obs, instr, chunk[:, :4], mask)
+    with pytest.raises(ValueError, match=r"obs_n must have shape \(B, obs_dim=12\)"):
+        policy.predict_chunk(torch.randn(5, 11), instr)
+
+
+def test_the_lerobot_act_policy_without_the_route_names_it(monkeypatch):
+    from tdagger_dist.policy import PolicyConfig, make_policy
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
+    with pytest.raises(ImportError, match="make setup EXTRAS=dev,lerobot"):
+        make_policy("lerobot_act", PolicyConfig(obs_dim=12))

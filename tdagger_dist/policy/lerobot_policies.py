@@ -1,0 +1,108 @@
+"""lerobot policies as campaign policies (the lerobot route, ``make setup EXTRAS=dev,lerobot``): ``lerobot_act``.
+
+``lerobot_act`` is lerobot's own ACT (``ACTConfig`` / ``ACTPolicy``). It uses no VAE and no image backbone, and
+nothing comes from the hub. The normalised observation is both its robot-state and its environment-state input
+(ACT needs an image or an environment state, and lerobot 0.4.4's ACT without the VAE also reads the robot state's
+device, so it needs both). Its shape comes from
+:class:`~tdagger_dist.policy.config.PolicyConfig`:
+
+- ``chunk_size`` = ``chunk`` and ``n_action_steps`` = ``execute``;
+- ``dim_model`` = ``d_model``, ``n_heads``, ``n_encoder_layers`` = ``n_layers``, one decoder layer;
+- ``dim_feedforward`` = 4·``d_model``, and ``dropout``.
+
+What differs from ``vla_flow``:
+
+- ACT takes no language, so the instruction embedding is not used. Every suite variant keeps its instruction in ID
+  and OOD, so ``vla_flow`` gains nothing from it either.
+- The bridge is the documented tap (:mod:`~tdagger_dist.policy.lerobot_adapter`): the encoder's output
+  mean-pooled over its tokens, (B, ``d_model``).
+- ``flow_loss`` is ACT's own objective, per sample: the L1 error of the predicted chunk over the valid steps. It
+  keeps the protocol's name, and Diff-DAgger scores with it as it does with the flow loss.
+- ACT without its VAE is a regression, so ``predict_chunk`` ignores ``deterministic`` and ``generator``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from tdagger_dist.extras.lerobot import import_lerobot
+from tdagger_dist.policy.config import PolicyConfig, register_policy
+from tdagger_dist.policy.lerobot_adapter import lerobot_bridge_tap
+
+ENV_STATE = "observation.environment_state"
+ROBOT_STATE = "observation.state"
+
+
+@register_policy("lerobot_act")
+class LeRobotACTPolicy(nn.Module):
+    """lerobot's ACT behind the campaign's policy protocol (module docstring)."""
+
+    policy_name: str  # set by @register_policy
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        import_lerobot("lerobot.policies.act.modeling_act")  # raises with the install route when it is absent
+        from lerobot.configs.types import FeatureType, PolicyFeature
+        from lerobot.policies.act.configuration_act import ACTConfig
+        from lerobot.policies.act.modeling_act import ACTPolicy
+
+        self.config = config
+        c = config
+        act_config = ACTConfig(
+            input_features={
+                ROBOT_STATE: PolicyFeature(type=FeatureType.STATE, shape=(c.obs_dim,)),
+                ENV_STATE: PolicyFeature(type=FeatureType.ENV, shape=(c.obs_dim,)),
+            },
+            output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(c.act_dim,))},
+            chunk_size=c.chunk,
+            n_action_steps=c.execute,
+            dim_model=c.d_model,
+            n_heads=c.n_heads,
+            dim_feedforward=c.ff_dim,
+            n_encoder_layers=c.n_layers,
+            n_decoder_layers=1,
+            dropout=c.dropout,
+            use_vae=False,
+            pretrained_backbone_weights=None,
+            device="cpu",
+        )
+        self.act = ACTPolicy(act_config)
+        self._tap: Any = lerobot_bridge_tap(self.act)  # stays on: every forward leaves its bridge in .last
+
+    def _run(self, obs_n: Tensor) -> tuple[Tensor, Tensor]:
+        c = self.config
+        if obs_n.ndim != 2 or obs_n.shape[1] != c.obs_dim:
+            raise ValueError(f"obs_n must have shape (B, obs_dim={c.obs_dim}), got {tuple(obs_n.shape)}")
+        chunk, _ = self.act.model({ROBOT_STATE: obs_n, ENV_STATE: obs_n})  # (B, H, A)
+        return chunk, self._tap.last
+
+    def bridge_features(self, obs_n: Tensor, instr: Tensor) -> Tensor:
+        """Bridge feature z (B, d_model): ACT's encoder output, mean over tokens (``instr`` is not used)."""
+        return self._run(obs_n)[1]
+
+    def predict_chunk(
+        self, obs_n: Tensor, instr: Tensor, *, deterministic: bool = True, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Normalised action chunk (B, H, A) and bridge feature z (B, d)."""
+        return self._run(obs_n)
+
+    def forward(self, obs_n: Tensor, instr: Tensor) -> Tensor:
+        """Normalised action chunk (B, H, A)."""
+        return self._run(obs_n)[0]
+
+    def flow_loss(
+        self, obs_n: Tensor, instr: Tensor, chunk: Tensor, mask: Tensor, *, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Per-sample L1 error (B,) of the predicted chunk, mean over valid steps and action dims (ACT's loss)."""
+        c, b = self.config, obs_n.shape[0]
+        if chunk.shape != (b, c.chunk, c.act_dim):
+            raise ValueError(f"chunk must have shape (B={b}, H={c.chunk}, A={c.act_dim}), got {tuple(chunk.shape)}")
+        if mask.shape != (b, c.chunk) or mask.dtype != torch.bool:
+            raise ValueError(f"mask must be bool of shape (B={b}, H={c.chunk}), got {mask.dtype} {tuple(mask.shape)}")
+        predicted, _ = self._run(obs_n)
+        err = (predicted - torch.nan_to_num(chunk)).abs().mean(dim=2)  # (B, H); padded steps masked below
+        valid = mask.to(err.dtype)
+        return (err * valid).sum(dim=1) / valid.sum(dim=1).clamp(min=1.0)
