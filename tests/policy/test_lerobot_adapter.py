@@ -139,3 +139,26 @@ def test_the_lerobot_act_policy_without_the_route_names_it(monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
     with pytest.raises(ImportError, match="make setup EXTRAS=dev,lerobot"):
         make_policy("lerobot_act", PolicyConfig(obs_dim=12))
+
+
+@pytest.mark.skipif(not HAS_LEROBOT, reason="the lerobot route is not installed (make setup EXTRAS=dev,lerobot)")
+def test_the_lerobot_diffusion_campaign_policy_keeps_the_policy_protocol():
+    from tdagger_dist.policy import PolicyConfig, make_policy
+
+    policy = make_policy("lerobot_diffusion", PolicyConfig(obs_dim=12, d_model=32, n_heads=2, flow_steps=4))
+    assert policy.horizon == 12  # chunk 10 rounded up to the U-Net's factor 4
+    obs, instr = torch.randn(3, 12), torch.randn(1, 64)
+    chunk, z = policy.predict_chunk(obs, instr)
+    assert chunk.shape == (3, 10, 7) and z.shape == (3, 24)  # the global conditioning: both state inputs
+    assert torch.equal(policy.predict_chunk(obs, instr)[0], chunk)  # deterministic: DDIM from zero noise
+    assert torch.equal(policy.bridge_features(obs, instr), z)
+    mask = torch.ones(3, 10, dtype=torch.bool)
+    mask[1, 6:] = False
+    target = torch.randn(3, 10, 7)
+    other = target.clone()
+    other[1, 6:] = 1e3  # only where masked
+    seeded = [torch.Generator().manual_seed(0) for _ in range(2)]
+    losses = [policy.flow_loss(obs, instr, t, mask, generator=g) for t, g in zip((target, other), seeded, strict=True)]
+    assert losses[0].shape == (3,) and torch.equal(losses[0], losses[1])  # padded values never matter
+    with pytest.raises(ValueError, match=r"mask must be bool of shape \(B=3, H=10\)"):
+        policy.flow_loss(obs, instr, target, mask[:, :5])
