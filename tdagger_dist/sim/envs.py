@@ -87,6 +87,18 @@ class SuiteEnvMixin:
         self.agent.is_grasping = is_grasping  # type: ignore[attr-defined]
         self._grasp_memo = memo
 
+    #: In ``obs_mode="rgb"``: whether the next observation renders the camera. Rendering costs about 50 ms a frame
+    #: here (``benchmarks/bench_render.py``), so :class:`~tdagger_dist.sim.factory.TaskEnv` asks for a frame only
+    #: where one is used (:meth:`~tdagger_dist.sim.factory.TaskEnv.image`); other observations repeat the last one.
+    render_wanted: bool = True
+    _last_sensor_data: dict[str, Any] | None = None
+
+    def _get_obs_sensor_data(self, apply_texture_transforms: bool = True) -> dict[str, Any]:
+        """The camera's data: rendered when :attr:`render_wanted` (or never yet), else the last frame again."""
+        if self.render_wanted or self._last_sensor_data is None:
+            self._last_sensor_data = super()._get_obs_sensor_data(apply_texture_transforms)  # type: ignore[misc]
+        return self._last_sensor_data
+
     def reset(self, *args: Any, **kwargs: Any) -> Any:
         """ManiSkill's reset, with nothing held until the first step; the grasp memo starts empty.
 
@@ -307,7 +319,8 @@ class SuiteStackCubeEnv(SuiteEnvMixin, StackCubeEnv):
 
     def _get_obs_extra(self, info: dict[str, Any]) -> dict[str, Any]:
         obs = super()._get_obs_extra(info)
-        obs["cube_half_sizes"] = torch.tensor([[self.half_a, self.half_size_b]])
+        if "state" in self.obs_mode:  # privileged, like the base task's poses: the camera shows the sizes
+            obs["cube_half_sizes"] = torch.tensor([[self.half_a, self.half_size_b]])
         return obs
 
     def _stage_reached(self, stage: str, info: dict[str, Any]) -> bool:

@@ -23,6 +23,14 @@ SIM_KWARGS = {
 }
 
 
+#: Observation modes: ``state`` (ManiSkill's flat state, privileged object poses included) or ``rgb`` (the
+#: proprioceptive part of it, the robot's joints and TCP pose and what the task says of itself, plus one fixed
+#: camera, rendered on demand by :meth:`TaskEnv.image`).
+OBS_MODES = ("state", "rgb")
+#: The camera every family defines (ManiSkill's ``base_camera``).
+CAMERA = "base_camera"
+
+
 #: What to do when SAPIEN finds no Vulkan device (it needs one even with rendering off).
 VULKAN_HINT = (
     "ManiSkill's SAPIEN needs a Vulkan device even with rendering off, and none is usable here. Install a Vulkan "
@@ -78,23 +86,44 @@ class TaskEnv:
     match the live branch that continued from the snapshot point only until its first new contact.
     """
 
-    def __init__(self, task: str, condition: str, *, fresh_scene_each_reset: bool = False) -> None:
+    def __init__(
+        self,
+        task: str,
+        condition: str,
+        *,
+        fresh_scene_each_reset: bool = False,
+        obs_mode: str = "state",
+        camera_size: int = 64,
+    ) -> None:
         _quiet_imports()
         import gymnasium as gym
 
         from tdagger_dist.sim.envs import env_class
 
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode={obs_mode!r} must be one of {list(OBS_MODES)}")
+        if isinstance(camera_size, bool) or not isinstance(camera_size, int) or not 8 <= camera_size <= 512:
+            raise ValueError(f"camera_size={camera_size!r} must be an integer in [8, 512] (pixels, square)")
         self.spec: TaskSpec = get_task(task)
         self.condition = check_condition(condition)
+        self.obs_mode, self.camera_size = obs_mode, camera_size
         env_class(self.spec)  # registers the variant with ManiSkill on first use
+        kwargs: dict[str, Any] = dict(SIM_KWARGS)
+        if obs_mode == "rgb":
+            kwargs.update(obs_mode="rgb", render_backend="cpu", sensor_configs={"width": camera_size,
+                                                                                "height": camera_size})  # fmt: skip
         try:
-            self._env = gym.make(self.spec.env_id, condition=condition, **SIM_KWARGS)
+            self._env = gym.make(self.spec.env_id, condition=condition, **kwargs)
         except RuntimeError as err:
             if "rendering device" in str(err):
                 check_render_device()  # raises NoRenderDevice with the install hint
             raise
         self.raw = self._env.unwrapped
-        self.obs_dim = int(self._env.observation_space.shape[-1])
+        if obs_mode == "rgb":
+            self.raw.render_wanted = False  # frames only where :meth:`image` asks for one
+            self.obs_dim = int(self.observation().shape[0])
+        else:
+            self.obs_dim = int(self._env.observation_space.shape[-1])
         self.act_dim = int(self._env.action_space.shape[-1])
         self.steps = 0
         self.seed = 0
@@ -163,12 +192,30 @@ class TaskEnv:
         """The family stages (``Family.stages``) reached so far in this episode, e.g. ``{"grasp"}``."""
         return self.raw.progress()
 
+    def image(self) -> np.ndarray:
+        """The fixed camera's frame of the current state, (camera_size, camera_size, 3) uint8 (``obs_mode="rgb"``).
+
+        Renders now (about 50 ms here); stepping never renders.
+        """
+        if self.obs_mode != "rgb":
+            raise ValueError(f"image() needs obs_mode='rgb'; this env has obs_mode={self.obs_mode!r}")
+        self.raw.render_wanted = True
+        try:
+            data = self.raw._get_obs_sensor_data()
+        finally:
+            self.raw.render_wanted = False
+        return data[CAMERA]["rgb"].detach().numpy().reshape(self.camera_size, self.camera_size, 3).astype(np.uint8)
+
     def close(self) -> None:
         """Release the simulator."""
         self._env.close()
 
-    @staticmethod
-    def _obs(obs: Any) -> np.ndarray:
+    def _obs(self, obs: Any) -> np.ndarray:
+        """The observation vector: ManiSkill's flat state, or in ``rgb`` mode the proprioceptive part of its dict."""
+        if self.obs_mode == "rgb":
+            from mani_skill.utils.common import flatten_state_dict
+
+            obs = flatten_state_dict({"agent": obs["agent"], "extra": obs["extra"]}, use_torch=True)
         return obs.detach().numpy().reshape(-1).astype(np.float32)
 
 
@@ -211,9 +258,13 @@ def run_seed_block(
     return successes, lengths, time.perf_counter() - start
 
 
-def make_env(task: str, condition: str, *, fresh_scene_each_reset: bool = False) -> TaskEnv:
+def make_env(
+    task: str, condition: str, *, fresh_scene_each_reset: bool = False, obs_mode: str = "state", camera_size: int = 64
+) -> TaskEnv:
     """Build the env of a registered task in a condition (``id`` or ``ood``); see :class:`TaskEnv`."""
-    return TaskEnv(task, condition, fresh_scene_each_reset=fresh_scene_each_reset)
+    return TaskEnv(
+        task, condition, fresh_scene_each_reset=fresh_scene_each_reset, obs_mode=obs_mode, camera_size=camera_size
+    )
 
 
 @dataclass
