@@ -27,8 +27,11 @@ SIM_KWARGS = {
 #: proprioceptive part of it, the robot's joints and TCP pose and what the task says of itself, plus one fixed
 #: camera, rendered on demand by :meth:`TaskEnv.image`).
 OBS_MODES = ("state", "rgb")
-#: The camera every family defines (ManiSkill's ``base_camera``).
+#: The camera every family defines (ManiSkill's ``base_camera``), placed closer than ManiSkill's default (eye
+#: (0.3, 0, 0.6), field of view pi/2), where a 4 cm cube is 2-3 pixels at 64x64: here it is about 6, and the arm,
+#: both StackCube cubes and StackPyramid's third cube stay in the frame (looked at for seed 1 of five variants).
 CAMERA = "base_camera"
+CAMERA_EYE, CAMERA_TARGET, CAMERA_FOV = (0.25, 0.0, 0.45), (-0.05, 0.0, 0.0), 1.0
 
 
 #: What to do when SAPIEN finds no Vulkan device (it needs one even with rendering off).
@@ -110,8 +113,11 @@ class TaskEnv:
         env_class(self.spec)  # registers the variant with ManiSkill on first use
         kwargs: dict[str, Any] = dict(SIM_KWARGS)
         if obs_mode == "rgb":
-            kwargs.update(obs_mode="rgb", render_backend="cpu", sensor_configs={"width": camera_size,
-                                                                                "height": camera_size})  # fmt: skip
+            from mani_skill.utils import sapien_utils
+
+            pose = sapien_utils.look_at(eye=list(CAMERA_EYE), target=list(CAMERA_TARGET))
+            camera = {"width": camera_size, "height": camera_size, "pose": pose, "fov": CAMERA_FOV}
+            kwargs.update(obs_mode="rgb", render_backend="cpu", sensor_configs=camera)
         try:
             self._env = gym.make(self.spec.env_id, condition=condition, **kwargs)
         except RuntimeError as err:
