@@ -1,11 +1,14 @@
-"""Benchmark the default policy on this CPU: per-query latency, training throughput, gate cost vs. a query.
+"""Benchmark campaign policies on this CPU: per-query latency, training throughput, gate cost vs. a query.
 
 Prints, per batch-1 query of the numpy runner (what a collector calls before each block of Δ actions): median and
 p99 latency of a deterministic and a sampled chunk; learner throughput (forward + backward + Adam step of the flow
 loss at batch 256, samples/s); and the Bridge-PCA score (rank 16, fitted on 2000 random 128-d features) as a
 fraction of a deterministic query. Single-threaded by default (collectors share cores). Writes nothing.
+``--policy`` (repeatable) names registered policies: ``vla_flow`` (default), and with the lerobot route
+``lerobot_act`` and ``lerobot_diffusion``, measured one after the other in this run.
 
-    python benchmarks/bench_policy.py [--obs-dim 48] [--queries 200] [--train-steps 20] [--threads 1]
+    python benchmarks/bench_policy.py [--policy vla_flow --policy lerobot_act] [--d-model 128] [--obs-dim 48]
+                                      [--queries 200] [--train-steps 20] [--threads 1]
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import numpy as np
 import torch
 
 from tdagger_dist.core import BridgePCA
-from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, VLAFlowPolicy
+from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, make_policy
 
 ENV_STEPS_PER_S_PER_CORE = 450.0  # DESIGN §5
 
@@ -48,8 +51,8 @@ def bench_queries(runner: PolicyRunner, obs: np.ndarray, n: int) -> float:
     return det
 
 
-def bench_training(config: PolicyConfig, steps: int, batch: int = 256) -> None:
-    policy = VLAFlowPolicy(config).train()
+def bench_training(name: str, config: PolicyConfig, steps: int, batch: int = 256) -> None:
+    policy = make_policy(name, config).train()
     opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
     g = torch.Generator().manual_seed(0)
     obs = torch.randn(batch, config.obs_dim, generator=g)
@@ -85,15 +88,23 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=200)
     parser.add_argument("--train-steps", type=int, default=20)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--policy", action="append", help="a registered policy name; repeat for more")
+    parser.add_argument("--d-model", type=int, default=128)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    for name in args.policy or ["vla_flow"]:
+        bench_policy(name, args)
+
+
+def bench_policy(name: str, args: argparse.Namespace) -> None:
+    """Every measurement of one policy."""
     torch.manual_seed(0)
-    config = PolicyConfig(obs_dim=args.obs_dim)
-    policy = VLAFlowPolicy(config)
+    config = PolicyConfig(obs_dim=args.obs_dim, d_model=args.d_model)
+    policy = make_policy(name, config)
     n_params = sum(p.numel() for p in policy.parameters())
     print(
-        f"VLAFlowPolicy {config.model_dump()}  ({n_params:,} parameters, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} thread(s))"
+        f"\n{name}: {type(policy).__name__} {config.model_dump()}  ({n_params:,} parameters, torch "
+        f"{torch.__version__}, {torch.get_num_threads()} thread(s))"
     )
     rng = np.random.default_rng(0)
     normalizer = Normalizer().fit(rng.standard_normal((1000, config.obs_dim)), rng.uniform(-1, 1, (1000, 7)))
@@ -106,8 +117,8 @@ def main() -> None:
         f"  -> {per_step_ms:.2f} ms of policy time per executed action (Δ={config.execute}) "
         f"vs {env_ms:.2f} ms per env step"
     )
-    bench_training(config, args.train_steps)
-    bench_gate(det, args.queries)
+    bench_training(name, config, args.train_steps)
+    bench_gate(det, args.queries, d=int(runner.bridge(obs).shape[-1]))
 
 
 if __name__ == "__main__":
