@@ -455,9 +455,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     kind = config.campaign.get("resources", {}).get("backend", "ray")
     in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
     runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
-    Bench(config, run_dir).preflight()  # run dir and saved bench: refused before Ray starts
+    archive = Path(args.archive).resolve() if args.archive else None
+    Bench(config, run_dir, archive=archive).preflight()  # run dir, saved benches: refused before Ray starts
     backend = make_backend(kind, address=args.address, runtime_env=runtime_env, dashboard_host=args.dashboard_host)
-    bench = Bench(config, run_dir, backend=backend, progress=_QuietProgress(console))
+    bench = Bench(config, run_dir, backend=backend, progress=_QuietProgress(console), archive=archive)
     sweep = bench.sweep_cells()
     console.print(
         f"bench {config.name!r}: {len(sweep)} sweep/timing cells on {len(config.sweep_tasks)} tasks x "
@@ -466,8 +467,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     if backend.dashboard_url:
         console.print(f"Ray dashboard: http://{backend.dashboard_url}")
-    planned, done, spent = bench.planned(), [len(bench.rows())], []
-    console.print(f"{planned} cells, {done[0]} already finished")
+    planned, done, spent = bench.planned(), [bench.finished()], []
+    console.print(f"{planned} cells, {done[0]} already finished" + (f"; archive {archive}" if archive else ""))
 
     def on_cell(cell, row) -> None:
         done[0] += 1
@@ -533,14 +534,13 @@ def cmd_export(args: argparse.Namespace) -> int:
     source = args.source or None
     with EpisodeStore.open(path, mode="r") as store:
         if args.format == "npz":
-            out = export_npz(store, args.out)
+            out, n = export_npz(store, args.out), store.n_episodes
         else:
             try:
-                export_lerobot(store, args.repo_id, args.out, fps=args.fps, source=source, round=args.round)
+                dataset = export_lerobot(store, args.repo_id, args.out, fps=args.fps, source=source, round=args.round)
             except ImportError as err:
                 raise ValueError(str(err)) from None
-            out = Path(args.out)
-        n = store.n_episodes if args.format == "npz" else len(store.metadata(source=source, round=args.round))
+            out, n = Path(args.out), dataset.num_episodes
     print(f"exported {n} episodes of {path} to {out} ({args.format})")  # noqa: T201
     return 0
 
@@ -640,6 +640,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="bench YAML (configs/bench.yaml); omitted: all defaults")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a bench config value")
     p.add_argument("--run-dir", help="where everything is written (default runs/<name>); rerun to resume")
+    p.add_argument(
+        "--archive",
+        help="also keep the results here (e.g. under benchmarks/results/, committed as cells finish); a new run dir "
+        "with the same archive skips its cells",
+    )
     p.add_argument("--address", help="Ray cluster address (campaign.resources.backend ray)")
     p.add_argument("--dashboard-host", default="127.0.0.1", help=DASHBOARD_HELP)
     p.set_defaults(func=cmd_bench)

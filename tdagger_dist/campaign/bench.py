@@ -23,7 +23,10 @@ Layout under the bench's run directory::
     results/table.json        the Table I budget and tasks (once the sweep is done)
     results/results.md, *.png the report (``evaluation.bench_report``)
 
-A rerun resumes cell by cell (a cell that was interrupted resumes inside, like any campaign).
+A rerun resumes cell by cell (a cell that was interrupted resumes inside, like any campaign). Cells run setting
+by setting (every sweep and timing cell of a (task, seed) before the next), so a setting's preparation is needed
+by as few sessions as possible; ``archive`` (``campaign.archive``) keeps the results outside the run directory,
+so a grid longer than a machine's session resumes in a fresh run directory.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import json
 import logging
 import os
 import shutil
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -46,6 +50,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tdagger_dist.actors.backend import Backend, make_backend
+from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint
 from tdagger_dist.campaign.config import CampaignConfig, describe_errors, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.quality import (
@@ -241,19 +246,25 @@ class Bench:
         backend: Backend | None = None,
         progress: Progress | None = None,
         on_cell: Callable[[Cell, dict[str, Any]], None] | None = None,
+        archive: str | os.PathLike[str] | None = None,
     ) -> None:
         self.config, self.root = config, Path(run_dir).resolve()
         self.backend, self.progress, self.on_cell = backend, progress or Progress(), on_cell
         self.results_path = self.root / "results" / "acquisition.csv"
+        self.archive = Archive(archive) if archive is not None else None
+        self._results_lock = threading.Lock()  # concurrent cells append rows and save the archive
 
     # -- the grid --------------------------------------------------------------------------------------
     def sweep_cells(self) -> list[Cell]:
-        """Every rule at every budget on the sweep tasks, then the timing study."""
+        """Per sweep task and seed: every rule at every budget, then the timing study."""
         c = self.config
-        cells = [Cell(t, s, r, b, "sweep") for t in c.sweep_tasks for s in c.seeds for r in c.rules for b in c.budgets]
         kb, ks = c.sweep_budget_for_timing, c.timing_steps
-        timing = [Cell(t, s, f"fixed_k{k}", kb, "timing") for t in c.sweep_tasks for s in c.seeds for k in ks]
-        return cells + timing
+        cells = []
+        for t in c.sweep_tasks:
+            for s in c.seeds:
+                cells += [Cell(t, s, r, b, "sweep") for r in c.rules for b in c.budgets]
+                cells += [Cell(t, s, f"fixed_k{k}", kb, "timing") for k in ks]
+        return cells
 
     def table_cells(self, budget: int) -> list[Cell]:
         """Every rule on every task at the Table I budget."""
@@ -288,6 +299,11 @@ class Bench:
 
     def _run(self) -> list[dict[str, Any]]:
         self.save_config()
+        if self.archive is not None:
+            self._check_saved(self.archive.root / "bench.yaml", what="archive")
+            restored = self.archive.restore(self.root, FIELDS)
+            if restored:
+                self.progress.note(f"restored {restored} finished cells from the archive {self.archive.root}")
         owns = self.backend is None
         if self.backend is None:
             self.backend = make_backend(self.config.campaign.get("resources", {}).get("backend", "ray"))
@@ -303,6 +319,7 @@ class Bench:
                 self._detect(task, seed)  # settings whose cells had all finished before detection existed
             self._gather_detection()
             self.publish()
+            self._save_archive()
         finally:
             if owns:
                 self.backend.shutdown()
@@ -354,24 +371,32 @@ class Bench:
         ``campaign.resources`` and ``campaign.wandb`` say where and how cells run, so they may change too.
         """
         path = self.root / "bench.yaml"
-        mine = self.config.model_dump(mode="json")
-        if path.exists():
-            saved = load_yaml(path, what="saved bench config") or {}
-            if not isinstance(saved, dict):
-                raise ValueError(f"saved bench config {str(path)!r} is not a YAML mapping: use a new --run-dir")
-            changed = [k for k in CELL_FIELDS if _content(k, saved.get(k)) != _content(k, mine[k])]
-            old_rules = saved.get("rules") or {}
-            changed += [f"rules.{r}" for r in mine["rules"] if r in old_rules and old_rules[r] != mine["rules"][r]]
-            if changed:
-                raise ValueError(
-                    f"{path} holds a bench whose cells differ in {', '.join(changed)}: use a new --run-dir "
-                    "(only the grid's lists may change on a resume)"
-                )
+        self._check_saved(path, what="run dir")
+        if self.archive is not None:
+            self._check_saved(self.archive.root / "bench.yaml", what="archive")
         if check_only:
             return path
         self.root.mkdir(parents=True, exist_ok=True)
-        path.write_text(yaml.safe_dump(mine, sort_keys=False))
+        path.write_text(yaml.safe_dump(self.config.model_dump(mode="json"), sort_keys=False))
         return path
+
+    def _check_saved(self, path: Path, *, what: str) -> None:
+        """Refuse a saved bench config (the run dir's or the archive's) whose cells differ from this config's."""
+        if not path.exists():
+            return
+        mine = self.config.model_dump(mode="json")
+        saved = load_yaml(path, what=f"saved bench config ({what})") or {}
+        flag = "--" + what.replace(" ", "-")
+        if not isinstance(saved, dict):
+            raise ValueError(f"saved bench config {str(path)!r} is not a YAML mapping: use a new {flag}")
+        changed = [k for k in CELL_FIELDS if _content(k, saved.get(k)) != _content(k, mine[k])]
+        old_rules = saved.get("rules") or {}
+        changed += [f"rules.{r}" for r in mine["rules"] if r in old_rules and old_rules[r] != mine["rules"][r]]
+        if changed:
+            raise ValueError(
+                f"{path} holds a bench whose cells differ in {', '.join(changed)}: use a new {flag} "
+                "(only the grid's lists may change on a resume)"
+            )
 
     def rows(self) -> list[dict[str, Any]]:
         """Every finished cell's result row."""
@@ -379,6 +404,11 @@ class Bench:
             return []
         with self.results_path.open(newline="") as f:
             return list(csv.DictReader(f))
+
+    def finished(self) -> int:
+        """How many distinct cells are finished, in the run dir or (restored on :meth:`run`) in the archive."""
+        rows = [*self.rows(), *(self.archive.rows() if self.archive is not None else [])]
+        return len({(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in rows})
 
     def _run_cells(self, cells: list[Cell]) -> None:
         done = {(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in self.rows()}
@@ -411,6 +441,8 @@ class Bench:
                 adopt(fam_dir, task_dir, [(Phase.DEMOS, None), (Phase.BASE, None)], task=task)
             Campaign(config, task_dir.root, progress=self.progress, backend=self.backend).prepare(gate=True)
             task_dir.reload()
+        if self.archive is not None:  # before any cell adopts it: the archived cells' setting, or refused
+            self.archive.check(f"{task}-s{seed}", prep_fingerprint(task_dir))
         return task_dir
 
     def _detect(self, task: str, seed: int) -> None:
@@ -423,6 +455,7 @@ class Bench:
         with self.progress.phase("detection rollouts", None, 2 * q.rollouts) as advance:
             summary = detect_setting(prep, task, seed, q, on_rollout=lambda r: advance(1))
         self._gather_detection()
+        self._save_archive()
         best = summary["best"]
         line = f"best {best['monitor']} AUPRC {best['auprc']:.2f}" if best else "no AUPRC (see skipped)"
         logger.info("detection %s s%d: W = %d, %s (%.0f s)", task, seed, summary["window"], line,
@@ -437,6 +470,9 @@ class Bench:
         if not self.config.quality.tasr:
             return {"tasr": "", "tasr_tolerance": ""}
         references = tasr_references(self.root, cell.task, self.config.quality.references)
+        if self.archive is not None:
+            path = self.root / "prep" / f"{cell.task}-tasr.npz"
+            self.archive.check(f"{cell.task}-tasr", {"references": npz_hash(path)})
         value, tolerance = tasr_of_cell(run_dir, references)
         return {"tasr": round(value, 4), "tasr_tolerance": round(tolerance, 4)}
 
@@ -471,10 +507,22 @@ class Bench:
         Campaign(config, run_dir.root, progress=self.progress, backend=self.backend).run()
         run_dir.reload()
         row = {**cell_row(cell, run_dir, time.perf_counter() - start), **self._tasr(cell, run_dir)}
-        self._append(row)
+        with self._results_lock:
+            self._append(row)
+            self._save_archive()
         if self.on_cell is not None:
             self.on_cell(cell, row)
         return row
+
+    def _save_archive(self) -> None:
+        """The report so far, then results and detection tables into the archive (no-op without one)."""
+        if self.archive is None:
+            return
+        from tdagger_dist.evaluation.bench_report import write_bench_report
+
+        if self.results_path.exists():  # detection may come before the setting's first cell
+            write_bench_report(self.root)
+        self.archive.save(self.root)
 
     def _append(self, row: dict[str, Any]) -> None:
         self.results_path.parent.mkdir(parents=True, exist_ok=True)

@@ -409,9 +409,13 @@ def _trace_section(rows: list[dict[str, Any]], root: Path, out: Path) -> list[st
         cands = [r for r in rows if r["task"] == t and r["part"] == "sweep" and r["rule"].startswith("timely")]
         if not cands:
             continue
+        # cells restored from an archive (tdagger_dist.campaign.archive) have no store here
+        cands = [r for r in cands if (_cell_dir(root, r) / "store").is_dir()]
+        if not cands:
+            continue
         top = max(int(r["budget"]) for r in cands)
         pick = min((r for r in cands if int(r["budget"]) == top), key=lambda r: (int(r["seed"]), r["rule"]))
-        cell = root / "cells" / t / f"s{pick['seed']}" / pick["rule"] / f"B{top}"
+        cell = _cell_dir(root, pick)
         name = f"score_traces_{t}.png"
         traces = _score_traces(cell / "store", limit=6, statuses=("committed", "truncated"))  # scores whole in both
         if _plot_scores(traces, out / name):
@@ -420,6 +424,10 @@ def _trace_section(rows: list[dict[str, Any]], root: Path, out: Path) -> list[st
     if not drawn:
         return []
     return lines[:3] + ["Committed corrections of " + "; ".join(drawn) + " (γ dashed, takeover red).", ""] + lines[3:]
+
+
+def _cell_dir(root: Path, row: dict[str, Any]) -> Path:
+    return root / "cells" / row["task"] / f"s{row['seed']}" / row["rule"] / f"B{row['budget']}"
 
 
 def _tasr_section(rows: list[dict[str, Any]]) -> list[str]:

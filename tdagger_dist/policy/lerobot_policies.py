@@ -41,10 +41,15 @@ from torch import Tensor, nn
 from tdagger_dist.extras.lerobot import import_lerobot
 from tdagger_dist.policy.config import PolicyConfig, register_policy
 from tdagger_dist.policy.lerobot_adapter import lerobot_bridge_tap
-from tdagger_dist.policy.model import _hold_last_valid
+from tdagger_dist.policy.model import _hold_last_valid, check_chunk_and_mask
 
 ENV_STATE = "observation.environment_state"
 ROBOT_STATE = "observation.state"
+
+
+def _check_obs(config: PolicyConfig, obs_n: Tensor) -> None:
+    if obs_n.ndim != 2 or obs_n.shape[1] != config.obs_dim:
+        raise ValueError(f"obs_n must have shape (B, obs_dim={config.obs_dim}), got {tuple(obs_n.shape)}")
 
 
 @register_policy("lerobot_act")
@@ -84,9 +89,7 @@ class LeRobotACTPolicy(nn.Module):
         self._tap: Any = lerobot_bridge_tap(self.act)  # stays on: every forward leaves its bridge in .last
 
     def _run(self, obs_n: Tensor) -> tuple[Tensor, Tensor]:
-        c = self.config
-        if obs_n.ndim != 2 or obs_n.shape[1] != c.obs_dim:
-            raise ValueError(f"obs_n must have shape (B, obs_dim={c.obs_dim}), got {tuple(obs_n.shape)}")
+        _check_obs(self.config, obs_n)
         chunk, _ = self.act.model({ROBOT_STATE: obs_n, ENV_STATE: obs_n})  # (B, H, A)
         return chunk, self._tap.last
 
@@ -109,10 +112,7 @@ class LeRobotACTPolicy(nn.Module):
     ) -> Tensor:
         """Per-sample L1 error (B,) of the predicted chunk, mean over valid steps and action dims (ACT's loss)."""
         c, b = self.config, obs_n.shape[0]
-        if chunk.shape != (b, c.chunk, c.act_dim):
-            raise ValueError(f"chunk must have shape (B={b}, H={c.chunk}, A={c.act_dim}), got {tuple(chunk.shape)}")
-        if mask.shape != (b, c.chunk) or mask.dtype != torch.bool:
-            raise ValueError(f"mask must be bool of shape (B={b}, H={c.chunk}), got {mask.dtype} {tuple(mask.shape)}")
+        check_chunk_and_mask(c, b, chunk, mask)
         predicted, _ = self._run(obs_n)
         err = (predicted - torch.nan_to_num(chunk)).abs().mean(dim=2)  # (B, H); padded steps masked below
         valid = mask.to(err.dtype)
@@ -159,9 +159,7 @@ class LeRobotDiffusionPolicy(nn.Module):
         self._tap: Any = lerobot_bridge_tap(self.dp)  # wraps _prepare_global_conditioning on this instance
 
     def _batch(self, obs_n: Tensor) -> dict[str, Tensor]:
-        c = self.config
-        if obs_n.ndim != 2 or obs_n.shape[1] != c.obs_dim:
-            raise ValueError(f"obs_n must have shape (B, obs_dim={c.obs_dim}), got {tuple(obs_n.shape)}")
+        _check_obs(self.config, obs_n)
         one_step = obs_n.unsqueeze(1)  # (B, n_obs_steps=1, D)
         return {ROBOT_STATE: one_step, ENV_STATE: one_step}
 
@@ -193,10 +191,7 @@ class LeRobotDiffusionPolicy(nn.Module):
         pad, so the values stored there never matter; noise and timesteps are drawn from ``generator``.
         """
         c, b = self.config, obs_n.shape[0]
-        if chunk.shape != (b, c.chunk, c.act_dim):
-            raise ValueError(f"chunk must have shape (B={b}, H={c.chunk}, A={c.act_dim}), got {tuple(chunk.shape)}")
-        if mask.shape != (b, c.chunk) or mask.dtype != torch.bool:
-            raise ValueError(f"mask must be bool of shape (B={b}, H={c.chunk}), got {mask.dtype} {tuple(mask.shape)}")
+        check_chunk_and_mask(c, b, chunk, mask)
         diffusion = self.dp.diffusion
         pad = self.horizon - c.chunk
         held = _hold_last_valid(chunk, mask)  # what is stored at padded steps never reaches the U-Net

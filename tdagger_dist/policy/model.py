@@ -199,10 +199,7 @@ class VLAFlowPolicy(nn.Module):
         """
         c = self.config
         b = obs_n.shape[0]
-        if chunk.shape != (b, c.chunk, c.act_dim):
-            raise ValueError(f"chunk must have shape (B={b}, H={c.chunk}, A={c.act_dim}), got {tuple(chunk.shape)}")
-        if mask.shape != (b, c.chunk) or mask.dtype != torch.bool:
-            raise ValueError(f"mask must be bool of shape (B={b}, H={c.chunk}), got {mask.dtype} {tuple(mask.shape)}")
+        check_chunk_and_mask(c, b, chunk, mask)
         z = self.bridge_features(obs_n, instr)  # (B, d)
         x1 = _hold_last_valid(chunk, mask).reshape(b, c.flat_chunk_dim)  # (B, H·A)
         x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)  # (B, H·A)
@@ -211,6 +208,15 @@ class VLAFlowPolicy(nn.Module):
         err = (self.action_expert(z, t, x_t) - (x1 - x0)).square().view(b, c.chunk, c.act_dim).mean(dim=2)  # (B, H)
         valid = mask.to(err.dtype)  # (B, H)
         return (err * valid).sum(dim=1) / valid.sum(dim=1).clamp(min=1.0)  # (B,)
+
+
+def check_chunk_and_mask(config: PolicyConfig, b: int, chunk: Tensor, mask: Tensor) -> None:
+    """Raise unless ``chunk`` is (B, H, A) and ``mask`` bool (B, H): the targets every policy's ``flow_loss`` takes."""
+    c = config
+    if chunk.shape != (b, c.chunk, c.act_dim):
+        raise ValueError(f"chunk must have shape (B={b}, H={c.chunk}, A={c.act_dim}), got {tuple(chunk.shape)}")
+    if mask.shape != (b, c.chunk) or mask.dtype != torch.bool:
+        raise ValueError(f"mask must be bool of shape (B={b}, H={c.chunk}), got {mask.dtype} {tuple(mask.shape)}")
 
 
 def sample_flow_time(n: int, *, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32) -> Tensor:

@@ -14,6 +14,9 @@ def test_default_grid_is_the_sweep_the_timing_study_and_the_table():
     assert {c.budget for c in sweep if c.part == "timing"} == {400}
     assert len(bench.table_cells(400)) == 3 * 3 * len(DEFAULT_RULES)
     assert bench.planned() == len(sweep) == 135  # the table point is the sweep's B = 400 cells
+    first = sweep[: len(DEFAULT_RULES) * 2 + 3]  # setting by setting: its sweep cells, then its timing cells
+    assert {(c.task, c.seed) for c in first} == {("StackCube-Green", 0)}
+    assert [c.part for c in first][-3:] == ["timing"] * 3
 
 
 def test_full_grid_extends_the_default_one(tmp_path):

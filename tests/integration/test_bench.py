@@ -45,12 +45,18 @@ def _digest(path):
 
 
 @pytest.fixture(scope="module")
-def smoke_bench(tmp_path_factory, tiny_base):
+def archive_dir(tmp_path_factory):
+    """Where the smoke bench keeps its results outside its run dir (``--archive``)."""
+    return tmp_path_factory.mktemp("archive")
+
+
+@pytest.fixture(scope="module")
+def smoke_bench(tmp_path_factory, tiny_base, archive_dir):
     """The grid on the session's tiny base (the family's D_ID and pi_0 adopted, as the bench's own prep would)."""
     config = load_bench_config(None, SMOKE).model_copy(update={"rules": RULES})
     root = tmp_path_factory.mktemp("bench")
     adopt(tiny_base, RunDir(root / "prep" / "pick_cube-s0"), [(Phase.DEMOS, None), (Phase.BASE, None)])
-    rows = Bench(config, root).run()
+    rows = Bench(config, root, archive=archive_dir).run()
     return config, root, rows
 
 
@@ -172,3 +178,46 @@ def test_publish_puts_the_acquisition_and_detection_tables_in_the_benchs_wandb_r
     images = sorted(p.name for p in media.rglob("*.png"))
     assert tables == ["acquisition", "auprc", "detection"], tables
     assert any(name.startswith("success_vs_budget") for name in images), images
+
+
+def test_an_archive_lets_a_fresh_run_dir_skip_every_archived_cell(smoke_bench, archive_dir, tiny_base, tmp_path):
+    import json
+
+    from tdagger_dist.campaign.archive import prep_fingerprint
+
+    config, root, rows = smoke_bench
+    assert read_rows(archive_dir / "results" / "acquisition.csv") == read_rows(root / "results" / "acquisition.csv")
+    prints = json.loads((archive_dir / "fingerprints.json").read_text())
+    for task in ("PickCube-Goal", "PickCube-Yaw"):
+        assert prints[f"{task}-s0"] == prep_fingerprint(RunDir(root / "prep" / f"{task}-s0"))
+        assert set(prints[f"{task}-tasr"]) == {"references"}
+        assert (archive_dir / "prep" / f"{task}-s0" / "detection" / "detection.csv").is_file()
+    fresh = tmp_path / "fresh"
+    again = Bench(config, fresh, archive=archive_dir).run()
+    assert again == rows
+    assert not (fresh / "cells").exists()  # every cell restored, none rerun
+    assert not (fresh / "prep" / "PickCube-Goal-s0" / "rollouts").exists()  # nor the detection rollouts
+    assert (fresh / "results" / "detection.csv").read_bytes() == (root / "results" / "detection.csv").read_bytes()
+    assert "## Table I" in (fresh / "results" / "results.md").read_text()
+
+
+def test_a_recomputed_preparation_must_match_the_archive(smoke_bench, archive_dir, tiny_base, tmp_path):
+    import json
+    import shutil
+
+    from tdagger_dist.actors.backend import LocalBackend
+
+    config, _, _ = smoke_bench
+    fresh = tmp_path / "fresh"
+    adopt(tiny_base, RunDir(fresh / "prep" / "pick_cube-s0"), [(Phase.DEMOS, None), (Phase.BASE, None)])
+    Bench(config, fresh, archive=archive_dir, backend=LocalBackend())._prepare("PickCube-Goal", 0)  # same gate
+    other = tmp_path / "other_archive"
+    shutil.copytree(archive_dir, other)
+    prints = json.loads((other / "fingerprints.json").read_text())
+    prints["PickCube-Goal-s0"]["gate"] = "0" * 16
+    (other / "fingerprints.json").write_text(json.dumps(prints))
+    with pytest.raises(ValueError, match="PickCube-Goal-s0 differs from the one archived .*gate: archived '0000"):
+        Bench(config, fresh, archive=other, backend=LocalBackend())._prepare("PickCube-Goal", 0)
+    changed = config.model_copy(update={"finetune": config.finetune.model_copy(update={"max_steps": 11})})
+    with pytest.raises(ValueError, match="holds a bench whose cells differ in finetune: use a new --archive"):
+        Bench(changed, tmp_path / "third", archive=archive_dir).preflight()

@@ -12,9 +12,7 @@ from tdagger_dist.policy.lerobot_adapter import INSTALL_HINT, lerobot_bridge_tap
 HAS_LEROBOT = importlib.util.find_spec("lerobot") is not None
 
 
-def test_absent_lerobot_raises_with_install_hint(monkeypatch):
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
+def test_absent_lerobot_raises_with_install_hint(hide_lerobot):
     with pytest.raises(ImportError, match=r"make setup EXTRAS=dev,lerobot"):
         lerobot_bridge_tap(object())
     assert "EXTRAS=dev,lerobot" in INSTALL_HINT
@@ -132,11 +130,9 @@ def test_the_lerobot_act_campaign_policy_keeps_the_policy_protocol():
         policy.predict_chunk(torch.randn(5, 11), instr)
 
 
-def test_the_lerobot_act_policy_without_the_route_names_it(monkeypatch):
+def test_the_lerobot_act_policy_without_the_route_names_it(hide_lerobot):
     from tdagger_dist.policy import PolicyConfig, make_policy
 
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
     with pytest.raises(ImportError, match="make setup EXTRAS=dev,lerobot"):
         make_policy("lerobot_act", PolicyConfig(obs_dim=12))
 

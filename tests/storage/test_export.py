@@ -45,9 +45,7 @@ def test_lerobot_features_shape(store):
 HAS_LEROBOT = importlib.util.find_spec("lerobot") is not None
 
 
-def test_lerobot_export_without_the_route_names_the_install(store, tmp_path, monkeypatch):
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
+def test_lerobot_export_without_the_route_names_the_install(store, tmp_path, hide_lerobot):
     with pytest.raises(ImportError, match=r"make setup EXTRAS=dev,lerobot"):
         export_lerobot(store, "user/ds", tmp_path / "lr", fps=20)
 
@@ -95,7 +93,7 @@ def test_lerobots_own_loader_returns_exactly_what_the_store_holds(store, tmp_pat
     assert meta["ledgers"]["0"]["retained"] == 12 and len(meta["records"]) == 4
 
 
-def test_the_export_command_writes_either_format_and_names_a_missing_route(store, tmp_path, capsys, monkeypatch):
+def test_the_export_command_writes_either_format_and_names_a_missing_route(store, tmp_path, capsys, request):
     from tdagger_dist.cli import main
 
     store.close()
@@ -106,7 +104,6 @@ def test_the_export_command_writes_either_format_and_names_a_missing_route(store
         args = ["export", str(tmp_path / "s"), "--out", str(out), "--format", "lerobot", "--source", "correction"]
         assert main(args) == 0
         assert "exported 2 episodes" in capsys.readouterr().out and (out / "meta" / "info.json").is_file()
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "lerobot" else real(name, *a))
+    request.getfixturevalue("hide_lerobot")  # from here on lerobot looks uninstalled
     assert main(["export", str(tmp_path / "s"), "--out", str(tmp_path / "lr2"), "--format", "lerobot"]) == 2
     assert "make setup EXTRAS=dev,lerobot" in capsys.readouterr().err
