@@ -9,6 +9,15 @@ An episode is what a collector hands to the store writer. Arrays are time-first,
     phase      (T,)           int8     the oracle's phase id at that step, -1 when unknown
     env_state  (T, state_dim) float32  flattened simulator state, for replay and TASR alignment
 
+and, in a camera episode (``obs_mode: rgb``), optionally::
+
+    image      (T, H, W, 3)   uint8    the fixed camera's frame before the action; zeros where none was rendered
+    image_mask (T,)           bool     True where ``image`` holds a rendered frame
+
+Rendering costs tens of milliseconds a frame on a CPU, so a collector renders only where a frame is used (the
+policy's query steps, and the same stride in expert suffixes and demos); the mask says which rows those are.
+Both are None in a state episode.
+
 Expert control is a suffix: once the expert takes over it finishes the episode (DESIGN §3), so for every
 source ``expert[t] == (t >= takeover_step)`` and ``takeover_step`` is the index of the first expert action
 (None when the expert never acted). Per source:
@@ -39,6 +48,8 @@ CONDITIONS: Final = ("id", "ood")
 
 # The time-first arrays of an episode: key -> (dtype, trailing shape name or None for 1-D).
 DATA_KEYS: Final = ("obs", "action", "expert", "gate_score", "phase", "env_state")
+#: The optional camera arrays (both or neither): frames (T, H, W, 3) uint8 and which rows hold one (T,) bool.
+IMAGE_KEYS: Final = ("image", "image_mask")
 DATA_DTYPES: Final[dict[str, np.dtype[Any]]] = {
     "obs": np.dtype(np.float32),
     "action": np.dtype(np.float32),
@@ -143,6 +154,8 @@ class Episode:
     threshold: float | None = None
     threshold_version: int | None = None
     instruction: str = ""
+    image: NDArray[np.uint8] | None = None
+    image_mask: NDArray[np.bool_] | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -153,6 +166,10 @@ class Episode:
         for key in DATA_KEYS:
             if key in kwargs:
                 kwargs[key] = _convert(key, kwargs[key])
+        if kwargs.get("image") is not None:
+            kwargs["image"] = np.asarray(kwargs["image"], dtype=np.uint8)
+        if kwargs.get("image_mask") is not None:
+            kwargs["image_mask"] = np.asarray(kwargs["image_mask"], dtype=np.bool_)
         return cls(**kwargs)
 
     # ---------------------------------------------------------------- validation
@@ -190,6 +207,21 @@ class Episode:
             raise ValueError(f"gate_score must be finite or NaN (not scored), found inf at index {where}")
         if np.any(self.phase < -1):
             raise ValueError(f"phase must be >= -1 (-1 unknown), found {self.phase.min()}")
+        self._validate_images(lengths["obs"])
+
+    def _validate_images(self, n: int) -> None:
+        image, mask = self.image, self.image_mask
+        if image is None and mask is None:
+            return
+        if image is None or mask is None:
+            raise ValueError("image and image_mask come together: give both (a camera episode) or neither")
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+            raise ValueError(f"image must be a uint8 numpy array, got {getattr(image, 'dtype', type(image).__name__)}")
+        if image.ndim != 4 or image.shape[0] != n or image.shape[3] != 3 or min(image.shape[1:3]) < 1:
+            raise ValueError(f"image must have shape (T={n}, H, W, 3) with H, W >= 1, got {image.shape}")
+        if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (n,):
+            got = getattr(mask, "shape", type(mask).__name__), getattr(mask, "dtype", None)
+            raise ValueError(f"image_mask must be a bool array of shape (T={n},), got shape/dtype {got}")
 
     def _validate_metadata(self) -> None:
         if self.source not in SOURCES:
@@ -258,15 +290,23 @@ class Episode:
             "state_dim": int(self.env_state.shape[1]),
         }
 
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        """``(H, W)`` of the camera frames, None in a state episode."""
+        return None if self.image is None else (int(self.image.shape[1]), int(self.image.shape[2]))
+
     def arrays(self) -> dict[str, NDArray[Any]]:
-        """Return the time-first data arrays by key (no copies)."""
-        return {key: getattr(self, key) for key in DATA_KEYS}
+        """Return the time-first data arrays by key (no copies), the camera arrays included when present."""
+        out = {key: getattr(self, key) for key in DATA_KEYS}
+        if self.image is not None and self.image_mask is not None:
+            out |= {"image": self.image, "image_mask": self.image_mask}
+        return out
 
     def metadata(self) -> dict[str, Any]:
         """Return the metadata fields as a JSON-ready dict (episode id flattened, ``key`` added)."""
         out: dict[str, Any] = {"key": self.episode_id.key, **dataclasses.asdict(self.episode_id)}
         for f in dataclasses.fields(self):
-            if f.name != "episode_id" and f.name not in DATA_KEYS:
+            if f.name != "episode_id" and f.name not in DATA_KEYS and f.name not in IMAGE_KEYS:
                 out[f.name] = _plain(getattr(self, f.name))
         return out
 
@@ -291,13 +331,16 @@ class Episode:
             phase=self.phase[:n].copy(),
             env_state=self.env_state[:n].copy(),
             takeover_step=ts,
+            image=None if self.image is None else self.image[:n].copy(),
+            image_mask=None if self.image_mask is None else self.image_mask[:n].copy(),
         )
 
     def equals(self, other: Episode) -> bool:
         """Return True when metadata and every array (NaN equal to NaN) are identical."""
-        if self.metadata() != other.metadata():
+        if self.metadata() != other.metadata() or (self.image is None) != (other.image is None):
             return False
-        return all(np.array_equal(getattr(self, k), getattr(other, k), equal_nan=k == "gate_score") for k in DATA_KEYS)
+        mine, theirs = self.arrays(), other.arrays()
+        return all(np.array_equal(mine[k], theirs[k], equal_nan=k == "gate_score") for k in mine)
 
 
 def _convert(key: str, value: Any) -> NDArray[Any]:

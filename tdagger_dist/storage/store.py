@@ -28,13 +28,17 @@ from zarr.core.sync import sync
 from zarr.storage import LocalStore
 
 from tdagger_dist.core.budget import BudgetDecision, BudgetLedger, BudgetPolicy, DecisionStatus, WasteReason
-from tdagger_dist.core.episode import DATA_DTYPES, DATA_KEYS, DATA_WIDTHS, SOURCES, Episode, EpisodeId
+from tdagger_dist.core.episode import DATA_DTYPES, DATA_KEYS, DATA_WIDTHS, IMAGE_KEYS, SOURCES, Episode, EpisodeId
 
 logger = logging.getLogger(__name__)
 
 SCHEMA_VERSION: Final = 1
 FORMAT_NAME: Final = "tdagger_dist.EpisodeStore"
 DEFAULT_TIME_CHUNK: Final = 1024
+#: Frames per chunk of ``data/image``: 32 frames of 64 x 64 x 3 are 393 KB raw, compressed together.
+DEFAULT_IMAGE_CHUNK: Final = 32
+#: The camera frames' codec: zstd at a level that costs little next to rendering (see benchmarks/bench_store.py).
+IMAGE_ZSTD_LEVEL: Final = 3
 DEFAULT_BUDGETED_SOURCES: Final = ("correction",)
 _INDEX_CHUNK: Final = 4096
 _RECORDS_FILE: Final = "meta/records.jsonl"
@@ -147,7 +151,8 @@ class EpisodeStore:
         <root>/
           zarr.json                  root attributes: format, schema_version, obs_dim, act_dim, state_dim,
                                      time_chunk, budgeted_sources, round_budgets {round: {budget, policy}},
-                                     task and family (the task it was made for; absent in older stores)
+                                     task and family (the task it was made for; absent in older stores),
+                                     image_size [H, W] (a camera store only)
           writer.lock                flock held by the one writer (mode "a")
           data/
             obs         (T_total, obs_dim)   float32   } time-first, every stored episode's rows
@@ -156,6 +161,8 @@ class EpisodeStore:
             gate_score  (T_total,)           float32   }
             phase       (T_total,)           int8      }
             env_state   (T_total, state_dim) float32   }
+            image       (T_total, H, W, 3)   uint8     } a camera store only (``image_size`` set): frames
+            image_mask  (T_total,)           bool      } zstd-compressed, chunks of ``image_chunk`` rows
           meta/
             episode_ends  (R,) int64       cumulative end row of each record; fill value -1
             records.jsonl                  one JSON record per line: episode id and metadata, the budget
@@ -216,7 +223,10 @@ class EpisodeStore:
         self._round_budgets: dict[int, tuple[int, BudgetPolicy]] = {
             int(r): (int(v["budget"]), BudgetPolicy(v["policy"])) for r, v in attrs["round_budgets"].items()
         }
-        self._data = {key: _array(group, f"data/{key}") for key in DATA_KEYS}
+        size = attrs.get("image_size")
+        self._image_size: tuple[int, int] | None = None if size is None else (int(size[0]), int(size[1]))
+        self._keys_data = DATA_KEYS if self._image_size is None else (*DATA_KEYS, *IMAGE_KEYS)
+        self._data = {key: _array(group, f"data/{key}") for key in self._keys_data}
         self._ends_arr = _array(group, "meta/episode_ends")
         self._check_arrays()
         self._records: list[dict[str, Any]] = []
@@ -241,11 +251,13 @@ class EpisodeStore:
         time_chunk: int = DEFAULT_TIME_CHUNK,
         task: str | None = None,
         family: str | None = None,
+        image_size: tuple[int, int] | None = None,
+        image_chunk: int = DEFAULT_IMAGE_CHUNK,
     ) -> EpisodeStore:
         """Create an empty store at ``path`` (which must not exist) and return it open for appending.
 
         ``task`` and ``family`` name what the store holds episodes of; :meth:`check_task` refuses a command for
-        another one.
+        another one. ``image_size=(H, W)`` makes a camera store: every episode must carry frames of that size.
         """
         root = Path(path)
         if root.exists():
@@ -260,12 +272,19 @@ class EpisodeStore:
         for name, value in (("task", task), ("family", family)):
             if value is not None and (not isinstance(value, str) or not value):
                 raise ValueError(f"{name}={value!r} must be a non-empty string or None")
+        if image_size is not None:
+            ok = isinstance(image_size, tuple | list) and len(image_size) == 2
+            if not ok or any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in image_size):
+                raise ValueError(f"image_size={image_size!r} must be None or (H, W), two integers >= 1")
+            if isinstance(image_chunk, bool) or not isinstance(image_chunk, int) or image_chunk < 1:
+                raise ValueError(f"image_chunk={image_chunk!r} must be an integer >= 1")
         attrs: dict[str, Any] = {
             **dims,
             "budgeted_sources": list(dict.fromkeys(budgeted_sources)),
             "round_budgets": {},
             **({"task": task} if task is not None else {}),
             **({"family": family} if family is not None else {}),
+            **({"image_size": [int(v) for v in image_size]} if image_size is not None else {}),
         }
         group = zarr.open_group(store=LocalStore(root), mode="w-", attributes=attrs)
         widths = {"obs_dim": obs_dim, "act_dim": act_dim, "state_dim": state_dim}
@@ -279,6 +298,17 @@ class EpisodeStore:
                 dtype=DATA_DTYPES[key],
                 fill_value=DATA_DTYPES[key].type(0),
             )
+        if image_size is not None:
+            h, w = (int(v) for v in image_size)
+            group.create_array(
+                "data/image",
+                shape=(0, h, w, 3),
+                chunks=(image_chunk, h, w, 3),
+                dtype=np.uint8,
+                fill_value=0,
+                compressors=zarr.codecs.ZstdCodec(level=IMAGE_ZSTD_LEVEL),
+            )
+            group.create_array("data/image_mask", shape=(0,), chunks=(time_chunk,), dtype=np.bool_, fill_value=False)
         group.create_array("meta/episode_ends", shape=(0,), chunks=(_INDEX_CHUNK,), dtype=np.int64, fill_value=-1)
         (root / _RECORDS_FILE).touch()
         # The format marker goes last: a create killed half-way leaves a directory that is not a store.
@@ -339,6 +369,18 @@ class EpisodeStore:
     def _check_arrays(self) -> None:
         """Check every array's dtype and width against the root attributes."""
         for key, arr in self._data.items():
+            if key == "image":
+                assert self._image_size is not None
+                if arr.dtype != np.uint8 or arr.shape[1:] != (*self._image_size, 3):
+                    raise ValueError(
+                        f"data/image has dtype {arr.dtype} shape {arr.shape}; expected uint8 and trailing shape "
+                        f"{(*self._image_size, 3)} (image_size)"
+                    )
+                continue
+            if key == "image_mask":
+                if arr.dtype != np.bool_ or arr.ndim != 1:
+                    raise ValueError(f"data/image_mask has dtype {arr.dtype} shape {arr.shape}; expected bool, 1-D")
+                continue
             width = DATA_WIDTHS[key]
             want = (0,) if width is None else (0, self._dims[width])
             if arr.dtype != DATA_DTYPES[key] or arr.ndim != len(want) or arr.shape[1:] != want[1:]:
@@ -477,6 +519,16 @@ class EpisodeStore:
     def dims(self) -> dict[str, int]:
         """``{"obs_dim", "act_dim", "state_dim"}``."""
         return dict(self._dims)
+
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        """``(H, W)`` of a camera store's frames; None in a state store."""
+        return self._image_size
+
+    @property
+    def data_keys(self) -> tuple[str, ...]:
+        """The data arrays this store holds: ``DATA_KEYS``, plus ``IMAGE_KEYS`` in a camera store."""
+        return self._keys_data
 
     @property
     def task(self) -> str | None:
@@ -676,8 +728,8 @@ class EpisodeStore:
         hook = self.after_write
         try:
             if rows:
-                values = {key: np.concatenate([getattr(ep, key) for ep in rows]) for key in DATA_KEYS}
-                sync(_write_rows([(self._data[k], values[k]) for k in DATA_KEYS], n_steps))
+                values = {key: np.concatenate([getattr(ep, key) for ep in rows]) for key in self._keys_data}
+                sync(_write_rows([(self._data[k], values[k]) for k in self._keys_data], n_steps))
             if hook is not None:
                 hook("data", n_records)
             _append_bytes(self._root / _RECORDS_FILE, lines)
@@ -733,7 +785,7 @@ class EpisodeStore:
             raise IndexError(f"episode index {i!r} out of range for {self.n_episodes} stored episodes")
         rec = self._records[self._stored[int(i)]]
         sl = slice(rec["start"], rec["end"])
-        arrays = {key: self._read(key, sl) for key in DATA_KEYS}
+        arrays = {key: self._read(key, sl) for key in self._keys_data}
         return _episode_from(rec, arrays)
 
     def episodes(
@@ -748,7 +800,7 @@ class EpisodeStore:
         for i in chosen:
             rec = self._records[self._stored[i]]
             sl = slice(rec["start"], rec["end"])
-            yield _episode_from(rec, {key: data[key][sl].copy() for key in DATA_KEYS})
+            yield _episode_from(rec, {key: data[key][sl].copy() for key in self._keys_data})
 
     def episode_bounds(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """Return ``(starts, ends)`` rows of each stored episode, shape (n_episodes,) each."""
@@ -756,12 +808,32 @@ class EpisodeStore:
         ends = np.asarray([self._records[r]["end"] for r in self._stored], dtype=np.int64)
         return starts, ends
 
-    def load_data(self, keys: Sequence[str] = DATA_KEYS) -> dict[str, NDArray[Any]]:
-        """Read the stored rows of the given data arrays into memory, shape (n_steps, ...) each."""
-        unknown = [k for k in keys if k not in DATA_KEYS]
+    def load_data(self, keys: Sequence[str] | None = None) -> dict[str, NDArray[Any]]:
+        """Read the stored rows of the given data arrays (None: all) into memory, shape (n_steps, ...) each."""
+        keys = self._keys_data if keys is None else keys
+        unknown = [k for k in keys if k not in self._keys_data]
         if unknown:
-            raise ValueError(f"keys={list(keys)!r}: {unknown} not in {list(DATA_KEYS)}")
+            held = "" if self._image_size is not None else " (a state store: no camera arrays)"
+            raise ValueError(f"keys={list(keys)!r}: {unknown} not in {list(self._keys_data)}{held}")
         return {key: self._read(key, slice(0, self.n_steps)) for key in keys}
+
+    def read_rows(self, key: str, rows: NDArray[np.integer[Any]]) -> NDArray[Any]:
+        """Rows ``rows`` (stored-row indices) of one data array, read without loading the whole array.
+
+        A sampler's batch of camera frames reads this way.
+        """
+        if key not in self._keys_data:
+            raise ValueError(f"key={key!r} not in {list(self._keys_data)}")
+        idx = np.asarray(rows, dtype=np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.n_steps):
+            raise IndexError(f"rows outside [0, {self.n_steps}) of data/{key}")
+        try:
+            return np.asarray(self._data[key].get_orthogonal_selection((idx,)))
+        except Exception as err:
+            raise StoreCorruptError(
+                f"store {self._root}: data/{key} rows cannot be read ({type(err).__name__}: {err}); restore the "
+                "store from a copy"
+            ) from None
 
     def _read(self, key: str, rows: slice) -> NDArray[Any]:
         """Rows of ``data/<key>``; a chunk that does not decode raises :class:`StoreCorruptError` naming it."""
@@ -790,6 +862,12 @@ class EpisodeStore:
         episode.validate()
         if episode.dims != self._dims:
             raise ValueError(f"episode {episode.episode_id.key!r} has dims {episode.dims}; the store has {self._dims}")
+        if episode.image_size != self._image_size:
+            what = "a state store (no image_size)" if self._image_size is None else f"image_size={self._image_size}"
+            raise ValueError(
+                f"episode {episode.episode_id.key!r} has image_size={episode.image_size}; the store is {what}: "
+                "a camera episode needs a camera store of its frame size, and the other way round"
+            )
 
 
 # -------------------------------------------------------------------- helpers (layout-private)
@@ -955,13 +1033,15 @@ def _record(
 def episode_data_hash(episode: Episode) -> str:
     """Return the content hash a record stores as ``data_hash``: 16 hex digits of a sha256.
 
-    The sha256 is fed, in order: for each of ``obs``, ``action`` and ``expert``, the key, the shape (``str`` of
-    the tuple) and the C-order little-endian bytes of the array; then the JSON (sorted keys, no spaces) of
+    The sha256 is fed, in order: for each of ``obs``, ``action`` and ``expert`` (then ``image`` and
+    ``image_mask`` in a camera episode), the key, the shape (``str`` of the tuple) and the C-order little-endian
+    bytes of the array; then the JSON (sorted keys, no spaces) of
     ``{"length", "seed", "source", "takeover_step"}``. Other metadata (``success``, ``threshold``, ...) is not
     hashed. Hash the episode as committed, before any truncation.
     """
     h = hashlib.sha256()
-    for key in _HASH_ARRAYS:
+    keys = _HASH_ARRAYS if episode.image is None else (*_HASH_ARRAYS, *IMAGE_KEYS)  # state hashes unchanged
+    for key in keys:
         arr = np.ascontiguousarray(getattr(episode, key))
         arr = arr.astype(arr.dtype.newbyteorder("<"), copy=False)
         h.update(key.encode())

@@ -25,8 +25,13 @@ def make_episode(
     campaign: str = "camp",
     dims: tuple[int, int, int] = (OBS_DIM, ACT_DIM, STATE_DIM),
     marker: float | None = None,
+    image_size: tuple[int, int] | None = None,
+    image_stride: int = 3,
 ) -> Episode:
-    """Build a deterministic episode; ``action[:, 0]`` = marker (default seq), ``action[:, 1]`` = t."""
+    """Build a deterministic episode; ``action[:, 0]`` = marker (default seq), ``action[:, 1]`` = t.
+
+    ``image_size=(H, W)`` adds camera frames every ``image_stride`` steps (zeros elsewhere, as a collector does).
+    """
     obs_dim, act_dim, state_dim = dims
     if source in ("id_demo", "offline_bc"):
         takeover_step = 0
@@ -45,6 +50,11 @@ def make_episode(
         expert[takeover_step:] = True
     gate = rng.random(length).astype(np.float32)
     gate[::3] = np.nan
+    image = mask = None
+    if image_size is not None:
+        mask = np.arange(length) % image_stride == 0
+        image = np.zeros((length, *image_size, 3), dtype=np.uint8)
+        image[mask] = rng.integers(0, 256, size=(int(mask.sum()), *image_size, 3), dtype=np.uint8)
     return Episode(
         episode_id=EpisodeId(campaign, round, actor_id, incarnation, seq),
         source=source,
@@ -63,6 +73,8 @@ def make_episode(
         threshold=1.25 if source == "correction" else None,
         threshold_version=3 if source == "correction" else None,
         instruction="stack the red cube on the green cube",
+        image=image,
+        image_mask=mask,
     )
 
 
