@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from tdagger_dist.core.episode import DATA_KEYS, SOURCES
+from tdagger_dist.core.episode import SOURCES
 from tdagger_dist.extras.lerobot import import_lerobot
 from tdagger_dist.storage.store import SCHEMA_VERSION, EpisodeStore
 
@@ -43,7 +43,8 @@ def export_npz(store: EpisodeStore, out_dir: str | os.PathLike[str]) -> Path:
     bundle: dict[str, Any] = {
         "schema_version": SCHEMA_VERSION,
         "dims": store.dims,
-        "data_keys": list(DATA_KEYS),
+        "data_keys": list(store.data_keys),
+        "image_size": None if store.image_size is None else list(store.image_size),
         "episodes": store.metadata(),
         "records": store.records(),
         "ledgers": {str(r): ledger.summary() for r, ledger in store.ledgers().items()},
@@ -68,8 +69,8 @@ FRAME_COLUMNS = ("phase", "takeover_step", "source", "round")
 GATE_COLUMNS = ("gate_score", "threshold")
 
 
-def lerobot_features(dims: dict[str, int]) -> dict[str, dict[str, Any]]:
-    """The LeRobot feature spec of the exported columns (state observations; camera images are not stored yet).
+def lerobot_features(dims: dict[str, int], image_size: tuple[int, int] | None = None) -> dict[str, dict[str, Any]]:
+    """The LeRobot feature spec of the exported columns.
 
     Per frame, beside LeRobot's own: ``observation.state`` (obs), ``observation.environment_state`` (the flat
     simulator state), ``action``, ``expert`` (the oracle acted), and two named vectors: ``tdagger.frame`` (int64:
@@ -77,9 +78,19 @@ def lerobot_features(dims: dict[str, int]) -> dict[str, dict[str, Any]]:
     as an index into :data:`~tdagger_dist.core.episode.SOURCES`, its ``round``) and ``tdagger.gate`` (float32: the
     ``gate_score``, NaN where the gate did not score, and the episode's ``threshold`` gamma, NaN when none).
     Vectors, not one-element columns: lerobot 0.4.4 stores a shape-(1,) number as a scalar and converts it with
-    ``float(array)``, which numpy 2.4 refuses (a bool still converts).
+    ``float(array)``, which numpy 2.4 refuses (a bool still converts). A camera store (``image_size``) adds
+    ``observation.image``, a LeRobot image feature (H, W, 3), and ``tdagger.has_frame`` (bool: the row holds a
+    rendered frame; the others hold zeros). Not ``...image_mask``: lerobot 0.4.4 checks every feature whose name
+    contains "image" for per-channel image statistics.
     """
-    return {
+    camera = {}
+    if image_size is not None:
+        h, w = image_size
+        camera = {
+            "observation.image": {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]},
+            "tdagger.has_frame": {"dtype": "bool", "shape": (1,), "names": None},
+        }
+    return camera | {
         "observation.state": {"dtype": "float32", "shape": (dims["obs_dim"],), "names": None},
         "observation.environment_state": {"dtype": "float32", "shape": (dims["state_dim"],), "names": None},
         "action": {"dtype": "float32", "shape": (dims["act_dim"],), "names": None},
@@ -115,7 +126,7 @@ def export_lerobot(
     dataset = dataset_cls.create(
         repo_id=repo_id,
         fps=fps,
-        features=lerobot_features(store.dims),
+        features=lerobot_features(store.dims, store.image_size),
         root=Path(root),
         robot_type=robot_type,
         use_videos=False,
@@ -128,8 +139,15 @@ def export_lerobot(
         threshold = np.nan if episode.threshold is None else episode.threshold
         for t in range(episode.length):
             frame = [episode.phase[t], takeover, SOURCES.index(episode.source), episode.episode_id.round]
+            camera = {}
+            if episode.image is not None and episode.image_mask is not None:
+                camera = {
+                    "observation.image": episode.image[t],
+                    "tdagger.has_frame": np.asarray([episode.image_mask[t]], dtype=bool),
+                }
             dataset.add_frame(
-                {
+                camera
+                | {
                     "observation.state": episode.obs[t],
                     "observation.environment_state": episode.env_state[t],
                     "action": episode.action[t],
@@ -145,6 +163,7 @@ def export_lerobot(
     meta = {
         "schema_version": SCHEMA_VERSION,
         "dims": store.dims,
+        "image_size": None if store.image_size is None else list(store.image_size),
         "sources": list(SOURCES),
         "episodes": exported,
         "records": store.records(),

@@ -107,3 +107,41 @@ def test_the_export_command_writes_either_format_and_names_a_missing_route(store
     request.getfixturevalue("hide_lerobot")  # from here on lerobot looks uninstalled
     assert main(["export", str(tmp_path / "s"), "--out", str(tmp_path / "lr2"), "--format", "lerobot"]) == 2
     assert "make setup EXTRAS=dev,lerobot" in capsys.readouterr().err
+
+
+@pytest.fixture
+def camera_store(tmp_path):
+    s = EpisodeStore.create(tmp_path / "cam", obs_dim=OBS_DIM, act_dim=ACT_DIM, state_dim=STATE_DIM, image_size=(8, 6))
+    s.set_round_budget(0, 12)
+    s.add_episode(make_episode(0, source="id_demo", length=5, image_size=(8, 6)))
+    s.commit(make_episode(1, image_size=(8, 6), image_stride=2))
+    return s
+
+
+def test_npz_bundle_carries_a_camera_stores_frames(camera_store, tmp_path):
+    out = export_npz(camera_store, tmp_path / "export")
+    with np.load(out / "episodes.npz") as npz:
+        data = camera_store.load_data(["image", "image_mask"])
+        np.testing.assert_array_equal(npz["image"], data["image"])
+        np.testing.assert_array_equal(npz["image_mask"], data["image_mask"])
+    bundle = json.loads((out / "episodes.json").read_text())
+    assert bundle["image_size"] == [8, 6] and bundle["data_keys"][-2:] == ["image", "image_mask"]
+
+
+@pytest.mark.skipif(not HAS_LEROBOT, reason="the lerobot route is not installed (make setup EXTRAS=dev,lerobot)")
+def test_lerobot_reads_a_camera_stores_frames_as_an_image_feature(camera_store, tmp_path):
+    from tdagger_dist.extras.lerobot import import_lerobot
+
+    root = tmp_path / "lr"
+    export_lerobot(camera_store, "local/camera", root, fps=20)
+    back = import_lerobot("lerobot.datasets.lerobot_dataset").LeRobotDataset("local/camera", root=root)
+    assert back.features["observation.image"]["dtype"] == "image"
+    i = 0
+    for ep in camera_store.episodes():
+        for t in range(ep.length):
+            frame = back[i]
+            image = (frame["observation.image"] * 255).round().to(dtype=__import__("torch").uint8).permute(1, 2, 0)
+            np.testing.assert_array_equal(image.numpy(), ep.image[t])  # PNG is lossless: the same bytes
+            assert bool(frame["tdagger.has_frame"]) == bool(ep.image_mask[t])
+            i += 1
+    assert i == len(back) == camera_store.n_steps
