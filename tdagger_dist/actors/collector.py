@@ -36,7 +36,7 @@ from tdagger_dist.rollouts.autonomous import run_rollout
 from tdagger_dist.rollouts.gated import env_progress, run_gated_episode, to_episode
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.sim.demos import oracle_to_episode
-from tdagger_dist.sim.factory import TaskEnv, env_dims, make_env, run_oracle_episode
+from tdagger_dist.sim.factory import TaskEnv, camera_kwargs, env_dims, make_env, run_oracle_episode
 
 logger = logging.getLogger(__name__)
 
@@ -118,8 +118,14 @@ class Collector:
         variants: list[dict[str, Any]] | None = None,
         sim_retries: int = 2,
         faults: dict[str, Any] | None = None,
+        camera_size: int = 0,
+        image_stride: int = 5,
     ) -> None:
-        register_variants(variants or [])  # a user's variants (the campaign config's), in this worker too
+        register_variants(variants or [])
+        self._camera = camera_kwargs(camera_size)  # {} for state observations
+        if isinstance(image_stride, bool) or not isinstance(image_stride, int) or image_stride < 1:
+            raise ValueError(f"image_stride={image_stride!r} must be an integer >= 1 (the policy's execute)")
+        self.image_stride = image_stride  # a user's variants (the campaign config's), in this worker too
         if isinstance(sim_retries, bool) or not isinstance(sim_retries, int) or sim_retries < 0:
             raise ValueError(f"sim_retries={sim_retries!r} must be an integer >= 0")
         self.sim_retries = sim_retries
@@ -278,7 +284,7 @@ class Collector:
             os.kill(os.getpid(), signal.SIGKILL)
 
     def _make_gated_env(self) -> TaskEnv:
-        env = make_env(self.spec.name, self.condition)
+        env = make_env(self.spec.name, self.condition, **self._camera)
         p = float(self.faults.get("sim_error_p", 0.0))
         if p > 0:  # injected simulator faults (``faults:`` in the campaign config)
             inject_sim_faults(env, p, self._fault_rng)
@@ -295,7 +301,9 @@ class Collector:
     # -- autonomous rollouts and demos (calibration, evaluation, D_ID) -------------------------------------
     def _fresh_env(self, condition: str) -> TaskEnv:
         if condition not in self._fresh_envs:
-            self._fresh_envs[condition] = make_env(self.spec.name, condition, fresh_scene_each_reset=True)
+            self._fresh_envs[condition] = make_env(
+                self.spec.name, condition, fresh_scene_each_reset=True, **self._camera
+            )
         return self._fresh_envs[condition]
 
     def rollout(
@@ -327,7 +335,8 @@ class Collector:
 
     def demo(self, seed: int, episode_id: EpisodeId) -> Episode | None:
         """One ID oracle demonstration with ``seed`` as a store episode (None if the oracle failed)."""
-        run = run_oracle_episode(self._fresh_env("id"), seed, record_state=True)
+        stride = self.image_stride if self._camera else 0  # a camera store's demos: frames at the query steps
+        run = run_oracle_episode(self._fresh_env("id"), seed, record_state=True, image_stride=stride)
         if not run.success:
             return None
         return oracle_to_episode(

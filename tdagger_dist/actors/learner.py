@@ -83,6 +83,8 @@ class Learner:
         with EpisodeStore.open(self.run_dir.store) as store:
             if version == 0:
                 dims = {"obs_dim": store.dims["obs_dim"], "act_dim": store.dims["act_dim"]}
+                if store.image_size is not None:  # a camera store: the policy takes its frames
+                    dims["image_size"] = store.image_size[0]
                 config = PolicyConfig(**dims, **self.policy_shape)
                 result = train_policy(store, config, cfg, ratio=(1, 0), policy_name=self.policy_name)
             else:

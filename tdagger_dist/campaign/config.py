@@ -76,7 +76,11 @@ class GateConfig(_Frozen):
 _PolicyShape = create_model(  # type: ignore[call-overload]
     "_PolicyShape",
     __base__=_Frozen,
-    **{k: (f.annotation, f) for k, f in PolicyConfig.model_fields.items() if k not in ("obs_dim", "act_dim")},
+    **{
+        k: (f.annotation, f)
+        for k, f in PolicyConfig.model_fields.items()
+        if k not in ("obs_dim", "act_dim", "image_size")  # from the store: its widths and its camera frames
+    },
 )
 
 
@@ -84,7 +88,8 @@ class PolicySection(_PolicyShape):  # type: ignore[misc,valid-type]
     """The policy every collector and the learner build: a registered architecture and its shape.
 
     ``execute`` is Δ: actions executed per query, the gate's scoring period *and* FTA's block (the expert actions
-    compared with the frozen policy's predictions). ``obs_dim``/``act_dim`` come from the store. Defaults are
+    compared with the frozen policy's predictions). ``obs_dim``/``act_dim`` come from the store, and so does
+    ``image_size`` (the campaign's ``camera_size`` when ``obs_mode`` is ``rgb``). Defaults are
     ``PolicyConfig``'s (chunk 10 / execute 5 follow the public reference implementation; the rest are this
     project's choices).
     """
@@ -314,6 +319,11 @@ class CampaignConfig(_Frozen):
     #: fills this from a file, and the saved config carries them, so a resume or a worker needs no file.
     variants: list[VariantSpec] = Field(default_factory=list)
     task: str = "StackCube-Green"
+    #: ``state``: ManiSkill's flat state vector. ``rgb``: one fixed camera (``camera_size`` pixels square) plus the
+    #: proprioceptive state; frames are rendered at the policy's query steps (every ``policy.execute`` steps of
+    #: demos and expert suffixes) and stored compressed; the scripted oracle keeps using the privileged state.
+    obs_mode: Literal["state", "rgb"] = "state"
+    camera_size: int = Field(default=64, ge=8, le=512)
     seed: int = Field(default=0, ge=0)
     rounds: int = Field(default=2, ge=1)
     demos: DemoConfig = DemoConfig()
@@ -347,6 +357,17 @@ class CampaignConfig(_Frozen):
             if v.name in task_names() and TASKS[v.name] != v:
                 raise ValueError(f"variant {v.name!r} is a registered task with another definition: rename it")
         return variants
+
+    @model_validator(mode="after")
+    def _camera_policy(self) -> CampaignConfig:
+        if self.obs_mode != "rgb":
+            return self
+        if self.policy.name != "vla_flow":
+            raise ValueError(f"obs_mode='rgb' needs policy.name='vla_flow' (camera frames), not {self.policy.name!r}")
+        patch = getattr(self.policy, "image_patch", 1)
+        if self.camera_size % patch:
+            raise ValueError(f"camera_size={self.camera_size} must be a multiple of policy.image_patch={patch}")
+        return self
 
     @property
     def task_spec(self) -> VariantSpec:

@@ -119,7 +119,13 @@ def train_policy(
         rounds=rounds,
         correction_sources=correction_sources,
         seed=config.seed,
+        images=policy_config.image_size > 0,
     )
+    if sampler.images and store.image_size != (policy_config.image_size, policy_config.image_size):
+        raise ValueError(
+            f"the policy takes {policy_config.image_size}x{policy_config.image_size} frames but {store.path} holds "
+            f"{store.image_size}: set policy.image_size to the camera size"
+        )
     instr_of = _instruction_table(store, policy_config.instruction_dim)
     optimiser = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, _cosine_with_warmup(config.warmup_steps, config.steps))
@@ -154,7 +160,8 @@ def _train_step(
     chunk_n = torch.from_numpy(normalizer.normalize_action(batch["action"].reshape(b * h, a)).reshape(b, h, a))
     mask = torch.from_numpy(batch["action_mask"])  # (B, H) bool
     instr = torch.from_numpy(np.stack([instr_of[int(i)] for i in batch["episode_index"]]))  # (B, I)
-    loss = policy.flow_loss(obs_n, instr, chunk_n, mask, generator=generator).mean()
+    extra = {"image": torch.from_numpy(batch["image"])} if "image" in batch else {}  # (B, H, W, 3) uint8
+    loss = policy.flow_loss(obs_n, instr, chunk_n, mask, generator=generator, **extra).mean()
     optimiser.zero_grad(set_to_none=True)
     loss.backward()
     nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)

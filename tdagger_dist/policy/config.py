@@ -26,7 +26,11 @@ class PolicyConfig(BaseModel):
     query (1 ≤ Δ ≤ H); ``d_model`` token width, which is also the bridge-feature width d; ``n_layers`` /
     ``n_heads`` of the transformer trunk; ``n_obs_tokens`` tokens the observation is linearly projected into;
     ``instruction_dim`` width of the instruction embedding; ``flow_steps`` Euler steps when sampling a chunk;
-    ``dropout`` in the trunk.
+    ``dropout`` in the trunk; ``image_size`` side in pixels of the one square RGB camera frame (image_size x
+    image_size x 3, uint8 0..255) the policy takes per sample, 0 for a state-only policy (the default, identical to
+    a config without the camera fields: same parameters, outputs and checkpoint keys); ``image_patch`` pixels per
+    side of one image patch, i.e. of one image token (image_size must be a multiple of it). The camera defaults are
+    this project's choices.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -42,6 +46,8 @@ class PolicyConfig(BaseModel):
     instruction_dim: int = Field(default=64, ge=1)
     flow_steps: int = Field(default=10, ge=1)
     dropout: float = Field(default=0.0, ge=0.0, lt=1.0)
+    image_size: int = Field(default=0, ge=0)
+    image_patch: int = Field(default=8, ge=1)
 
     @model_validator(mode="after")
     def _check_consistency(self) -> PolicyConfig:
@@ -52,12 +58,31 @@ class PolicyConfig(BaseModel):
                 f"d_model={self.d_model} must be divisible by n_heads={self.n_heads} (d_model % n_heads = "
                 f"{self.d_model % self.n_heads})"
             )
+        if self.image_size > 0 and (self.image_size < self.image_patch or self.image_size % self.image_patch != 0):
+            raise ValueError(
+                f"image_size={self.image_size} must be 0 (no camera) or a multiple of image_patch={self.image_patch} "
+                f"that is >= image_patch (image_size % image_patch = {self.image_size % self.image_patch})"
+            )
         return self
 
     @property
+    def n_image_tokens(self) -> int:
+        """Image patch tokens per frame, ``(image_size // image_patch) ** 2`` (0 for a state policy)."""
+        return (self.image_size // self.image_patch) ** 2
+
+    @property
     def n_tokens(self) -> int:
-        """Trunk sequence length: the observation tokens plus one instruction token."""
-        return self.n_obs_tokens + 1
+        """Trunk sequence length: the observation tokens, one instruction token, then the image patch tokens."""
+        return self.n_obs_tokens + 1 + self.n_image_tokens
+
+    @property
+    def image_token_slice(self) -> slice:
+        """Where the image patch tokens sit in the trunk's sequence: ``slice(n_obs_tokens + 1, n_tokens)``.
+
+        Patches are in row-major order over the (image_size // image_patch)² grid; the slice is empty for a state
+        policy.
+        """
+        return slice(self.n_obs_tokens + 1, self.n_tokens)
 
     @property
     def head_dim(self) -> int:

@@ -47,7 +47,13 @@ ENV_STATE = "observation.environment_state"
 ROBOT_STATE = "observation.state"
 
 
-def _check_obs(config: PolicyConfig, obs_n: Tensor) -> None:
+def _check_obs(config: PolicyConfig, obs_n: Tensor, image: Tensor | None) -> None:
+    if image is not None or config.image_size > 0:
+        got = "no image" if image is None else f"an image of shape {tuple(image.shape)}"
+        raise ValueError(
+            f"camera frames are only supported by vla_flow so far: a lerobot policy got image_size={config.image_size} "
+            f"and {got} (use image_size=0 and image=None)"
+        )
     if obs_n.ndim != 2 or obs_n.shape[1] != config.obs_dim:
         raise ValueError(f"obs_n must have shape (B, obs_dim={config.obs_dim}), got {tuple(obs_n.shape)}")
 
@@ -88,32 +94,45 @@ class LeRobotACTPolicy(nn.Module):
         self.act = ACTPolicy(act_config)
         self._tap: Any = lerobot_bridge_tap(self.act)  # stays on: every forward leaves its bridge in .last
 
-    def _run(self, obs_n: Tensor) -> tuple[Tensor, Tensor]:
-        _check_obs(self.config, obs_n)
+    def _run(self, obs_n: Tensor, image: Tensor | None) -> tuple[Tensor, Tensor]:
+        _check_obs(self.config, obs_n, image)
         chunk, _ = self.act.model({ROBOT_STATE: obs_n, ENV_STATE: obs_n})  # (B, H, A)
         return chunk, self._tap.last
 
-    def bridge_features(self, obs_n: Tensor, instr: Tensor) -> Tensor:
+    def bridge_features(self, obs_n: Tensor, instr: Tensor, *, image: Tensor | None = None) -> Tensor:
         """Bridge feature z (B, d_model): ACT's encoder output, mean over tokens (``instr`` is not used)."""
-        return self._run(obs_n)[1]
+        return self._run(obs_n, image)[1]
 
     def predict_chunk(
-        self, obs_n: Tensor, instr: Tensor, *, deterministic: bool = True, generator: torch.Generator | None = None
+        self,
+        obs_n: Tensor,
+        instr: Tensor,
+        *,
+        image: Tensor | None = None,
+        deterministic: bool = True,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Normalised action chunk (B, H, A) and bridge feature z (B, d)."""
-        return self._run(obs_n)
+        return self._run(obs_n, image)
 
-    def forward(self, obs_n: Tensor, instr: Tensor) -> Tensor:
+    def forward(self, obs_n: Tensor, instr: Tensor, image: Tensor | None = None) -> Tensor:
         """Normalised action chunk (B, H, A)."""
-        return self._run(obs_n)[0]
+        return self._run(obs_n, image)[0]
 
     def flow_loss(
-        self, obs_n: Tensor, instr: Tensor, chunk: Tensor, mask: Tensor, *, generator: torch.Generator | None = None
+        self,
+        obs_n: Tensor,
+        instr: Tensor,
+        chunk: Tensor,
+        mask: Tensor,
+        *,
+        image: Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> Tensor:
         """Per-sample L1 error (B,) of the predicted chunk, mean over valid steps and action dims (ACT's loss)."""
         c, b = self.config, obs_n.shape[0]
         check_chunk_and_mask(c, b, chunk, mask)
-        predicted, _ = self._run(obs_n)
+        predicted, _ = self._run(obs_n, image)
         err = (predicted - torch.nan_to_num(chunk)).abs().mean(dim=2)  # (B, H); padded steps masked below
         valid = mask.to(err.dtype)
         return (err * valid).sum(dim=1) / valid.sum(dim=1).clamp(min=1.0)
@@ -158,32 +177,45 @@ class LeRobotDiffusionPolicy(nn.Module):
         self.dp = DiffusionPolicy(dp_config)
         self._tap: Any = lerobot_bridge_tap(self.dp)  # wraps _prepare_global_conditioning on this instance
 
-    def _batch(self, obs_n: Tensor) -> dict[str, Tensor]:
-        _check_obs(self.config, obs_n)
+    def _batch(self, obs_n: Tensor, image: Tensor | None) -> dict[str, Tensor]:
+        _check_obs(self.config, obs_n, image)
         one_step = obs_n.unsqueeze(1)  # (B, n_obs_steps=1, D)
         return {ROBOT_STATE: one_step, ENV_STATE: one_step}
 
-    def bridge_features(self, obs_n: Tensor, instr: Tensor) -> Tensor:
+    def bridge_features(self, obs_n: Tensor, instr: Tensor, *, image: Tensor | None = None) -> Tensor:
         """Bridge feature z (B, 2·obs_dim): the global conditioning (``instr`` is not used)."""
-        return self.dp.diffusion._prepare_global_conditioning(self._batch(obs_n))
+        return self.dp.diffusion._prepare_global_conditioning(self._batch(obs_n, image))
 
     def predict_chunk(
-        self, obs_n: Tensor, instr: Tensor, *, deterministic: bool = True, generator: torch.Generator | None = None
+        self,
+        obs_n: Tensor,
+        instr: Tensor,
+        *,
+        image: Tensor | None = None,
+        deterministic: bool = True,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Normalised action chunk (B, H, A) by DDIM and bridge feature z (B, d)."""
         c, b = self.config, obs_n.shape[0]
-        z = self.bridge_features(obs_n, instr)
+        z = self.bridge_features(obs_n, instr, image=image)
         shape = (b, self.horizon, c.act_dim)
         noise = torch.zeros(shape) if deterministic else torch.randn(shape, generator=generator)
         sample = self.dp.diffusion.conditional_sample(b, global_cond=z, noise=noise)
         return sample[:, : c.chunk], z
 
-    def forward(self, obs_n: Tensor, instr: Tensor) -> Tensor:
+    def forward(self, obs_n: Tensor, instr: Tensor, image: Tensor | None = None) -> Tensor:
         """Deterministic normalised action chunk (B, H, A)."""
-        return self.predict_chunk(obs_n, instr)[0]
+        return self.predict_chunk(obs_n, instr, image=image)[0]
 
     def flow_loss(
-        self, obs_n: Tensor, instr: Tensor, chunk: Tensor, mask: Tensor, *, generator: torch.Generator | None = None
+        self,
+        obs_n: Tensor,
+        instr: Tensor,
+        chunk: Tensor,
+        mask: Tensor,
+        *,
+        image: Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> Tensor:
         """Per-sample denoising loss (B,): the predicted noise's MSE over valid steps and action dims.
 
@@ -197,7 +229,7 @@ class LeRobotDiffusionPolicy(nn.Module):
         held = _hold_last_valid(chunk, mask)  # what is stored at padded steps never reaches the U-Net
         trajectory = torch.cat([held, held[:, -1:].expand(b, pad, c.act_dim)], dim=1)  # (B, horizon, A)
         valid = torch.nn.functional.pad(mask, (0, pad), value=False).to(trajectory.dtype)  # (B, horizon)
-        cond = self.bridge_features(obs_n, instr)
+        cond = self.bridge_features(obs_n, instr, image=image)
         eps = torch.randn(trajectory.shape, generator=generator)
         steps = torch.randint(0, diffusion.noise_scheduler.config.num_train_timesteps, (b,), generator=generator)
         noisy = diffusion.noise_scheduler.add_noise(trajectory, eps, steps)

@@ -1,11 +1,16 @@
 """The default policy: a small VLA-shaped transformer with an explicit bridge and a flow-matching action expert.
 
-Shaped like π0.5 / SmolVLA, scaled down to state observations::
+Shaped like π0.5 / SmolVLA, scaled down to state observations and, optionally, one small camera frame::
 
-    obs_n (B, D) ──Linear──► n_obs_tokens tokens ─┐
-    instr (B, I) ──Linear──► 1 instruction token ─┴─► + learned positions ─► TransformerEncoder trunk
+    obs_n (B, D) ──Linear──► n_obs_tokens tokens ──┐
+    instr (B, I) ──Linear──► 1 instruction token ──┤  (concatenated in this order: token indices
+    image (B, S, S, 3) ──ImageStem──► P patch tokens ┘   0 .. n_obs_tokens, then config.image_token_slice)
+        ─► + learned positions ─► TransformerEncoder trunk (B, T, d)      ◄── the trunk tokens (FIDeL's patches)
         ─► mean over tokens ─► self.bridge (LayerNorm) ─► z (B, d)          ◄── the bridge feature (DESIGN §3)
     z, t, x_t (B, H·A) ─► action expert (FiLM residual MLP) ─► velocity (B, H·A)  ◄── "action expert"
+
+The image branch exists only when ``config.image_size`` S > 0 (P = (S / image_patch)² tokens, T = n_tokens); with
+S = 0 the policy is the state policy, parameter for parameter.
 
 Flow matching (rectified-flow convention): ``x_t = (1 - t)·x0 + t·x1`` with noise ``x0 ~ N(0, I)`` and the
 normalised action chunk ``x1``; the target velocity is ``x1 - x0``; sampling integrates ``dx/dt = v`` from t = 0
@@ -31,6 +36,8 @@ from tdagger_dist.policy.normalize import Normalizer
 TIME_EMBED_DIM = 64
 # Residual blocks of the action expert: 2 fit as well as 3 in the overfit test at 3/4 of the query time (measured).
 EXPERT_BLOCKS = 2
+# Channels of the image stem's full-resolution 3x3 convolution (this project's choice).
+IMAGE_STEM_CHANNELS = 32
 
 
 class Bridge(nn.Module):
@@ -47,6 +54,31 @@ class Bridge(nn.Module):
     def forward(self, pooled: Tensor) -> Tensor:
         """(B, d) pooled trunk output -> (B, d) bridge feature z."""
         return self.norm(pooled)
+
+
+class ImageStem(nn.Module):
+    """Camera frames -> image patch tokens: a 3x3 conv + GELU at full resolution, then a strided "patchify" conv.
+
+    Frames (B, S, S, 3), uint8 0..255 or float32 already in [0, 1], are scaled to [0, 1] and centred (- 0.5); then
+    ``Conv2d(3, 32, 3, padding=1)`` + GELU and ``Conv2d(32, d_model, kernel=stride=patch)`` give one token per
+    non-overlapping patch: (B, P, d), P = (S / patch)², row-major over the patch grid. Trained from scratch, no
+    pretrained weights (a project choice for small simulated frames). Inputs are checked by the policy.
+    """
+
+    def __init__(self, d_model: int, patch: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(3, IMAGE_STEM_CHANNELS, kernel_size=3, stride=1, padding=1)
+        self.act = nn.GELU()
+        self.patchify = nn.Conv2d(IMAGE_STEM_CHANNELS, d_model, kernel_size=patch, stride=patch)
+
+    def forward(self, image: Tensor) -> Tensor:
+        """(B, S, S, 3) uint8 or [0, 1] float32 frames -> (B, P, d) patch tokens."""
+        x = image.float() / 255.0 if image.dtype == torch.uint8 else image  # (B, S, S, 3) in [0, 1]
+        # (B, 3, S, S) channels first, made contiguous: on the permuted (channels-last) view both convolutions run
+        # about 1.7x slower on CPU (measured, torch 2.13, one thread).
+        x = (x - 0.5).permute(0, 3, 1, 2).contiguous()
+        x = self.patchify(self.act(self.conv(x)))  # (B, d, S/patch, S/patch)
+        return x.flatten(2).transpose(1, 2)  # (B, P, d)
 
 
 def flow_time_embedding(t: Tensor, dim: int = TIME_EMBED_DIM) -> Tensor:
@@ -114,6 +146,8 @@ class VLAFlowPolicy(nn.Module):
         c = config
         self.obs_encoder = nn.Linear(c.obs_dim, c.n_obs_tokens * c.d_model)
         self.instruction_proj = nn.Linear(c.instruction_dim, c.d_model)
+        # Built only for a camera policy, so a state policy has exactly the parameters (and RNG draws) it had before.
+        self.image_stem = ImageStem(c.d_model, c.image_patch) if c.image_size > 0 else None
         self.pos_embed = nn.Parameter(0.02 * torch.randn(1, c.n_tokens, c.d_model))  # (1, T, d)
         layer = nn.TransformerEncoderLayer(
             c.d_model, c.n_heads, c.ff_dim, c.dropout, activation="gelu", batch_first=True, norm_first=True
@@ -124,7 +158,7 @@ class VLAFlowPolicy(nn.Module):
         self.action_expert = FlowActionExpert(c.d_model, c.flat_chunk_dim, c.expert_hidden)
 
     # -- perception ("VLM") side -----------------------------------------------------------------------
-    def _check_inputs(self, obs_n: Tensor, instr: Tensor) -> Tensor:
+    def _check_inputs(self, obs_n: Tensor, instr: Tensor, image: Tensor | None) -> Tensor:
         c = self.config
         if obs_n.ndim != 2 or obs_n.shape[1] != c.obs_dim:
             raise ValueError(f"obs_n must have shape (B, obs_dim={c.obs_dim}), got {tuple(obs_n.shape)}")
@@ -133,16 +167,28 @@ class VLAFlowPolicy(nn.Module):
                 f"instr must have shape (B={obs_n.shape[0]} or 1, instruction_dim={c.instruction_dim}), "
                 f"got {tuple(instr.shape)}"
             )
+        check_image(c, obs_n.shape[0], image)
         return instr.expand(obs_n.shape[0], -1)
 
-    def bridge_features(self, obs_n: Tensor, instr: Tensor) -> Tensor:
-        """Bridge feature z (B, d) of normalised observations (B, D) and instruction embeddings (B or 1, I)."""
-        instr = self._check_inputs(obs_n, instr)
+    def _input_tokens(self, obs_n: Tensor, instr: Tensor, image: Tensor | None) -> Tensor:
+        """The trunk's input (B, T, d): obs tokens, the instruction token, image patch tokens, plus positions."""
+        instr = self._check_inputs(obs_n, instr, image)
         b, c = obs_n.shape[0], self.config
-        obs_tokens = self.obs_encoder(obs_n).view(b, c.n_obs_tokens, c.d_model)  # (B, n_obs_tokens, d)
-        instr_token = self.instruction_proj(instr).unsqueeze(1)  # (B, 1, d)
-        tokens = torch.cat([obs_tokens, instr_token], dim=1) + self.pos_embed  # (B, T, d)
-        hidden = self.trunk(tokens)  # (B, T, d)
+        tokens = [
+            self.obs_encoder(obs_n).view(b, c.n_obs_tokens, c.d_model),  # (B, n_obs_tokens, d)
+            self.instruction_proj(instr).unsqueeze(1),  # (B, 1, d)
+        ]
+        if self.image_stem is not None and image is not None:  # checked above: both or neither
+            tokens.append(self.image_stem(image))  # (B, P, d)
+        return torch.cat(tokens, dim=1) + self.pos_embed  # (B, T, d)
+
+    def bridge_features(self, obs_n: Tensor, instr: Tensor, *, image: Tensor | None = None) -> Tensor:
+        """Bridge feature z (B, d) of normalised observations (B, D) and instruction embeddings (B or 1, I).
+
+        A camera policy (``image_size`` S > 0) also takes ``image`` (B, S, S, 3), uint8 or float32 in [0, 1]; a
+        state policy takes none.
+        """
+        hidden = self.trunk(self._input_tokens(obs_n, instr, image))  # (B, T, d)
         return self.bridge(hidden.mean(dim=1))  # (B, d)
 
     # -- action expert ---------------------------------------------------------------------------------
@@ -159,15 +205,21 @@ class VLAFlowPolicy(nn.Module):
         return x
 
     def predict_chunk(
-        self, obs_n: Tensor, instr: Tensor, *, deterministic: bool = True, generator: torch.Generator | None = None
+        self,
+        obs_n: Tensor,
+        instr: Tensor,
+        *,
+        image: Tensor | None = None,
+        deterministic: bool = True,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """Normalised action chunk (B, H, A) and bridge feature z (B, d).
+        """Normalised action chunk (B, H, A) and bridge feature z (B, d); ``image`` as in :meth:`bridge_features`.
 
         ``deterministic`` starts the flow from x0 = 0; otherwise x0 ~ N(0, I) is drawn from ``generator`` (the
         global torch RNG when None).
         """
         c = self.config
-        z = self.bridge_features(obs_n, instr)  # (B, d)
+        z = self.bridge_features(obs_n, instr, image=image)  # (B, d)
         shape = (obs_n.shape[0], c.flat_chunk_dim)
         if deterministic:
             x0 = torch.zeros(shape, dtype=z.dtype, device=z.device)
@@ -176,9 +228,9 @@ class VLAFlowPolicy(nn.Module):
         chunk = self.integrate(z, x0)  # (B, H·A)
         return chunk.view(-1, c.chunk, c.act_dim), z
 
-    def forward(self, obs_n: Tensor, instr: Tensor) -> Tensor:
+    def forward(self, obs_n: Tensor, instr: Tensor, image: Tensor | None = None) -> Tensor:
         """Deterministic normalised action chunk (B, H, A)."""
-        return self.predict_chunk(obs_n, instr, deterministic=True)[0]
+        return self.predict_chunk(obs_n, instr, image=image, deterministic=True)[0]
 
     def flow_loss(
         self,
@@ -187,6 +239,7 @@ class VLAFlowPolicy(nn.Module):
         chunk: Tensor,
         mask: Tensor,
         *,
+        image: Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """Per-sample masked flow-matching loss (B,): MSE of the velocity, mean over valid steps and action dims.
@@ -195,12 +248,12 @@ class VLAFlowPolicy(nn.Module):
         for padding past an episode's end). Masked steps never enter the computation: before noising, each
         masked step is replaced by the last valid action before it (zeros if none), and its error is excluded,
         so the loss does not depend on the values stored there. A row without valid steps has loss 0. Noise x0
-        and times t are drawn (in that order) from ``generator``.
+        and times t are drawn (in that order) from ``generator``; ``image`` as in :meth:`bridge_features`.
         """
         c = self.config
         b = obs_n.shape[0]
         check_chunk_and_mask(c, b, chunk, mask)
-        z = self.bridge_features(obs_n, instr)  # (B, d)
+        z = self.bridge_features(obs_n, instr, image=image)  # (B, d)
         x1 = _hold_last_valid(chunk, mask).reshape(b, c.flat_chunk_dim)  # (B, H·A)
         x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)  # (B, H·A)
         t = sample_flow_time(b, generator=generator, dtype=x1.dtype)  # (B,)
@@ -217,6 +270,24 @@ def check_chunk_and_mask(config: PolicyConfig, b: int, chunk: Tensor, mask: Tens
         raise ValueError(f"chunk must have shape (B={b}, H={c.chunk}, A={c.act_dim}), got {tuple(chunk.shape)}")
     if mask.shape != (b, c.chunk) or mask.dtype != torch.bool:
         raise ValueError(f"mask must be bool of shape (B={b}, H={c.chunk}), got {mask.dtype} {tuple(mask.shape)}")
+
+
+def check_image(config: PolicyConfig, b: int, image: Tensor | None) -> None:
+    """Raise unless ``image`` fits ``config``: None for a state policy, (B, S, S, 3) uint8 or [0, 1] float32 else."""
+    s = config.image_size
+    if s == 0:
+        if image is not None:
+            raise ValueError(f"image must be None for a state policy (image_size=0), got shape {tuple(image.shape)}")
+        return
+    if image is None or tuple(image.shape) != (b, s, s, 3):
+        got = None if image is None else tuple(image.shape)
+        raise ValueError(f"image must have shape (B={b}, {s}, {s}, 3) (image_size={s}), got {got}")
+    if image.dtype == torch.float32 and image.numel() > 0:
+        lo, hi = (float(v) for v in image.aminmax())
+        if not (lo >= 0.0 and hi <= 1.0):  # also refuses NaN
+            raise ValueError(f"a float32 image must lie in [0, 1] (uint8 frames are scaled here), got [{lo}, {hi}]")
+    elif image.dtype not in (torch.uint8, torch.float32):
+        raise ValueError(f"image must be uint8 (0..255) or float32 in [0, 1], got {image.dtype}")
 
 
 def sample_flow_time(n: int, *, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float32) -> Tensor:
@@ -244,14 +315,27 @@ class ChunkPolicy(Protocol):
     config: PolicyConfig
     training: bool
 
-    def bridge_features(self, obs_n: Tensor, instr: Tensor) -> Tensor: ...  # noqa: D102
+    def bridge_features(self, obs_n: Tensor, instr: Tensor, *, image: Tensor | None = None) -> Tensor: ...  # noqa: D102
 
     def predict_chunk(  # noqa: D102
-        self, obs_n: Tensor, instr: Tensor, *, deterministic: bool = True, generator: torch.Generator | None = None
+        self,
+        obs_n: Tensor,
+        instr: Tensor,
+        *,
+        image: Tensor | None = None,
+        deterministic: bool = True,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor]: ...
 
     def flow_loss(  # noqa: D102
-        self, obs_n: Tensor, instr: Tensor, chunk: Tensor, mask: Tensor, *, generator: torch.Generator | None = None
+        self,
+        obs_n: Tensor,
+        instr: Tensor,
+        chunk: Tensor,
+        mask: Tensor,
+        *,
+        image: Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> Tensor: ...
 
     def eval(self) -> Any: ...  # noqa: D102
@@ -263,8 +347,10 @@ class PolicyRunner:
     """Numpy-facing inference: policy + normaliser + instruction embedding, in eval mode under ``torch.inference_mode``.
 
     ``obs`` may be one raw observation (D,) or a batch (B, D); outputs follow (no batch axis for a single obs).
-    Actions come back in raw units, clipped to the action bounds [-1, 1]. The wrapped policy's train/eval mode
-    is restored after each call, so a runner may share a module with a learner in-process.
+    A camera policy (``image_size`` S > 0) also takes ``image``: one frame (S, S, 3) for a single obs, (B, S, S, 3)
+    for a batch, uint8 0..255 (the module also accepts float32 in [0, 1]). Actions come back in raw units, clipped
+    to the action bounds [-1, 1]. The wrapped policy's train/eval mode is restored after each call, so a runner may
+    share a module with a learner in-process.
     """
 
     ACTION_LOW, ACTION_HIGH = -1.0, 1.0
@@ -296,8 +382,26 @@ class PolicyRunner:
         obs_n = self.normalizer.normalize_obs(arr.reshape(-1, arr.shape[-1]))  # (B, D) float32
         return torch.from_numpy(obs_n), single
 
+    def _image_tensor(self, image: ArrayLike | None, b: int, single: bool) -> Tensor | None:
+        """Frames as the module takes them, (B, S, S, 3), sharing ``image``'s memory if contiguous and writeable."""
+        s = self.config.image_size
+        arr = None if image is None else np.asarray(image)
+        if s == 0:
+            if arr is not None:
+                raise ValueError(f"image must be None for a state policy (image_size=0), got shape {arr.shape}")
+            return None
+        expected, what = ((s, s, 3), "a single obs") if single else ((b, s, s, 3), f"a batch of B={b} obs")
+        if arr is None or arr.shape != expected:
+            got = None if arr is None else arr.shape
+            raise ValueError(f"image must have shape {expected} for {what} (image_size={s}), got {got}")
+        arr = np.ascontiguousarray(arr)
+        if not arr.flags.writeable:  # torch.from_numpy warns on read-only memory (e.g. a frame read from a store)
+            arr = arr.copy()
+        frames = torch.from_numpy(arr)
+        return frames.unsqueeze(0) if single else frames  # (B, S, S, 3)
+
     def act_chunk(
-        self, obs: ArrayLike, deterministic: bool = True, rng_seed: int | None = None
+        self, obs: ArrayLike, deterministic: bool = True, rng_seed: int | None = None, *, image: ArrayLike | None = None
     ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Raw action chunk (H, A) clipped to [-1, 1] and bridge feature (d,) (batched: (B, H, A), (B, d)).
 
@@ -305,24 +409,34 @@ class PolicyRunner:
         or from the global torch RNG when ``rng_seed`` is None. ``rng_seed`` is ignored when deterministic.
         """
         obs_t, single = self._obs_tensor(obs)
+        image_t = self._image_tensor(image, obs_t.shape[0], single)
         generator = None
         if not deterministic and rng_seed is not None:
             generator = torch.Generator().manual_seed(int(rng_seed))
         with _inference(self.policy):
-            chunk_n, z = self.policy.predict_chunk(obs_t, self._instr, deterministic=deterministic, generator=generator)
+            chunk_n, z = self.policy.predict_chunk(
+                obs_t, self._instr, image=image_t, deterministic=deterministic, generator=generator
+            )
         actions = np.clip(self.normalizer.unnormalize_action(chunk_n.numpy()), self.ACTION_LOW, self.ACTION_HIGH)
         bridge = z.numpy()
         return (actions[0], bridge[0]) if single else (actions, bridge)
 
-    def bridge(self, obs: ArrayLike) -> NDArray[np.float32]:
+    def bridge(self, obs: ArrayLike, *, image: ArrayLike | None = None) -> NDArray[np.float32]:
         """Bridge feature (d,) of one raw observation, or (B, d) of a batch."""
         obs_t, single = self._obs_tensor(obs)
+        image_t = self._image_tensor(image, obs_t.shape[0], single)
         with _inference(self.policy):
-            z = self.policy.bridge_features(obs_t, self._instr).numpy()
+            z = self.policy.bridge_features(obs_t, self._instr, image=image_t).numpy()
         return z[0] if single else z
 
     def denoising_loss(
-        self, obs: ArrayLike, actions: ArrayLike, *, rng_seed: int = 0, mask: ArrayLike | None = None
+        self,
+        obs: ArrayLike,
+        actions: ArrayLike,
+        *,
+        rng_seed: int = 0,
+        mask: ArrayLike | None = None,
+        image: ArrayLike | None = None,
     ) -> NDArray[np.float32]:
         """Flow loss of raw action chunks under the policy: () for obs (D,) + actions (H, A), else (B,).
 
@@ -330,13 +444,14 @@ class PolicyRunner:
         ``rng_seed`` so repeated scoring of the same chunk is reproducible.
         """
         obs_t, single = self._obs_tensor(obs)
+        image_t = self._image_tensor(image, obs_t.shape[0], single)
         c = self.config
         act_n = self.normalizer.normalize_action(actions).reshape(-1, c.chunk, c.act_dim)  # (B, H, A)
         m = np.ones(act_n.shape[:2], bool) if mask is None else np.asarray(mask, bool).reshape(act_n.shape[:2])
         generator = torch.Generator().manual_seed(int(rng_seed))
         with _inference(self.policy):
             loss = self.policy.flow_loss(
-                obs_t, self._instr, torch.from_numpy(act_n), torch.from_numpy(m), generator=generator
+                obs_t, self._instr, torch.from_numpy(act_n), torch.from_numpy(m), image=image_t, generator=generator
             ).numpy()
         return loss[0] if single else loss
 

@@ -8,7 +8,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from tdagger_dist.sim.factory import TaskEnv, run_seed_block
+from tdagger_dist.sim.factory import TaskEnv, camera_kwargs, run_seed_block
 
 #: Evaluation seeds start here; demonstrations use seeds from 1,000,000 (sim.demos), so they never overlap.
 EVAL_SEED_BASE = 0
@@ -18,8 +18,33 @@ class ChunkPolicy(Protocol):
     """What a rollout needs of a policy: a raw action chunk (H, A) and bridge feature (d,) per observation."""
 
     def act_chunk(self, obs: Any, deterministic: bool = True, rng_seed: int | None = None) -> tuple[Any, Any]:
-        """Return (actions (H, A), bridge (d,))."""
+        """Return (actions (H, A), bridge (d,)); a camera policy also takes ``image=`` (H, W, 3) uint8."""
         ...
+
+
+def image_size_of(policy: Any) -> int:
+    """The camera frame size a policy takes (``config.image_size``), 0 for a state policy."""
+    return int(getattr(getattr(policy, "config", None), "image_size", 0) or 0)
+
+
+def query(env: TaskEnv, policy: ChunkPolicy, obs: Any) -> tuple[Any, Any, np.ndarray | None]:
+    """One policy query at the env's current state: (chunk, bridge, the frame it saw or None).
+
+    A camera policy is shown a frame rendered now (the env must be a camera env of its size); a state policy
+    renders nothing.
+    """
+    size = image_size_of(policy)
+    if not size:
+        chunk, z = policy.act_chunk(obs)
+        return chunk, z, None
+    if getattr(env, "obs_mode", "state") != "rgb" or getattr(env, "camera_size", None) != size:
+        raise ValueError(
+            f"the policy takes {size}x{size} camera frames but the env has obs_mode="
+            f"{getattr(env, 'obs_mode', None)!r}, camera_size={getattr(env, 'camera_size', None)!r}"
+        )
+    frame = env.image()
+    chunk, z = policy.act_chunk(obs, image=frame)  # type: ignore[call-arg]
+    return chunk, z, frame
 
 
 @dataclass
@@ -64,7 +89,7 @@ def run_rollout(
     observations, actions, bridges, queries = [], [], [], []
     success_step = -1
     while env.steps < env.horizon and (full_horizon or success_step < 0):
-        chunk, z = policy.act_chunk(obs)
+        chunk, z, _ = query(env, policy, obs)
         if on_query is not None:
             on_query(env.steps, np.asarray(obs), np.asarray(chunk), np.asarray(z))
         bridges.append(z)
@@ -117,6 +142,7 @@ def evaluate_success(
 ) -> SuccessSummary:
     """Success rate of ``policy`` without assistance on seeds ``seed .. seed + episodes - 1``."""
     successes, lengths, seconds = run_seed_block(
-        task, condition, episodes, seed, lambda env, s: run_rollout(env, policy, s, execute=execute), on_episode
-    )
+        task, condition, episodes, seed, lambda env, s: run_rollout(env, policy, s, execute=execute), on_episode,
+        env_kwargs=camera_kwargs(image_size_of(policy)),
+    )  # fmt: skip
     return SuccessSummary(task, condition, episodes, successes, float(np.mean(lengths)), seconds)

@@ -20,8 +20,8 @@ import numpy as np
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.fta import DEFAULT_TOLERANCE_QUANTILE
 from tdagger_dist.policy import PolicyRunner
-from tdagger_dist.rollouts.autonomous import run_rollout
-from tdagger_dist.sim.factory import make_env
+from tdagger_dist.rollouts.autonomous import image_size_of, run_rollout
+from tdagger_dist.sim.factory import camera_kwargs, make_env
 from tdagger_dist.storage import EpisodeStore
 
 #: Seeds of the calibration rollouts of round r: CALIBRATION_SEED_BASE + 1000 r + i (demos use 1,000,000+,
@@ -42,9 +42,28 @@ def _id_demos(store: EpisodeStore) -> list[int]:
 
 
 def fit_gate(runner: PolicyRunner, store: EpisodeStore, rank: int) -> BridgePCA:
-    """Bridge-PCA fitted on the bridge features of every stored ID-demo observation."""
-    obs = np.concatenate([store.episode(i).obs for i in _id_demos(store)])  # (N, obs_dim)
-    return BridgePCA(rank).fit(runner.bridge(obs))
+    """Bridge-PCA fitted on the bridge features of every stored ID-demo observation.
+
+    A camera policy sees frames only where the demos rendered one, so only those rows count.
+    """
+    if not image_size_of(runner):
+        obs = np.concatenate([store.episode(i).obs for i in _id_demos(store)])  # (N, obs_dim)
+        return BridgePCA(rank).fit(runner.bridge(obs))
+    obs, frames = _framed_rows(store)
+    features = np.concatenate(
+        [runner.bridge(obs[k : k + 512], image=frames[k : k + 512]) for k in range(0, len(obs), 512)]
+    )
+    return BridgePCA(rank).fit(features)
+
+
+def _framed_rows(store: EpisodeStore) -> tuple[np.ndarray, np.ndarray]:
+    """Observations (N, obs_dim) and frames (N, H, W, 3) of the ID-demo rows that hold a frame."""
+    eps = [store.episode(i) for i in _id_demos(store)]
+    if any(e.image_mask is None for e in eps):
+        raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
+    obs = np.concatenate([e.obs[e.image_mask] for e in eps])
+    frames = np.concatenate([e.image[e.image_mask] for e in eps])
+    return obs, frames
 
 
 def calibrate_threshold(
@@ -54,7 +73,7 @@ def calibrate_threshold(
 
     In one process; the campaign runs the same rollouts on its collectors and calls ``gate.calibrate`` itself.
     """
-    env = make_env(task, "id", fresh_scene_each_reset=True)
+    env = make_env(task, "id", fresh_scene_each_reset=True, **camera_kwargs(image_size_of(runner)))
     try:
         runs = [run_rollout(env, runner, s, execute=runner.config.execute) for s in calibration_seeds(round, rollouts)]
     finally:
@@ -70,8 +89,15 @@ def agreement_distances(runner: PolicyRunner, store: EpisodeStore, block: int) -
     if isinstance(block, bool) or not isinstance(block, int) or block < 1:
         raise ValueError(f"block={block!r} must be an integer >= 1 (the policy's execute)")
     out = []
+    camera = image_size_of(runner) > 0
     for i in _id_demos(store):
         ep = store.episode(i)
+        if camera:  # the policy sees frames only at the rows the demo rendered: one distance per such row
+            if ep.image_mask is None:
+                raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
+            chunks, _ = runner.act_chunk(ep.obs[ep.image_mask], image=ep.image[ep.image_mask])
+            out += np.linalg.norm(chunks[:, 0, :] - ep.action[ep.image_mask], axis=1).tolist()
+            continue
         chunks, _ = runner.act_chunk(ep.obs)  # (T, H, A): the frozen policy at every demo observation
         dist = np.linalg.norm(chunks[:, 0, :] - ep.action, axis=1)  # (T,) its next action vs the oracle's
         out += [float(dist[s : s + block].max()) for s in range(0, ep.length, block)]

@@ -22,8 +22,8 @@ import numpy as np
 from tdagger_dist.core import FeedbackGuidedThresholdAdaptation, TimingFeedback
 from tdagger_dist.core.episode import Episode, EpisodeId
 from tdagger_dist.rollouts.acquisition import AcquisitionRule, Query
-from tdagger_dist.rollouts.autonomous import ChunkPolicy
-from tdagger_dist.sim.factory import TaskEnv
+from tdagger_dist.rollouts.autonomous import ChunkPolicy, image_size_of, query
+from tdagger_dist.sim.factory import TaskEnv, frame_arrays
 from tdagger_dist.sim.oracle import make_oracle
 
 
@@ -46,6 +46,8 @@ class GatedEpisode:
     policy_actions: np.ndarray | None = None  # (k, A), k <= Δ
     expert_actions: np.ndarray | None = None  # (k, A)
     nonfinite: str | None = None  # "policy", "observation" or "expert": what was not finite (None: nothing)
+    image: np.ndarray | None = None  # (T, H, W, 3) uint8: the frames a camera policy saw, zeros elsewhere
+    image_mask: np.ndarray | None = None  # (T,) bool: rows with a frame
 
     @property
     def length(self) -> int:
@@ -99,6 +101,8 @@ def to_episode(
         threshold=threshold,
         threshold_version=threshold_version,
         instruction=instruction,
+        image=ep.image,
+        image_mask=ep.image_mask,
     )
 
 
@@ -125,10 +129,13 @@ def run_gated_episode(
         raise ValueError(f"execute={execute} must be >= 1")
     obs = env.reset(seed)
     rows: dict[str, list] = {k: [] for k in _ROW_DTYPES}
+    frames: dict[int, np.ndarray] = {}  # row -> the frame a camera policy saw there
     success, takeover, prev_motion, score = False, None, None, float("nan")
     nonfinite: str | None = None if _finite(obs) else "observation"
     while nonfinite is None and not success and env.steps < env.horizon:
-        chunk, z = policy.act_chunk(obs)
+        chunk, z, frame = query(env, policy, obs)
+        if frame is not None:
+            frames[env.steps] = frame
         if not (_finite(z) and _finite(chunk)):  # fail safe: the expert takes over, the rule is not asked
             takeover, score, nonfinite = env.steps, float("nan"), "policy"
             break
@@ -148,11 +155,14 @@ def run_gated_episode(
         prev_motion = env.tcp_position() - block_start_tcp
     fta_inputs: dict[str, Any] = {}
     if takeover is not None:
-        success, fta_inputs = _expert_suffix(env, policy, obs, rows, execute, score)
+        success, fta_inputs = _expert_suffix(env, policy, obs, rows, execute, score, frames)
         fta_inputs["previous_robot_motion"] = None if takeover == 0 else prev_motion
         nonfinite = nonfinite or fta_inputs.pop("nonfinite")
         fta_inputs.pop("nonfinite", None)
     arrays = {k: np.asarray(v, dtype=_ROW_DTYPES[k]) for k, v in rows.items()}
+    size = image_size_of(policy)
+    if size:
+        arrays |= frame_arrays(frames, len(rows["obs"]), size)
     return GatedEpisode(seed=seed, **arrays, takeover_step=takeover, success=success, nonfinite=nonfinite, **fta_inputs)
 
 
@@ -172,14 +182,22 @@ def _record(
 
 
 def _expert_suffix(
-    env: TaskEnv, policy: ChunkPolicy, obs: np.ndarray, rows: dict[str, list], execute: int, score: float
+    env: TaskEnv,
+    policy: ChunkPolicy,
+    obs: np.ndarray,
+    rows: dict[str, list],
+    execute: int,
+    score: float,
+    frames: dict[int, np.ndarray],
 ) -> tuple[bool, dict[str, np.ndarray | None]]:
     """The oracle finishes the episode; the frozen policy predicts at its first ``execute`` observations.
 
     Returns (success, FTA inputs): the expert's TCP displacement over its first block (or until the episode
     ended, if sooner) and the paired (policy, expert) actions of that block. The takeover step's score is stamped
-    on the first expert row.
+    on the first expert row. For a camera policy, ``frames`` gets the frames of its predictions and, after the
+    first block, one every ``execute`` steps (the rows a camera policy trains on).
     """
+    camera = image_size_of(policy) > 0
     oracle = make_oracle(env.spec.family, env.raw)
     start_tcp, policy_preds, expert_acts, success = env.tcp_position(), [], [], False
     initial_motion = None
@@ -191,8 +209,13 @@ def _expert_suffix(
             break
         first = len(expert_acts) == 0
         if len(expert_acts) < execute:
-            policy_preds.append(np.asarray(policy.act_chunk(obs)[0])[0])  # the policy's next action at this obs
+            chunk, _, frame = query(env, policy, obs)
+            policy_preds.append(np.asarray(chunk)[0])  # the policy's next action at this obs
             expert_acts.append(a)
+            if frame is not None:
+                frames[env.steps] = frame
+        elif camera and env.steps % execute == 0:
+            frames[env.steps] = env.image()
         _record(
             rows, env, obs, a, expert=True, score=score if first else np.nan, phase=oracle.phases.index(oracle.phase)
         )

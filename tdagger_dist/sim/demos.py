@@ -7,7 +7,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 
 from tdagger_dist.core.episode import Episode, EpisodeId
-from tdagger_dist.sim.factory import OracleEpisode, make_env, run_oracle_episode
+from tdagger_dist.sim.factory import OracleEpisode, camera_kwargs, make_env, run_oracle_episode
 
 #: Seeds of demonstrations start here, apart from evaluation seeds (which the evaluation code draws elsewhere).
 DEMO_SEED_BASE = 1_000_000
@@ -43,6 +43,8 @@ def oracle_to_episode(
         policy_version=0,
         success=ep.success,
         instruction=instruction,
+        image=ep.image,
+        image_mask=ep.image_mask,
     )
 
 
@@ -56,21 +58,25 @@ def collect_oracle_demos(
     source: str = "id_demo",
     successful_only: bool = True,
     on_attempt: Callable[[bool], None] | None = None,
+    camera_size: int = 0,
+    image_stride: int = 5,
 ) -> Iterator[Episode]:
     """Yield ``episodes`` oracle demonstrations, seeds ``seed, seed+1, ...`` (failed runs skipped by default).
 
     Episode ids are ``(campaign_id, round 0, actor 0, incarnation 0, episode_seq = seed offset)``, so a rerun with
     the same arguments yields the same ids (the store then reports duplicates instead of storing twice).
+    ``camera_size`` > 0 records camera frames of that size every ``image_stride`` steps (a camera store's demos).
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
-    env = make_env(task, condition)
+    env = make_env(task, condition, **camera_kwargs(camera_size))
+    stride = image_stride if camera_size else 0
     try:
         kept, offset = 0, 0
         while kept < episodes:
             if offset >= 2 * episodes + 10:
                 raise RuntimeError(f"oracle failed too often on {task}/{condition}: {kept} of {offset} succeeded")
-            run = run_oracle_episode(env, seed + offset, record_state=True)
+            run = run_oracle_episode(env, seed + offset, record_state=True, image_stride=stride)
             if on_attempt is not None:
                 on_attempt(run.success)
             if run.success or not successful_only:

@@ -225,10 +225,23 @@ class TaskEnv:
         return obs.detach().numpy().reshape(-1).astype(np.float32)
 
 
-def env_dims(env: TaskEnv) -> dict[str, int]:
-    """``obs_dim``, ``act_dim`` and ``state_dim`` (flat simulator state) of an env (resets it with seed 0)."""
+def env_dims(env: TaskEnv) -> dict[str, Any]:
+    """``obs_dim``, ``act_dim`` and ``state_dim`` (flat simulator state) of an env (resets it with seed 0).
+
+    A camera env (``obs_mode="rgb"``) adds ``image_size`` (H, W): the store's frames.
+    """
     env.reset(0)
-    return {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "state_dim": int(env.flat_state().shape[0])}
+    dims: dict[str, Any] = {"obs_dim": env.obs_dim, "act_dim": env.act_dim, "state_dim": int(env.flat_state().shape[0])}
+    if env.obs_mode == "rgb":
+        dims["image_size"] = (env.camera_size, env.camera_size)
+    return dims
+
+
+def camera_kwargs(camera_size: int) -> dict[str, Any]:
+    """:func:`make_env` keyword arguments of a camera size: ``rgb`` at that size, or the state env for 0."""
+    if isinstance(camera_size, bool) or not isinstance(camera_size, int) or camera_size < 0:
+        raise ValueError(f"camera_size={camera_size!r} must be an integer >= 0 (0: state observations)")
+    return {"obs_mode": "rgb", "camera_size": camera_size} if camera_size else {}
 
 
 def task_dims(task: str, condition: str = "id") -> dict[str, int]:
@@ -241,7 +254,14 @@ def task_dims(task: str, condition: str = "id") -> dict[str, int]:
 
 
 def run_seed_block(
-    task: str, condition: str, episodes: int, seed: int, run: Callable[[TaskEnv, int], Any], on_episode: Any = None
+    task: str,
+    condition: str,
+    episodes: int,
+    seed: int,
+    run: Callable[[TaskEnv, int], Any],
+    on_episode: Any = None,
+    *,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> tuple[int, list[int], float]:
     """``run(env, seed)`` on seeds ``seed .. seed + episodes - 1`` of one env; (successes, lengths, seconds).
 
@@ -249,7 +269,7 @@ def run_seed_block(
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
-    env = make_env(task, condition)
+    env = make_env(task, condition, **(env_kwargs or {}))
     start = time.perf_counter()
     successes, lengths = 0, []
     try:
@@ -284,6 +304,8 @@ class OracleEpisode:
     shift_step: int = -1  # stage-triggered change step (-1: none)
     env_state: np.ndarray | None = None  # (T, state_dim) float32 flat state before each action, if recorded
     phase_id: np.ndarray | None = None  # (T,) int8 index of each phase in the oracle's ``phases``
+    image: np.ndarray | None = None  # (T, H, W, 3) uint8 camera frames where ``image_mask``, if rendered
+    image_mask: np.ndarray | None = None  # (T,) bool
 
     @property
     def length(self) -> int:
@@ -292,13 +314,23 @@ class OracleEpisode:
 
 
 def run_oracle_episode(
-    env: TaskEnv, seed: int, *, random_prefix: int = 0, rng_seed: int | None = None, record_state: bool = False
+    env: TaskEnv,
+    seed: int,
+    *,
+    random_prefix: int = 0,
+    rng_seed: int | None = None,
+    record_state: bool = False,
+    image_stride: int = 0,
 ) -> OracleEpisode:
     """Reset with ``seed``, optionally take ``random_prefix`` uniform random actions, then let a fresh oracle finish.
 
     The random prefix is not part of the returned arrays; the oracle stops at success or the episode limit.
-    ``record_state`` also records the flat simulator state before each action (for the store).
+    ``record_state`` also records the flat simulator state before each action (for the store); ``image_stride``
+    > 0 renders the camera (``obs_mode="rgb"``) before every ``image_stride``-th action (the policy's query
+    steps), the frames a camera policy trains on.
     """
+    if image_stride and env.obs_mode != "rgb":
+        raise ValueError(f"image_stride={image_stride} needs a camera env (obs_mode='rgb'), not {env.obs_mode!r}")
     from tdagger_dist.sim.oracle import make_oracle
 
     obs = env.reset(seed)
@@ -307,10 +339,12 @@ def run_oracle_episode(
     for _ in range(random_prefix):
         obs, success = env.step(rng.uniform(-1, 1, size=env.act_dim).astype(np.float32))
     oracle = make_oracle(env.spec.family, env.raw)
-    observations, actions, phases, states = [], [], [], []
+    observations, actions, phases, states, frames = [], [], [], [], {}
     while not success and env.steps < env.horizon:
         if record_state:
             states.append(env.flat_state())
+        if image_stride and len(actions) % image_stride == 0:
+            frames[len(actions)] = env.image()
         action = oracle.act()
         observations.append(obs)
         actions.append(action)
@@ -324,7 +358,22 @@ def run_oracle_episode(
         shift_step=int(getattr(env.raw, "shift_step", -1)),
         env_state=np.asarray(states, dtype=np.float32) if record_state else None,
         phase_id=np.array([oracle.phases.index(p) for p in phases], dtype=np.int8),
+        **(frame_arrays(frames, len(actions), env.camera_size) if image_stride else {}),
     )
+
+
+def frame_arrays(frames: dict[int, np.ndarray], length: int, size: int) -> dict[str, np.ndarray]:
+    """The :class:`~tdagger_dist.core.episode.Episode` camera arrays of rendered ``frames`` {row: frame}.
+
+    ``image`` (T, size, size, 3) uint8 holds each frame at its row and zeros elsewhere; ``image_mask`` (T,) says
+    which rows hold one.
+    """
+    image = np.zeros((length, size, size, 3), dtype=np.uint8)
+    mask = np.zeros(length, dtype=bool)
+    for row, frame in frames.items():
+        if row < length:
+            image[row], mask[row] = frame, True
+    return {"image": image, "image_mask": mask}
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,10 @@ episode end: steps past the end are padded with the episode's last action and ma
 every step of an episode; correction-pool starts are only expert steps (``t >= takeover_step``), so a
 correction sample never supervises a policy action.
 
+With ``images=True`` (a camera policy on a camera store) a start must also be a row with a camera frame
+(``image_mask``): collectors render only every ``execute``-th step, so a 100-step demo gives about 20 starts. The
+frames of those rows are read once, at construction, and a batch adds ``image`` (B, H, W, 3) uint8.
+
 Torch-free: batches are plain numpy dicts. The store's arrays are read into memory once, at construction.
 """
 
@@ -41,10 +45,11 @@ class MixedChunkSampler:
         id_sources / correction_sources: the sources of each pool (e.g. ``("offline_bc",)`` as the
             correction pool of the Offline BC baseline).
         seed: seed of the numpy ``Generator``.
+        images: sample only rows with a camera frame and return it (the store must be a camera store).
 
     Each batch is a dict of arrays: ``obs`` (B, obs_dim) float32, ``action`` (B, H, act_dim) float32,
     ``action_mask`` (B, H) bool, ``is_correction`` (B,) bool, ``episode_index`` (B,) int64 (store episode
-    index), ``t`` (B,) int64 (step within the episode).
+    index), ``t`` (B,) int64 (step within the episode), and with ``images`` ``image`` (B, H, W, 3) uint8.
     """
 
     def __init__(
@@ -58,6 +63,7 @@ class MixedChunkSampler:
         id_sources: Sequence[str] = DEFAULT_ID_SOURCES,
         correction_sources: Sequence[str] = DEFAULT_CORRECTION_SOURCES,
         seed: int = 0,
+        images: bool = False,
     ) -> None:
         for name, value in (("batch_size", batch_size), ("chunk", chunk)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -80,9 +86,24 @@ class MixedChunkSampler:
         data = store.load_data(("obs", "action", "expert"))
         self._obs: NDArray[np.float32] = data["obs"]  # (N, obs_dim)
         self._action: NDArray[np.float32] = data["action"]  # (N, act_dim)
+        self.images = bool(images)
+        framed: NDArray[np.bool_] | None = None
+        if self.images:
+            if store.image_size is None:
+                raise ValueError(
+                    f"images=True needs a camera store; {store.path} is a state store (no image_size): collect "
+                    "with obs_mode rgb, or train a state policy"
+                )
+            framed = store.load_data(("image_mask",))["image_mask"]  # (N,) bool
+            rows_with_frame = np.flatnonzero(framed)
+            self._frames = store.read_rows("image", rows_with_frame)  # (F, H, W, 3) uint8
+            self._frame_of = np.full(self._obs.shape[0], -1, dtype=np.int64)
+            self._frame_of[rows_with_frame] = np.arange(rows_with_frame.size)
         starts, ends = store.episode_bounds()
-        self._id_pool = _pool(store, starts, ends, data["expert"], id_sources, rounds, expert_only=False)
-        self._corr_pool = _pool(store, starts, ends, data["expert"], correction_sources, rounds, expert_only=True)
+        self._id_pool = _pool(store, starts, ends, data["expert"], id_sources, rounds, expert_only=False, framed=framed)
+        self._corr_pool = _pool(
+            store, starts, ends, data["expert"], correction_sources, rounds, expert_only=True, framed=framed
+        )
         for name, pool, n in (
             ("ID", self._id_pool, self.n_id),
             ("correction", self._corr_pool, self.n_correction),
@@ -90,7 +111,8 @@ class MixedChunkSampler:
             if n > 0 and pool[0].size == 0:
                 raise ValueError(
                     f"the {name} pool (sources {list(id_sources if name == 'ID' else correction_sources)}, "
-                    f"rounds {rounds!r}) has no valid start, but ratio={ratio!r} draws {n} per batch from it"
+                    f"rounds {rounds!r}) has no valid start{' with a camera frame' if self.images else ''}, but "
+                    f"ratio={ratio!r} draws {n} per batch from it"
                 )
         logger.info(
             "sampler: %d ID starts, %d correction starts, %d+%d per batch, chunk %d",
@@ -118,7 +140,7 @@ class MixedChunkSampler:
         want = rows[:, None] + offsets[None, :]  # (B, H)
         mask = want < stop[:, None]
         idx = np.minimum(want, stop[:, None] - 1)  # pad with the episode's last action
-        return {
+        batch = {
             "obs": self._obs[rows],
             "action": self._action[idx],
             "action_mask": mask,
@@ -126,6 +148,9 @@ class MixedChunkSampler:
             "episode_index": np.concatenate([p[2] for p in picks]),
             "t": np.concatenate([p[3] for p in picks]),
         }
+        if self.images:
+            batch["image"] = self._frames[self._frame_of[rows]]
+        return batch
 
     def __iter__(self) -> Iterator[dict[str, NDArray[Any]]]:
         """Yield batches forever."""
@@ -151,14 +176,20 @@ def _pool(
     rounds: int | Sequence[int] | None,
     *,
     expert_only: bool,
+    framed: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-    """Return a pool's valid starts: global rows, their episode's end row, episode index, step in episode."""
+    """Return a pool's valid starts: global rows, their episode's end row, episode index, step in episode.
+
+    ``framed`` (N,) keeps only rows with a camera frame.
+    """
     chosen = store.episode_indices(list(sources), rounds) if sources else []
     parts: list[tuple[NDArray[np.int64], ...]] = []
     for i in chosen:
         row = np.arange(starts[i], ends[i], dtype=np.int64)
         if expert_only:
             row = row[expert[row]]
+        if framed is not None:
+            row = row[framed[row]]
         parts.append((row, np.full(row.size, ends[i]), np.full(row.size, i), row - starts[i]))
     if not parts:
         empty = np.zeros(0, np.int64)

@@ -49,6 +49,33 @@ def test_round_trip_gives_identical_actions(saved, small_policy, small_config, f
         assert np.array_equal(a0, a1) and np.array_equal(z0, z1)
 
 
+def test_a_camera_policy_round_trips(tmp_path, small_config, fitted_normalizer):
+    config = small_config.model_copy(update={"image_size": 16, "image_patch": 8})
+    torch.manual_seed(0)
+    policy = VLAFlowPolicy(config).eval()
+    path = save_checkpoint(tmp_path / "camera", policy, config, fitted_normalizer, version=0)
+    loaded, loaded_config, _, meta = load_checkpoint(path)
+    assert loaded_config == config and (meta["config"]["image_size"], meta["config"]["image_patch"]) == (16, 8)
+    assert "image_stem.patchify.weight" in loaded.state_dict()
+    obs = obs_batch(config)
+    image = np.random.default_rng(6).integers(0, 256, size=(len(obs), 16, 16, 3), dtype=np.uint8)
+    before = PolicyRunner(policy, fitted_normalizer, INSTR)
+    after, _ = load_runner(path, INSTR)
+    for kwargs in ({}, {"deterministic": False, "rng_seed": 11}):
+        a0, z0 = before.act_chunk(obs, image=image, **kwargs)
+        a1, z1 = after.act_chunk(obs, image=image, **kwargs)
+        assert np.array_equal(a0, a1) and np.array_equal(z0, z1)
+
+
+def test_a_checkpoint_from_before_camera_frames_loads_as_a_state_policy(saved, small_config):
+    meta_path = saved / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    assert (meta["config"].pop("image_size"), meta["config"].pop("image_patch")) == (0, 8)
+    meta_path.write_text(json.dumps(meta))  # the meta as written before the image fields existed
+    policy, config, _, _ = load_checkpoint(saved)
+    assert config == small_config and config.image_size == 0 and policy.image_stem is None
+
+
 def test_refuses_mismatched_dimensions(saved):
     with pytest.raises(ValueError, match=r"has obs_dim=40, but the caller expects obs_dim=41"):
         load_checkpoint(saved, obs_dim=41)

@@ -158,3 +158,28 @@ def test_the_lerobot_diffusion_campaign_policy_keeps_the_policy_protocol():
     assert losses[0].shape == (3,) and torch.equal(losses[0], losses[1])  # padded values never matter
     with pytest.raises(ValueError, match=r"mask must be bool of shape \(B=3, H=10\)"):
         policy.flow_loss(obs, instr, target, mask[:, :5])
+
+
+@pytest.mark.skipif(not HAS_LEROBOT, reason="the lerobot route is not installed (make setup EXTRAS=dev,lerobot)")
+@pytest.mark.parametrize("name", ["lerobot_act", "lerobot_diffusion"])
+def test_the_lerobot_policies_refuse_camera_frames(name):
+    from tdagger_dist.policy import PolicyConfig, make_policy
+
+    config = PolicyConfig(obs_dim=12, d_model=32, n_heads=2, n_layers=1, flow_steps=2)
+    policy = make_policy(name, config)
+    obs, instr = torch.randn(2, 12), torch.randn(1, 64)
+    image = torch.zeros(2, 16, 16, 3, dtype=torch.uint8)
+    chunk, mask = torch.zeros(2, 10, 7), torch.ones(2, 10, dtype=torch.bool)
+    refused = r"only supported by vla_flow so far: .*image_size=0 and an image of shape \(2, 16, 16, 3\)"
+    for call in (
+        lambda: policy.bridge_features(obs, instr, image=image),
+        lambda: policy.predict_chunk(obs, instr, image=image),
+        lambda: policy(obs, instr, image),
+        lambda: policy.flow_loss(obs, instr, chunk, mask, image=image),
+    ):
+        with pytest.raises(ValueError, match=refused):
+            call()
+    assert policy.predict_chunk(obs, instr, image=None)[0].shape == (2, 10, 7)  # image=None: a state policy
+    camera = make_policy(name, config.model_copy(update={"image_size": 16}))
+    with pytest.raises(ValueError, match=r"only supported by vla_flow so far: .*image_size=16 and no image"):
+        camera.predict_chunk(obs, instr)
