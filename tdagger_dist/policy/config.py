@@ -29,8 +29,10 @@ class PolicyConfig(BaseModel):
     ``dropout`` in the trunk; ``image_size`` side in pixels of the one square RGB camera frame (image_size x
     image_size x 3, uint8 0..255) the policy takes per sample, 0 for a state-only policy (the default, identical to
     a config without the camera fields: same parameters, outputs and checkpoint keys); ``image_patch`` pixels per
-    side of one image patch, i.e. of one image token (image_size must be a multiple of it). The camera defaults are
-    this project's choices.
+    side of one image patch, i.e. of one image token (image_size must be a multiple of it, and it a multiple of 4:
+    the stem's first convolution has stride 4). The camera defaults are this project's choices: 16-pixel patches
+    give a 64-pixel frame 16 tokens, which trains at about 430 samples/s on one CPU thread where 8-pixel patches (64
+    tokens) train at about 150 (``benchmarks/bench_policy.py``).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -47,7 +49,7 @@ class PolicyConfig(BaseModel):
     flow_steps: int = Field(default=10, ge=1)
     dropout: float = Field(default=0.0, ge=0.0, lt=1.0)
     image_size: int = Field(default=0, ge=0)
-    image_patch: int = Field(default=8, ge=1)
+    image_patch: int = Field(default=16, ge=4, multiple_of=4)
 
     @model_validator(mode="after")
     def _check_consistency(self) -> PolicyConfig:

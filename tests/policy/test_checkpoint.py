@@ -70,7 +70,7 @@ def test_a_camera_policy_round_trips(tmp_path, small_config, fitted_normalizer):
 def test_a_checkpoint_from_before_camera_frames_loads_as_a_state_policy(saved, small_config):
     meta_path = saved / "meta.json"
     meta = json.loads(meta_path.read_text())
-    assert (meta["config"].pop("image_size"), meta["config"].pop("image_patch")) == (0, 8)
+    assert (meta["config"].pop("image_size"), meta["config"].pop("image_patch")) == (0, 16)
     meta_path.write_text(json.dumps(meta))  # the meta as written before the image fields existed
     policy, config, _, _ = load_checkpoint(saved)
     assert config == small_config and config.image_size == 0 and policy.image_stem is None

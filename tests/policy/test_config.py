@@ -25,15 +25,15 @@ def test_execute_must_not_exceed_chunk():
 
 def test_image_fields_default_to_a_state_policy_and_round_trip():
     c = PolicyConfig(obs_dim=4)
-    assert (c.image_size, c.image_patch, c.n_image_tokens, c.n_tokens) == (0, 8, 0, 5)
+    assert (c.image_size, c.image_patch, c.n_image_tokens, c.n_tokens) == (0, 16, 0, 5)
     camera = PolicyConfig(obs_dim=4, image_size=64)
-    assert (camera.n_image_tokens, camera.n_tokens, camera.image_token_slice) == (64, 69, slice(5, 69))
+    assert (camera.n_image_tokens, camera.n_tokens, camera.image_token_slice) == (16, 21, slice(5, 21))
     assert PolicyConfig(obs_dim=4, image_size=12, image_patch=4).n_image_tokens == 9
     assert PolicyConfig.model_validate(camera.model_dump(mode="json")) == camera
 
 
 # not a multiple of the patch, smaller than one patch, odd
-@pytest.mark.parametrize(("size", "patch", "remainder"), [(20, 8, 4), (4, 8, 4), (7, 2, 1)])
+@pytest.mark.parametrize(("size", "patch", "remainder"), [(20, 8, 4), (4, 8, 4), (6, 4, 2)])
 def test_image_size_must_be_a_multiple_of_the_patch(size, patch, remainder):
     message = rf"image_size={size} must be 0 .* multiple of image_patch={patch} .*= {remainder}\)"
     with pytest.raises(ValidationError, match=message):
@@ -45,6 +45,8 @@ def test_image_size_and_patch_ranges():
         PolicyConfig(obs_dim=4, image_size=-8)
     with pytest.raises(ValidationError, match="image_patch"):
         PolicyConfig(obs_dim=4, image_size=8, image_patch=0)
+    with pytest.raises(ValidationError, match=r"image_patch\n.*multiple of 4 \[type=multiple_of, input_value=6"):
+        PolicyConfig(obs_dim=4, image_size=12, image_patch=6)
 
 
 def test_d_model_must_divide_by_heads():

@@ -33,7 +33,7 @@ def test_config_counts_the_image_tokens(camera_config):
     c = camera_config
     assert (c.n_image_tokens, c.n_tokens) == (4, c.n_obs_tokens + 1 + 4) == (4, 9)
     assert c.image_token_slice == slice(5, 9)  # after the 4 obs tokens and the instruction token
-    assert PolicyConfig(obs_dim=3, image_size=64).n_tokens == 4 + 1 + 64
+    assert PolicyConfig(obs_dim=3, image_size=64).n_tokens == 4 + 1 + 16
     state = PolicyConfig(obs_dim=3)
     assert (state.n_image_tokens, state.n_tokens, state.image_token_slice) == (0, 5, slice(5, 5))
 
@@ -120,9 +120,9 @@ def test_a_camera_policy_adds_only_the_stem_and_longer_positions(small_config, c
     camera_shapes = {k: tuple(v.shape) for k, v in camera.state_dict().items()}
     d = camera_config.d_model
     assert {k: v for k, v in camera_shapes.items() if k not in shapes} == {
-        "image_stem.conv.weight": (32, 3, 3, 3),
+        "image_stem.conv.weight": (32, 3, 4, 4),
         "image_stem.conv.bias": (32,),
-        "image_stem.patchify.weight": (d, 32, PATCH, PATCH),
+        "image_stem.patchify.weight": (d, 32, PATCH // 4, PATCH // 4),
         "image_stem.patchify.bias": (d,),
     }
     changed = {k for k in shapes if shapes[k] != camera_shapes[k]}
@@ -132,7 +132,7 @@ def test_a_camera_policy_adds_only_the_stem_and_longer_positions(small_config, c
 def test_tiny_overfit_tells_two_frames_apart():
     # Identical obs and instruction, different frames and opposite target chunks: only the image can separate them.
     torch.manual_seed(0)
-    config = PolicyConfig(obs_dim=8, d_model=32, n_heads=2, instruction_dim=16, flow_steps=4, image_size=16)
+    config = PolicyConfig(obs_dim=8, d_model=32, n_heads=2, instruction_dim=16, flow_steps=4, image_size=16, image_patch=8)
     policy = VLAFlowPolicy(config)
     g = torch.Generator().manual_seed(0)
     frames = torch.randint(0, 256, (2, 16, 16, 3), generator=g, dtype=torch.uint8)
