@@ -132,7 +132,9 @@ def test_a_camera_policy_adds_only_the_stem_and_longer_positions(small_config, c
 def test_tiny_overfit_tells_two_frames_apart():
     # Identical obs and instruction, different frames and opposite target chunks: only the image can separate them.
     torch.manual_seed(0)
-    config = PolicyConfig(obs_dim=8, d_model=32, n_heads=2, instruction_dim=16, flow_steps=4, image_size=16, image_patch=8)
+    config = PolicyConfig(
+        obs_dim=8, d_model=32, n_heads=2, instruction_dim=16, flow_steps=4, image_size=16, image_patch=8
+    )
     policy = VLAFlowPolicy(config)
     g = torch.Generator().manual_seed(0)
     frames = torch.randint(0, 256, (2, 16, 16, 3), generator=g, dtype=torch.uint8)
