@@ -322,8 +322,8 @@ class Collector:
         if with_scores:
             scorer = make_scorer(self.acquisition, self.rule_context(None))
 
-            def on_query(step: int, obs: np.ndarray, chunk: np.ndarray, bridge: np.ndarray) -> None:
-                scores.append(scorer(Query(step, obs, bridge, chunk, env_progress(env))))
+            def on_query(step: int, obs: np.ndarray, chunk: np.ndarray, bridge: np.ndarray, frame: Any) -> None:
+                scores.append(scorer(Query(step, obs, bridge, chunk, env_progress(env), image=frame)))
 
         r = run_rollout(env, self.runner, seed, execute=self.runner.config.execute, on_query=on_query)
         out: dict[str, Any] = {"seed": seed, "success": r.success, "length": r.length, "version": self.policy_version}

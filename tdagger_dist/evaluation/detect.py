@@ -64,15 +64,25 @@ class SetDetection:
 
 
 def policy_reference(runner: PolicyRunner, store: EpisodeStore, *, batch: int = 512) -> Reference:
-    """The policy at every ID-demo state of ``store``: observation, bridge feature, chunk and trunk tokens."""
+    """The policy at every ID-demo state of ``store``: observation, bridge feature, chunk and trunk tokens.
+
+    A camera policy sees frames only where the demos rendered one, so its reference holds only those states.
+    """
     index = store.episode_indices(source=["id_demo"])
     if len(index) == 0:
         raise ValueError(f"the store at {store.path} has no id_demo episodes to fit the monitors on")
-    obs = np.concatenate([store.episode(int(i)).obs for i in index]).astype(np.float32)
+    episodes = [store.episode(int(i)) for i in index]
+    camera = int(getattr(runner.config, "image_size", 0) or 0) > 0
+    if camera and any(e.image_mask is None for e in episodes):
+        raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
+    rows = [e.image_mask if camera else slice(None) for e in episodes]
+    obs = np.concatenate([e.obs[r] for e, r in zip(episodes, rows, strict=True)]).astype(np.float32)
+    frames = np.concatenate([e.image[r] for e, r in zip(episodes, rows, strict=True)]) if camera else None
     bridges, chunks, tokens = [], [], []
     with BridgeTap(runner.policy, "trunk") as tap:
         for lo in range(0, obs.shape[0], batch):
-            chunk, bridge = runner.act_chunk(obs[lo : lo + batch])
+            seen = {} if frames is None else {"image": frames[lo : lo + batch]}
+            chunk, bridge = runner.act_chunk(obs[lo : lo + batch], **seen)
             chunks.append(chunk)
             bridges.append(bridge)
             tokens.append(tap.last.numpy().copy())

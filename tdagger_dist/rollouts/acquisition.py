@@ -60,6 +60,7 @@ class Query:
     bridge: np.ndarray  # (d,) the policy's bridge feature at this observation
     chunk: np.ndarray  # (H, A) the policy's raw predicted action chunk at this observation
     progress: frozenset[str] = frozenset()  # task stages reached so far in the episode (latched)
+    image: np.ndarray | None = None  # (H, W, 3) uint8: the camera frame a camera policy saw, None for a state one
 
 
 #: ``rule(query) -> (take_over, score)``.
@@ -310,7 +311,8 @@ def denoising_scorer(policy: DenoisingPolicy, rng_seed: int = DIFF_DAGGER_NOISE_
     """Diff-DAgger's score: the policy's flow loss of its own predicted chunk at the query's observation."""
 
     def score(query: Query) -> float:
-        value = float(policy.denoising_loss(query.obs, query.chunk, rng_seed=rng_seed))
+        seen = {} if query.image is None else {"image": query.image}
+        value = float(policy.denoising_loss(query.obs, query.chunk, rng_seed=rng_seed, **seen))
         if not math.isfinite(value):
             raise ValueError(f"diff_dagger: the denoising loss at step {query.step} is {value}, not finite")
         return value

@@ -65,8 +65,9 @@ class Rollout:
         return int(self.action.shape[0])
 
 
-#: ``on_query(step, obs, chunk, bridge)``: called at every policy query, before its block is executed.
-OnQuery = Callable[[int, np.ndarray, np.ndarray, np.ndarray], None]
+#: ``on_query(step, obs, chunk, bridge, frame)``: called at every policy query, before its block is executed
+#: (``frame``: the camera frame a camera policy saw, None for a state policy).
+OnQuery = Callable[[int, np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"], None]
 
 
 def run_rollout(
@@ -80,8 +81,8 @@ def run_rollout(
 ) -> Rollout:
     """Run ``policy`` from ``env.reset(seed)``; stops at success unless ``full_horizon`` (then runs to the limit).
 
-    ``on_query(step, obs (obs_dim,), chunk (H, A), bridge (d,))`` sees every query before its block runs (e.g. a
-    rule's scorer during calibration); it does not change the rollout.
+    ``on_query(step, obs (obs_dim,), chunk (H, A), bridge (d,), frame)`` sees every query before its block runs
+    (e.g. a rule's scorer during calibration); it does not change the rollout.
     """
     if execute < 1:
         raise ValueError(f"execute={execute} must be >= 1")
@@ -89,9 +90,9 @@ def run_rollout(
     observations, actions, bridges, queries = [], [], [], []
     success_step = -1
     while env.steps < env.horizon and (full_horizon or success_step < 0):
-        chunk, z, _ = query(env, policy, obs)
+        chunk, z, frame = query(env, policy, obs)
         if on_query is not None:
-            on_query(env.steps, np.asarray(obs), np.asarray(chunk), np.asarray(z))
+            on_query(env.steps, np.asarray(obs), np.asarray(chunk), np.asarray(z), frame)
         bridges.append(z)
         queries.append(env.steps)
         for a in np.asarray(chunk)[:execute]:

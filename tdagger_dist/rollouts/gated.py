@@ -139,7 +139,9 @@ def run_gated_episode(
         if not (_finite(z) and _finite(chunk)):  # fail safe: the expert takes over, the rule is not asked
             takeover, score, nonfinite = env.steps, float("nan"), "policy"
             break
-        fire, score = rule(Query(env.steps, np.asarray(obs), np.asarray(z), np.asarray(chunk), env_progress(env)))
+        fire, score = rule(
+            Query(env.steps, np.asarray(obs), np.asarray(z), np.asarray(chunk), env_progress(env), image=frame)
+        )
         if fire:
             takeover = env.steps
             break

@@ -21,7 +21,8 @@ import numpy as np
 from tdagger_dist.policy import PolicyRunner
 from tdagger_dist.policy.taps import BridgeTap
 from tdagger_dist.rollouts.acquisition import DIFF_DAGGER_NOISE_SEED
-from tdagger_dist.sim.factory import TaskEnv, make_env
+from tdagger_dist.rollouts.autonomous import image_size_of, query
+from tdagger_dist.sim.factory import TaskEnv, camera_kwargs, make_env
 from tdagger_dist.sim.oracle import make_oracle
 
 
@@ -70,17 +71,21 @@ def record_rollout(
     success_step = -1
     with BridgeTap(runner.policy, "trunk") as tap:
         while env.steps < env.horizon:
-            chunk, z = runner.act_chunk(obs)  # (H, A), (d,)
+            chunk, z, frame = query(env, runner, obs)  # (H, A), (d,), the camera frame a camera policy saw
             rec["tokens"].append(tap.last[0].numpy().copy())  # (n_tokens, d_model) of this forward pass
             q = len(rec["steps"])
+            seen = {} if frame is None else {"image": frame}
             if samples:
+                many_seen = {} if frame is None else {"image": np.repeat(frame[None], samples, axis=0)}
                 many, _ = runner.act_chunk(
                     np.repeat(np.asarray(obs)[None], samples, axis=0),
                     deterministic=False,
                     rng_seed=sample_seed(seed, q),
+                    **many_seen,
                 )
                 rec["samples"].append(many)  # (M, H, A)
-            rec["loss"].append(float(runner.denoising_loss(obs, chunk, rng_seed=DIFF_DAGGER_NOISE_SEED)))
+            loss = runner.denoising_loss(obs, chunk, rng_seed=DIFF_DAGGER_NOISE_SEED, **seen)
+            rec["loss"].append(float(loss))
             oracle.act()  # the shadow oracle: its phase at this state
             rec["phase"].append(oracle.phase)
             rec["steps"].append(env.steps)
@@ -135,7 +140,7 @@ def record_rollouts(
         raise ValueError(f"episodes={episodes} must be >= 1")
     out: list[RecordedRollout] = []
     for condition in conditions:
-        env = make_env(task, condition)
+        env = make_env(task, condition, **camera_kwargs(image_size_of(runner)))
         try:
             for i in range(episodes):
                 r = record_rollout(

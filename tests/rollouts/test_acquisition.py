@@ -266,6 +266,23 @@ def test_diff_dagger_scorer_is_the_denoising_loss():
         make_scorer("diff_dagger", RuleContext())
 
 
+def test_diff_dagger_scores_a_camera_policy_on_the_frame_it_saw():
+    from dataclasses import replace
+
+    class CameraPolicy(ScriptedPolicy):
+        def denoising_loss(self, obs, actions, *, rng_seed=0, image=None):
+            self.calls.append(image)
+            return np.float32(obs[0])
+
+    policy = CameraPolicy()
+    frame = np.full((8, 8, 3), 7, np.uint8)
+    scorer = make_scorer("diff_dagger", RuleContext(policy=policy))
+    assert scorer(replace(scored(0, 0.5), image=frame)) == 0.5
+    assert policy.calls[0] is frame
+    scorer(scored(5, 0.5))  # a state query passes no image at all (a state policy takes none)
+    assert policy.calls[1] is None
+
+
 def test_diff_dagger_needs_a_policy_and_a_threshold():
     with pytest.raises(ValueError, match=r"acquisition rule 'diff_dagger' needs the policy"):
         make_rule("diff_dagger", RuleContext(threshold=1.0))
