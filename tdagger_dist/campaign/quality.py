@@ -85,7 +85,10 @@ def detect_setting(
             )  # fmt: skip
         ref = policy_reference(runner, store)
     rollout_set = RolloutSet(set_path)
-    result = detect(rollout_set, ref, monitors=config.monitors, params=config.params)
+    params = {k: dict(v) for k, v in config.params.items()}
+    if runner.config.image_size:  # FIDeL on the frame's patches (the reference image tokens), unless set
+        params.setdefault("fidel", {}).setdefault("first_token", runner.config.image_token_slice.start)
+    result = detect(rollout_set, ref, monitors=config.monitors, params=params)
     if result.rows and prep.gate(0).is_file():
         row, scores = gate_row(prep, rollout_set, result.window)
         result.rows.append(row)

@@ -564,13 +564,17 @@ class FIDeLMonitor(Monitor):
     for far-away queries. A simplification of FIDeL (Rolland, Mayran de Chamisso, Mouret, "Failure
     Identification in Imitation Learning via Statistical and Semantic Filtering", 2026), which aligns patch
     features to a Gaussian memory of the demonstrations; ``n_ref`` = 64, ``reg`` = 0.05 and the scale are this
-    project's choices.
+    project's choices. ``first_token`` drops the tokens before it: a camera policy's detection passes the first
+    image-patch token (``PolicyConfig.image_token_slice``), so the sets are the frame's patches, as in FIDeL.
     """
 
     needs: ClassVar[frozenset[str]] = frozenset({"tokens"})
 
-    def __init__(self, n_ref: int = 64, reg: float = 0.05, seed: int = 0) -> None:
+    def __init__(self, n_ref: int = 64, reg: float = 0.05, seed: int = 0, first_token: int = 0) -> None:
         super().__init__()
+        if isinstance(first_token, bool) or not isinstance(first_token, int) or first_token < 0:
+            raise ValueError(f"first_token={first_token!r} must be an integer >= 0")
+        self.first_token = first_token
         self.n_ref = positive_int("n_ref", n_ref)
         if self.n_ref < 2:
             raise ValueError(f"n_ref={n_ref!r} must be >= 2 (the cost scale compares kept reference sets)")
@@ -581,12 +585,18 @@ class FIDeLMonitor(Monitor):
 
     def _fit(self, ref: Reference) -> None:
         assert ref.tokens is not None  # checked by fit (needs)
-        tokens = finite_array("Reference.tokens", ref.tokens, ndim=3)  # (N, T, w)
+        tokens = self._patches(finite_array("Reference.tokens", ref.tokens, ndim=3))  # (N, T, w)
         if tokens.shape[0] < 2:
             raise ValueError(f"fidel needs >= 2 reference token sets, got N={tokens.shape[0]}")
         kept = tokens[_evenly_spaced(tokens.shape[0], self.n_ref)]  # (K, T, w)
         self.ref_tokens_ = kept
         self.scale_ = self._cost_scale(kept)
+
+    def _patches(self, tokens: FloatArray) -> FloatArray:
+        """The token sets from ``first_token`` on (B, T - first_token, w)."""
+        if self.first_token >= tokens.shape[1]:
+            raise ValueError(f"first_token={self.first_token} leaves no token of the {tokens.shape[1]} per set")
+        return tokens[:, self.first_token :]
 
     def _cost_scale(self, kept: FloatArray) -> float:
         i, j = np.triu_indices(kept.shape[0], k=1)  # all pairs of distinct kept sets
@@ -611,6 +621,7 @@ class FIDeLMonitor(Monitor):
         assert self.ref_tokens_ is not None and rollout.tokens is not None  # set by fit, checked by score
         kept = self.ref_tokens_
         tokens = finite_array(f"rollout {rollout.key!r} tokens", rollout.tokens, ndim=3, width=kept.shape[2])
+        tokens = self._patches(tokens)
         per_query = kept.shape[0] * tokens.shape[1] * kept.shape[1]  # cost entries of one query (K * T * T')
         block = max(1, OT_BATCH_ENTRIES // per_query)  # queries per solve_batch call, bounding its memory
         return np.concatenate([self._nearest_costs(tokens[i : i + block]) for i in range(0, len(tokens), block)])

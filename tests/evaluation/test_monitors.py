@@ -412,6 +412,24 @@ def test_fidel_cost_scale_is_the_median_cross_cost():
         make_monitor("fidel", n_ref=1)
 
 
+def test_fidel_first_token_compares_only_the_patches_from_there_on():
+    rng = np.random.default_rng(5)
+    patches = rng.normal(size=(8, 4, 2))
+    head = rng.normal(size=(8, 2, 2)) * 100.0  # the obs/instruction tokens, far apart between sets
+    tokens = np.concatenate([head, patches], axis=1)  # (8, 6, 2): 2 leading tokens, then 4 patches
+    ref = Reference(obs=np.zeros((8, 1)), bridge=np.zeros((8, 1)), chunk=np.zeros((8, 1, 1)), tokens=tokens)
+    only = make_monitor("fidel", n_ref=8, first_token=2).fit(ref)
+    np.testing.assert_array_equal(only.ref_tokens_, patches)
+    query = np.concatenate([head[:1] + 50.0, patches[:1]], axis=1)  # another head, reference patches
+    assert only.score(_token_record(query))[0] == pytest.approx(
+        make_monitor("fidel", n_ref=8).fit(replace(ref, tokens=patches)).score(_token_record(patches[:1]))[0]
+    )  # the leading tokens do not count
+    with pytest.raises(ValueError, match="first_token=6 leaves no token of the 6 per set"):
+        make_monitor("fidel", first_token=6).fit(ref)
+    with pytest.raises(ValueError, match="first_token=-1 must be an integer >= 0"):
+        make_monitor("fidel", first_token=-1)
+
+
 # -- data validation -------------------------------------------------------------------------------------------
 def test_query_record_refuses_mismatched_q():
     base = record()
