@@ -124,7 +124,7 @@ class Collector:
         register_variants(variants or [])
         self._camera = camera_kwargs(camera_size)  # {} for state observations
         if isinstance(image_stride, bool) or not isinstance(image_stride, int) or image_stride < 1:
-            raise ValueError(f"image_stride={image_stride!r} must be an integer >= 1 (the policy's execute)")
+            raise ValueError(f"image_stride={image_stride!r} must be an integer >= 1 (camera_stride)")
         self.image_stride = image_stride  # a user's variants (the campaign config's), in this worker too
         if isinstance(sim_retries, bool) or not isinstance(sim_retries, int) or sim_retries < 0:
             raise ValueError(f"sim_retries={sim_retries!r} must be an integer >= 0")
@@ -240,7 +240,9 @@ class Collector:
         while True:  # a simulator exception discards the attempt; the same seed runs again on a fresh env
             rule = make_rule(self.acquisition, self.rule_context(gamma))
             try:
-                ep = run_gated_episode(self.env, self.runner, rule, seed, execute=self.runner.config.execute)
+                execute = self.runner.config.execute
+                stride = self.image_stride
+                ep = run_gated_episode(self.env, self.runner, rule, seed, execute=execute, image_stride=stride)
                 break
             except Exception as err:  # noqa: BLE001 - whatever the simulator raises; our own errors re-raise below
                 if isinstance(err, ValueError | TypeError):

@@ -324,6 +324,9 @@ class CampaignConfig(_Frozen):
     #: demos and expert suffixes) and stored compressed; the scripted oracle keeps using the privileged state.
     obs_mode: Literal["state", "rgb"] = "state"
     camera_size: int = Field(default=64, ge=8, le=512)
+    #: Frames every ``camera_stride`` steps of demos and expert suffixes (None: ``policy.execute``, the query
+    #: steps); 1 renders every step: 5x the camera training rows for about 50 ms more per step.
+    camera_stride: int | None = Field(default=None, ge=1)
     seed: int = Field(default=0, ge=0)
     rounds: int = Field(default=2, ge=1)
     demos: DemoConfig = DemoConfig()

@@ -484,7 +484,7 @@ class Campaign:
                 sim_retries=cfg.collection.sim_retries,
                 faults=cfg.faults.model_dump(),
                 camera_size=cfg.camera_size if cfg.obs_mode == "rgb" else 0,
-                image_stride=cfg.policy.execute,
+                image_stride=cfg.camera_stride or cfg.policy.execute,
             )
             for i in range(cfg.resources.collectors)
         ]

@@ -122,11 +122,24 @@ def env_progress(env: Any) -> frozenset[str]:
 
 
 def run_gated_episode(
-    env: TaskEnv, policy: ChunkPolicy, rule: AcquisitionRule, seed: int, *, execute: int
+    env: TaskEnv,
+    policy: ChunkPolicy,
+    rule: AcquisitionRule,
+    seed: int,
+    *,
+    execute: int,
+    image_stride: int | None = None,
 ) -> GatedEpisode:
-    """Reset with ``seed``, run the policy in blocks of ``execute`` until the rule fires, then the oracle finishes."""
+    """Reset with ``seed``, run the policy in blocks of ``execute`` until the rule fires, then the oracle finishes.
+
+    A camera policy's expert suffix keeps a frame every ``image_stride`` steps (default ``execute``) past the first
+    block, the rows it trains on.
+    """
     if execute < 1:
         raise ValueError(f"execute={execute} must be >= 1")
+    stride = execute if image_stride is None else image_stride
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        raise ValueError(f"image_stride={image_stride!r} must be an integer >= 1")
     obs = env.reset(seed)
     rows: dict[str, list] = {k: [] for k in _ROW_DTYPES}
     frames: dict[int, np.ndarray] = {}  # row -> the frame a camera policy saw there
@@ -157,7 +170,7 @@ def run_gated_episode(
         prev_motion = env.tcp_position() - block_start_tcp
     fta_inputs: dict[str, Any] = {}
     if takeover is not None:
-        success, fta_inputs = _expert_suffix(env, policy, obs, rows, execute, score, frames)
+        success, fta_inputs = _expert_suffix(env, policy, obs, rows, execute, score, frames, stride)
         fta_inputs["previous_robot_motion"] = None if takeover == 0 else prev_motion
         nonfinite = nonfinite or fta_inputs.pop("nonfinite")
         fta_inputs.pop("nonfinite", None)
@@ -191,13 +204,14 @@ def _expert_suffix(
     execute: int,
     score: float,
     frames: dict[int, np.ndarray],
+    stride: int,
 ) -> tuple[bool, dict[str, np.ndarray | None]]:
     """The oracle finishes the episode; the frozen policy predicts at its first ``execute`` observations.
 
     Returns (success, FTA inputs): the expert's TCP displacement over its first block (or until the episode
     ended, if sooner) and the paired (policy, expert) actions of that block. The takeover step's score is stamped
     on the first expert row. For a camera policy, ``frames`` gets the frames of its predictions and, after the
-    first block, one every ``execute`` steps (the rows a camera policy trains on).
+    first block, one every ``stride`` steps (the rows a camera policy trains on).
     """
     camera = image_size_of(policy) > 0
     oracle = make_oracle(env.spec.family, env.raw)
@@ -216,7 +230,7 @@ def _expert_suffix(
             expert_acts.append(a)
             if frame is not None:
                 frames[env.steps] = frame
-        elif camera and env.steps % execute == 0:
+        elif camera and env.steps % stride == 0:
             frames[env.steps] = env.image()
         _record(
             rows, env, obs, a, expert=True, score=score if first else np.nan, phase=oracle.phases.index(oracle.phase)

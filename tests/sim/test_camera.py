@@ -99,6 +99,8 @@ def test_a_camera_policy_sees_a_frame_at_every_query_and_its_suffix_keeps_one_pe
     stored = to_episode(ep, episode_id=EpisodeId("c", 0, 0, 0, 0), task="StackCube-Size", condition="ood",
                         instruction="x", policy_version=0)  # fmt: skip
     assert stored.image_size == (32, 32) and stored.source == "correction"
+    every = run_gated_episode(rgb_env, runner, fixed_step_rule(10), 4, execute=5, image_stride=1)
+    assert every.image_mask[10:].all() and every.image_mask[:10].sum() == 2  # the suffix keeps every frame
     seen.clear()
     r = run_rollout(rgb_env, runner, 4, execute=5)
     assert len(seen) == len(r.query_steps) and all(f is not None for f in seen)
