@@ -10,9 +10,14 @@ committed as cells finish) keeps exactly those:
     fingerprints.json                per setting: pi_0's weights, D_ID, round 0's gate; per task: TASR references
 
 A bench started in a fresh run directory with the same archive first *restores* it (rows and detection tables
-the run directory lacks), so archived cells are skipped. Its preparation is recomputed where the run directory
-lacks it; before any new cell uses it, its fingerprint is compared with the archived one, and a difference is
-refused: the new cells would not share pi_0 and the gate with the archived cells of their setting.
+the run directory lacks), so archived cells are skipped. A setting whose cells are all archived needs no
+preparation. A setting left half done is prepared again when its next cell comes, and before any cell uses the
+new preparation its fingerprint is compared with the archived one. Training is deterministic on one machine and
+install (a cell rerun gives the same row), but a fresh install may resolve other package versions. On a
+difference, the setting's archived rows and detection tables are *superseded*: moved to ``superseded/`` with the
+fingerprint they ran on, and rerun, so no setting mixes two base policies. Cells run setting by setting, so at
+most one setting is rerun per interruption. A difference in a task's TASR references (scripted oracle demos) is
+refused, since archived TASR values could not be recomputed.
 """
 
 from __future__ import annotations
@@ -82,23 +87,79 @@ class Archive:
             raise ValueError(f"archive {str(path)!r} must hold a JSON object of settings")
         return data
 
-    def check(self, name: str, fingerprint: dict[str, str]) -> None:
-        """Record ``name``'s fingerprint, or raise if the archive holds a different one (cells would mix)."""
+    def check(
+        self,
+        name: str,
+        fingerprint: dict[str, str],
+        *,
+        task: str | None = None,
+        seed: int | None = None,
+        run_root: Path | None = None,
+    ) -> int:
+        """Record ``name``'s fingerprint; returns how many archived rows a different one superseded.
+
+        With ``task``/``seed``/``run_root`` (a setting), a different archived fingerprint supersedes the setting's
+        rows and detection tables (module docstring); without them (TASR references) a difference raises.
+        """
         prints = self.fingerprints()
         held = prints.get(name)
-        if held is None:
-            prints[name] = fingerprint
-            self.root.mkdir(parents=True, exist_ok=True)
-            _write_text(self.root / FINGERPRINTS, json.dumps(prints, indent=2, sort_keys=True) + "\n")
-            return
-        differ = [k for k in sorted(set(held) | set(fingerprint)) if held.get(k) != fingerprint.get(k)]
+        differ = (
+            []
+            if held is None
+            else [k for k in sorted(set(held) | set(fingerprint)) if held.get(k) != fingerprint.get(k)]
+        )
+        if held is not None and not differ:
+            return 0
+        moved = 0
         if differ:
             detail = ", ".join(f"{k}: archived {held.get(k)!r}, now {fingerprint.get(k)!r}" for k in differ)
-            raise ValueError(
-                f"the preparation of {name} differs from the one archived in {self.root} ({detail}); cells run on "
-                "it would not share what the archived cells of that setting shared. Run the bench in the run dir "
-                "that prepared it, or start a new archive"
-            )
+            if task is None or seed is None or run_root is None:
+                raise ValueError(
+                    f"the preparation of {name} differs from the one archived in {self.root} ({detail}); the "
+                    "archived rows' values depend on it and cannot be recomputed: start a new archive"
+                )
+            moved = self._supersede(name, task, seed, held or {}, Path(run_root))
+        prints[name] = fingerprint
+        self.root.mkdir(parents=True, exist_ok=True)
+        _write_text(self.root / FINGERPRINTS, json.dumps(prints, indent=2, sort_keys=True) + "\n")
+        return moved
+
+    def _supersede(self, name: str, task: str, seed: int, held: dict[str, str], run_root: Path) -> int:
+        """Move the setting's archived rows and detection tables to ``superseded/``; returns the rows moved.
+
+        The rows leave the run dir's results too (they were restored there), and so does its detection.
+        """
+
+        def mine(r: dict[str, Any]) -> bool:
+            return (r["task"], int(r["seed"])) == (task, seed)
+
+        archived = self.rows()
+        moved = [r for r in archived if mine(r)]
+        fields = list(archived[0]) if archived else []
+        if moved:
+            out = self.root / "superseded" / "acquisition.csv"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            new = not out.exists()
+            with out.open("a", newline="") as f:
+                w = csv.DictWriter(f, [*fields, "superseded_fingerprint"], extrasaction="ignore")
+                if new:
+                    w.writeheader()
+                w.writerows({**r, "superseded_fingerprint": json.dumps(held, sort_keys=True)} for r in moved)
+        for path in (self.root / "results" / "acquisition.csv", run_root / "results" / "acquisition.csv"):
+            rows = _rows(path)
+            if rows and any(mine(r) for r in rows):
+                _write_rows(path, list(rows[0]), [r for r in rows if not mine(r)])
+        for root in (self.root, run_root):
+            det = root / "prep" / name / "detection"
+            if det.is_dir():
+                if root == self.root:
+                    dst = self.root / "superseded" / "prep" / name / "detection"
+                    shutil.rmtree(dst, ignore_errors=True)
+                    dst.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.move(str(det), str(dst))
+                else:
+                    (det / "detection.csv").unlink(missing_ok=True)  # the setting's detection runs again
+        return len(moved)
 
     def rows(self) -> list[dict[str, Any]]:
         """The archived result rows."""
@@ -163,6 +224,15 @@ def _rows(path: Path) -> list[dict[str, Any]]:
         return []
     with path.open(newline="") as f:
         return list(csv.DictReader(f))
+
+
+def _write_rows(path: Path, fields: list[str], rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
 
 
 def _copy(src: Path, dst: Path) -> None:

@@ -411,19 +411,23 @@ class Bench:
         return len({(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in rows})
 
     def _run_cells(self, cells: list[Cell]) -> None:
-        done = {(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in self.rows()}
-        todo = [c for c in cells if c.key not in done]
+        def todo(subset: list[Cell]) -> list[Cell]:
+            done = {(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in self.rows()}
+            return [c for c in subset if c.key not in done]
+
+        settings = list(dict.fromkeys((c.task, c.seed) for c in todo(cells)))
         if self.config.concurrent_cells == 1:
-            for cell in todo:  # each (task, seed) is prepared when its first cell comes: results arrive early
-                self._prepare(cell.task, cell.seed)
-                self._detect(cell.task, cell.seed)
-                self._run_cell(cell)
+            for task, seed in settings:  # setting by setting, each prepared when its first cell comes
+                self._prepare(task, seed)  # may supersede the setting's archived rows: todo is computed after it
+                self._detect(task, seed)
+                for cell in todo([c for c in cells if (c.task, c.seed) == (task, seed)]):
+                    self._run_cell(cell)
         else:
-            for task, seed in dict.fromkeys((c.task, c.seed) for c in todo):  # before the threads share them
+            for task, seed in settings:  # before the threads share them
                 self._prepare(task, seed)
                 self._detect(task, seed)
             with ThreadPoolExecutor(self.config.concurrent_cells) as pool:
-                list(pool.map(self._run_cell, todo))
+                list(pool.map(self._run_cell, todo(cells)))
 
     def _prepare(self, task: str, seed: int) -> RunDir:
         """prep/<family>-s<seed> (D_ID, pi_0) and prep/<task>-s<seed> (+ evaluation, gate), each once."""
@@ -441,8 +445,12 @@ class Bench:
                 adopt(fam_dir, task_dir, [(Phase.DEMOS, None), (Phase.BASE, None)], task=task)
             Campaign(config, task_dir.root, progress=self.progress, backend=self.backend).prepare(gate=True)
             task_dir.reload()
-        if self.archive is not None:  # before any cell adopts it: the archived cells' setting, or refused
-            self.archive.check(f"{task}-s{seed}", prep_fingerprint(task_dir))
+        if self.archive is not None:  # before any cell adopts it: the archived cells' setting, or superseded
+            name = f"{task}-s{seed}"
+            moved = self.archive.check(name, prep_fingerprint(task_dir), task=task, seed=seed, run_root=self.root)
+            if moved:
+                logger.warning("bench %s: the archived preparation differs; %d archived cells superseded", name, moved)
+                self.progress.note(f"{name}: preparation differs from the archive's, {moved} archived cells rerun")
         return task_dir
 
     def _detect(self, task: str, seed: int) -> None:

@@ -201,23 +201,41 @@ def test_an_archive_lets_a_fresh_run_dir_skip_every_archived_cell(smoke_bench, a
     assert "## Table I" in (fresh / "results" / "results.md").read_text()
 
 
-def test_a_recomputed_preparation_must_match_the_archive(smoke_bench, archive_dir, tiny_base, tmp_path):
+def test_a_recomputed_preparation_is_checked_against_the_archive(smoke_bench, archive_dir, tiny_base, tmp_path):
     import json
     import shutil
 
     from tdagger_dist.actors.backend import LocalBackend
+    from tdagger_dist.campaign.archive import Archive
 
-    config, _, _ = smoke_bench
+    config, root, rows = smoke_bench
     fresh = tmp_path / "fresh"
     adopt(tiny_base, RunDir(fresh / "prep" / "pick_cube-s0"), [(Phase.DEMOS, None), (Phase.BASE, None)])
-    Bench(config, fresh, archive=archive_dir, backend=LocalBackend())._prepare("PickCube-Goal", 0)  # same gate
+    before = (archive_dir / "results" / "acquisition.csv").read_bytes()
+    Bench(config, fresh, archive=archive_dir, backend=LocalBackend())._prepare("PickCube-Goal", 0)
+    assert (archive_dir / "results" / "acquisition.csv").read_bytes() == before  # the same gate: nothing moved
     other = tmp_path / "other_archive"
     shutil.copytree(archive_dir, other)
     prints = json.loads((other / "fingerprints.json").read_text())
-    prints["PickCube-Goal-s0"]["gate"] = "0" * 16
+    prints["PickCube-Goal-s0"]["gate"] = "0" * 16  # as if another install had prepared the archived cells
     (other / "fingerprints.json").write_text(json.dumps(prints))
-    with pytest.raises(ValueError, match="PickCube-Goal-s0 differs from the one archived .*gate: archived '0000"):
-        Bench(config, fresh, archive=other, backend=LocalBackend())._prepare("PickCube-Goal", 0)
+    second = tmp_path / "second"
+    shutil.copytree(fresh, second)
+    bench = Bench(config, second, archive=other, backend=LocalBackend())
+    bench.archive.restore(second, list(rows[0]))
+    bench._prepare("PickCube-Goal", 0)  # superseded, not refused: the setting's cells are rerun
+    kept = read_rows(other / "results" / "acquisition.csv")
+    assert kept and {r["task"] for r in kept} == {"PickCube-Yaw"}
+    assert {r["task"] for r in read_rows(second / "results" / "acquisition.csv")} == {"PickCube-Yaw"}
+    moved = read_rows(other / "superseded" / "acquisition.csv")
+    assert {r["task"] for r in moved} == {"PickCube-Goal"} and '"gate": "0000000000000000"' in moved[0][
+        "superseded_fingerprint"
+    ]
+    assert (other / "superseded" / "prep" / "PickCube-Goal-s0" / "detection" / "detection.csv").is_file()
+    assert not (other / "prep" / "PickCube-Goal-s0" / "detection").exists()
+    assert json.loads((other / "fingerprints.json").read_text())["PickCube-Goal-s0"]["gate"] != "0" * 16
+    with pytest.raises(ValueError, match="PickCube-Goal-tasr differs .* cannot be recomputed"):
+        Archive(other).check("PickCube-Goal-tasr", {"references": "x"})
     changed = config.model_copy(update={"finetune": config.finetune.model_copy(update={"max_steps": 11})})
     with pytest.raises(ValueError, match="holds a bench whose cells differ in finetune: use a new --archive"):
         Bench(changed, tmp_path / "third", archive=archive_dir).preflight()
