@@ -33,6 +33,7 @@ from tdagger_dist.evaluation.detection import (
 from tdagger_dist.evaluation.monitors import Monitor, QueryRecord, Reference, make_monitor, monitor_names
 from tdagger_dist.policy import PolicyRunner
 from tdagger_dist.policy.taps import BridgeTap
+from tdagger_dist.rollouts.autonomous import image_size_of
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.rollout_set import RolloutSet
 
@@ -72,7 +73,7 @@ def policy_reference(runner: PolicyRunner, store: EpisodeStore, *, batch: int = 
     if len(index) == 0:
         raise ValueError(f"the store at {store.path} has no id_demo episodes to fit the monitors on")
     episodes = [store.episode(int(i)) for i in index]
-    camera = int(getattr(runner.config, "image_size", 0) or 0) > 0
+    camera = image_size_of(runner) > 0
     if camera and any(e.image_mask is None for e in episodes):
         raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
     rows = [e.image_mask if camera else slice(None) for e in episodes]

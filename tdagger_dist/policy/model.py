@@ -36,7 +36,7 @@ from tdagger_dist.policy.normalize import Normalizer
 TIME_EMBED_DIM = 64
 # Residual blocks of the action expert: 2 fit as well as 3 in the overfit test at 3/4 of the query time (measured).
 EXPERT_BLOCKS = 2
-# Channels of the image stem's full-resolution 3x3 convolution (this project's choice).
+# Channels of the image stem's first (4x4, stride-4) convolution (this project's choice).
 IMAGE_STEM_CHANNELS = 32
 
 
