@@ -8,9 +8,11 @@ object store once per version and is shared by every collector).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -31,6 +33,24 @@ from tdagger_dist.storage.run_dir import RunDir
 logger = logging.getLogger(__name__)
 
 
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block on ``n`` torch threads, then restore the process's count.
+
+    Set per call, not once: on the local backend the collectors share the process, and each env they make sets
+    one thread (``sim.factory``). Results then depend on the thread count alone, not on what ran before: the
+    gate's agreement distances differed in the last float32 bit between the local and the Ray learner (measured).
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 class Learner:
     """Owns the current policy; reads the store (read-only snapshots) to train and to construct the gate.
 
@@ -48,10 +68,8 @@ class Learner:
         variants: list[dict[str, Any]] | None = None,
         kill_at_step: int | None = None,
     ) -> None:
-        import torch
-
         # Ray sets OMP_NUM_THREADS=1 in workers without CPUs: train on the node's cores unless told otherwise.
-        torch.set_num_threads(threads if threads > 0 else os.cpu_count() or 1)
+        self.threads = threads if threads > 0 else os.cpu_count() or 1
         self.run_dir = RunDir(run_dir)
         register_variants(variants or [])  # a user's variants (the campaign config's), in this worker too
         self.spec = get_task(task)
@@ -73,6 +91,10 @@ class Learner:
 
         ``rounds`` restricts the corrections to those rounds (None: all). Returns the training summary.
         """
+        with torch_threads(self.threads):
+            return self._train(version, train, seed=seed, rounds=rounds)
+
+    def _train(self, version: int, train: dict[str, Any], *, seed: int, rounds: list[int] | None) -> dict[str, Any]:
         cfg = TrainConfig(
             steps=train["steps"],
             batch_size=train["batch_size"],
@@ -162,7 +184,7 @@ class Learner:
         if self.policy is None or self.config is None:
             raise RuntimeError("the learner has no policy yet: train or load a version first")
         runner = PolicyRunner(self.policy, self.normalizer, self.spec.instruction)
-        with EpisodeStore.open(self.run_dir.store) as store:
+        with torch_threads(self.threads), EpisodeStore.open(self.run_dir.store) as store:
             gate = fit_gate(runner, store, rank)
             distances = agreement_distances(runner, store, self.config.execute)
         agreement = {
