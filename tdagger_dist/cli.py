@@ -460,11 +460,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     backend = make_backend(kind, address=args.address, runtime_env=runtime_env, dashboard_host=args.dashboard_host)
     bench = Bench(config, run_dir, backend=backend, progress=_QuietProgress(console), archive=archive)
     sweep = bench.sweep_cells()
-    console.print(
-        f"bench {config.name!r}: {len(sweep)} sweep/timing cells on {len(config.sweep_tasks)} tasks x "
-        f"{len(config.seeds)} seeds, then the Table I point on {len(set(config.sweep_tasks + config.table_tasks))} "
-        f"tasks; backend {kind}, run dir {run_dir}"
-    )
+    if config.detection_only:
+        console.print(
+            f"bench {config.name!r}: failure detection only, on {len(bench.settings())} settings (tasks x seeds), "
+            f"no cells; backend {kind}, run dir {run_dir}"
+        )
+    else:
+        console.print(
+            f"bench {config.name!r}: {len(sweep)} sweep/timing cells on {len(config.sweep_tasks)} tasks x "
+            f"{len(config.seeds)} seeds, then the Table I point on {len(set(config.sweep_tasks + config.table_tasks))} "
+            f"tasks; backend {kind}, run dir {run_dir}"
+        )
     if backend.dashboard_url:
         console.print(f"Ray dashboard: http://{backend.dashboard_url}")
     planned, done, spent = bench.planned(), [bench.finished()], []
@@ -486,7 +492,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         bench.run()
     finally:
         backend.shutdown()
-    console.print(f"results: {run_dir / 'results' / 'acquisition.csv'}, {run_dir / 'results' / 'results.md'}")
+    table = "detection.csv" if config.detection_only else "acquisition.csv"
+    console.print(f"results: {run_dir / 'results' / table}, {run_dir / 'results' / 'results.md'}")
     return 0
 
 

@@ -148,7 +148,7 @@ class Archive:
         for path in (self.root / "results" / "acquisition.csv", run_root / "results" / "acquisition.csv"):
             rows = _rows(path)
             if rows and any(mine(r) for r in rows):
-                _write_rows(path, list(rows[0]), [r for r in rows if not mine(r)])
+                write_rows(path, list(rows[0]), [r for r in rows if not mine(r)])
         for root in (self.root, run_root):
             det = root / "prep" / name / "detection"
             if det.is_dir():
@@ -177,13 +177,7 @@ class Archive:
             keys = {_key(r) for r in have}
             new = [r for r in _rows(src) if _key(r) not in keys]
             if new:
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                tmp = dst.with_name(dst.name + ".partial")
-                with tmp.open("w", newline="") as f:
-                    w = csv.DictWriter(f, fields, extrasaction="ignore")
-                    w.writeheader()
-                    w.writerows({k: r.get(k, "") for k in fields} for r in [*have, *new])
-                os.replace(tmp, dst)
+                write_rows(dst, fields, [*have, *new])
                 added = len(new)
         for det in sorted((self.root / "prep").glob("*/detection")):
             dst_dir = run_root / "prep" / det.parent.name / "detection"
@@ -226,12 +220,14 @@ def _rows(path: Path) -> list[dict[str, Any]]:
         return list(csv.DictReader(f))
 
 
-def _write_rows(path: Path, fields: list[str], rows: list[dict[str, Any]]) -> None:
+def write_rows(path: Path, fields: list[str] | tuple[str, ...], rows: list[dict[str, Any]]) -> None:
+    """Write ``rows`` to the CSV ``path`` whole (a temporary file renamed into place); a missing field is empty."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial")
     with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fields, extrasaction="ignore")
+        w = csv.DictWriter(f, list(fields), extrasaction="ignore")
         w.writeheader()
-        w.writerows(rows)
+        w.writerows({k: r.get(k, "") for k in fields} for r in rows)
     os.replace(tmp, path)
 
 

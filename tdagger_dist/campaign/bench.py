@@ -12,6 +12,7 @@ B; fine-tuning depends on B alone (``finetune``) and every cell is evaluated on 
 *sweep* runs every rule at every budget on ``sweep_tasks`` plus the timing study (``fixed_step`` at
 ``timing_steps``); the *table* runs every rule on ``sweep_tasks + table_tasks`` at the Table I point: the largest
 budget of the sweep at which no rule is above ``table_threshold`` OOD success (or ``table_budget`` when given).
+``detection_only`` runs no cell: each setting's preparation and failure-detection tables, and their report.
 
 Layout under the bench's run directory::
 
@@ -50,7 +51,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tdagger_dist.actors.backend import Backend, make_backend
-from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint
+from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint, write_rows
 from tdagger_dist.campaign.config import CampaignConfig, describe_errors, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.quality import (
@@ -124,9 +125,13 @@ class BenchConfig(_Frozen):
     finetune: FinetuneScaling = FinetuneScaling()
     quality: QualityConfig = QualityConfig()
     concurrent_cells: int = Field(default=1, ge=1)
+    #: Only each setting's preparation and failure-detection tables (``quality``): no cell runs.
+    detection_only: bool = False
 
     @model_validator(mode="after")
     def _check(self) -> BenchConfig:
+        if self.detection_only and not self.quality.detection:
+            raise ValueError("detection_only=true needs quality.detection=true (it runs nothing else)")
         for b in self.budgets:
             if b < 1:
                 raise ValueError(f"budgets={self.budgets} must be positive integers")
@@ -274,6 +279,8 @@ class Bench:
 
     def planned(self) -> int:
         """How many distinct cells the grid has (the Table I point counted at the budget it will most likely be)."""
+        if self.config.detection_only:
+            return 0
         budget = self.config.table_budget or max(self.config.budgets)
         return len({c.key for c in [*self.sweep_cells(), *self.table_cells(budget)]})
 
@@ -308,6 +315,9 @@ class Bench:
         if self.backend is None:
             self.backend = make_backend(self.config.campaign.get("resources", {}).get("backend", "ray"))
         try:
+            if self.config.detection_only:
+                self._run_detection_only()
+                return self.rows()
             self._backfill_tasr()
             self._run_cells(self.sweep_cells())
             budget = self.table_budget(self.rows())
@@ -324,6 +334,21 @@ class Bench:
             if owns:
                 self.backend.shutdown()
         return self.rows()
+
+    def settings(self) -> list[tuple[str, int]]:
+        """Every (task, seed) of the grid: the sweep's and the table's tasks, each with every seed."""
+        tasks = dict.fromkeys([*self.config.sweep_tasks, *self.config.table_tasks])
+        return [(t, s) for t in tasks for s in self.config.seeds]
+
+    def _run_detection_only(self) -> None:
+        """Each setting's preparation and detection tables (a restored setting is skipped whole), then the report."""
+        for task, seed in self.settings():
+            if not detection_done(RunDir(self.root / "prep" / f"{task}-s{seed}")):
+                self._prepare(task, seed)
+                self._detect(task, seed)
+        self._gather_detection()
+        self.publish()
+        self._save_archive()
 
     def publish(self) -> Path:
         """``results/results.md`` and its figures from the CSV, and the same to the bench's W&B run."""
@@ -497,12 +522,7 @@ class Bench:
             run_dir = RunDir(cell.path(self.root))
             if run_dir.has_store:
                 r.update(self._tasr(cell, run_dir))
-        tmp = self.results_path.with_name(self.results_path.name + ".partial")
-        with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, FIELDS, extrasaction="ignore")
-            w.writeheader()
-            w.writerows({k: r.get(k, "") for k in FIELDS} for r in rows)
-        os.replace(tmp, self.results_path)
+        write_rows(self.results_path, FIELDS, rows)
 
     def _run_cell(self, cell: Cell) -> dict[str, Any]:
         config = cell_config(self.config, cell)
@@ -528,7 +548,7 @@ class Bench:
             return
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
-        if self.results_path.exists():  # detection may come before the setting's first cell
+        if self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
             write_bench_report(self.root)
         self.archive.save(self.root)
 

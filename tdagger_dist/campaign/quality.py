@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from tdagger_dist.campaign.archive import write_rows
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, alarm_summary, detect, policy_reference
 from tdagger_dist.evaluation.detection import detection_metrics, stored_query_record, window_scores
@@ -101,7 +102,7 @@ def detect_setting(
     ]
     tables = (("scores.csv", result.scores), ("auprc_vs_window.csv", curves), ("detection.csv", result.rows + skipped))
     for name, rows in tables:
-        _write_csv(out / name, TABLES[name], [{"task": task, "seed": seed, **r} for r in rows])  # detection last
+        write_rows(out / name, TABLES[name], [{"task": task, "seed": seed, **r} for r in rows])  # detection last
     best = max((r for r in result.rows if r["kind"] == "monitor"), key=lambda r: r["auprc"], default=None)
     return {"window": result.window, "best": best, "skipped": result.skipped}
 
@@ -151,7 +152,7 @@ def gather_detection(root: Path, preps: list[RunDir]) -> None:
                 with path.open(newline="") as f:
                     rows += list(csv.DictReader(f))
         if done:
-            _write_csv(results / name, fields, rows)
+            write_rows(results / name, fields, rows)
 
 
 def tasr_references(root: Path, task: str, n: int) -> list[TasrReference]:
@@ -194,14 +195,3 @@ def tasr_of_cell(run_dir: RunDir, references: list[TasrReference]) -> tuple[floa
         return float("nan"), float("nan")
     value, tolerance, _ = cell_tasr(suffixes, references)
     return value, tolerance
-
-
-def _write_csv(path: Path, fields: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
-    """Write ``rows`` to ``path`` whole (a temporary file renamed into place)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, list(fields), extrasaction="ignore")
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)

@@ -89,11 +89,18 @@ def _cell(points: dict, key: tuple[str, str, int]) -> str:
 
 
 def write_bench_report(root: str | os.PathLike[str]) -> Path:
-    """Write ``<root>/results/results.md`` and ``<root>/results/*.png`` from ``<root>/results/acquisition.csv``."""
+    """Write ``<root>/results/results.md`` and ``<root>/results/*.png`` from ``<root>/results/acquisition.csv``.
+
+    Without cells (a detection-only bench) the report is the failure-detection section alone.
+    """
     out = Path(root) / "results"
     csv_path = out / "acquisition.csv"
     if not csv_path.exists():
-        raise ValueError(f"{csv_path} does not exist: no finished cell to report")
+        if not (out / "detection.csv").exists():
+            raise ValueError(f"{csv_path} does not exist: no finished cell (and no detection table) to report")
+        path = out / "results.md"  # a detection-only bench (``detection_only``)
+        path.write_text("\n".join(["# Failure detection (no acquisition cells)", *_detection_section(out)]) + "\n")
+        return path
     rows = read_rows(csv_path)
     points = _points(rows)
     rules = list(dict.fromkeys(r["rule"] for r in rows if not r["rule"].startswith("fixed_k")))

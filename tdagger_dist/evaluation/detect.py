@@ -33,7 +33,7 @@ from tdagger_dist.evaluation.detection import (
 from tdagger_dist.evaluation.monitors import Monitor, QueryRecord, Reference, make_monitor, monitor_names
 from tdagger_dist.policy import PolicyRunner
 from tdagger_dist.policy.taps import BridgeTap
-from tdagger_dist.rollouts.autonomous import image_size_of
+from tdagger_dist.rollouts.gate import demo_rows
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.rollout_set import RolloutSet
 
@@ -69,16 +69,7 @@ def policy_reference(runner: PolicyRunner, store: EpisodeStore, *, batch: int = 
 
     A camera policy sees frames only where the demos rendered one, so its reference holds only those states.
     """
-    index = store.episode_indices(source=["id_demo"])
-    if len(index) == 0:
-        raise ValueError(f"the store at {store.path} has no id_demo episodes to fit the monitors on")
-    episodes = [store.episode(int(i)) for i in index]
-    camera = image_size_of(runner) > 0
-    if camera and any(e.image_mask is None for e in episodes):
-        raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
-    rows = [e.image_mask if camera else slice(None) for e in episodes]
-    obs = np.concatenate([e.obs[r] for e, r in zip(episodes, rows, strict=True)]).astype(np.float32)
-    frames = np.concatenate([e.image[r] for e, r in zip(episodes, rows, strict=True)]) if camera else None
+    obs, frames = demo_rows(runner, store)
     bridges, chunks, tokens = [], [], []
     with BridgeTap(runner.policy, "trunk") as tap:
         for lo in range(0, obs.shape[0], batch):

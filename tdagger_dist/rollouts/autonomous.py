@@ -27,11 +27,13 @@ def image_size_of(policy: Any) -> int:
     return int(getattr(getattr(policy, "config", None), "image_size", 0) or 0)
 
 
-def query(env: TaskEnv, policy: ChunkPolicy, obs: Any) -> tuple[Any, Any, np.ndarray | None]:
+def query(
+    env: TaskEnv, policy: ChunkPolicy, obs: Any, *, frame: np.ndarray | None = None
+) -> tuple[Any, Any, np.ndarray | None]:
     """One policy query at the env's current state: (chunk, bridge, the frame it saw or None).
 
-    A camera policy is shown a frame rendered now (the env must be a camera env of its size); a state policy
-    renders nothing.
+    A camera policy is shown a frame rendered now (the env must be a camera env of its size), or ``frame`` when
+    the caller already rendered this state; a state policy renders nothing.
     """
     size = image_size_of(policy)
     if not size:
@@ -42,7 +44,7 @@ def query(env: TaskEnv, policy: ChunkPolicy, obs: Any) -> tuple[Any, Any, np.nda
             f"the policy takes {size}x{size} camera frames but the env has obs_mode="
             f"{getattr(env, 'obs_mode', None)!r}, camera_size={getattr(env, 'camera_size', None)!r}"
         )
-    frame = env.image()
+    frame = env.image() if frame is None else frame
     chunk, z = policy.act_chunk(obs, image=frame)  # type: ignore[call-arg]
     return chunk, z, frame
 

@@ -37,33 +37,36 @@ def calibration_seeds(round: int, n: int) -> list[int]:
 def _id_demos(store: EpisodeStore) -> list[int]:
     index = store.episode_indices(source=["id_demo"])
     if len(index) == 0:
-        raise ValueError(f"the store at {store.path} has no id_demo episodes to construct the gate from")
+        raise ValueError(
+            f"the store at {store.path} has no id_demo episodes (the gate and the monitors are fitted on them)"
+        )
     return [int(i) for i in index]
 
 
 def fit_gate(runner: PolicyRunner, store: EpisodeStore, rank: int) -> BridgePCA:
-    """Bridge-PCA fitted on the bridge features of every stored ID-demo observation.
-
-    A camera policy sees frames only where the demos rendered one, so only those rows count.
-    """
-    if not image_size_of(runner):
-        obs = np.concatenate([store.episode(i).obs for i in _id_demos(store)])  # (N, obs_dim)
+    """Bridge-PCA fitted on the bridge features of every ID-demo observation the policy sees (:func:`demo_rows`)."""
+    obs, frames = demo_rows(runner, store)
+    if frames is None:
         return BridgePCA(rank).fit(runner.bridge(obs))
-    obs, frames = _framed_rows(store)
     features = np.concatenate(
         [runner.bridge(obs[k : k + 512], image=frames[k : k + 512]) for k in range(0, len(obs), 512)]
     )
     return BridgePCA(rank).fit(features)
 
 
-def _framed_rows(store: EpisodeStore) -> tuple[np.ndarray, np.ndarray]:
-    """Observations (N, obs_dim) and frames (N, H, W, 3) of the ID-demo rows that hold a frame."""
+def demo_rows(runner: PolicyRunner, store: EpisodeStore) -> tuple[np.ndarray, np.ndarray | None]:
+    """The stored ID-demo observations (N, obs_dim) float32 the policy sees, with their frames (N, H, W, 3) or None.
+
+    A state policy sees every row (frames None). A camera policy sees frames only where the demos rendered one, so
+    only those rows count; a store without frames is refused.
+    """
     eps = [store.episode(i) for i in _id_demos(store)]
+    if not image_size_of(runner):
+        return np.concatenate([e.obs for e in eps]).astype(np.float32), None
     if any(e.image_mask is None for e in eps):
         raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
-    obs = np.concatenate([e.obs[e.image_mask] for e in eps])
-    frames = np.concatenate([e.image[e.image_mask] for e in eps])
-    return obs, frames
+    obs = np.concatenate([e.obs[e.image_mask] for e in eps]).astype(np.float32)
+    return obs, np.concatenate([e.image[e.image_mask] for e in eps])
 
 
 def calibrate_threshold(

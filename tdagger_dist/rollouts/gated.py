@@ -225,7 +225,8 @@ def _expert_suffix(
             break
         first = len(expert_acts) == 0
         if len(expert_acts) < execute:
-            chunk, _, frame = query(env, policy, obs)
+            # At the takeover step the rule's query already rendered this state: its frame is reused.
+            chunk, _, frame = query(env, policy, obs, frame=frames.get(env.steps))
             policy_preds.append(np.asarray(chunk)[0])  # the policy's next action at this obs
             expert_acts.append(a)
             if frame is not None:

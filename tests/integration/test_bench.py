@@ -239,3 +239,27 @@ def test_a_recomputed_preparation_is_checked_against_the_archive(smoke_bench, ar
     changed = config.model_copy(update={"finetune": config.finetune.model_copy(update={"max_steps": 11})})
     with pytest.raises(ValueError, match="holds a bench whose cells differ in finetune: use a new --archive"):
         Bench(changed, tmp_path / "third", archive=archive_dir).preflight()
+
+
+def test_a_detection_only_bench_runs_no_cell_and_reports_detection_alone(smoke_bench, tmp_path):
+    import shutil
+
+    config, root, _ = smoke_bench
+    only = config.model_copy(update={"detection_only": True})
+    fresh = tmp_path / "detect"
+    shutil.copytree(root / "prep", fresh / "prep")
+    for name in ("detection", "rollouts"):  # PickCube-Goal's detection runs again; PickCube-Yaw's is kept
+        shutil.rmtree(fresh / "prep" / "PickCube-Goal-s0" / name)
+    kept = (fresh / "prep" / "PickCube-Yaw-s0" / "detection" / "detection.csv").read_bytes()
+    bench = Bench(only, fresh)
+    assert bench.planned() == 0 and bench.settings() == [("PickCube-Goal", 0), ("PickCube-Yaw", 0)]
+    assert bench.run() == []
+    assert not (fresh / "cells").exists() and not (fresh / "results" / "acquisition.csv").exists()
+    assert (fresh / "prep" / "PickCube-Yaw-s0" / "detection" / "detection.csv").read_bytes() == kept
+    det = read_rows(fresh / "results" / "detection.csv")
+    assert {r["task"] for r in det} == {"PickCube-Goal", "PickCube-Yaw"}
+    assert {r["monitor"] for r in det if r["task"] == "PickCube-Goal"} >= {"bridge_pca", "stac"}
+    report = (fresh / "results" / "results.md").read_text()
+    assert report.startswith("# Failure detection (no acquisition cells)") and "| bridge_pca |" in report
+    with pytest.raises(ValueError, match="detection_only=true needs quality.detection=true"):
+        load_bench_config(None, [*SMOKE, "detection_only=true", "quality.detection=false"])

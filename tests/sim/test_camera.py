@@ -89,8 +89,14 @@ def test_a_camera_policy_sees_a_frame_at_every_query_and_its_suffix_keeps_one_pe
         return original(obs, deterministic, rng_seed, image=image)
 
     runner.act_chunk = spy
-    ep = run_gated_episode(rgb_env, runner, fixed_step_rule(10), 4, execute=5)
+    renders, render = [], rgb_env.image
+    rgb_env.image = lambda: renders.append(1) or render()  # counts the frames rendered
+    try:
+        ep = run_gated_episode(rgb_env, runner, fixed_step_rule(10), 4, execute=5)
+    finally:
+        del rgb_env.image
     assert ep.takeover_step == 10 and all(f is not None and f.shape == (32, 32, 3) for f in seen)
+    assert len(renders) == ep.image_mask.sum()  # one render per kept frame: the takeover step's is not redone
     want = np.zeros(ep.length, bool)
     want[[0, 5]] = True  # the policy's queries
     want[10:15] = True  # its predictions at the expert's first block (FTA's agreement)
