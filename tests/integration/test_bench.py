@@ -242,6 +242,7 @@ def test_a_recomputed_preparation_is_checked_against_the_archive(smoke_bench, ar
 
 
 def test_a_detection_only_bench_runs_no_cell_and_reports_detection_alone(smoke_bench, tmp_path):
+    import csv
     import shutil
 
     config, root, _ = smoke_bench
@@ -256,7 +257,8 @@ def test_a_detection_only_bench_runs_no_cell_and_reports_detection_alone(smoke_b
     assert bench.run() == []
     assert not (fresh / "cells").exists() and not (fresh / "results" / "acquisition.csv").exists()
     assert (fresh / "prep" / "PickCube-Yaw-s0" / "detection" / "detection.csv").read_bytes() == kept
-    det = read_rows(fresh / "results" / "detection.csv")
+    with (fresh / "results" / "detection.csv").open(newline="") as f:
+        det = list(csv.DictReader(f))
     assert {r["task"] for r in det} == {"PickCube-Goal", "PickCube-Yaw"}
     assert {r["monitor"] for r in det if r["task"] == "PickCube-Goal"} >= {"bridge_pca", "stac"}
     report = (fresh / "results" / "results.md").read_text()
