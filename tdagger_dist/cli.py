@@ -474,7 +474,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if backend.dashboard_url:
         console.print(f"Ray dashboard: http://{backend.dashboard_url}")
     planned, done, spent = bench.planned(), [bench.finished()], []
-    console.print(f"{planned} cells, {done[0]} already finished" + (f"; archive {archive}" if archive else ""))
+    if not config.detection_only:
+        console.print(f"{planned} cells, {done[0]} already finished" + (f"; archive {archive}" if archive else ""))
+    elif archive:
+        console.print(f"archive {archive}")
 
     def on_cell(cell, row) -> None:
         done[0] += 1
