@@ -7,7 +7,7 @@ committed as cells finish) keeps exactly those:
     bench.yaml                      the bench config the archived cells ran with
     results/*.csv, *.md, *.png       the result rows and the report
     prep/<task>-s<seed>/detection/   each setting's failure-detection tables
-    fingerprints.json                per setting: pi_0's weights, D_ID, round 0's gate; per task: TASR references
+    fingerprints.json                per setting: pi_0's weight tensors, D_ID, round 0's gate; per task: TASR references
 
 A bench started in a fresh run directory with the same archive first *restores* it (rows and detection tables
 the run directory lacks), so archived cells are skipped. A setting whose cells are all archived needs no
@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from tdagger_dist.policy.checkpoint import META_FILE
+from tdagger_dist.policy.checkpoint import WEIGHTS_FILE
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
 
@@ -41,25 +41,40 @@ FINGERPRINTS = "fingerprints.json"
 
 def prep_fingerprint(prep: RunDir) -> dict[str, str]:
     """What every cell of a setting adopts, as hashes: pi_0's weights, D_ID's episodes, round 0's gate state."""
-    meta = json.loads((prep.checkpoint(0) / META_FILE).read_text(encoding="utf-8"))
     with EpisodeStore.open(prep.store, mode="r") as store:
         episodes = sorted(str(r["data_hash"]) for r in store.records() if r.get("source") == "id_demo")
     return {
-        "base_weights_sha256": str(meta["weights_sha256"]),
+        "base_weights": weights_hash(prep.checkpoint(0) / WEIGHTS_FILE),
         "demos": _sha(" ".join(episodes).encode())[:16],
         "demo_episodes": str(len(episodes)),
         "gate": npz_hash(prep.gate(0)),
     }
 
 
+def weights_hash(path: Path) -> str:
+    """16 hex digits over a ``.safetensors`` file's tensors (names in order, dtype, shape, bytes), not its bytes.
+
+    The file's bytes also hold its header. Two sessions' π₀ of one setting had different file SHA-256s but the
+    same gate and byte-identical detection scores (measured), so the file hash superseded a setting whose policy
+    had not changed.
+    """
+    from safetensors.numpy import load_file
+
+    return _arrays_hash(load_file(str(path)))
+
+
 def npz_hash(path: Path) -> str:
     """16 hex digits over the arrays of an ``.npz`` (keys in order, dtype, shape, bytes)."""
-    h = hashlib.sha256()
     with np.load(path) as data:
-        for key in sorted(data.files):
-            a = np.ascontiguousarray(data[key])
-            h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
-            h.update(a.tobytes())
+        return _arrays_hash({key: data[key] for key in data.files})
+
+
+def _arrays_hash(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        a = np.ascontiguousarray(arrays[key])
+        h.update(f"{key}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
     return h.hexdigest()[:16]
 
 
@@ -103,12 +118,16 @@ class Archive:
         """
         prints = self.fingerprints()
         held = prints.get(name)
-        differ = (
-            []
-            if held is None
-            else [k for k in sorted(set(held) | set(fingerprint)) if held.get(k) != fingerprint.get(k)]
-        )
-        if held is not None and not differ:
+        # Only the entries both hold are compared: an archive written before an entry existed (or with one since
+        # retired, like the weights file's SHA-256) is checked on the rest, unless nothing is left to compare.
+        common = sorted(set(held or {}) & set(fingerprint))
+        if held is None:
+            differ = []
+        elif common:
+            differ = [k for k in common if held[k] != fingerprint[k]]
+        else:
+            differ = sorted(set(held) | set(fingerprint))
+        if held == fingerprint:
             return 0
         moved = 0
         if differ:

@@ -1,0 +1,34 @@
+"""The bench archive's fingerprints: π₀ hashed by its tensors, and archives that predate an entry."""
+
+import numpy as np
+import pytest
+from safetensors.numpy import save_file
+
+from tdagger_dist.campaign.archive import Archive, weights_hash
+
+
+def test_the_weights_hash_reads_the_tensors_not_the_files_bytes(tmp_path):
+    tensors = {"b": np.arange(6, dtype=np.float32).reshape(2, 3), "a": np.ones(4, dtype=np.float32)}
+    save_file(tensors, str(tmp_path / "one.safetensors"))
+    save_file(tensors, str(tmp_path / "two.safetensors"), metadata={"written_by": "another version"})
+    one, two = (tmp_path / "one.safetensors").read_bytes(), (tmp_path / "two.safetensors").read_bytes()
+    assert one != two  # the header differs ...
+    assert weights_hash(tmp_path / "one.safetensors") == weights_hash(tmp_path / "two.safetensors")  # ... not π₀
+    changed = {
+        **tensors,
+        "a": np.array([1, 1, 1, np.nextafter(np.float32(1), np.float32(2))], dtype=np.float32),
+    }  # one bit
+    save_file(changed, str(tmp_path / "three.safetensors"))
+    assert weights_hash(tmp_path / "three.safetensors") != weights_hash(tmp_path / "one.safetensors")
+
+
+def test_only_the_entries_both_fingerprints_hold_are_compared(tmp_path):
+    archive = Archive(tmp_path)
+    assert archive.check("T-tasr", {"references": "r1", "base_weights_sha256": "old"}) == 0
+    # an entry retired since (the weights file's SHA-256) and one added since are not differences
+    assert archive.check("T-tasr", {"references": "r1", "base_weights": "new"}) == 0
+    assert archive.fingerprints()["T-tasr"] == {"references": "r1", "base_weights": "new"}
+    with pytest.raises(ValueError, match="references: archived 'r1', now 'r2'"):
+        archive.check("T-tasr", {"references": "r2", "base_weights": "new"})
+    with pytest.raises(ValueError, match="differs from the one archived"):  # nothing in common: a difference
+        archive.check("T-tasr", {"gate": "g"})
