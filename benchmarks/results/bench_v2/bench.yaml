@@ -90,3 +90,4 @@ quality:
   tasr: true
   references: 10
 concurrent_cells: 1
+detection_only: false
