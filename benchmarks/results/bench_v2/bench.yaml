@@ -22,9 +22,8 @@ campaign:
     episodes: 100
     id_episodes: 30
   resources:
-    collectors: 1
+    collectors: 2
     backend: ray
-    learner_threads: 1
 sweep_tasks:
 - StackCube-Green
 - PickCube-Yaw
