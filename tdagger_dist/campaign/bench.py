@@ -329,7 +329,7 @@ class Bench:
                 self._detect(task, seed)  # settings whose cells had all finished before detection existed
             self._gather_detection()
             self.publish()
-            self._save_archive()
+            self._save_archive(report=False)  # publish just wrote it
         finally:
             if owns:
                 self.backend.shutdown()
@@ -348,7 +348,7 @@ class Bench:
                 self._detect(task, seed)
         self._gather_detection()
         self.publish()
-        self._save_archive()
+        self._save_archive(report=False)  # publish just wrote it
 
     def publish(self) -> Path:
         """``results/results.md`` and its figures from the CSV, and the same to the bench's W&B run."""
@@ -542,13 +542,16 @@ class Bench:
             self.on_cell(cell, row)
         return row
 
-    def _save_archive(self) -> None:
-        """The report so far, then results and detection tables into the archive (no-op without one)."""
+    def _save_archive(self, *, report: bool = True) -> None:
+        """The report so far (unless ``report`` is off), then results and detection tables into the archive.
+
+        A no-op without an archive.
+        """
         if self.archive is None:
             return
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
-        if self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
+        if report and (self.results_path.exists() or self.config.detection_only):  # detection may precede cells
             write_bench_report(self.root)
         self.archive.save(self.root)
 
