@@ -327,9 +327,7 @@ class Bench:
             self._run_cells(self.table_cells(budget))
             for task, seed in dict.fromkeys((c.task, c.seed) for c in [*self.sweep_cells(), *self.table_cells(budget)]):
                 self._detect(task, seed)  # settings whose cells had all finished before detection existed
-            self._gather_detection()
-            self.publish()
-            self._save_archive(report=False)  # publish just wrote it
+            self._finish()
         finally:
             if owns:
                 self.backend.shutdown()
@@ -346,9 +344,14 @@ class Bench:
             if not detection_done(RunDir(self.root / "prep" / f"{task}-s{seed}")):
                 self._prepare(task, seed)
                 self._detect(task, seed)
+        self._finish()
+
+    def _finish(self) -> None:
+        """Every setting's detection tables gathered, the report published, then the results archived."""
         self._gather_detection()
         self.publish()
-        self._save_archive(report=False)  # publish just wrote it
+        if self.archive is not None:
+            self.archive.save(self.root)  # publish just wrote the report
 
     def publish(self) -> Path:
         """``results/results.md`` and its figures from the CSV, and the same to the bench's W&B run."""
@@ -542,16 +545,13 @@ class Bench:
             self.on_cell(cell, row)
         return row
 
-    def _save_archive(self, *, report: bool = True) -> None:
-        """The report so far (unless ``report`` is off), then results and detection tables into the archive.
-
-        A no-op without an archive.
-        """
+    def _save_archive(self) -> None:
+        """The report so far, then results and detection tables into the archive (no-op without one)."""
         if self.archive is None:
             return
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
-        if report and (self.results_path.exists() or self.config.detection_only):  # detection may precede cells
+        if self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
             write_bench_report(self.root)
         self.archive.save(self.root)
 
