@@ -54,19 +54,27 @@ def fit_gate(runner: PolicyRunner, store: EpisodeStore, rank: int) -> BridgePCA:
     return BridgePCA(rank).fit(features)
 
 
-def demo_rows(runner: PolicyRunner, store: EpisodeStore) -> tuple[np.ndarray, np.ndarray | None]:
-    """The stored ID-demo observations (N, obs_dim) float32 the policy sees, with their frames (N, H, W, 3) or None.
+def _seen_demo_rows(
+    runner: PolicyRunner, store: EpisodeStore
+) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray]]:
+    """Per ID demo, (obs, frames or None, oracle actions) at the rows the policy sees.
 
-    A state policy sees every row (frames None). A camera policy sees frames only where the demos rendered one, so
+    A state policy sees every row (frames None). A camera policy sees frames only where the demo rendered one, so
     only those rows count; a store without frames is refused.
     """
     eps = [store.episode(i) for i in _id_demos(store)]
     if not image_size_of(runner):
-        return np.concatenate([e.obs for e in eps]).astype(np.float32), None
+        return [(e.obs, None, e.action) for e in eps]
     if any(e.image_mask is None for e in eps):
         raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
-    obs = np.concatenate([e.obs[e.image_mask] for e in eps]).astype(np.float32)
-    return obs, np.concatenate([e.image[e.image_mask] for e in eps])
+    return [(e.obs[e.image_mask], e.image[e.image_mask], e.action[e.image_mask]) for e in eps]
+
+
+def demo_rows(runner: PolicyRunner, store: EpisodeStore) -> tuple[np.ndarray, np.ndarray | None]:
+    """The stored ID-demo observations (N, obs_dim) float32 the policy sees, with their frames (N, H, W, 3) or None."""
+    rows = _seen_demo_rows(runner, store)
+    obs = np.concatenate([o for o, _, _ in rows]).astype(np.float32)
+    return obs, (None if rows[0][1] is None else np.concatenate([f for _, f, _ in rows]))
 
 
 def calibrate_threshold(
@@ -91,19 +99,15 @@ def agreement_distances(runner: PolicyRunner, store: EpisodeStore, block: int) -
     """Per Δ-block of every ID demo: max L2 between the policy's next action and the oracle's, (n_blocks,)."""
     if isinstance(block, bool) or not isinstance(block, int) or block < 1:
         raise ValueError(f"block={block!r} must be an integer >= 1 (the policy's execute)")
-    out = []
-    camera = image_size_of(runner) > 0
-    for i in _id_demos(store):
-        ep = store.episode(i)
-        if camera:  # the policy sees frames only at the rows the demo rendered: one distance per such row
-            if ep.image_mask is None:
-                raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
-            chunks, _ = runner.act_chunk(ep.obs[ep.image_mask], image=ep.image[ep.image_mask])
-            out += np.linalg.norm(chunks[:, 0, :] - ep.action[ep.image_mask], axis=1).tolist()
-            continue
-        chunks, _ = runner.act_chunk(ep.obs)  # (T, H, A): the frozen policy at every demo observation
-        dist = np.linalg.norm(chunks[:, 0, :] - ep.action, axis=1)  # (T,) its next action vs the oracle's
-        out += [float(dist[s : s + block].max()) for s in range(0, ep.length, block)]
+    out: list[float] = []
+    for obs, frames, action in _seen_demo_rows(runner, store):
+        seen = {} if frames is None else {"image": frames}  # a state policy takes no image argument
+        chunks, _ = runner.act_chunk(obs, **seen)  # (T, H, A): the frozen policy at every row it sees
+        dist = np.linalg.norm(chunks[:, 0, :] - action, axis=1)  # (T,) its next action vs the oracle's
+        if frames is not None:  # frames exist only at the rendered rows: one distance per such row
+            out += dist.tolist()
+        else:
+            out += [float(dist[s : s + block].max()) for s in range(0, len(dist), block)]
     return np.asarray(out, dtype=np.float64)
 
 

@@ -11,6 +11,7 @@ from tdagger_dist.rollouts.gate import (
     agreement_distances,
     calibrate_agreement_tolerance,
     calibration_seeds,
+    demo_rows,
 )
 from tdagger_dist.storage import EpisodeStore
 
@@ -62,7 +63,7 @@ DEMO_DISTANCES = (
 DIRECTIONS = np.array([[0.6, 0.8, 0.0], [0.0, -0.6, 0.8], [0.48, 0.6, -0.64]])  # unit vectors
 
 
-def _episode(seq, source, dist, rng):
+def _episode(seq, source, dist, rng, **frames):
     """An episode whose obs[:, :3] is the stub policy's next action, at L2 ``dist[t]`` from the oracle's."""
     n = len(dist)
     action = rng.uniform(-0.5, 0.5, size=(n, ACT_DIM))
@@ -84,6 +85,7 @@ def _episode(seq, source, dist, rng):
         takeover_step=takeover,
         policy_version=0,
         success=True,
+        **frames,
     )
 
 
@@ -141,3 +143,48 @@ def test_agreement_distances_needs_id_demos(tmp_path):
         with pytest.raises(ValueError, match=re.escape(str(s.path))):
             agreement_distances(runner, s, 3)
         assert runner.batches == []
+
+
+class CameraStubRunner(StubRunner):
+    """The stub as a camera policy: takes ``image=`` and records which frames it was shown."""
+
+    class config:  # noqa: N801 (what ``image_size_of`` reads)
+        image_size = 2
+
+    def act_chunk(self, obs, *, image):
+        self.frames = np.asarray(image)
+        assert self.frames.shape == (len(obs), *FRAME)
+        return super().act_chunk(obs)
+
+
+FRAME = (2, 2, 3)
+
+
+def test_a_camera_policy_is_measured_only_at_rendered_rows(tmp_path):
+    """One distance per rendered row (frames exist nowhere else), never a block maximum over unseen rows."""
+    masks = [np.arange(7) % 3 == 0, np.arange(5) % 3 == 0]  # rows 0, 3, 6 and 0, 3
+    with EpisodeStore.create(
+        tmp_path / "cam", obs_dim=OBS_DIM, act_dim=ACT_DIM, state_dim=STATE_DIM, image_size=FRAME[:2]
+    ) as s:
+        rng = np.random.default_rng(2)
+        for seq, (dist, mask) in enumerate(zip(DEMO_DISTANCES, masks, strict=True)):
+            image = np.zeros((len(dist), *FRAME), dtype=np.uint8)
+            image[mask] = 10 * seq + np.arange(1, mask.sum() + 1)[:, None, None, None]  # a frame tells its row
+            s.add_episode(_episode(seq, "id_demo", dist, rng, image=image, image_mask=mask))
+        runner = CameraStubRunner()
+        d = agreement_distances(runner, s, 3)
+        np.testing.assert_allclose(d, [0.1, 0.3, 0.7, 0.2, 0.0], atol=1e-7)
+        assert runner.batches == [(3, OBS_DIM), (2, OBS_DIM)]
+        np.testing.assert_array_equal(runner.frames[:, 0, 0, 0], [11, 12])  # the last demo's rendered frames
+        obs, frames = demo_rows(runner, s)
+        assert obs.shape == (5, OBS_DIM) and obs.dtype == np.float32
+        np.testing.assert_array_equal(frames[:, 0, 0, 0], [1, 2, 3, 11, 12])
+        obs, frames = demo_rows(StubRunner(), s)  # a state policy sees every row and no frame
+        assert obs.shape == (12, OBS_DIM) and frames is None
+
+
+def test_a_camera_policy_refuses_a_store_without_frames(store):
+    with pytest.raises(ValueError, match=re.escape(f"the store at {store.path} holds no camera frames")):
+        agreement_distances(CameraStubRunner(), store, 3)
+    with pytest.raises(ValueError, match="holds no camera frames"):
+        demo_rows(CameraStubRunner(), store)
