@@ -31,7 +31,7 @@ from tdagger_dist.evaluation.detection import (
     window_scores,
 )
 from tdagger_dist.evaluation.monitors import Monitor, QueryRecord, Reference, make_monitor, monitor_names
-from tdagger_dist.policy import PolicyRunner
+from tdagger_dist.policy import PolicyRunner, image_kwargs
 from tdagger_dist.policy.taps import BridgeTap
 from tdagger_dist.rollouts.gate import demo_rows
 from tdagger_dist.storage import EpisodeStore
@@ -73,7 +73,7 @@ def policy_reference(runner: PolicyRunner, store: EpisodeStore, *, batch: int = 
     bridges, chunks, tokens = [], [], []
     with BridgeTap(runner.policy, "trunk") as tap:
         for lo in range(0, obs.shape[0], batch):
-            seen = {} if frames is None else {"image": frames[lo : lo + batch]}
+            seen = image_kwargs(None if frames is None else frames[lo : lo + batch])
             chunk, bridge = runner.act_chunk(obs[lo : lo + batch], **seen)
             chunks.append(chunk)
             bridges.append(bridge)

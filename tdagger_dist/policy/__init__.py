@@ -11,7 +11,7 @@ from tdagger_dist.policy.checkpoint import (
 )
 from tdagger_dist.policy.config import POLICIES, PolicyConfig, make_policy, policy_names, register_policy
 from tdagger_dist.policy.instruction import embed_instruction, embed_instructions
-from tdagger_dist.policy.model import Bridge, FlowActionExpert, PolicyRunner, VLAFlowPolicy
+from tdagger_dist.policy.model import Bridge, FlowActionExpert, PolicyRunner, VLAFlowPolicy, image_kwargs
 from tdagger_dist.policy.normalize import ACTION_STD_FLOOR, OBS_STD_FLOOR, Normalizer
 from tdagger_dist.policy.taps import BridgeTap, MethodTap
 
@@ -29,6 +29,7 @@ __all__ = [
     "VLAFlowPolicy",
     "embed_instruction",
     "embed_instructions",
+    "image_kwargs",
     "load_checkpoint",
     "load_runner",
     "load_weights_bytes",

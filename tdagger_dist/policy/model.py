@@ -346,6 +346,11 @@ class ChunkPolicy(Protocol):
     def train(self, mode: bool = True) -> Any: ...  # noqa: D102
 
 
+def image_kwargs(image: Any) -> dict[str, Any]:
+    """The ``image=`` keyword of a policy call: none for ``image`` None, so runners that take no image work too."""
+    return {} if image is None else {"image": image}
+
+
 class PolicyRunner:
     """Numpy-facing inference: policy + normaliser + instruction embedding, in eval mode under ``torch.inference_mode``.
 

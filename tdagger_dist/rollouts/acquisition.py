@@ -45,6 +45,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from tdagger_dist.core import BridgePCA
+from tdagger_dist.policy import image_kwargs
 
 #: The seed of the flow-matching noise of the Diff-DAgger score: the same for every query, so a score depends on
 #: (observation, chunk) alone and calibration and collection score alike (a project choice).
@@ -311,8 +312,7 @@ def denoising_scorer(policy: DenoisingPolicy, rng_seed: int = DIFF_DAGGER_NOISE_
     """Diff-DAgger's score: the policy's flow loss of its own predicted chunk at the query's observation."""
 
     def score(query: Query) -> float:
-        seen = {} if query.image is None else {"image": query.image}
-        value = float(policy.denoising_loss(query.obs, query.chunk, rng_seed=rng_seed, **seen))
+        value = float(policy.denoising_loss(query.obs, query.chunk, rng_seed=rng_seed, **image_kwargs(query.image)))
         if not math.isfinite(value):
             raise ValueError(f"diff_dagger: the denoising loss at step {query.step} is {value}, not finite")
         return value

@@ -19,7 +19,7 @@ import numpy as np
 
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.fta import DEFAULT_TOLERANCE_QUANTILE
-from tdagger_dist.policy import PolicyRunner
+from tdagger_dist.policy import PolicyRunner, image_kwargs
 from tdagger_dist.rollouts.autonomous import image_size_of, run_rollout
 from tdagger_dist.sim.factory import camera_kwargs, make_env
 from tdagger_dist.storage import EpisodeStore
@@ -101,8 +101,7 @@ def agreement_distances(runner: PolicyRunner, store: EpisodeStore, block: int) -
         raise ValueError(f"block={block!r} must be an integer >= 1 (the policy's execute)")
     out: list[float] = []
     for obs, frames, action in _seen_demo_rows(runner, store):
-        seen = {} if frames is None else {"image": frames}  # a state policy takes no image argument
-        chunks, _ = runner.act_chunk(obs, **seen)  # (T, H, A): the frozen policy at every row it sees
+        chunks, _ = runner.act_chunk(obs, **image_kwargs(frames))  # (T, H, A): the frozen policy at every row it sees
         dist = np.linalg.norm(chunks[:, 0, :] - action, axis=1)  # (T,) its next action vs the oracle's
         if frames is not None:  # frames exist only at the rendered rows: one distance per such row
             out += dist.tolist()

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tdagger_dist.policy import PolicyRunner
+from tdagger_dist.policy import PolicyRunner, image_kwargs
 from tdagger_dist.policy.taps import BridgeTap
 from tdagger_dist.rollouts.acquisition import DIFF_DAGGER_NOISE_SEED
 from tdagger_dist.rollouts.autonomous import image_size_of, query
@@ -74,9 +74,9 @@ def record_rollout(
             chunk, z, frame = query(env, runner, obs)  # (H, A), (d,), the camera frame a camera policy saw
             rec["tokens"].append(tap.last[0].numpy().copy())  # (n_tokens, d_model) of this forward pass
             q = len(rec["steps"])
-            seen = {} if frame is None else {"image": frame}
+            seen = image_kwargs(frame)
             if samples:
-                many_seen = {} if frame is None else {"image": np.repeat(frame[None], samples, axis=0)}
+                many_seen = image_kwargs(None if frame is None else np.repeat(frame[None], samples, axis=0))
                 many, _ = runner.act_chunk(
                     np.repeat(np.asarray(obs)[None], samples, axis=0),
                     deterministic=False,

@@ -145,6 +145,9 @@ def test_agreement_distances_needs_id_demos(tmp_path):
         assert runner.batches == []
 
 
+FRAME = (2, 2, 3)  # (H, W, 3) of the camera stub's frames
+
+
 class CameraStubRunner(StubRunner):
     """The stub as a camera policy: takes ``image=`` and records which frames it was shown."""
 
@@ -155,9 +158,6 @@ class CameraStubRunner(StubRunner):
         self.frames = np.asarray(image)
         assert self.frames.shape == (len(obs), *FRAME)
         return super().act_chunk(obs)
-
-
-FRAME = (2, 2, 3)
 
 
 def test_a_camera_policy_is_measured_only_at_rendered_rows(tmp_path):
