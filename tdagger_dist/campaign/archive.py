@@ -5,14 +5,15 @@ A bench run directory holds gigabytes of stores and checkpoints; what the report
 committed as cells finish) keeps exactly those:
 
     bench.yaml                      the bench config the archived cells ran with
-    results/*.csv, *.md, *.png       the result rows and the report
+    results/*.csv, *.md, *.png       the result rows, the report, the score traces it drew (score_traces.csv)
     prep/<task>-s<seed>/detection/   each setting's failure-detection tables
     fingerprints.json                per setting: pi_0's weight tensors, D_ID, round 0's gate; per task: TASR references
 
-A bench started in a fresh run directory with the same archive first *restores* it (rows and detection tables
-the run directory lacks), so archived cells are skipped. A setting whose cells are all archived needs no
-preparation. A setting left half done is prepared again when its next cell comes, and before any cell uses the
-new preparation its fingerprint is compared with the archived one. Training is deterministic on one machine and
+A bench started in a fresh run directory with the same archive first *restores* it (rows, score traces and
+detection tables the run directory lacks), so archived cells are skipped and the report draws what it drew
+before. A setting whose cells are all archived needs no preparation. A setting left half done is prepared again
+when its next cell comes, and before any cell uses the new preparation its fingerprint is compared with the
+archived one. Training is deterministic on one machine and
 install (a cell rerun gives the same row), but a fresh install may resolve other package versions. On a
 difference, the setting's archived rows and detection tables are *superseded*: moved to ``superseded/`` with the
 fingerprint they ran on, and rerun, so no setting mixes two base policies. Cells run setting by setting, so at
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from tdagger_dist.evaluation.bench_report import TRACE_FIELDS, TRACES_CSV
 from tdagger_dist.policy.checkpoint import WEIGHTS_FILE
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
@@ -198,6 +200,12 @@ class Archive:
             if new:
                 write_rows(dst, fields, [*have, *new])
                 added = len(new)
+        src = self.root / "results" / TRACES_CSV  # the report's score traces: the archived cells have no store
+        if src.is_file():
+            dst = run_root / "results" / TRACES_CSV
+            have = _rows(dst)
+            cells = {_key(r) for r in have}
+            write_rows(dst, TRACE_FIELDS, [*have, *(r for r in _rows(src) if _key(r) not in cells)])
         for det in sorted((self.root / "prep").glob("*/detection")):
             dst_dir = run_root / "prep" / det.parent.name / "detection"
             if (dst_dir / "detection.csv").is_file() or not (det / "detection.csv").is_file():

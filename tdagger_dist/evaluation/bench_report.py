@@ -1,4 +1,7 @@
-"""The acquisition benchmark's report: ``results/results.md`` and its figures, from ``results/acquisition.csv`` alone.
+"""The acquisition benchmark's report: ``results/results.md`` and its figures, from the CSVs under ``results/``.
+
+The cells' rows are ``acquisition.csv``; the gate score traces are drawn from a cell's store when it is there and
+from ``score_traces.csv`` (written with them) when it is not.
 
 Success of a (task, rule, budget) point pools its seeds: k OOD successes out of n evaluation episodes over all
 seeds, with a 95 % Wilson interval. Each seed's policy is a different draw, so the pooled interval understates the
@@ -22,6 +25,9 @@ import numpy as np
 from scipy.stats import binomtest
 
 PARTS = ("sweep", "timing", "table")
+#: The score traces the report drew, kept so that it can draw them again without the cells' stores.
+TRACES_CSV = "score_traces.csv"
+TRACE_FIELDS = ("task", "seed", "rule", "budget", "episode", "round", "threshold", "takeover_step", "step", "score")
 
 
 def read_rows(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
@@ -406,31 +412,88 @@ def _detection_claims(det: list[dict[str, str]], tasks: list[str]) -> list[str]:
 def _trace_section(rows: list[dict[str, Any]], root: Path, out: Path) -> list[str]:
     """``score_traces_<task>.png``: gate scores of a few committed corrections with gamma and the takeover step.
 
-    Per sweep task, the cell of the first timely rule at its largest budget, lowest seed.
+    Per sweep task, the cell of the first timely rule at its largest budget, lowest seed. The traces drawn are kept
+    in ``score_traces.csv``, so a cell whose store is gone (restored from an archive, ``campaign.archive``) is
+    drawn from that file; only when neither exists does the pick fall back to a cell that has its store.
     """
     from tdagger_dist.evaluation.report import _plot_scores, _score_traces
 
+    kept = read_traces(out / TRACES_CSV)
     lines = ["", "## Gate score traces", ""]
-    drawn = []
+    drawn, written = [], {}
     for t in dict.fromkeys(r["task"] for r in rows if r["part"] == "sweep"):
         cands = [r for r in rows if r["task"] == t and r["part"] == "sweep" and r["rule"].startswith("timely")]
+        stored = [r for r in cands if (_cell_dir(root, r) / "store").is_dir()]
         if not cands:
             continue
-        # cells restored from an archive (tdagger_dist.campaign.archive) have no store here
-        cands = [r for r in cands if (_cell_dir(root, r) / "store").is_dir()]
-        if not cands:
-            continue
-        top = max(int(r["budget"]) for r in cands)
-        pick = min((r for r in cands if int(r["budget"]) == top), key=lambda r: (int(r["seed"]), r["rule"]))
-        cell = _cell_dir(root, pick)
+        pick = _trace_pick(cands)
+        if not (_cell_dir(root, pick) / "store").is_dir() and _key(pick) not in kept:
+            if not stored:
+                continue
+            pick = _trace_pick(stored)
+        if (_cell_dir(root, pick) / "store").is_dir():  # scores whole in committed and truncated corrections
+            traces = _score_traces(_cell_dir(root, pick) / "store", limit=6, statuses=("committed", "truncated"))
+        else:
+            traces = kept[_key(pick)]
         name = f"score_traces_{t}.png"
-        traces = _score_traces(cell / "store", limit=6, statuses=("committed", "truncated"))  # scores whole in both
         if _plot_scores(traces, out / name):
-            drawn.append(f"{t}: {pick['rule']}, B = {top}, seed {pick['seed']}")
+            written[_key(pick)] = traces
+            drawn.append(f"{t}: {pick['rule']}, B = {pick['budget']}, seed {pick['seed']}")
             lines.append(f"![score traces {t}]({name})")
+    write_traces(out / TRACES_CSV, written)
     if not drawn:
         return []
     return lines[:3] + ["Committed corrections of " + "; ".join(drawn) + " (γ dashed, takeover red).", ""] + lines[3:]
+
+
+def _trace_pick(cands: list[dict[str, Any]]) -> dict[str, Any]:
+    """The cell a task's score traces come from: the largest budget, then the lowest seed, then the rule name."""
+    top = max(int(r["budget"]) for r in cands)
+    return min((r for r in cands if int(r["budget"]) == top), key=lambda r: (int(r["seed"]), r["rule"]))
+
+
+def _key(row: dict[str, Any]) -> tuple[str, int, str, int]:
+    return (row["task"], int(row["seed"]), row["rule"], int(row["budget"]))
+
+
+def read_traces(path: Path) -> dict[tuple[str, int, str, int], list[Any]]:
+    """``score_traces.csv`` by cell (task, seed, rule, budget): its corrections' traces, in file order."""
+    from tdagger_dist.evaluation.report import _ScoreTrace
+
+    if not path.is_file():
+        return {}
+    by_episode: dict[tuple[tuple[str, int, str, int], str], list[dict[str, str]]] = {}
+    with path.open(newline="") as f:
+        for r in csv.DictReader(f):
+            by_episode.setdefault((_key(r), r["episode"]), []).append(r)
+    out: dict[tuple[str, int, str, int], list[Any]] = defaultdict(list)
+    for (cell, key), steps in by_episode.items():
+        first = steps[0]
+        out[cell].append(
+            _ScoreTrace(
+                key=key,
+                round=int(first["round"]),
+                steps=np.asarray([int(r["step"]) for r in steps]),
+                scores=np.asarray([float(r["score"]) for r in steps], dtype=np.float32),
+                threshold=float(first["threshold"]) if first["threshold"] != "" else None,
+                takeover_step=int(first["takeover_step"]),
+            )
+        )
+    return dict(out)
+
+
+def write_traces(path: Path, traces: dict[tuple[str, int, str, int], list[Any]]) -> None:
+    """``score_traces.csv``: one row per scored query of each drawn correction (a temporary file renamed in)."""
+    tmp = path.with_name(path.name + ".partial")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TRACE_FIELDS)
+        for (task, seed, rule, budget), cell in traces.items():
+            for t in cell:
+                threshold = "" if t.threshold is None else repr(float(t.threshold))
+                for step, score in zip(t.steps.tolist(), t.scores.tolist(), strict=True):
+                    w.writerow([task, seed, rule, budget, t.key, t.round, threshold, t.takeover_step, step, score])
+    os.replace(tmp, path)
 
 
 def _cell_dir(root: Path, row: dict[str, Any]) -> Path:

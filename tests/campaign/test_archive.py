@@ -1,4 +1,6 @@
-"""The bench archive's fingerprints: π₀ hashed by its tensors, and archives that predate an entry."""
+"""The bench archive: π₀ hashed by its tensors, archives that predate an entry, the restored score traces."""
+
+import csv
 
 import numpy as np
 import pytest
@@ -32,3 +34,21 @@ def test_only_the_entries_both_fingerprints_hold_are_compared(tmp_path):
         archive.check("T-tasr", {"references": "r2", "base_weights": "new"})
     with pytest.raises(ValueError, match="differs from the one archived"):  # nothing in common: a difference
         archive.check("T-tasr", {"gate": "g"})
+
+
+def test_restore_adds_the_archived_score_traces_of_the_cells_the_run_dir_lacks(tmp_path):
+    from tdagger_dist.campaign.archive import write_rows
+    from tdagger_dist.evaluation.bench_report import TRACE_FIELDS, TRACES_CSV
+
+    def trace_rows(seed, score):
+        return [{"task": "T", "seed": seed, "rule": "timely", "budget": 400, "episode": f"s{seed}/e0", "round": 0,
+                 "threshold": 2.0, "takeover_step": 5, "step": step, "score": score} for step in (0, 5)]  # fmt: skip
+
+    archive = Archive(tmp_path / "archive")
+    write_rows(archive.root / "results" / TRACES_CSV, TRACE_FIELDS, trace_rows(0, 1.0) + trace_rows(1, 1.0))
+    run = tmp_path / "run"
+    write_rows(run / "results" / TRACES_CSV, TRACE_FIELDS, trace_rows(1, 9.0))  # drawn here from its store
+    archive.restore(run, fields=["task", "seed", "rule", "budget"])
+    with (run / "results" / TRACES_CSV).open() as f:
+        got = [(r["seed"], r["score"]) for r in csv.DictReader(f)]
+    assert got == [("1", "9.0"), ("1", "9.0"), ("0", "1.0"), ("0", "1.0")]  # the run dir's own rows win

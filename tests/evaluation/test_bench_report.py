@@ -157,3 +157,69 @@ def test_detection_and_tasr_sections_from_hand_made_tables(tmp_path):
     assert (tmp_path / "results" / "pr_curves.png").stat().st_size > 1000
     assert "| timely | 1 | 0.600 |" in text
     assert "| T | 0 | 100 | 3 | 1.00 |" in text and "positively rank-correlated with success in 1 of 1" in text
+
+
+def _cell_store(path, gamma, takeovers):
+    """A cell's store holding one committed correction per takeover step (a gate query every 5 steps before it)."""
+    from tdagger_dist.core.episode import Episode, EpisodeId
+    from tdagger_dist.storage import EpisodeStore
+
+    with EpisodeStore.create(path, obs_dim=3, act_dim=2, state_dim=2) as store:
+        store.set_round_budget(0, 1000)
+        for seq, takeover in enumerate(takeovers):
+            score = np.full(40, np.nan, dtype=np.float32)
+            score[0 : takeover + 1 : 5] = np.linspace(0.1, 1.2, takeover // 5 + 1) * gamma  # fired at the takeover
+            store.commit(
+                Episode.from_arrays(
+                    episode_id=EpisodeId("bench-cell", 0, 0, 0, seq), source="correction", task="T",
+                    condition="ood", seed=seq, obs=np.zeros((40, 3)), action=np.zeros((40, 2)),
+                    expert=np.arange(40) >= takeover, gate_score=score, phase=np.full(40, -1),
+                    env_state=np.zeros((40, 2)), takeover_step=takeover, policy_version=0, success=True,
+                    threshold=gamma, threshold_version=0,
+                )
+            )  # fmt: skip
+
+
+def test_score_traces_are_kept_and_drawn_again_once_the_cells_stores_are_gone(tmp_path):
+    """A report over cells restored from an archive (no stores) draws the traces the CSV kept, not none."""
+    import shutil
+
+    from tdagger_dist.evaluation.bench_report import TRACES_CSV, read_traces
+
+    rows = [_row("T", r, b, "sweep", 5, seed=s) for r in ("offline_bc", "timely") for b in (50, 100) for s in (0, 1)]
+    _write(tmp_path, rows)
+    cells = tmp_path / "cells" / "T"
+    _cell_store(cells / "s0" / "timely" / "B100" / "store", 2.0, (10, 20))  # the pick: largest B, lowest seed
+    _cell_store(cells / "s1" / "timely" / "B100" / "store", 3.0, (15,))
+    first = write_bench_report(tmp_path).read_text()
+    assert "Committed corrections of T: timely, B = 100, seed 0" in first
+    kept = read_traces(tmp_path / "results" / TRACES_CSV)
+    assert list(kept) == [("T", 0, "timely", 100)]  # only the cell drawn
+    traces = kept[("T", 0, "timely", 100)]
+    assert [t.takeover_step for t in traces] == [10, 20] and [t.threshold for t in traces] == [2.0, 2.0]
+    np.testing.assert_array_equal(traces[1].steps, [0, 5, 10, 15, 20])
+    np.testing.assert_allclose(traces[1].scores, np.linspace(0.1, 1.2, 5) * 2.0, rtol=1e-6)
+
+    shutil.rmtree(tmp_path / "cells" / "T" / "s0")  # the drawn cell's store is gone, another's is not
+    (tmp_path / "results" / "score_traces_T.png").unlink()
+    assert write_bench_report(tmp_path).read_text() == first  # the same cell, from the kept traces
+    assert (tmp_path / "results" / "score_traces_T.png").stat().st_size > 1000
+    assert list(read_traces(tmp_path / "results" / TRACES_CSV)) == [("T", 0, "timely", 100)]
+
+    (tmp_path / "results" / TRACES_CSV).unlink()  # neither store nor kept traces: the cell that has its store
+    assert "Committed corrections of T: timely, B = 100, seed 1" in write_bench_report(tmp_path).read_text()
+    shutil.rmtree(tmp_path / "cells")
+    (tmp_path / "results" / TRACES_CSV).unlink()
+    assert "## Gate score traces" not in write_bench_report(tmp_path).read_text()
+
+
+def test_a_trace_without_gamma_round_trips_through_the_csv(tmp_path):
+    from tdagger_dist.evaluation.bench_report import read_traces, write_traces
+    from tdagger_dist.evaluation.report import _ScoreTrace
+
+    trace = _ScoreTrace("k/e0", 2, np.array([0, 5]), np.array([0.25, 1.5], dtype=np.float32), None, 5)
+    write_traces(tmp_path / "t.csv", {("T", 1, "timely", 400): [trace]})
+    (back,) = read_traces(tmp_path / "t.csv")[("T", 1, "timely", 400)]
+    assert (back.key, back.round, back.threshold, back.takeover_step) == ("k/e0", 2, None, 5)
+    np.testing.assert_array_equal(back.steps, trace.steps)
+    np.testing.assert_array_equal(back.scores, trace.scores)
