@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from tdagger_dist.evaluation.bench_report import TRACE_FIELDS, TRACES_CSV
+from tdagger_dist.core.csv_file import write_rows
+from tdagger_dist.evaluation.bench_report import TRACE_FIELDS, TRACES_CSV, cell_key
 from tdagger_dist.policy.checkpoint import WEIGHTS_FILE
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
@@ -195,8 +196,8 @@ class Archive:
         if src.is_file():
             dst = run_root / "results" / "acquisition.csv"
             have = _rows(dst)
-            keys = {_key(r) for r in have}
-            new = [r for r in _rows(src) if _key(r) not in keys]
+            keys = {cell_key(r) for r in have}
+            new = [r for r in _rows(src) if cell_key(r) not in keys]
             if new:
                 write_rows(dst, fields, [*have, *new])
                 added = len(new)
@@ -204,8 +205,10 @@ class Archive:
         if src.is_file():
             dst = run_root / "results" / TRACES_CSV
             have = _rows(dst)
-            cells = {_key(r) for r in have}
-            write_rows(dst, TRACE_FIELDS, [*have, *(r for r in _rows(src) if _key(r) not in cells)])
+            cells = {cell_key(r) for r in have}
+            new = [r for r in _rows(src) if cell_key(r) not in cells]
+            if new:
+                write_rows(dst, TRACE_FIELDS, [*have, *new])
         for det in sorted((self.root / "prep").glob("*/detection")):
             dst_dir = run_root / "prep" / det.parent.name / "detection"
             if (dst_dir / "detection.csv").is_file() or not (det / "detection.csv").is_file():
@@ -236,26 +239,11 @@ class Archive:
                     _copy(f, self.root / "prep" / det.parent.name / "detection" / f.name)
 
 
-def _key(row: dict[str, Any]) -> tuple[str, int, str, int]:
-    return (row["task"], int(row["seed"]), row["rule"], int(row["budget"]))
-
-
 def _rows(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         return []
     with path.open(newline="") as f:
         return list(csv.DictReader(f))
-
-
-def write_rows(path: Path, fields: list[str] | tuple[str, ...], rows: list[dict[str, Any]]) -> None:
-    """Write ``rows`` to the CSV ``path`` whole (a temporary file renamed into place); a missing field is empty."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, list(fields), extrasaction="ignore")
-        w.writeheader()
-        w.writerows({k: r.get(k, "") for k in fields} for r in rows)
-    os.replace(tmp, path)
 
 
 def _copy(src: Path, dst: Path) -> None:

@@ -51,7 +51,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tdagger_dist.actors.backend import Backend, make_backend
-from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint, write_rows
+from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint
 from tdagger_dist.campaign.config import CampaignConfig, describe_errors, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.quality import (
@@ -62,6 +62,7 @@ from tdagger_dist.campaign.quality import (
     tasr_of_cell,
     tasr_references,
 )
+from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.yaml_file import load_yaml
 from tdagger_dist.sim import get_task, register_variants

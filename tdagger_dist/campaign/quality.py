@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tdagger_dist.campaign.archive import write_rows
 from tdagger_dist.core import BridgePCA
+from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, alarm_summary, detect, policy_reference
 from tdagger_dist.evaluation.detection import detection_metrics, stored_query_record, window_scores
 from tdagger_dist.evaluation.tasr import TasrReference, cell_tasr, reference

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 from scipy.stats import binomtest
 
+from tdagger_dist.core.csv_file import write_rows
+
 PARTS = ("sweep", "timing", "table")
 #: The score traces the report drew, kept so that it can draw them again without the cells' stores.
 TRACES_CSV = "score_traces.csv"
@@ -418,26 +420,31 @@ def _trace_section(rows: list[dict[str, Any]], root: Path, out: Path) -> list[st
     """
     from tdagger_dist.evaluation.report import _plot_scores, _score_traces
 
+    def stored(row: dict[str, Any]) -> Path | None:
+        store = _cell_dir(root, row) / "store"
+        return store if store.is_dir() else None
+
     kept = read_traces(out / TRACES_CSV)
     lines = ["", "## Gate score traces", ""]
     drawn, written = [], {}
     for t in dict.fromkeys(r["task"] for r in rows if r["part"] == "sweep"):
         cands = [r for r in rows if r["task"] == t and r["part"] == "sweep" and r["rule"].startswith("timely")]
-        stored = [r for r in cands if (_cell_dir(root, r) / "store").is_dir()]
         if not cands:
             continue
         pick = _trace_pick(cands)
-        if not (_cell_dir(root, pick) / "store").is_dir() and _key(pick) not in kept:
-            if not stored:
-                continue
-            pick = _trace_pick(stored)
-        if (_cell_dir(root, pick) / "store").is_dir():  # scores whole in committed and truncated corrections
-            traces = _score_traces(_cell_dir(root, pick) / "store", limit=6, statuses=("committed", "truncated"))
+        if stored(pick) is None and cell_key(pick) in kept:
+            traces = kept[cell_key(pick)]
         else:
-            traces = kept[_key(pick)]
+            if stored(pick) is None:
+                with_store = [r for r in cands if stored(r) is not None]
+                if not with_store:
+                    continue
+                pick = _trace_pick(with_store)
+            # scores are whole in committed and truncated corrections
+            traces = _score_traces(stored(pick), limit=6, statuses=("committed", "truncated"))
         name = f"score_traces_{t}.png"
         if _plot_scores(traces, out / name):
-            written[_key(pick)] = traces
+            written[cell_key(pick)] = traces
             drawn.append(f"{t}: {pick['rule']}, B = {pick['budget']}, seed {pick['seed']}")
             lines.append(f"![score traces {t}]({name})")
     write_traces(out / TRACES_CSV, written)
@@ -452,7 +459,8 @@ def _trace_pick(cands: list[dict[str, Any]]) -> dict[str, Any]:
     return min((r for r in cands if int(r["budget"]) == top), key=lambda r: (int(r["seed"]), r["rule"]))
 
 
-def _key(row: dict[str, Any]) -> tuple[str, int, str, int]:
+def cell_key(row: dict[str, Any]) -> tuple[str, int, str, int]:
+    """A bench cell's identity in any of its tables: (task, seed, rule, budget)."""
     return (row["task"], int(row["seed"]), row["rule"], int(row["budget"]))
 
 
@@ -465,7 +473,7 @@ def read_traces(path: Path) -> dict[tuple[str, int, str, int], list[Any]]:
     by_episode: dict[tuple[tuple[str, int, str, int], str], list[dict[str, str]]] = {}
     with path.open(newline="") as f:
         for r in csv.DictReader(f):
-            by_episode.setdefault((_key(r), r["episode"]), []).append(r)
+            by_episode.setdefault((cell_key(r), r["episode"]), []).append(r)
     out: dict[tuple[str, int, str, int], list[Any]] = defaultdict(list)
     for (cell, key), steps in by_episode.items():
         first = steps[0]
@@ -483,17 +491,14 @@ def read_traces(path: Path) -> dict[tuple[str, int, str, int], list[Any]]:
 
 
 def write_traces(path: Path, traces: dict[tuple[str, int, str, int], list[Any]]) -> None:
-    """``score_traces.csv``: one row per scored query of each drawn correction (a temporary file renamed in)."""
-    tmp = path.with_name(path.name + ".partial")
-    with tmp.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(TRACE_FIELDS)
-        for (task, seed, rule, budget), cell in traces.items():
-            for t in cell:
-                threshold = "" if t.threshold is None else repr(float(t.threshold))
-                for step, score in zip(t.steps.tolist(), t.scores.tolist(), strict=True):
-                    w.writerow([task, seed, rule, budget, t.key, t.round, threshold, t.takeover_step, step, score])
-    os.replace(tmp, path)
+    """``score_traces.csv``: one row per scored query of each drawn correction."""
+    out = []
+    for (task, seed, rule, budget), cell in traces.items():
+        for t in cell:
+            head = {"task": task, "seed": seed, "rule": rule, "budget": budget, "episode": t.key, "round": t.round}
+            head |= {"threshold": "" if t.threshold is None else float(t.threshold), "takeover_step": t.takeover_step}
+            out += [head | {"step": s, "score": v} for s, v in zip(t.steps.tolist(), t.scores.tolist(), strict=True)]
+    write_rows(path, TRACE_FIELDS, out)
 
 
 def _cell_dir(root: Path, row: dict[str, Any]) -> Path:

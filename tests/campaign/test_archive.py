@@ -37,7 +37,7 @@ def test_only_the_entries_both_fingerprints_hold_are_compared(tmp_path):
 
 
 def test_restore_adds_the_archived_score_traces_of_the_cells_the_run_dir_lacks(tmp_path):
-    from tdagger_dist.campaign.archive import write_rows
+    from tdagger_dist.core.csv_file import write_rows
     from tdagger_dist.evaluation.bench_report import TRACE_FIELDS, TRACES_CSV
 
     def trace_rows(seed, score):
