@@ -34,6 +34,7 @@ from tdagger_dist.rollouts.acquisition import (
 )
 from tdagger_dist.rollouts.autonomous import run_rollout
 from tdagger_dist.rollouts.gated import env_progress, run_gated_episode, to_episode
+from tdagger_dist.rollouts.recorded import RecordedRollout, record_rollouts
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.sim.demos import oracle_to_episode
 from tdagger_dist.sim.factory import TaskEnv, camera_kwargs, env_dims, make_env, run_oracle_episode
@@ -334,6 +335,12 @@ class Collector:
         if with_scores:
             out["scores"] = np.asarray(scores, dtype=np.float64)
         return out
+
+    def record(self, condition: str, episodes: int, *, samples: int = 0) -> list[RecordedRollout]:
+        """``episodes`` detection rollouts of the installed policy in ``condition`` (``record_rollouts``, in order)."""
+        if self.runner is None:
+            raise RuntimeError(f"collector {self.actor_id}: set_policy before record")
+        return record_rollouts(self.runner, self.spec.name, episodes, conditions=(condition,), samples=samples)
 
     def demo(self, seed: int, episode_id: EpisodeId) -> Episode | None:
         """One ID oracle demonstration with ``seed`` as a store episode (None if the oracle failed)."""

@@ -2,12 +2,10 @@
 
 A bench run directory holds gigabytes of stores and checkpoints; what the report needs is a few text files. The
 *archive* (``tdagger bench --archive DIR``, for example a directory under ``benchmarks/results/`` that is
-committed as cells finish) keeps exactly those:
-
-    bench.yaml                      the bench config the archived cells ran with
-    results/*.csv, *.md, *.png       the result rows, the report, the score traces it drew (score_traces.csv)
-    prep/<task>-s<seed>/detection/   each setting's failure-detection tables
-    fingerprints.json                per setting: pi_0's weight tensors, D_ID, round 0's gate; per task: TASR references
+committed as cells finish) keeps exactly those, in the bench's own tree
+(:class:`~tdagger_dist.storage.run_dir.BenchDir`): ``bench.yaml``, ``results/`` (the rows, the report, the score
+traces it drew), each setting's ``prep/<task>-s<seed>/detection/`` tables, and its own ``fingerprints.json`` (per
+setting: pi_0's weight tensors, D_ID, round 0's gate; per task: the TASR references).
 
 A bench started in a fresh run directory with the same archive first *restores* it (rows, score traces and
 detection tables the run directory lacks), so archived cells are skipped and the report draws what it drew
@@ -37,9 +35,7 @@ from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.evaluation.bench_report import TRACE_FIELDS, TRACES_CSV, cell_key
 from tdagger_dist.policy.checkpoint import WEIGHTS_FILE
 from tdagger_dist.storage import EpisodeStore
-from tdagger_dist.storage.run_dir import RunDir
-
-FINGERPRINTS = "fingerprints.json"
+from tdagger_dist.storage.run_dir import BenchDir, RunDir
 
 
 def prep_fingerprint(prep: RunDir) -> dict[str, str]:
@@ -89,12 +85,13 @@ class Archive:
     """The archive directory of one bench (see the module docstring)."""
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
-        self.root = Path(path).resolve()
+        self.dir = BenchDir(path)
+        self.root = self.dir.root
 
     # -- fingerprints ------------------------------------------------------------------------------------
     def fingerprints(self) -> dict[str, dict[str, str]]:
         """The archived fingerprints by setting (``<task>-s<seed>``) and task (``<task>-tasr``)."""
-        path = self.root / FINGERPRINTS
+        path = self.dir.fingerprints
         if not path.is_file():
             return {}
         try:
@@ -112,12 +109,13 @@ class Archive:
         *,
         task: str | None = None,
         seed: int | None = None,
-        run_root: Path | None = None,
+        run: BenchDir | None = None,
     ) -> int:
         """Record ``name``'s fingerprint; returns how many archived rows a different one superseded.
 
-        With ``task``/``seed``/``run_root`` (a setting), a different archived fingerprint supersedes the setting's
-        rows and detection tables (module docstring); without them (TASR references) a difference raises.
+        With ``task``/``seed``/``run`` (a setting and the bench's run dir), a different archived fingerprint
+        supersedes the setting's rows and detection tables (module docstring); without them (TASR references) a
+        difference raises.
         """
         prints = self.fingerprints()
         held = prints.get(name)
@@ -135,18 +133,18 @@ class Archive:
         moved = 0
         if differ:
             detail = ", ".join(f"{k}: archived {held.get(k)!r}, now {fingerprint.get(k)!r}" for k in differ)
-            if task is None or seed is None or run_root is None:
+            if task is None or seed is None or run is None:
                 raise ValueError(
                     f"the preparation of {name} differs from the one archived in {self.root} ({detail}); the "
                     "archived rows' values depend on it and cannot be recomputed: start a new archive"
                 )
-            moved = self._supersede(name, task, seed, held or {}, Path(run_root))
+            moved = self._supersede(name, task, seed, held or {}, run)
         prints[name] = fingerprint
         self.root.mkdir(parents=True, exist_ok=True)
-        _write_text(self.root / FINGERPRINTS, json.dumps(prints, indent=2, sort_keys=True) + "\n")
+        _write_text(self.dir.fingerprints, json.dumps(prints, indent=2, sort_keys=True) + "\n")
         return moved
 
-    def _supersede(self, name: str, task: str, seed: int, held: dict[str, str], run_root: Path) -> int:
+    def _supersede(self, name: str, task: str, seed: int, held: dict[str, str], run: BenchDir) -> int:
         """Move the setting's archived rows and detection tables to ``superseded/``; returns the rows moved.
 
         The rows leave the run dir's results too (they were restored there), and so does its detection.
@@ -159,7 +157,7 @@ class Archive:
         moved = [r for r in archived if mine(r)]
         fields = list(archived[0]) if archived else []
         if moved:
-            out = self.root / "superseded" / "acquisition.csv"
+            out = self.dir.superseded_rows
             out.parent.mkdir(parents=True, exist_ok=True)
             new = not out.exists()
             with out.open("a", newline="") as f:
@@ -167,76 +165,69 @@ class Archive:
                 if new:
                     w.writeheader()
                 w.writerows({**r, "superseded_fingerprint": json.dumps(held, sort_keys=True)} for r in moved)
-        for path in (self.root / "results" / "acquisition.csv", run_root / "results" / "acquisition.csv"):
+        for path in (self.dir.acquisition, run.acquisition):
             rows = _rows(path)
             if rows and any(mine(r) for r in rows):
                 write_rows(path, list(rows[0]), [r for r in rows if not mine(r)])
-        for root in (self.root, run_root):
-            det = root / "prep" / name / "detection"
-            if det.is_dir():
-                if root == self.root:
-                    dst = self.root / "superseded" / "prep" / name / "detection"
-                    shutil.rmtree(dst, ignore_errors=True)
-                    dst.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.move(str(det), str(dst))
-                else:
-                    (det / "detection.csv").unlink(missing_ok=True)  # the setting's detection runs again
+        det = self.dir.detection(name)
+        if det.is_dir():
+            dst = self.dir.superseded_detection(name)
+            shutil.rmtree(dst, ignore_errors=True)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(det), str(dst))
+        # the setting's detection runs again in the run dir
+        (run.detection(name) / BenchDir.DETECTION_DONE).unlink(missing_ok=True)
         return len(moved)
 
     def rows(self) -> list[dict[str, Any]]:
         """The archived result rows."""
-        return _rows(self.root / "results" / "acquisition.csv")
+        return _rows(self.dir.acquisition)
 
     # -- restore and save --------------------------------------------------------------------------------
-    def restore(self, run_root: Path, fields: list[str]) -> int:
-        """Copy into ``run_root`` the archived rows and detection tables it lacks; returns the rows added."""
-        run_root = Path(run_root)
+    def restore(self, run: BenchDir, fields: list[str]) -> int:
+        """Copy into the bench's run dir the archived rows and detection tables it lacks; returns the rows added."""
         added = 0
-        src = self.root / "results" / "acquisition.csv"
+        src = self.dir.acquisition
         if src.is_file():
-            dst = run_root / "results" / "acquisition.csv"
+            dst = run.acquisition
             have = _rows(dst)
             keys = {cell_key(r) for r in have}
             new = [r for r in _rows(src) if cell_key(r) not in keys]
             if new:
                 write_rows(dst, fields, [*have, *new])
                 added = len(new)
-        src = self.root / "results" / TRACES_CSV  # the report's score traces: the archived cells have no store
+        src = self.dir.result(TRACES_CSV)  # the report's score traces: the archived cells have no store
         if src.is_file():
-            dst = run_root / "results" / TRACES_CSV
+            dst = run.result(TRACES_CSV)
             have = _rows(dst)
             cells = {cell_key(r) for r in have}
             new = [r for r in _rows(src) if cell_key(r) not in cells]
             if new:
                 write_rows(dst, TRACE_FIELDS, [*have, *new])
-        for det in sorted((self.root / "prep").glob("*/detection")):
-            dst_dir = run_root / "prep" / det.parent.name / "detection"
-            if (dst_dir / "detection.csv").is_file() or not (det / "detection.csv").is_file():
+        for setting in self.dir.detected():
+            if run.detection_done(setting):
                 continue
+            det, dst_dir = self.dir.detection(setting), run.detection(setting)
             dst_dir.mkdir(parents=True, exist_ok=True)
             for f in sorted(det.iterdir()):
-                if f.name != "detection.csv" and f.is_file():
+                if f.name != BenchDir.DETECTION_DONE and f.is_file():
                     shutil.copy2(f, dst_dir / f.name)
-            shutil.copy2(det / "detection.csv", dst_dir / "detection.csv")  # last: it marks the setting done
+            shutil.copy2(det / BenchDir.DETECTION_DONE, dst_dir / BenchDir.DETECTION_DONE)  # last: the setting done
         return added
 
-    def save(self, run_root: Path) -> None:
-        """Copy the run directory's bench config, results and detection tables into the archive."""
-        run_root = Path(run_root)
+    def save(self, run: BenchDir) -> None:
+        """Copy the bench run dir's config, results and detection tables into the archive."""
         self.root.mkdir(parents=True, exist_ok=True)
-        if (run_root / "bench.yaml").is_file():
-            _copy(run_root / "bench.yaml", self.root / "bench.yaml")
-        results = run_root / "results"
-        if results.is_dir():
-            for f in sorted(results.iterdir()):
+        if run.config.is_file():
+            _copy(run.config, self.dir.config)
+        if run.results.is_dir():
+            for f in sorted(run.results.iterdir()):
                 if f.is_file() and f.suffix in (".csv", ".md", ".png", ".json"):
-                    _copy(f, self.root / "results" / f.name)
-        for det in sorted((run_root / "prep").glob("*/detection")):
-            if not (det / "detection.csv").is_file():
-                continue
-            for f in sorted(det.iterdir()):
+                    _copy(f, self.dir.result(f.name))
+        for setting in run.detected():
+            for f in sorted(run.detection(setting).iterdir()):
                 if f.is_file() and f.suffix in (".csv", ".json", ".md"):
-                    _copy(f, self.root / "prep" / det.parent.name / "detection" / f.name)
+                    _copy(f, self.dir.detection(setting) / f.name)
 
 
 def _rows(path: Path) -> list[dict[str, Any]]:

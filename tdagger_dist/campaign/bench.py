@@ -14,20 +14,11 @@ B; fine-tuning depends on B alone (``finetune``) and every cell is evaluated on 
 budget of the sweep at which no rule is above ``table_threshold`` OOD success (or ``table_budget`` when given).
 ``detection_only`` runs no cell: each setting's preparation and failure-detection tables, and their report.
 
-Layout under the bench's run directory::
-
-    bench.yaml                resolved bench config
-    prep/<family>-s<seed>/    D_ID + pi_0 (a campaign run dir)
-    prep/<task>-s<seed>/      + pi_0's evaluation and round 0's gate on that variant
-    cells/<task>/s<seed>/<rule>/B<budget>/   one campaign round per cell
-    results/acquisition.csv   one row per finished cell (written as cells finish: a rerun skips them)
-    results/table.json        the Table I budget and tasks (once the sweep is done)
-    results/results.md, *.png the report (``evaluation.bench_report``)
-
-A rerun resumes cell by cell (a cell that was interrupted resumes inside, like any campaign). Cells run setting
-by setting (every sweep and timing cell of a (task, seed) before the next), so a setting's preparation is needed
-by as few sessions as possible; ``archive`` (``campaign.archive``) keeps the results outside the run directory,
-so a grid longer than a machine's session resumes in a fresh run directory.
+The bench's run directory is a :class:`~tdagger_dist.storage.run_dir.BenchDir` (its tree is drawn there). A rerun
+resumes cell by cell (a cell that was interrupted resumes inside, like any campaign). Cells run setting by setting
+(every sweep and timing cell of a (task, seed) before the next), so a setting's preparation is needed by as few
+sessions as possible; ``archive`` (``campaign.archive``) keeps the results outside the run directory, so a grid
+longer than a machine's session resumes in a fresh run directory.
 """
 
 from __future__ import annotations
@@ -54,20 +45,13 @@ from tdagger_dist.actors.backend import Backend, make_backend
 from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint
 from tdagger_dist.campaign.config import CampaignConfig, describe_errors, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
-from tdagger_dist.campaign.quality import (
-    QualityConfig,
-    detect_setting,
-    detection_done,
-    gather_detection,
-    tasr_of_cell,
-    tasr_references,
-)
+from tdagger_dist.campaign.quality import QualityConfig, detect_setting, gather_detection, tasr_of_cell, tasr_references
 from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.yaml_file import load_yaml
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.storage import EpisodeStore
-from tdagger_dist.storage.run_dir import Phase, RunDir
+from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
 
 logger = logging.getLogger(__name__)
 
@@ -166,10 +150,6 @@ class Cell:
         """What identifies the cell's result (the same cell may belong to two parts)."""
         return (self.task, self.seed, self.rule, self.budget)
 
-    def path(self, root: Path) -> Path:
-        """The cell's campaign run directory under the bench's root."""
-        return root / "cells" / self.task / f"s{self.seed}" / self.rule / f"B{self.budget}"
-
 
 def load_bench_config(path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()) -> BenchConfig:
     """Read a bench YAML (None: defaults) with ``key.sub=value`` overrides; variant files are read here."""
@@ -254,9 +234,9 @@ class Bench:
         on_cell: Callable[[Cell, dict[str, Any]], None] | None = None,
         archive: str | os.PathLike[str] | None = None,
     ) -> None:
-        self.config, self.root = config, Path(run_dir).resolve()
+        self.config, self.dir = config, BenchDir(run_dir)
         self.backend, self.progress, self.on_cell = backend, progress or Progress(), on_cell
-        self.results_path = self.root / "results" / "acquisition.csv"
+        self.results_path = self.dir.acquisition
         self.archive = Archive(archive) if archive is not None else None
         self._results_lock = threading.Lock()  # concurrent cells append rows and save the archive
 
@@ -302,14 +282,14 @@ class Bench:
     # -- running ---------------------------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
         """The sweep, then the table at its budget; finished cells are skipped (one bench per run dir at a time)."""
-        with RunDir(self.root).lock():
+        with self.dir.lock():
             return self._run()
 
     def _run(self) -> list[dict[str, Any]]:
         self.save_config()
         if self.archive is not None:
-            self._check_saved(self.archive.root / "bench.yaml", what="archive")
-            restored = self.archive.restore(self.root, FIELDS)
+            self._check_saved(self.archive.dir.config, what="archive")
+            restored = self.archive.restore(self.dir, FIELDS)
             if restored:
                 self.progress.note(f"restored {restored} finished cells from the archive {self.archive.root}")
         owns = self.backend is None
@@ -323,8 +303,8 @@ class Bench:
             self._run_cells(self.sweep_cells())
             budget = self.table_budget(self.rows())
             tasks = list(dict.fromkeys([*self.config.sweep_tasks, *self.config.table_tasks]))
-            self.results_path.parent.mkdir(parents=True, exist_ok=True)
-            (self.results_path.parent / "table.json").write_text(json.dumps({"budget": budget, "tasks": tasks}))
+            self.dir.results.mkdir(parents=True, exist_ok=True)
+            self.dir.table.write_text(json.dumps({"budget": budget, "tasks": tasks}))
             self._run_cells(self.table_cells(budget))
             for task, seed in dict.fromkeys((c.task, c.seed) for c in [*self.sweep_cells(), *self.table_cells(budget)]):
                 self._detect(task, seed)  # settings whose cells had all finished before detection existed
@@ -342,7 +322,7 @@ class Bench:
     def _run_detection_only(self) -> None:
         """Each setting's preparation and detection tables (a restored setting is skipped whole), then the report."""
         for task, seed in self.settings():
-            if not detection_done(RunDir(self.root / "prep" / f"{task}-s{seed}")):
+            if not self.dir.detection_done(self.dir.setting(task, seed)):
                 self._prepare(task, seed)
                 self._detect(task, seed)
         self._finish()
@@ -352,17 +332,17 @@ class Bench:
         self._gather_detection()
         self.publish()
         if self.archive is not None:
-            self.archive.save(self.root)  # publish just wrote the report
+            self.archive.save(self.dir)  # publish just wrote the report
 
     def publish(self) -> Path:
         """``results/results.md`` and its figures from the CSV, and the same to the bench's W&B run."""
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
-        report = write_bench_report(self.root)
+        report = write_bench_report(self.dir.root)
         assert self.backend is not None
         wandb = self.config.campaign.get("wandb", {})
         log = self.backend.logger(
-            str(self.root),
+            str(self.dir.root),
             name=self.config.name,
             config=self.config.model_dump(mode="json"),
             project=wandb.get("project", "tdagger_dist"),
@@ -373,7 +353,7 @@ class Bench:
             images = {f"bench/{p.stem}": str(p) for p in sorted(report.parent.glob("*.png"))}
             log.call("table", "bench/acquisition", self.rows(), images)
             for name in ("detection", "auprc_vs_window"):  # the failure-detection tables, when detection ran
-                path = self.root / "results" / f"{name}.csv"
+                path = self.dir.result(f"{name}.csv")
                 if path.is_file():
                     with path.open(newline="") as f:
                         log.call("table", f"bench/{name}", list(csv.DictReader(f)))
@@ -386,9 +366,8 @@ class Bench:
         """Before a backend starts: the run dir (writable, no other bench in it), its saved bench, a Vulkan device."""
         from tdagger_dist.sim.factory import check_render_device
 
-        run_dir = RunDir(self.root)
-        run_dir.make()
-        with run_dir.lock():
+        self.dir.make()
+        with self.dir.lock():
             self.save_config(check_only=True)
         check_render_device()  # every cell simulates
 
@@ -399,13 +378,13 @@ class Bench:
         *is* (``name``, ``variants``, ``campaign``, ``finetune`` and the definition of every rule kept) may not;
         ``campaign.resources`` and ``campaign.wandb`` say where and how cells run, so they may change too.
         """
-        path = self.root / "bench.yaml"
+        path = self.dir.config
         self._check_saved(path, what="run dir")
         if self.archive is not None:
-            self._check_saved(self.archive.root / "bench.yaml", what="archive")
+            self._check_saved(self.archive.dir.config, what="archive")
         if check_only:
             return path
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.dir.root.mkdir(parents=True, exist_ok=True)
         path.write_text(yaml.safe_dump(self.config.model_dump(mode="json"), sort_keys=False))
         return path
 
@@ -460,37 +439,42 @@ class Bench:
 
     def _prepare(self, task: str, seed: int) -> RunDir:
         """prep/<family>-s<seed> (D_ID, pi_0) and prep/<task>-s<seed> (+ evaluation, gate), each once."""
-        family = get_task(task).family
-        fam_dir = RunDir(self.root / "prep" / f"{family}-s{seed}")
+        family, name = get_task(task).family, self.dir.setting(task, seed)
+        fam_dir = self.dir.prep(self.dir.setting(family, seed))
         config = _prep_config(self.config, task, seed)
         if fam_dir.done(Phase.BASE, None) is None:
             Campaign(config, fam_dir.root, progress=self.progress, backend=self.backend).prepare(
                 evaluate=False, gate=False
             )
             fam_dir.reload()
-        task_dir = RunDir(self.root / "prep" / f"{task}-s{seed}")
+        task_dir = self.dir.prep(name)
         if task_dir.done(Phase.GATE, 0) is None:
             if task_dir.done(Phase.BASE, None) is None:
                 adopt(fam_dir, task_dir, [(Phase.DEMOS, None), (Phase.BASE, None)], task=task)
             Campaign(config, task_dir.root, progress=self.progress, backend=self.backend).prepare(gate=True)
             task_dir.reload()
         if self.archive is not None:  # before any cell adopts it: the archived cells' setting, or superseded
-            name = f"{task}-s{seed}"
-            moved = self.archive.check(name, prep_fingerprint(task_dir), task=task, seed=seed, run_root=self.root)
+            moved = self.archive.check(name, prep_fingerprint(task_dir), task=task, seed=seed, run=self.dir)
             if moved:
                 logger.warning("bench %s: the archived preparation differs; %d archived cells superseded", name, moved)
                 self.progress.note(f"{name}: preparation differs from the archive's, {moved} archived cells rerun")
         return task_dir
 
     def _detect(self, task: str, seed: int) -> None:
-        """The setting's failure-detection tables (once per variant and seed; see ``campaign.quality``)."""
-        prep = RunDir(self.root / "prep" / f"{task}-s{seed}")
-        if not self.config.quality.detection or detection_done(prep):
+        """The setting's failure-detection tables (once per variant and seed; see ``campaign.quality``).
+
+        The rollouts run on the collectors of a campaign on the setting's preparation (``record_rollouts``).
+        """
+        setting = self.dir.setting(task, seed)
+        if not self.config.quality.detection or self.dir.detection_done(setting):
             return
         start = time.perf_counter()
         q = self.config.quality
-        with self.progress.phase("detection rollouts", None, 2 * q.rollouts) as advance:
-            summary = detect_setting(prep, task, seed, q, on_rollout=lambda r: advance(1))
+        prep = Campaign(
+            _prep_config(self.config, task, seed), self.dir.prep(setting).root, progress=self.progress,
+            backend=self.backend,
+        )  # fmt: skip
+        summary = detect_setting(self.dir, task, seed, q, record=prep.record_rollouts)
         self._gather_detection()
         self._save_archive()
         best = summary["best"]
@@ -500,15 +484,14 @@ class Bench:
         self.progress.note(f"detection {task} s{seed}: window {summary['window']}, {line}")
 
     def _gather_detection(self) -> None:
-        preps = sorted(p.parent.parent for p in (self.root / "prep").glob("*/detection/detection.csv"))
-        gather_detection(self.root, [RunDir(p) for p in preps])
+        gather_detection(self.dir)
 
     def _tasr(self, cell: Cell, run_dir: RunDir) -> dict[str, Any]:
         if not self.config.quality.tasr:
             return {"tasr": "", "tasr_tolerance": ""}
-        references = tasr_references(self.root, cell.task, self.config.quality.references)
+        references = tasr_references(self.dir, cell.task, self.config.quality.references)
         if self.archive is not None:
-            path = self.root / "prep" / f"{cell.task}-tasr.npz"
+            path = self.dir.tasr_references(cell.task)
             self.archive.check(f"{cell.task}-tasr", {"references": npz_hash(path)})
         value, tolerance = tasr_of_cell(run_dir, references)
         return {"tasr": round(value, 4), "tasr_tolerance": round(tolerance, 4)}
@@ -523,15 +506,15 @@ class Bench:
             return
         for r in missing:
             cell = Cell(r["task"], int(r["seed"]), r["rule"], int(r["budget"]), r["part"])
-            run_dir = RunDir(cell.path(self.root))
+            run_dir = self.dir.cell(*cell.key)
             if run_dir.has_store:
                 r.update(self._tasr(cell, run_dir))
         write_rows(self.results_path, FIELDS, rows)
 
     def _run_cell(self, cell: Cell) -> dict[str, Any]:
         config = cell_config(self.config, cell)
-        prep = RunDir(self.root / "prep" / f"{cell.task}-s{cell.seed}")
-        run_dir = RunDir(cell.path(self.root))
+        prep = self.dir.prep(self.dir.setting(cell.task, cell.seed))
+        run_dir = self.dir.cell(*cell.key)
         start = time.perf_counter()
         if run_dir.done(Phase.GATE, 0) is None:
             shutil.rmtree(run_dir.root, ignore_errors=True)  # a half-adopted cell starts over
@@ -553,8 +536,8 @@ class Bench:
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
         if self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
-            write_bench_report(self.root)
-        self.archive.save(self.root)
+            write_bench_report(self.dir.root)
+        self.archive.save(self.dir)
 
     def _append(self, row: dict[str, Any]) -> None:
         self.results_path.parent.mkdir(parents=True, exist_ok=True)
@@ -609,12 +592,11 @@ def adopt(
         elif phase is Phase.BASE:
             shutil.copytree(src.checkpoint(0), dst.checkpoint(0))
         elif phase is Phase.GATE:
-            state = dict(np.load(src.gate(rnd)))
+            gate = src.load_gate(rnd)
             if not keep_tolerance:
-                state.pop("agreement_tolerance", None)
+                gate = gate.without_tolerance()
                 payload["fta_tolerance"] = None
-            dst.gate(rnd).parent.mkdir(parents=True, exist_ok=True)
-            np.savez(dst.gate(rnd), **state)
+            dst.save_gate(rnd, gate)
         dst.record(phase, rnd, {**payload, "adopted_from": str(src.root)})
 
 

@@ -32,11 +32,12 @@ from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
+from tdagger_dist.rollouts.recorded import RecordedRollout
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.sim.demos import DEMO_SEED_BASE
 from tdagger_dist.sim.factory import check_render_device
 from tdagger_dist.storage import EpisodeStore
-from tdagger_dist.storage.run_dir import Phase, RunDir
+from tdagger_dist.storage.run_dir import GateFile, Phase, RunDir
 
 logger = logging.getLogger(__name__)
 
@@ -229,13 +230,9 @@ class Campaign:
         score threshold when the rule calibrates one (``RuleSpec.calibrates``, e.g. ``diff_dagger``).
         """
         record = self._once(Phase.GATE, r, lambda: self._gate(r))
-        state = dict(np.load(self.run_dir.gate(r)))
-        tolerance = state.pop("agreement_tolerance", None)
-        rule_threshold = state.pop("rule_threshold", None)
-        state.update(rank=int(state["rank"]), threshold=float(state["threshold"]))
-        self._gate_state = BridgePCA.from_state_dict(state).state_dict()
-        self._tolerance = None if tolerance is None else float(tolerance)
-        self._rule_threshold = None if rule_threshold is None else float(rule_threshold)
+        gate = self.run_dir.load_gate(r)
+        self._gate_state = gate.bridge_pca().state_dict()
+        self._tolerance, self._rule_threshold = gate.agreement_tolerance, gate.rule_threshold
         self.scheduler.broadcast("set_gate", self._gate_state, self._tolerance, self._rule_threshold)
         return float(record["gamma_B"])
 
@@ -258,9 +255,6 @@ class Campaign:
             )
         gamma_b = gate.calibrate(features, alpha=cfg.alpha)
         agreement = built["agreement"]
-        state = gate.state_dict()
-        if agreement["tolerance"] is not None:
-            state["agreement_tolerance"] = np.float64(agreement["tolerance"])
         record = {
             "gamma_B": gamma_b,
             "calibration_successes": len(features),
@@ -272,8 +266,10 @@ class Campaign:
         }
         if calibrates:
             record["rule_threshold"] = self._rule_threshold_of([o["scores"] for o in rollouts if o["success"]])
-            state["rule_threshold"] = np.float64(record["rule_threshold"])
-        self._save_gate(r, state)
+        saved = GateFile.of(
+            gate, agreement_tolerance=agreement["tolerance"], rule_threshold=record.get("rule_threshold")
+        )
+        self.run_dir.save_gate(r, saved)
         return record
 
     def _rule_threshold_of(self, scores: list[np.ndarray]) -> float:
@@ -282,13 +278,6 @@ class Campaign:
         if flat.size == 0 or not np.all(np.isfinite(flat)):
             raise RuntimeError(f"the calibration rollouts gave {flat.size} scores, not all finite: no rule threshold")
         return float(np.quantile(flat, self.config.acquisition.quantile, method="higher"))
-
-    def _save_gate(self, r: int, state: dict[str, Any]) -> None:
-        path = self.run_dir.gate(r)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez(tmp, **state)
-        tmp.replace(path)
 
     def collect(self, r: int, gamma_b: float) -> dict[str, Any]:
         """Gated collection of round ``r`` until the store has retained exactly B expert actions."""
@@ -385,6 +374,27 @@ class Campaign:
             "episodes": cfg.episodes,
             "episodes_per_condition": counts,
         }
+
+    def record_rollouts(
+        self, version: int, episodes: int, *, samples: int, conditions: tuple[str, ...] = ("id", "ood")
+    ) -> list[RecordedRollout]:
+        """Policy ``version``'s detection rollouts (``rollouts.recorded``): ``episodes`` per condition, in order.
+
+        One collector request per condition: a condition's rollouts run one after another on one env, as
+        :func:`~tdagger_dist.rollouts.recorded.record_rollouts` runs them (an episode depends on the env's history,
+        see ``TaskEnv``), so they are the same whichever collector runs them. Starts and stops the actors.
+        """
+        out: list[RecordedRollout] = []
+
+        def body() -> None:
+            self.publish(version)
+            requests = [Request("record", (c, episodes), {"samples": samples}) for c in conditions]
+            with self.progress.phase("detection rollouts", None, len(conditions) * episodes) as advance:
+                for batch in self.scheduler.map(requests, lambda done: advance(len(done))):
+                    out.extend(batch)
+
+        self._with_actors(body)
+        return out
 
     # -- summaries -------------------------------------------------------------------------------------
     def round_summary(self, r: int) -> dict[str, Any]:

@@ -5,8 +5,9 @@
 ``samples`` per query for STAC), kept as ``prep/<task>-s<seed>/rollouts``; every monitor is fitted on the policy at
 the preparation's ID-demo states and scored on those rollouts (``evaluation.detect``). The setting's tables go to
 ``prep/<task>-s<seed>/detection/`` (``detection.csv`` last: it marks the setting done) and are gathered into
-``results/detection.csv``, ``results/scores.csv`` and ``results/auprc_vs_window.csv``. The rollouts run in the
-bench's driver process, not on the collectors.
+``results/detection.csv``, ``results/scores.csv`` and ``results/auprc_vs_window.csv``. The rollouts run on the
+collectors (the caller's ``record``: ``Campaign.record_rollouts``, one request per condition); the monitors are
+fitted and scored in the bench's driver process. Paths are the bench's :class:`BenchDir`'s.
 
 **TASR.** Per variant, ``references`` successful OOD oracle demonstrations on seeds held out from every other use
 (from 3,000,000) are kept as ``prep/<task>-tasr.npz`` (states, phase ids, phase names). A cell's TASR is
@@ -19,25 +20,23 @@ from __future__ import annotations
 import csv
 import os
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, alarm_summary, detect, policy_reference
 from tdagger_dist.evaluation.detection import detection_metrics, stored_query_record, window_scores
 from tdagger_dist.evaluation.tasr import TasrReference, cell_tasr, reference
 from tdagger_dist.policy import load_runner
-from tdagger_dist.rollouts.recorded import record_rollouts
+from tdagger_dist.rollouts.recorded import RecordedRollout
 from tdagger_dist.sim import get_task
 from tdagger_dist.sim.demos import collect_oracle_demos
 from tdagger_dist.sim.oracle import ORACLES
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.rollout_set import RolloutSet, write_rollout_set
-from tdagger_dist.storage.run_dir import Phase, RunDir
+from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
 
 #: First seed of the TASR reference demonstrations (held out from evaluation, calibration, demos and detection).
 TASR_SEED_BASE = 3_000_000
@@ -59,31 +58,33 @@ class QualityConfig(BaseModel):
     references: int = Field(default=10, ge=2)  # OOD oracle demonstrations per variant
 
 
-def detection_done(prep: RunDir) -> bool:
-    """The setting's detection tables are written."""
-    return (prep.root / "detection" / "detection.csv").is_file()
-
-
 def detect_setting(
-    prep: RunDir, task: str, seed: int, config: QualityConfig, *, on_rollout: Callable[..., None] | None = None
+    bench: BenchDir,
+    task: str,
+    seed: int,
+    config: QualityConfig,
+    *,
+    record: Callable[..., list[RecordedRollout]],
 ) -> dict[str, Any]:
     """Rollouts (once) and every monitor's tables for one (variant, seed); returns a summary for progress lines.
 
-    ``on_rollout(rollout)`` sees each detection rollout as it finishes.
+    ``record(version, episodes, samples=samples)`` runs pi_0's detection rollouts (``episodes`` per condition, ID
+    first, in seed order) when the setting has none yet.
     """
     spec = get_task(task)
+    setting = bench.setting(task, seed)
+    prep = bench.prep(setting)
     with EpisodeStore.open(prep.store, mode="r") as store:
         dims = store.dims
-        runner, meta = load_runner(
-            prep.checkpoint(0), spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"]
-        )
-        set_path = prep.root / "rollouts"
-        if not (set_path / "zarr.json").is_file():
-            rollouts = record_rollouts(runner, task, config.rollouts, samples=config.samples, on_rollout=on_rollout)
-            write_rollout_set(
-                set_path, rollouts, task=task, family=spec.family, checkpoint=str(prep.checkpoint(0)),
-                policy_version=int(meta["version"]), execute=runner.config.execute, samples=config.samples,
-            )  # fmt: skip
+    runner, meta = load_runner(prep.checkpoint(0), spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"])
+    set_path = bench.rollouts(setting)
+    if not (set_path / "zarr.json").is_file():  # the store is closed: the rollouts' campaign opens it
+        rollouts = record(int(meta["version"]), config.rollouts, samples=config.samples)
+        write_rollout_set(
+            set_path, rollouts, task=task, family=spec.family, checkpoint=str(prep.checkpoint(0)),
+            policy_version=int(meta["version"]), execute=runner.config.execute, samples=config.samples,
+        )  # fmt: skip
+    with EpisodeStore.open(prep.store, mode="r") as store:
         ref = policy_reference(runner, store)
     rollout_set = RolloutSet(set_path)
     params = {k: dict(v) for k, v in config.params.items()}
@@ -94,7 +95,7 @@ def detect_setting(
         row, scores = gate_row(prep, rollout_set, result.window)
         result.rows.append(row)
         result.scores += scores
-    out = prep.root / "detection"
+    out = bench.detection(setting)
     out.mkdir(parents=True, exist_ok=True)
     curves = [{"monitor": m, "window": w, "auprc": a} for m, c in result.curves.items() for w, a in c]
     skipped = [
@@ -113,11 +114,8 @@ def gate_row(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[dict[s
     The gate is round 0's Bridge-PCA with its gamma_B, calibrated on seeds held out from the detection rollouts.
     Returns its detection row and its per-rollout score rows.
     """
-    state = dict(np.load(prep.gate(0)))
-    gate = BridgePCA.from_state_dict(
-        {"rank": int(state["rank"]), "mean": state["mean"], "components": state["components"],
-         "threshold": float(state["threshold"])}
-    )  # fmt: skip
+    saved = prep.load_gate(0)
+    gate = saved.bridge_pca()
     stored = rollout_set.rollouts()
     records = [stored_query_record(r, rollout_set.execute) for r in stored]
     per_query = [gate.score_batch(r.bridge) for r in records]
@@ -135,30 +133,30 @@ def gate_row(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[dict[s
     return {
         "monitor": "gate_bridge_pca", "kind": "gate", "window": window, "auprc": metrics.auprc,
         "auroc": metrics.auroc, "chance": metrics.chance, "n_id": metrics.n_id, "n_ood": metrics.n_ood,
-        "failures": metrics.failures, **alarm_summary(records, per_query, float(state["threshold"]), onsets, steps),
+        "failures": metrics.failures, **alarm_summary(records, per_query, saved.gamma_b, onsets, steps),
         "note": f"round 0's gate at gamma_B (alpha {alpha})",
     }, score_rows  # fmt: skip
 
 
-def gather_detection(root: Path, preps: list[RunDir]) -> None:
-    """``results/{detection,scores,auprc_vs_window}.csv``: every finished setting's tables, in ``preps`` order."""
-    results = root / "results"
+def gather_detection(bench: BenchDir) -> None:
+    """``results/{detection,scores,auprc_vs_window}.csv``: every finished setting's tables, in name order."""
+    done = bench.detected()
+    if not done:
+        return
     for name, fields in TABLES.items():
         rows: list[dict[str, Any]] = []
-        done = [p for p in preps if detection_done(p)]
-        for prep in done:
-            path = prep.root / "detection" / name
+        for setting in done:
+            path = bench.detection(setting) / name
             if path.is_file():
                 with path.open(newline="") as f:
                     rows += list(csv.DictReader(f))
-        if done:
-            write_rows(results / name, fields, rows)
+        write_rows(bench.result(name), fields, rows)
 
 
-def tasr_references(root: Path, task: str, n: int) -> list[TasrReference]:
+def tasr_references(bench: BenchDir, task: str, n: int) -> list[TasrReference]:
     """The variant's TASR references (collected once into ``prep/<task>-tasr.npz``)."""
     spec = get_task(task)
-    path = root / "prep" / f"{task}-tasr.npz"
+    path = bench.tasr_references(task)
     phases = tuple(ORACLES[spec.family].phases)
     if not path.is_file():
         demos = list(collect_oracle_demos(task, "ood", n, campaign_id="tasr", seed=TASR_SEED_BASE, source="offline_bc"))

@@ -1,4 +1,4 @@
-"""The one scheduler of every parallel phase: demos, calibration, collection, evaluation (and later rollouts).
+"""The one scheduler of every parallel phase: demos, calibration, collection, evaluation, detection rollouts.
 
 At most ``max_in_flight`` requests per collector (DESIGN §4: 2), results handled in completion order
 (``backend.wait``), requests supplied on demand by the phase (``next_request(collector)``: None when it has

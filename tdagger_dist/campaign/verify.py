@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from tdagger_dist.storage import EpisodeStore, StoreCorruptError
-from tdagger_dist.storage.run_dir import Phase, RunDir
+from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
 
 #: Relative tolerance of a replayed gamma against the logged or recorded one (both are floats written by json).
 GAMMA_RTOL = 1e-9
@@ -77,12 +77,12 @@ class Verification:
 
 def run_dirs(root: str | os.PathLike[str]) -> list[Path]:
     """``root`` itself (a run dir or a store), or for a bench run dir (``bench.yaml``) every run dir under it."""
-    path = Path(root)
-    if not (path / "bench.yaml").is_file():
-        return [path]
-    found = sorted({p.parent for sub in ("prep", "cells") for p in (path / sub).rglob(RunDir.PHASES)})
+    bench = BenchDir(root)
+    if not bench.is_bench:
+        return [Path(root)]
+    found = bench.run_dirs()
     if not found:
-        raise ValueError(f"bench run dir {str(path)!r} has no prepared or finished run dir yet")
+        raise ValueError(f"bench run dir {str(root)!r} has no prepared or finished run dir yet")
     return found
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from tdagger_dist.core.csv_file import write_rows
+from tdagger_dist.storage.run_dir import BenchDir
 
 PARTS = ("sweep", "timing", "table")
 #: The score traces the report drew, kept so that it can draw them again without the cells' stores.
@@ -421,7 +422,7 @@ def _trace_section(rows: list[dict[str, Any]], root: Path, out: Path) -> list[st
     from tdagger_dist.evaluation.report import _plot_scores, _score_traces
 
     def stored(row: dict[str, Any]) -> Path | None:
-        store = _cell_dir(root, row) / "store"
+        store = BenchDir(root).cell(row["task"], row["seed"], row["rule"], row["budget"]).store
         return store if store.is_dir() else None
 
     kept = read_traces(out / TRACES_CSV)
@@ -499,10 +500,6 @@ def write_traces(path: Path, traces: dict[tuple[str, int, str, int], list[Any]])
             head |= {"threshold": "" if t.threshold is None else float(t.threshold), "takeover_step": t.takeover_step}
             out += [head | {"step": s, "score": v} for s, v in zip(t.steps.tolist(), t.scores.tolist(), strict=True)]
     write_rows(path, TRACE_FIELDS, out)
-
-
-def _cell_dir(root: Path, row: dict[str, Any]) -> Path:
-    return root / "cells" / row["task"] / f"s{row['seed']}" / row["rule"] / f"B{row['budget']}"
 
 
 def _tasr_section(rows: list[dict[str, Any]]) -> list[str]:

@@ -1,4 +1,4 @@
-"""``RunDir``: the one owner of a campaign's run-directory layout and of its phase records.
+"""``RunDir`` and ``BenchDir``: the one owners of a campaign's and of a bench's directory layout.
 
 Every other module asks a :class:`RunDir` for a path instead of spelling a file name. The tree::
 
@@ -11,7 +11,7 @@ Every other module asks a :class:`RunDir` for a path instead of spelling a file 
       threshold_log.jsonl    the threshold server's log (gamma per task, every FTA update)
       metrics.jsonl          what the campaign logger recorded (also sent to W&B)
       store/                 the EpisodeStore: D_ID demos and every round's corrections, budget ledgers
-      gates/round_<r>.npz    the round's fitted and calibrated gate
+      gates/round_<r>.npz    the round's fitted and calibrated gate (:class:`GateFile`)
       checkpoints/v<k>/      policy version k (after k rounds)
       wandb/                 the offline W&B run
       report.md  plots/      the campaign report
@@ -19,19 +19,26 @@ Every other module asks a :class:`RunDir` for a path instead of spelling a file 
 A phase record is one JSON object ``{"phase": <name>, "round": <int or null>, ..., "at": <ISO time>}``; the names
 are :class:`Phase`. Reading tolerates a torn last line (a kill mid-write); any other invalid line raises naming the
 file and the line.
+
+A bench's run directory (:class:`BenchDir`, its tree in the class docstring) holds many campaign run directories.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import os
 from collections.abc import Iterator
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, ClassVar, Final
 
+import numpy as np
+
+from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.jsonl import append_jsonl, append_jsonl_many, parse_object, read_jsonl
 
 
@@ -65,6 +72,81 @@ def read_phases(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     ``ValueError`` naming the file and line.
     """
     return read_jsonl(path, _phase_entry)
+
+
+@dataclass(frozen=True, eq=False)
+class GateFile:
+    """A round's fitted and calibrated gate, as ``gates/round_<r>.npz`` holds it.
+
+    The file's arrays: the Bridge-PCA's ``state_dict`` (``rank``, ``mean``, ``components``, and ``threshold``,
+    which is gamma_B), then ``agreement_tolerance`` (FTA's calibrated tolerance; absent when it was not
+    calibrated, or for a cell with a fixed one) and ``rule_threshold`` (the acquisition rule's calibrated score
+    threshold; absent when the rule calibrates none). ``mean`` and ``components`` keep the dtype they were saved
+    with, so a file loaded and saved again holds the same arrays (its ``npz_hash`` is a bench fingerprint).
+    """
+
+    rank: int
+    mean: np.ndarray
+    components: np.ndarray
+    gamma_b: float
+    agreement_tolerance: float | None = None
+    rule_threshold: float | None = None
+
+    REQUIRED: ClassVar = ("rank", "mean", "components", "threshold")
+    OPTIONAL: ClassVar = ("agreement_tolerance", "rule_threshold")
+
+    @classmethod
+    def of(
+        cls, gate: BridgePCA, *, agreement_tolerance: float | None = None, rule_threshold: float | None = None
+    ) -> GateFile:
+        """The file of a calibrated ``gate`` and what else its gate phase calibrated."""
+        if gate.threshold_ is None:
+            raise ValueError("the gate is not calibrated (no gamma_B): calibrate it before saving it")
+        state = gate.state_dict()
+        return cls(
+            int(state["rank"]), state["mean"], state["components"], float(state["threshold"]),
+            None if agreement_tolerance is None else float(agreement_tolerance),
+            None if rule_threshold is None else float(rule_threshold),
+        )  # fmt: skip
+
+    @classmethod
+    def from_npz(cls, path: str | os.PathLike[str]) -> GateFile:
+        """Read a gate file; raises ``ValueError`` naming the file when an array is missing or unknown."""
+        with np.load(path) as data:
+            arrays = {key: data[key] for key in data.files}
+        missing = [k for k in cls.REQUIRED if k not in arrays]
+        unknown = sorted(set(arrays) - {*cls.REQUIRED, *cls.OPTIONAL})
+        if missing or unknown:
+            raise ValueError(f"gate file {str(path)!r} lacks {missing} or holds unknown arrays {unknown}")
+        tolerance, rule = arrays.get("agreement_tolerance"), arrays.get("rule_threshold")
+        return cls(
+            int(arrays["rank"]), arrays["mean"], arrays["components"], float(arrays["threshold"]),
+            None if tolerance is None else float(tolerance), None if rule is None else float(rule),
+        )  # fmt: skip
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The file's arrays, in the order they are saved (the optional ones only when set)."""
+        arrays = {
+            "rank": np.asarray(self.rank, dtype=np.int64),
+            "mean": np.asarray(self.mean),
+            "components": np.asarray(self.components),
+            "threshold": np.asarray(self.gamma_b, dtype=np.float64),
+        }
+        for key in self.OPTIONAL:
+            value = getattr(self, key)
+            if value is not None:
+                arrays[key] = np.asarray(value, dtype=np.float64)
+        return arrays
+
+    def bridge_pca(self) -> BridgePCA:
+        """The calibrated Bridge-PCA (validated: shapes, orthonormal components, a finite gamma_B)."""
+        return BridgePCA.from_state_dict(
+            {"rank": self.rank, "mean": self.mean, "components": self.components, "threshold": self.gamma_b}
+        )
+
+    def without_tolerance(self) -> GateFile:
+        """The same gate without FTA's calibrated tolerance (for a cell with a fixed one)."""
+        return dataclasses.replace(self, agreement_tolerance=None)
 
 
 class RunDirLockedError(RuntimeError):
@@ -173,8 +255,24 @@ class RunDir:
         return (self.store / "zarr.json").is_file()
 
     def gate(self, round: int) -> Path:
-        """The fitted and calibrated gate of ``round``."""
+        """The file of ``round``'s fitted and calibrated gate (read and written as a :class:`GateFile`)."""
         return self.root / self.GATES / f"round_{int(round)}.npz"
+
+    def load_gate(self, round: int) -> GateFile:
+        """``round``'s gate."""
+        return GateFile.from_npz(self.gate(round))
+
+    def save_gate(self, round: int, gate: GateFile) -> Path:
+        """Write ``round``'s gate atomically (a temporary file, fsynced, then renamed); returns its path."""
+        path = self.gate(round)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        with tmp.open("wb") as f:
+            np.savez(f, **gate.to_arrays())
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(path)
+        return path
 
     def checkpoint(self, version: int) -> Path:
         """Policy version ``version`` (after ``version`` rounds)."""
@@ -247,3 +345,147 @@ class RunDir:
     def read_placement(self) -> list[dict[str, Any]]:
         """The placement records (empty if absent)."""
         return read_jsonl(self.placement)
+
+
+class BenchDir:
+    """Paths of one bench run directory (``tdagger bench``), or of its archive (``campaign.archive``).
+
+    The tree::
+
+        <bench>/
+          bench.yaml                  the resolved bench config (a rerun may grow the grid, not change a cell)
+          run.lock                    flock held by the one bench running here (as a campaign's, RunDir.lock)
+          prep/<family>-s<seed>/      D_ID + pi_0 of a family (a campaign run dir)
+          prep/<task>-s<seed>/        + pi_0's evaluation and round 0's gate on that variant (a campaign run dir):
+            rollouts/                   its detection rollouts (a rollout set)
+            detection/                  its failure-detection tables (detection.csv written last: the setting done)
+          prep/<task>-tasr.npz        the variant's TASR reference demonstrations
+          cells/<task>/s<seed>/<rule>/B<budget>/   one campaign round per cell (a campaign run dir)
+          results/acquisition.csv     one row per finished cell (a rerun skips them)
+          results/table.json          the Table I budget and tasks (once the sweep is done)
+          results/detection.csv, scores.csv, auprc_vs_window.csv   every setting's detection tables, gathered
+          results/score_traces.csv    the gate score traces the report drew
+          results/results.md, *.png   the report (``evaluation.bench_report``)
+          wandb/                      the bench's W&B run
+
+    An archive holds the same tree's text files (bench.yaml, results/, prep/<setting>/detection/) and its own::
+
+          fingerprints.json           per setting, what its cells adopted; per task, its TASR references
+          superseded/acquisition.csv  archived rows whose preparation changed, with the fingerprint they ran on
+          superseded/prep/<setting>/detection/   their detection tables
+
+    A *setting* is a (variant or family, seed), named ``<task>-s<seed>`` (:meth:`setting`).
+    """
+
+    CONFIG: Final = "bench.yaml"
+    PREP: Final = "prep"
+    CELLS: Final = "cells"
+    RESULTS: Final = "results"
+    ROLLOUTS: Final = "rollouts"
+    DETECTION: Final = "detection"
+    #: The detection table written last: its presence marks a setting's detection done.
+    DETECTION_DONE: Final = "detection.csv"
+    ACQUISITION: Final = "acquisition.csv"
+    TABLE: Final = "table.json"
+    FINGERPRINTS: Final = "fingerprints.json"
+    SUPERSEDED: Final = "superseded"
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root).resolve()
+
+    def __repr__(self) -> str:
+        return f"BenchDir({str(self.root)!r})"
+
+    def make(self) -> None:
+        """Create the directory (see :meth:`RunDir.make`)."""
+        RunDir(self.root).make()
+
+    def lock(self) -> contextlib.AbstractContextManager[None]:
+        """Hold ``run.lock`` for the block: a second bench on this directory is refused at once."""
+        return RunDir(self.root).lock()
+
+    @property
+    def config(self) -> Path:
+        """The resolved bench config."""
+        return self.root / self.CONFIG
+
+    @property
+    def is_bench(self) -> bool:
+        """True when the directory holds a bench (its config)."""
+        return self.config.is_file()
+
+    # -- preparations ----------------------------------------------------------------------------------
+    @staticmethod
+    def setting(name: str, seed: int) -> str:
+        """The name of the setting of task (or family) ``name`` and ``seed``."""
+        return f"{name}-s{int(seed)}"
+
+    def prep(self, setting: str) -> RunDir:
+        """The preparation run dir of ``setting`` (a family's: D_ID + pi_0; a variant's: + evaluation and gate)."""
+        return RunDir(self.root / self.PREP / setting)
+
+    def rollouts(self, setting: str) -> Path:
+        """The detection rollouts of ``setting``."""
+        return self.root / self.PREP / setting / self.ROLLOUTS
+
+    def detection(self, setting: str) -> Path:
+        """The failure-detection tables of ``setting``."""
+        return self.root / self.PREP / setting / self.DETECTION
+
+    def detection_done(self, setting: str) -> bool:
+        """The detection tables of ``setting`` are written."""
+        return (self.detection(setting) / self.DETECTION_DONE).is_file()
+
+    def detected(self) -> list[str]:
+        """Every setting whose detection tables are written, by name."""
+        return sorted(
+            p.parent.parent.name for p in (self.root / self.PREP).glob(f"*/{self.DETECTION}/{self.DETECTION_DONE}")
+        )
+
+    def tasr_references(self, task: str) -> Path:
+        """The TASR reference demonstrations of variant ``task``."""
+        return self.root / self.PREP / f"{task}-tasr.npz"
+
+    # -- cells -----------------------------------------------------------------------------------------
+    def cell(self, task: str, seed: int, rule: str, budget: int) -> RunDir:
+        """The campaign run dir of the cell of ``rule`` at budget ``budget`` on ``task`` with ``seed``."""
+        return RunDir(self.root / self.CELLS / task / f"s{int(seed)}" / rule / f"B{int(budget)}")
+
+    def run_dirs(self) -> list[Path]:
+        """Every campaign run dir under ``prep/`` and ``cells/`` (one with a phases record), sorted."""
+        return sorted({p.parent for sub in (self.PREP, self.CELLS) for p in (self.root / sub).rglob(RunDir.PHASES)})
+
+    # -- results ---------------------------------------------------------------------------------------
+    @property
+    def results(self) -> Path:
+        """The results directory (rows, gathered tables, report)."""
+        return self.root / self.RESULTS
+
+    def result(self, name: str) -> Path:
+        """The results file ``name`` (``acquisition.csv``, ``detection.csv``, ...)."""
+        return self.results / name
+
+    @property
+    def acquisition(self) -> Path:
+        """One row per finished cell."""
+        return self.result(self.ACQUISITION)
+
+    @property
+    def table(self) -> Path:
+        """The Table I budget and tasks."""
+        return self.result(self.TABLE)
+
+    # -- an archive's own files ------------------------------------------------------------------------
+    @property
+    def fingerprints(self) -> Path:
+        """The archived fingerprints of every setting and every task's TASR references."""
+        return self.root / self.FINGERPRINTS
+
+    @property
+    def superseded_rows(self) -> Path:
+        """The superseded rows."""
+        return self.root / self.SUPERSEDED / self.ACQUISITION
+
+    def superseded_detection(self, setting: str) -> Path:
+        """The superseded detection tables of ``setting``."""
+        return self.root / self.SUPERSEDED / self.PREP / setting / self.DETECTION

@@ -7,6 +7,7 @@ import pytest
 from safetensors.numpy import save_file
 
 from tdagger_dist.campaign.archive import Archive, weights_hash
+from tdagger_dist.storage.run_dir import BenchDir
 
 
 def test_the_weights_hash_reads_the_tensors_not_the_files_bytes(tmp_path):
@@ -48,7 +49,7 @@ def test_restore_adds_the_archived_score_traces_of_the_cells_the_run_dir_lacks(t
     write_rows(archive.root / "results" / TRACES_CSV, TRACE_FIELDS, trace_rows(0, 1.0) + trace_rows(1, 1.0))
     run = tmp_path / "run"
     write_rows(run / "results" / TRACES_CSV, TRACE_FIELDS, trace_rows(1, 9.0))  # drawn here from its store
-    archive.restore(run, fields=["task", "seed", "rule", "budget"])
+    archive.restore(BenchDir(run), fields=["task", "seed", "rule", "budget"])
     with (run / "results" / TRACES_CSV).open() as f:
         got = [(r["seed"], r["score"]) for r in csv.DictReader(f)]
     assert got == [("1", "9.0"), ("1", "9.0"), ("0", "1.0"), ("0", "1.0")]  # the run dir's own rows win

@@ -7,7 +7,7 @@ import pytest
 from tdagger_dist.campaign.bench import Bench, adopt, load_bench_config
 from tdagger_dist.evaluation.bench_report import read_rows
 from tdagger_dist.storage import EpisodeStore
-from tdagger_dist.storage.run_dir import Phase, RunDir
+from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
 
 SMOKE = [
     "name=smoke",
@@ -146,6 +146,30 @@ def test_detection_runs_once_per_setting_and_every_cell_has_its_tasr(smoke_bench
             assert r["monitor"] == "every monitor" and "AUPRC needs both" in r["note"]
 
 
+def test_the_detection_rollouts_run_on_the_collectors_are_the_ones_the_driver_would_record(smoke_bench):
+    import numpy as np
+
+    from tdagger_dist.policy import load_runner
+    from tdagger_dist.rollouts.recorded import record_rollouts
+    from tdagger_dist.sim import get_task
+    from tdagger_dist.storage.rollout_set import RolloutSet
+
+    config, root, _ = smoke_bench
+    prep = BenchDir(root).prep("PickCube-Goal-s0")
+    with EpisodeStore.open(prep.store) as store:
+        dims = store.dims
+    runner, _ = load_runner(prep.checkpoint(0), get_task("PickCube-Goal").instruction, obs_dim=dims["obs_dim"],
+                            act_dim=dims["act_dim"])  # fmt: skip
+    here = record_rollouts(runner, "PickCube-Goal", config.quality.rollouts, samples=config.quality.samples)
+    stored = RolloutSet(BenchDir(root).rollouts("PickCube-Goal-s0")).rollouts()
+    assert [(r.condition, r.seed) for r in stored] == [(r.condition, r.seed) for r in here]
+    for s, h in zip(stored, here, strict=True):
+        assert (s.success, s.success_step, s.length, s.phase) == (h.success, h.success_step, h.length, h.phase)
+        for name, a in s.arrays.items():
+            want = np.asarray(getattr(h, name))
+            assert np.array_equal(a, want.astype(a.dtype)), name
+
+
 def test_rows_from_before_tasr_get_it_on_a_resume(smoke_bench):
     import csv
 
@@ -222,7 +246,7 @@ def test_a_recomputed_preparation_is_checked_against_the_archive(smoke_bench, ar
     second = tmp_path / "second"
     shutil.copytree(fresh, second)
     bench = Bench(config, second, archive=other, backend=LocalBackend())
-    bench.archive.restore(second, list(rows[0]))
+    bench.archive.restore(BenchDir(second), list(rows[0]))
     bench._prepare("PickCube-Goal", 0)  # superseded, not refused: the setting's cells are rerun
     kept = read_rows(other / "results" / "acquisition.csv")
     assert kept and {r["task"] for r in kept} == {"PickCube-Yaw"}
