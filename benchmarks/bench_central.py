@@ -37,7 +37,6 @@ from typing import Any
 import numpy as np
 import ray
 
-from tdagger_dist.actors.factory import store_writer_actor, threshold_server_actor
 from tdagger_dist.actors.store_writer import StoreWriter
 from tdagger_dist.actors.threshold_server import ThresholdServer
 from tdagger_dist.core.episode import Episode, EpisodeId
@@ -167,7 +166,7 @@ def driver_rate(root: Path, episodes: list[Episode], dims: dict[str, int], n: in
     cls = ray.remote(num_cpus=0)(StubCollector)
     stubs = [Handle(backend, cls.remote(i, episodes), f"stub {i}") for i in range(n)]
     ray.get([s.target.ready.remote() for s in stubs])
-    writer = Handle(backend, store_writer_actor(str(root / f"store_driver_{n}_{int(group)}"), dims=dims), "writer")
+    writer = backend.spawn(StoreWriter, str(root / f"store_driver_{n}_{int(group)}"), label="writer", dims=dims)
     writer.call("set_round_budget", 0, 10**9)
     t0 = time.perf_counter()
     stats = collect_round(Scheduler(backend, stubs, max_in_flight=2), writer, round=0, max_episodes=m,
@@ -255,13 +254,16 @@ def main() -> None:
     stubs = [stub_cls.remote(i, episodes) for i in range(args.stubs)]
     ray.get([s.ready.remote() for s in stubs])
     rates: dict[str, float] = {}
+    from tdagger_dist.actors.ray_backend import RayBackend
+
+    backend = RayBackend()  # the connection opened above
     for b in (1, args.batch):
-        server = threshold_server_actor(str(root / f"server_ray_{b}"), beta=0.05, name=f"central-server-{b}")
+        server = backend.spawn(ThresholdServer, str(root / f"server_ray_{b}"), label="server", beta=0.05).target
         ray.get(server.reset.remote(TASK, 1.0, round=0))
         if b == 1:
             rates["reads"] = _rate(stubs, "read_server", server, args.calls, 1, args.in_flight)
         rates[f"server_{b}"] = _rate(stubs, "feed_server", server, max(1, args.calls // b), b, args.in_flight)
-        writer = store_writer_actor(str(root / f"store_ray_{b}"), dims=dims)
+        writer = backend.spawn(StoreWriter, str(root / f"store_ray_{b}"), label="writer", dims=dims).target
         ray.get(writer.set_round_budget.remote(0, 10**9))
         calls = max(1, args.calls // (10 * b))
         rates[f"writer_{b}"] = _rate(stubs, "feed_writer", writer, calls, b, args.in_flight)

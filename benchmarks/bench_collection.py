@@ -13,6 +13,7 @@ quiet machine: another busy process on this 2-core box halves everything. Not ru
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -22,7 +23,10 @@ import ray
 import torch
 
 from tdagger_dist.actors.backend import LocalBackend
+from tdagger_dist.actors.collector import Collector, CollectorSpec
 from tdagger_dist.actors.ray_backend import RayBackend
+from tdagger_dist.actors.store_writer import StoreWriter
+from tdagger_dist.actors.threshold_server import ThresholdServer
 from tdagger_dist.campaign.collect import collect_round
 from tdagger_dist.campaign.scheduler import Scheduler
 from tdagger_dist.core import BridgePCA
@@ -54,16 +58,19 @@ def collection_rate(backend, n, task, budget, policy_msg, gate_state, gamma, dim
     ``run_episode`` (scheduling, serialisation, driver and writer calls); in-process it is the driver's commits.
     """
     tag = f"{backend.name}{n}"
-    server = backend.threshold_server(str(root / f"run_{tag}"), beta=0.05)
-    writer = backend.store_writer(str(root / f"store_{tag}"), dims=dims)
+    server = backend.spawn(ThresholdServer, str(root / f"run_{tag}"), label="threshold_server", beta=0.05)
+    writer = backend.spawn(StoreWriter, str(root / f"store_{tag}"), label="store_writer", dims=dims)
     server.call("reset", task, gamma, round=0)
     writer.call("set_round_budget", 0, budget, "truncate")
-    kw = {"task": task, "condition": "ood", "incarnation": 0, "campaign_id": "bench", "campaign_seed": 0}
-    collectors = [backend.collector(server, max_restarts=0, num_cpus=1, actor_id=i, **kw) for i in range(n)]
+    spec, client = CollectorSpec(task, "ood", "bench", 0), backend.threshold_client(server)
+    options = dataclasses.replace(Collector.actor_options, max_restarts=0)
+    collectors = [
+        backend.spawn(Collector, spec, label=f"collector {i}", options=options, actor_id=i, incarnation=0,
+                      threshold_client=client)
+        for i in range(n)
+    ]  # fmt: skip
     for c in collectors:
-        c.call("set_policy", *policy_msg)
-        c.call("set_gate", gate_state)
-        c.call("ready")
+        c.call("set_state", {"policy": policy_msg, "gate": gate_state})
     t0 = time.perf_counter()
     stats = collect_round(Scheduler(backend, collectors), writer, round=0)
     wall = time.perf_counter() - t0
@@ -91,7 +98,13 @@ def main() -> None:
     runner = PolicyRunner(policy, normalizer, get_task(args.task).instruction)
     gate = BridgePCA(rank=4).fit(runner.bridge(obs))
     gamma = float(np.median(gate.score_batch(runner.bridge(obs))))
-    msg = (0, weights_to_numpy(policy), config.model_dump(mode="json"), normalizer.state_dict())
+    msg = {
+        "version": 0,
+        "name": "vla_flow",
+        "weights": weights_to_numpy(policy),
+        "config": config.model_dump(mode="json"),
+        "normalizer": normalizer.state_dict(),
+    }
     raw = raw_steps_per_s(args.task, args.raw_steps)
     setting = (args.task, args.budget, msg, gate.state_dict(), gamma, dims, root)
     local, _, n0 = collection_rate(LocalBackend(), 1, *setting)

@@ -1,1 +1,1 @@
-"""Actors: plain classes (threshold server, ...) that the Ray factory wraps; the only package that may import ray."""
+"""Actors: plain classes (threshold server, ...) that a backend spawns; the only package that may import ray."""

@@ -1,15 +1,18 @@
 """Where the campaign's actors run: small handles over two backends, ``local`` and ``ray``.
 
-The driver never talks to Ray. It asks a :class:`Backend` for the five actors (threshold server, collectors, store
-writer, learner, logger) and gets :class:`Handle` objects with three verbs::
+The driver never talks to Ray. It asks a :class:`Backend` to ``spawn`` each actor (threshold server, collectors,
+store writer, learner, logger: plain classes, each declaring how it runs as an actor in its ``actor_options``) and
+gets :class:`Handle` objects with three verbs::
 
+    server = backend.spawn(ThresholdServer, label="threshold_server", run_dir=run_dir, beta=0.05)
     ref = handle.submit("run_episode", round, seq)   # start a call; a backend-specific reference
     value = handle.call("ledger", round)             # start and wait
     handle.tell("log", metrics)                      # fire and forget
 
 plus ``backend.wait(refs)`` (one finished reference, completion order) and ``backend.get(ref)`` (its value;
 :class:`ActorLost` when the actor died under it). A reference returned by one handle may be passed as an argument
-to another (the policy message: under Ray it travels through the object store once and every collector reads it).
+to another, or as a value of a dict argument (a collector's ``set_state({"policy": ref})``): under Ray the policy
+message then travels through the object store once and every collector reads it.
 
 * :class:`LocalBackend`: the plain classes in the driver's process; a call runs when it is submitted, so
   completion order is submission order; nothing can die, nothing restarts; ``import ray`` never happens. With one
@@ -23,6 +26,30 @@ import abc
 import socket
 from dataclasses import dataclass
 from typing import Any
+
+
+@dataclass(frozen=True)
+class ActorOptions:
+    """How an actor class runs on a cluster (its ``actor_options``); the local backend heeds only ``kills``.
+
+    ``max_restarts``: how often Ray restarts it after a crash (-1: without limit); ``retry_calls``: Ray retries the
+    calls in flight after a restart (only for actors whose every command is idempotent); ``central``: placed with
+    the central actors (``resources.central``), else spread like the collectors; ``named``: it gets a unique name
+    that other actors find it by; ``kills``: its constructor arguments that inject a process kill (refused
+    in-process: the kill would end the driver).
+    """
+
+    num_cpus: float = 0.0
+    max_restarts: int = 0
+    retry_calls: bool = False
+    central: bool = True
+    named: bool = False
+    kills: tuple[str, ...] = ()
+
+
+def options_of(cls: type) -> ActorOptions:
+    """``cls.actor_options``, or the defaults for a class that declares none (a test's stand-in)."""
+    return getattr(cls, "actor_options", None) or ActorOptions()
 
 
 class ActorLost(RuntimeError):
@@ -40,8 +67,16 @@ class Handle:
     method. The local backend runs a call to its end when it is submitted, so only the Ray backend can time out.
     """
 
-    def __init__(self, backend: Backend, target: Any, label: str, timeout_s: float | None = None) -> None:
+    def __init__(
+        self,
+        backend: Backend,
+        target: Any,
+        label: str,
+        timeout_s: float | None = None,
+        actor_name: str | None = None,
+    ) -> None:
         self.backend, self.target, self.label, self.timeout_s = backend, target, label, timeout_s
+        self.actor_name = actor_name  # the name other actors find it by (a named Ray actor), else None
 
     def submit(self, method: str, *args: Any, **kwargs: Any) -> Any:
         """Start ``method(*args, **kwargs)``; returns a reference for :meth:`Backend.wait` / :meth:`Backend.get`."""
@@ -69,53 +104,18 @@ class Backend(abc.ABC):
 
     # -- the actors -------------------------------------------------------------------------------------
     @abc.abstractmethod
-    def threshold_server(self, run_dir: str, *, beta: float, kill_after_seq: tuple[int, ...] = ()) -> Handle:
-        """The threshold server (gamma per task, sequential FTA updates, persisted log)."""
+    def spawn(self, cls: type, *args: Any, label: str, options: ActorOptions | None = None, **init: Any) -> Handle:
+        """An actor of ``cls(*args, **init)`` run as ``options`` say (default: :func:`options_of` ``cls``)."""
 
     @abc.abstractmethod
-    def collector(
-        self,
-        server: Handle,
-        *,
-        max_restarts: int,
-        num_cpus: float,
-        threshold_timeout_s: float | None = None,
-        **kwargs: Any,
-    ) -> Handle:
-        """One collector; ``kwargs`` go to ``actors.collector.Collector``.
+    def threshold_client(self, server: Handle, timeout_s: float | None = None) -> Any:
+        """What a collector holds to reach ``server`` (it waits at most ``timeout_s`` for each call)."""
 
-        Its threshold client is ``server``, whose every call it waits for at most ``threshold_timeout_s``.
-        """
-
-    @abc.abstractmethod
-    def store_writer(
-        self,
-        path: str,
-        *,
-        dims: dict[str, int] | None,
-        task: str | None = None,
-        family: str | None = None,
-        kill_at: dict[str, list[int]] | None = None,
-    ) -> Handle:
-        """The single writer of the episode store."""
-
-    @abc.abstractmethod
-    def learner(
-        self,
-        run_dir: str,
-        task: str,
-        *,
-        policy: dict[str, Any],
-        num_cpus: float,
-        threads: int,
-        variants: list[dict[str, Any]] | None = None,
-        kill_at_step: int | None = None,
-    ) -> Handle:
-        """The learner (training, gate construction, policy publication)."""
-
-    @abc.abstractmethod
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:
-        """The campaign logger (the W&B run, ``metrics.jsonl``)."""
+        """The campaign logger (``spawn`` of :class:`~tdagger_dist.actors.logger.CampaignLogger`)."""
+        from tdagger_dist.actors.logger import CampaignLogger
+
+        return self.spawn(CampaignLogger, label="logger", run_dir=run_dir, **kwargs)
 
     def place(self, *, central: str = "driver", spread_collectors: bool = True, learner_cpus: float = 0.0) -> None:
         """Where the actors made after this call go (``ResourcesConfig.central``, ``spread_collectors``).
@@ -177,76 +177,31 @@ class LocalBackend(Backend):
 
     name = "local"
 
-    def threshold_server(self, run_dir: str, *, beta: float, kill_after_seq: tuple[int, ...] = ()) -> Handle:
-        """A :class:`~tdagger_dist.actors.threshold_server.ThresholdServer` object."""
-        from tdagger_dist.actors.threshold_server import ThresholdServer
+    def spawn(self, cls: type, *args: Any, label: str, options: ActorOptions | None = None, **init: Any) -> Handle:
+        """A ``cls`` object in this process; an injected kill among ``init`` is refused."""
+        opts = options or options_of(cls)
+        kills = {k: init[k] for k in opts.kills if init.get(k)}
+        if kills:
+            raise ValueError(f"{label}: an injected kill ({kills}) needs the Ray backend (it would end this process)")
+        return Handle(self, cls(*args, **init), label)
 
-        if kill_after_seq:
-            raise ValueError("an injected threshold-server kill needs the Ray backend (it would end this process)")
-        return Handle(self, ThresholdServer(run_dir, beta=beta), "threshold_server")
-
-    def collector(
-        self,
-        server: Handle,
-        *,
-        max_restarts: int,
-        num_cpus: float,
-        threshold_timeout_s: float | None = None,
-        **kwargs: Any,
-    ) -> Handle:
-        """A :class:`~tdagger_dist.actors.collector.Collector` reading gamma from the server object itself."""
-        from tdagger_dist.actors.collector import Collector
-
-        return Handle(self, Collector(threshold_client=server.target, **kwargs), f"collector {kwargs['actor_id']}")
-
-    def store_writer(
-        self,
-        path: str,
-        *,
-        dims: dict[str, int] | None,
-        task: str | None = None,
-        family: str | None = None,
-        kill_at: dict[str, list[int]] | None = None,
-    ) -> Handle:
-        """A :class:`~tdagger_dist.actors.store_writer.StoreWriter` object."""
-        from tdagger_dist.actors.store_writer import StoreWriter
-
-        if kill_at:
-            raise ValueError("an injected store-writer kill needs the Ray backend (it would end this process)")
-        return Handle(self, StoreWriter(path, dims=dims, task=task, family=family), "store_writer")
-
-    def learner(
-        self,
-        run_dir: str,
-        task: str,
-        *,
-        policy: dict[str, Any],
-        num_cpus: float,
-        threads: int,
-        variants: list[dict[str, Any]] | None = None,
-        kill_at_step: int | None = None,
-    ) -> Handle:
-        """A :class:`~tdagger_dist.actors.learner.Learner` object."""
-        from tdagger_dist.actors.learner import Learner
-
-        if kill_at_step is not None:
-            raise ValueError("an injected learner kill needs the Ray backend (it would end this process)")
-        return Handle(self, Learner(run_dir, task, policy=policy, threads=threads, variants=variants), "learner")
-
-    def logger(self, run_dir: str, **kwargs: Any) -> Handle:
-        """A :class:`~tdagger_dist.actors.logger.CampaignLogger` object."""
-        from tdagger_dist.actors.logger import CampaignLogger
-
-        return Handle(self, CampaignLogger(run_dir, **kwargs), "logger")
+    def threshold_client(self, server: Handle, timeout_s: float | None = None) -> Any:
+        """The server object itself (a local call cannot time out)."""
+        return server.target
 
     def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> _Done:
-        """Run the call now (references among the arguments are replaced by their values)."""
-        args = tuple(self.get(a) if isinstance(a, _Done) else a for a in args)
-        kwargs = {k: self.get(v) if isinstance(v, _Done) else v for k, v in kwargs.items()}
+        """Run the call now (references among the arguments, and among a dict argument's values, are resolved)."""
+        args = tuple(self._resolved(a) for a in args)
+        kwargs = {k: self._resolved(v) for k, v in kwargs.items()}
         try:
             return _Done(value=getattr(handle.target, method)(*args, **kwargs))
         except Exception as err:  # re-raised by get(), where the caller waits for it
             return _Done(error=err)
+
+    def _resolved(self, value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: self.get(v) if isinstance(v, _Done) else v for k, v in value.items()}
+        return self.get(value) if isinstance(value, _Done) else value
 
     def wait(self, refs: list[Any], *, timeout_s: float | None = None) -> Any:
         """The first reference (every local call is finished, in submission order)."""

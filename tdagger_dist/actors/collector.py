@@ -1,6 +1,6 @@
 """The collector: one simulated robot (env + policy copy + gate + oracle) running whole gated episodes.
 
-A plain class; the actor factory wraps it with ``ray.remote``. The collector reads ``(gamma, version)`` from the
+A plain class; the backend's ``spawn`` makes it a Ray actor. The collector reads ``(gamma, version)`` from the
 threshold server at each episode start and, after a takeover, reports its FTA feedback to the server *before*
 returning, so the next episode it runs already sees the updated gamma: with one collector the system is the
 paper's sequential loop. The episode is returned to the caller (who hands it to the store writer).
@@ -12,13 +12,14 @@ import logging
 import os
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
+from tdagger_dist.actors.backend import ActorOptions
 from tdagger_dist.actors.metrics import gauge
-from tdagger_dist.core import BridgePCA, FeedbackGuidedThresholdAdaptation, TimingFeedback
+from tdagger_dist.core import BridgePCA, TimingFeedback, TimingFeedbackRule
 from tdagger_dist.core.episode import Episode, EpisodeId
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.seeds import episode_seed
@@ -90,66 +91,85 @@ def inject_sim_faults(env: TaskEnv, p: float, rng: np.random.Generator) -> None:
     env.step, env.reset = faulty_step, faulty_reset  # type: ignore[method-assign]
 
 
-class Collector:
-    """Runs gated episodes on ``task``/``condition`` with the policy and gate it was last given.
+@dataclass(frozen=True)
+class CollectorSpec:
+    """What every collector of a campaign is built from (the driver builds it from its config sections).
 
-    ``acquisition`` names the rule (``rollouts.acquisition``) and ``acquisition_params`` its parameters; every
-    episode's rule sees the installed policy, the task's milestone and the threshold the rule calibrated in the
-    gate phase (:meth:`set_gate`). FTA's block Δ is the installed policy's ``execute``; ``fta`` holds the rest of
-    FTA's feedback rule (``reversal_cosine``, ``min_motion``, and ``tolerance``, which the round's gate overrides
-    when it was calibrated); feedback is reported only when ``use_fta`` and the rule uses FTA (otherwise gamma
-    stays at gamma_B).
+    ``acquisition`` names the rule (``rollouts.acquisition``) and ``acquisition_params`` its parameters. FTA's block
+    Δ is the installed policy's ``execute``; ``fta`` holds the rest of FTA's feedback rule (``reversal_cosine``,
+    ``min_motion``, and ``tolerance``, which the round's gate overrides when it was calibrated); feedback is reported
+    only when ``use_fta`` and the rule uses FTA (otherwise gamma stays at gamma_B). ``variants`` are the campaign's
+    own task variants (registered in this worker too); ``faults`` its injected faults; ``camera_size`` 0 means state
+    observations, else frames every ``image_stride`` steps.
     """
 
+    task: str
+    condition: str
+    campaign_id: str
+    campaign_seed: int
+    acquisition: str = "timely"
+    acquisition_params: dict[str, Any] = field(default_factory=dict)
+    use_fta: bool = True
+    fta: dict[str, float] = field(default_factory=dict)
+    variants: list[dict[str, Any]] = field(default_factory=list)
+    sim_retries: int = 2
+    faults: dict[str, Any] = field(default_factory=dict)
+    camera_size: int = 0
+    image_stride: int = 5
+
+    def __post_init__(self) -> None:
+        stride, retries = self.image_stride, self.sim_retries
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"image_stride={stride!r} must be an integer >= 1 (camera_stride)")
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise ValueError(f"sim_retries={retries!r} must be an integer >= 0")
+
+
+#: The keys of a collector's state (:meth:`Collector.get_state` / :meth:`Collector.set_state`).
+STATE_KEYS = ("incarnation", "policy", "gate", "agreement_tolerance", "rule_threshold")
+
+
+class Collector:
+    """Runs gated episodes of ``spec`` with the policy and gate its state holds (:meth:`set_state`).
+
+    Every episode's rule sees the installed policy, the task's milestone and the threshold the rule calibrated in the
+    gate phase.
+    """
+
+    #: One CPU; restarted by Ray (up to ``resources.collector_max_restarts``) with the same constructor arguments:
+    #: env, oracle and the threshold client come back, the state does not: the driver sets it again, as a new
+    #: incarnation. Its calls are not retried (an episode lost with its collector is counted as lost).
+    actor_options = ActorOptions(num_cpus=1.0, max_restarts=2, central=False)
+
     def __init__(
-        self,
-        task: str,
-        condition: str,
-        *,
-        actor_id: int,
-        incarnation: int,
-        campaign_id: str,
-        campaign_seed: int,
-        threshold_client: ThresholdClient,
-        acquisition: str = "timely",
-        acquisition_params: dict[str, Any] | None = None,
-        use_fta: bool = True,
-        fta: dict[str, float] | None = None,
-        variants: list[dict[str, Any]] | None = None,
-        sim_retries: int = 2,
-        faults: dict[str, Any] | None = None,
-        camera_size: int = 0,
-        image_stride: int = 5,
+        self, spec: CollectorSpec, *, actor_id: int, incarnation: int, threshold_client: ThresholdClient
     ) -> None:
-        register_variants(variants or [])
-        self._camera = camera_kwargs(camera_size)  # {} for state observations
-        if isinstance(image_stride, bool) or not isinstance(image_stride, int) or image_stride < 1:
-            raise ValueError(f"image_stride={image_stride!r} must be an integer >= 1 (camera_stride)")
-        self.image_stride = image_stride  # a user's variants (the campaign config's), in this worker too
-        if isinstance(sim_retries, bool) or not isinstance(sim_retries, int) or sim_retries < 0:
-            raise ValueError(f"sim_retries={sim_retries!r} must be an integer >= 0")
-        self.sim_retries = sim_retries
-        self.faults = dict(faults or {})
-        self.spec = get_task(task)
-        self.acquisition, self.acquisition_params = acquisition, dict(acquisition_params or {})
-        self.rule_spec = _check_acquisition(self.spec, acquisition, self.acquisition_params)  # before the env
-        self.condition = condition
+        register_variants(spec.variants)  # a user's variants (the campaign config's), in this worker too
+        self._camera = camera_kwargs(spec.camera_size)  # {} for state observations
+        self.image_stride, self.sim_retries = spec.image_stride, spec.sim_retries
+        self.faults = dict(spec.faults)
+        self.spec = get_task(spec.task)
+        self.acquisition, self.acquisition_params = spec.acquisition, dict(spec.acquisition_params)
+        self.rule_spec = _check_acquisition(self.spec, spec.acquisition, self.acquisition_params)  # before the env
+        self.condition = spec.condition
         self.actor_id, self.incarnation = actor_id, incarnation
-        self._first_incarnation = incarnation  # what Ray passes again to a restart, before set_incarnation
+        self._first_incarnation = incarnation  # what Ray passes again to a restart, before set_state
         seed = [int(self.faults.get("seed", 0)), actor_id, incarnation]
         self._fault_rng = np.random.default_rng(seed)  # one stream of injected faults per collector incarnation
         self.env = self._make_gated_env()
-        self.campaign_id, self.campaign_seed = campaign_id, campaign_seed
+        self.campaign_id, self.campaign_seed = spec.campaign_id, spec.campaign_seed
         self.server = threshold_client
-        self.use_fta = use_fta
-        fta = dict(fta or {})
+        self.use_fta = spec.use_fta
+        fta = spec.fta
+        self._configured_tolerance = float(fta.get("tolerance", DEFAULT_AGREEMENT_TOLERANCE))
         self._fta_kwargs = {
-            "agreement_tolerance": float(fta.get("tolerance", DEFAULT_AGREEMENT_TOLERANCE)),
+            "agreement_tolerance": self._configured_tolerance,
             **({"reversal_cosine_threshold": float(fta["reversal_cosine"])} if "reversal_cosine" in fta else {}),
             **({"min_motion": float(fta["min_motion"])} if "min_motion" in fta else {}),
         }
         self.runner: Any = None
         self.policy_version = -1
+        self._policy_message: dict[str, Any] | None = None
         self.gate: BridgePCA | None = None
         self.rule_threshold: float | None = None
         # Rollouts (calibration, evaluation) and demos run on their own envs that rebuild the scene at every reset,
@@ -157,28 +177,56 @@ class Collector:
         self._fresh_envs: dict[str, TaskEnv] = {}
         self._steps_per_s = gauge("tdagger_collector_env_steps_per_s", "env steps/s of a collector", ("actor_id",))
 
-    def set_policy(
-        self, version: int, weights: dict[str, np.ndarray], config: dict, normalizer: dict, name: str = "vla_flow"
-    ) -> int:
-        """Install versioned weights (plain arrays) of the registered policy ``name``; returns the version."""
-        from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, load_weights_numpy, make_policy
+    # -- state ---------------------------------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """What :meth:`set_state` installed: ``incarnation``, and ``policy`` and the gate's keys once installed."""
+        state: dict[str, Any] = {"incarnation": self.incarnation}
+        if self._policy_message is not None:
+            state["policy"] = self._policy_message
+        if self.gate is not None:
+            state["gate"] = self.gate.state_dict()
+            state["agreement_tolerance"] = self._fta_kwargs["agreement_tolerance"]
+            state["rule_threshold"] = self.rule_threshold
+        return state
 
-        policy = make_policy(name, PolicyConfig.model_validate(config))
-        load_weights_numpy(policy, weights)
-        self.runner = PolicyRunner(policy.eval(), Normalizer.from_state_dict(normalizer), self.spec.instruction)
-        self.policy_version = int(version)
+    def set_state(self, state: dict[str, Any]) -> int:
+        """Install what ``state`` holds; every key is optional and an absent one leaves that part as it is.
+
+        ``incarnation``: a restarted collector is a new incarnation (its episode ids never collide with the old
+        one's); ``policy``: the learner's ``policy_message`` (``version``, ``name``, ``weights`` as plain arrays,
+        ``config``, ``normalizer``); ``gate``: the round's fitted Bridge-PCA (its ``state_dict``);
+        ``agreement_tolerance``: FTA's, as the gate phase calibrated it (None: the configured one);
+        ``rule_threshold``: the acquisition rule's score threshold, if the rule calibrates one (None: none).
+        Returns the policy version installed (-1: none yet).
+        """
+        unknown = sorted(set(state) - set(STATE_KEYS))
+        if unknown:
+            raise ValueError(f"unknown collector state keys {unknown}; the keys are {list(STATE_KEYS)}")
+        if "incarnation" in state:
+            self.incarnation = int(state["incarnation"])
+            self._fault_rng = np.random.default_rng([int(self.faults.get("seed", 0)), self.actor_id, self.incarnation])
+        if "policy" in state:
+            self._install_policy(state["policy"])
+        if "gate" in state:
+            self.gate = BridgePCA.from_state_dict(state["gate"])
+        if "agreement_tolerance" in state:
+            tolerance = state["agreement_tolerance"]
+            self._fta_kwargs["agreement_tolerance"] = (
+                self._configured_tolerance if tolerance is None else float(tolerance)
+            )
+        if "rule_threshold" in state:
+            self.rule_threshold = None if state["rule_threshold"] is None else float(state["rule_threshold"])
         return self.policy_version
 
-    def set_policy_message(self, message: dict[str, Any]) -> int:
-        """:meth:`set_policy` from the learner's ``policy_message`` (one object-store value shared by all)."""
-        return self.set_policy(
-            message["version"], message["weights"], message["config"], message["normalizer"], message["name"]
-        )
+    def _install_policy(self, message: dict[str, Any]) -> None:
+        from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, load_weights_numpy, make_policy
 
-    def set_incarnation(self, incarnation: int) -> None:
-        """A restarted collector is a new incarnation: its episode ids never collide with the old one's."""
-        self.incarnation = int(incarnation)
-        self._fault_rng = np.random.default_rng([int(self.faults.get("seed", 0)), self.actor_id, self.incarnation])
+        policy = make_policy(message["name"], PolicyConfig.model_validate(message["config"]))
+        load_weights_numpy(policy, message["weights"])
+        normalizer = Normalizer.from_state_dict(message["normalizer"])
+        self.runner = PolicyRunner(policy.eval(), normalizer, self.spec.instruction)
+        self.policy_version = int(message["version"])
+        self._policy_message = message
 
     def dims(self) -> dict[str, int]:
         """``obs_dim``, ``act_dim``, ``state_dim`` of this collector's env (the store's shapes)."""
@@ -193,22 +241,6 @@ class Collector:
         """The task's milestone (``TaskSpec.milestone``: ``stage``, ``by_step``), None when it defines none."""
         return getattr(self.spec, "milestone", None)
 
-    def set_gate(
-        self,
-        state: dict[str, Any],
-        agreement_tolerance: float | None = None,
-        rule_threshold: float | None = None,
-    ) -> None:
-        """Install the round's fitted Bridge-PCA (its ``state_dict``) and what the gate phase calibrated.
-
-        ``agreement_tolerance``: FTA's, if calibrated; ``rule_threshold``: the acquisition rule's score threshold,
-        if the rule calibrates one (None keeps none).
-        """
-        self.gate = BridgePCA.from_state_dict(state)
-        if agreement_tolerance is not None:
-            self._fta_kwargs["agreement_tolerance"] = float(agreement_tolerance)
-        self.rule_threshold = None if rule_threshold is None else float(rule_threshold)
-
     def rule_context(self, gamma: float | None) -> RuleContext:
         """What this collector's rule is built from: gate, gamma, params, policy, milestone, calibrated threshold."""
         return RuleContext(
@@ -220,16 +252,16 @@ class Collector:
             threshold=self.rule_threshold,
         )
 
-    def feedback_rule(self) -> FeedbackGuidedThresholdAdaptation:
-        """FTA's feedback rule with Δ = the installed policy's ``execute`` (gamma lives in the server: 1.0 unused)."""
+    def feedback_rule(self) -> TimingFeedbackRule:
+        """FTA's feedback rule with Δ = the installed policy's ``execute`` (gamma itself lives in the server)."""
         if self.runner is None:
-            raise RuntimeError(f"collector {self.actor_id}: set_policy before running episodes")
-        return FeedbackGuidedThresholdAdaptation(1.0, self.runner.config.execute, **self._fta_kwargs)
+            raise RuntimeError(f"collector {self.actor_id}: set_state with a policy before running episodes")
+        return TimingFeedbackRule(self.runner.config.execute, **self._fta_kwargs)
 
     def run_episode(self, round: int, episode_seq: int) -> CollectedEpisode:
         """One gated episode with seed ``(campaign_seed, round, actor_id, episode_seq)``."""
         if self.runner is None or self.gate is None:
-            raise RuntimeError(f"collector {self.actor_id}: set_policy and set_gate before run_episode")
+            raise RuntimeError(f"collector {self.actor_id}: set_state with a policy and a gate before run_episode")
         gamma, version, is_open = self.server.start_episode(self.spec.name, round)
         if not is_open:
             return CollectedEpisode(None, None, 0)
@@ -317,7 +349,7 @@ class Collector:
         score at every query, ``scores`` (Q,) float64 (what a calibrating rule's threshold is computed from).
         """
         if self.runner is None:
-            raise RuntimeError(f"collector {self.actor_id}: set_policy before rollout")
+            raise RuntimeError(f"collector {self.actor_id}: set_state with a policy before rollout")
         env = self._fresh_env(condition)
         scores: list[float] = []
         on_query = None

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from tdagger_dist.actors.backend import ActorOptions
 from tdagger_dist.learner.train import TrainConfig, train_policy
 from tdagger_dist.policy import (
     PolicyConfig,
@@ -57,6 +58,11 @@ class Learner:
     ``policy`` is the campaign's ``policy:`` section: ``name`` (a registered architecture) and the
     ``PolicyConfig`` shape fields; ``obs_dim``/``act_dim`` come from the store.
     """
+
+    #: By default no CPU reserved (it trains while the collectors idle; ``resources.learner_cpus`` overrides). Ray
+    #: restarts it after a crash and retries the call in flight: a fine-tune starts again from the previous
+    #: version's checkpoint on disk (the new version is saved only when it ends).
+    actor_options = ActorOptions(max_restarts=-1, retry_calls=True, kills=("kill_at_step",))
 
     def __init__(
         self,

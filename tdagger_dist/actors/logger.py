@@ -14,6 +14,7 @@ import math
 import os
 from typing import Any
 
+from tdagger_dist.actors.backend import ActorOptions
 from tdagger_dist.actors.metrics import counter, gauge
 from tdagger_dist.core.jsonl import append_jsonl
 from tdagger_dist.storage.run_dir import RunDir
@@ -25,6 +26,8 @@ METRICS_NAME = RunDir.METRICS
 
 class CampaignLogger:
     """One W&B run per campaign (id = the campaign name + run-dir hash), plus ``metrics.jsonl`` and Ray gauges."""
+
+    actor_options = ActorOptions()  # no CPU, no restart (it owns the W&B run)
 
     def __init__(
         self,

@@ -5,6 +5,9 @@ otherwise :class:`RayBackend` calls ``ray.init`` (``address`` or ``$RAY_ADDRESS`
 local instance with its dashboard on ``dashboard_host``, 127.0.0.1 unless asked otherwise) and shuts Ray down again
 in :meth:`RayBackend.shutdown`.
 
+:meth:`RayBackend.spawn` is the one place a plain actor class becomes a Ray actor: ``ray.remote`` with the class's
+``actor_options`` (CPUs, restarts, retried calls, a name) and the placement of :meth:`RayBackend.place`.
+
 Calls are ``actor.method.remote(...)``; ``wait`` is ``ray.wait(num_returns=1)`` (completion order, never
 ``ray.get`` over a list in submission order); a ``RayActorError`` becomes :class:`ActorLost`. A crashed collector
 is restarted by Ray (``max_restarts``); :meth:`RayBackend.wait_restarted` waits until it answers again.
@@ -15,20 +18,14 @@ from __future__ import annotations
 import logging
 import os
 import time
+import uuid
 from typing import Any
 
 import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-from tdagger_dist.actors.backend import ActorLost, Backend, Handle, WaitTimeout, check_address
-from tdagger_dist.actors.factory import (
-    collector_actor,
-    learner_actor,
-    logger_actor,
-    server_name,
-    store_writer_actor,
-    threshold_server_actor,
-)
+from tdagger_dist.actors.backend import ActorLost, ActorOptions, Backend, Handle, WaitTimeout, check_address, options_of
+from tdagger_dist.core.fta import TimingFeedback
 
 logger = logging.getLogger(__name__)
 
@@ -36,6 +33,62 @@ logger = logging.getLogger(__name__)
 def _node_id(_actor: Any) -> str:
     """Run inside an actor (``__ray_call__``): the id of the node it runs on."""
     return ray.get_runtime_context().get_node_id()
+
+
+def _call_resolved(actor: Any, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
+    """Run inside an actor (``__ray_call__``): ``method`` with the references among a dict argument's values resolved.
+
+    Ray resolves only references passed as arguments themselves; one inside a dict reaches the actor as a reference.
+    """
+    args = tuple({k: _get(v) for k, v in a.items()} if isinstance(a, dict) else a for a in args)
+    return getattr(actor, method)(*args, **kwargs)
+
+
+def _get(value: Any) -> Any:
+    return ray.get(value) if isinstance(value, ray.ObjectRef) else value
+
+
+def _holds_refs(args: tuple[Any, ...]) -> bool:
+    return any(isinstance(a, dict) and any(isinstance(v, ray.ObjectRef) for v in a.values()) for a in args)
+
+
+class RemoteThresholdClient:
+    """A collector's view of the threshold-server actor, found by name: blocking ``start_episode``/``report`` calls.
+
+    Only the name is pickled into the collector's constructor arguments (no actor handle, so nothing of them lives
+    in the object store and a restarted collector finds the server again; ray#53727).
+    """
+
+    def __init__(self, name: str, timeout_s: float | None = None) -> None:
+        self.name, self.timeout_s = name, timeout_s
+        self._handle: Any = None
+
+    @property
+    def handle(self) -> Any:
+        """The server's actor handle, looked up on first use."""
+        if self._handle is None:
+            self._handle = ray.get_actor(self.name)
+        return self._handle
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"name": self.name, "timeout_s": self.timeout_s, "_handle": None}
+
+    def _get(self, ref: Any, what: str) -> Any:
+        try:
+            return ray.get(ref, timeout=self.timeout_s)
+        except ray.exceptions.GetTimeoutError:
+            raise WaitTimeout(
+                f"threshold server {self.name}.{what} did not answer within {self.timeout_s:.0f} s"
+            ) from None
+
+    def start_episode(self, task: str, round: int) -> Any:
+        """(gamma, version, open) of ``task`` at an episode start of ``round``."""
+        return self._get(self.handle.start_episode.remote(task, round), "start_episode")
+
+    def report(self, task: str, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback) -> Any:
+        """Apply feedback on the server and wait for it (so the next episode sees the new gamma)."""
+        ref = self.handle.report.remote(task, round=round, actor_id=actor_id, episode_id=episode_id, feedback=feedback)
+        return self._get(ref, "report")
 
 
 class RayBackend(Backend):
@@ -66,7 +119,6 @@ class RayBackend(Backend):
                 )
             self._owns_ray = True
             self.dashboard_url = context.dashboard_url or None
-        self._server_name: str | None = None
         self._central: dict[str, Any] = {}
         self._spread: dict[str, Any] = {}
 
@@ -120,80 +172,35 @@ class RayBackend(Backend):
         return out
 
     # -- the actors -------------------------------------------------------------------------------------
-    def threshold_server(self, run_dir: str, *, beta: float, kill_after_seq: tuple[int, ...] = ()) -> Handle:
-        """A named threshold-server actor (collectors find it by name, also after a restart)."""
-        self._server_name = server_name(run_dir)
-        return Handle(
-            self,
-            threshold_server_actor(
-                run_dir, beta=beta, name=self._server_name, kill_after_seq=kill_after_seq, options=self._central
-            ),
-            "threshold_server",
-        )
+    def spawn(self, cls: type, *args: Any, label: str, options: ActorOptions | None = None, **init: Any) -> Handle:
+        """``cls`` as a Ray actor: ``options`` (default: the class's) and the placement of :meth:`place`.
 
-    def collector(
-        self,
-        server: Handle,
-        *,
-        max_restarts: int,
-        num_cpus: float,
-        threshold_timeout_s: float | None = None,
-        **kwargs: Any,
-    ) -> Handle:
-        """A collector actor holding ``num_cpus``; Ray restarts it up to ``max_restarts`` times."""
-        if self._server_name is None:
-            raise RuntimeError("start the threshold server before the collectors")
-        actor = collector_actor(
-            self._server_name,
-            max_restarts=max_restarts,
-            num_cpus=num_cpus,
-            threshold_timeout_s=threshold_timeout_s,
-            options=self._spread,
-            **kwargs,
-        )
-        return Handle(self, actor, f"collector {kwargs['actor_id']}")
+        The constructor arguments are plain values, not object refs (ray#53727): Ray passes them again to a restart.
+        """
+        opts = options or options_of(cls)
+        settings: dict[str, Any] = {
+            "num_cpus": opts.num_cpus,
+            "max_restarts": opts.max_restarts,
+            "max_task_retries": -1 if opts.retry_calls else 0,
+            **(self._central if opts.central else self._spread),
+        }
+        name = None
+        if opts.named:  # unique, so two campaigns on one cluster never share an actor
+            name = settings["name"] = f"tdagger-{cls.__name__.lower()}-{uuid.uuid4().hex[:12]}"
+        actor = ray.remote(cls).options(**settings).remote(*args, **init)
+        return Handle(self, actor, label, actor_name=name)
 
-    def store_writer(
-        self,
-        path: str,
-        *,
-        dims: dict[str, int] | None,
-        task: str | None = None,
-        family: str | None = None,
-        kill_at: dict[str, list[int]] | None = None,
-    ) -> Handle:
-        """The store-writer actor."""
-        return Handle(
-            self,
-            store_writer_actor(path, dims=dims, task=task, family=family, kill_at=kill_at, options=self._central),
-            "store_writer",
-        )
-
-    def learner(
-        self,
-        run_dir: str,
-        task: str,
-        *,
-        policy: dict[str, Any],
-        num_cpus: float,
-        threads: int,
-        variants: list[dict[str, Any]] | None = None,
-        kill_at_step: int | None = None,
-    ) -> Handle:
-        """The learner actor."""
-        actor = learner_actor(
-            run_dir, task, policy=policy, num_cpus=num_cpus, threads=threads, variants=variants,
-            kill_at_step=kill_at_step, options=self._central,
-        )  # fmt: skip
-        return Handle(self, actor, "learner")
-
-    def logger(self, run_dir: str, **kwargs: Any) -> Handle:
-        """The logger actor."""
-        return Handle(self, logger_actor(run_dir, options=self._central, **kwargs), "logger")
+    def threshold_client(self, server: Handle, timeout_s: float | None = None) -> Any:
+        """A :class:`RemoteThresholdClient` of ``server``, a named actor."""
+        if server.actor_name is None:
+            raise ValueError(f"{server.label} is not a named actor: collectors cannot find it (spawn it named)")
+        return RemoteThresholdClient(server.actor_name, timeout_s)
 
     # -- calls -----------------------------------------------------------------------------------------
     def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
-        """``actor.method.remote(*args, **kwargs)``."""
+        """``actor.method.remote(*args, **kwargs)``; a dict argument holding references goes by ``__ray_call__``."""
+        if _holds_refs(args):
+            return handle.target.__ray_call__.remote(_call_resolved, method, args, kwargs)
         return getattr(handle.target, method).remote(*args, **kwargs)
 
     def wait(self, refs: list[Any], *, timeout_s: float | None = None) -> Any:

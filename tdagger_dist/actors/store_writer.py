@@ -9,6 +9,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from tdagger_dist.actors.backend import ActorOptions
 from tdagger_dist.core.episode import Episode
 from tdagger_dist.storage import EpisodeStore
 
@@ -37,6 +38,10 @@ def _killer(store: Path, kill_at: dict[str, list[int]]) -> Callable[[str, int], 
 
 class StoreWriter:
     """Owns an :class:`EpisodeStore` opened for appending; commits whole episodes under the round budgets."""
+
+    #: No CPU. Ray restarts it after a crash (reopening the store repairs a torn tail) and retries the calls in
+    #: flight: a commit is idempotent by episode id, setting a round's budget again changes nothing, the rest reads.
+    actor_options = ActorOptions(max_restarts=-1, retry_calls=True, kills=("kill_at",))
 
     def __init__(
         self,

@@ -1,16 +1,16 @@
 """The threshold server: the single owner of the takeover threshold gamma, one value per task (DESIGN §4).
 
-A plain class (the Ray wrapper is applied by the actor factory), so it also runs in-process. Feedback from completed
-interventions is applied one at a time, in arrival order, with FTA's rule ``gamma <- gamma * exp(-beta * y)``; feedback
-for an episode id already applied is ignored. Every change is appended to a JSON-lines log under the run directory
-*before* it takes effect in memory::
+A plain class (the backend's ``spawn`` makes it a Ray actor), so it also runs in-process. Each task's gamma is a
+:class:`~tdagger_dist.core.fta.FeedbackGuidedThresholdAdaptation`; feedback from completed interventions goes through
+its ``update`` one at a time, in arrival order; feedback for an episode id already applied is ignored. Every change is
+appended to a JSON-lines log under the run directory *before* it takes effect in memory::
 
     {"seq": 0, "kind": "reset",    "task": ..., "round": 0, "gamma_after": 6.42}
     {"seq": 1, "kind": "feedback", "task": ..., "round": 0, "actor_id": 1, "episode_id": "camp/r0/a1/i0/e3",
      "c": true, "u": false, "cue": 1, "gamma_before": 6.42, "gamma_after": 6.107}
 
-so a restarted server restores gamma, its version and the seen episode ids from the log, and :func:`replay` of the
-log reproduces gamma exactly. A torn last line (a kill mid-write) is ignored on load: its update was never
+so a restarted server restores gamma, its version and the seen episode ids by applying the log again, through the same
+class, as :func:`replay` does. A torn last line (a kill mid-write) is ignored on load: its update was never
 acknowledged. The version of a task's gamma is the ``seq`` of the log entry that set it.
 """
 
@@ -23,7 +23,8 @@ import signal
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
-from tdagger_dist.core.fta import DEFAULT_BETA, TimingFeedback
+from tdagger_dist.actors.backend import ActorOptions
+from tdagger_dist.core.fta import DEFAULT_BETA, FeedbackGuidedThresholdAdaptation, TimingFeedback
 from tdagger_dist.core.jsonl import append_jsonl_many, read_jsonl
 from tdagger_dist.storage.run_dir import RunDir
 
@@ -48,7 +49,12 @@ def _check_gamma(name: str, value: float) -> float:
 
 
 class ThresholdServer:
-    """Owns gamma per task; sequential FTA updates; persisted append-only log under ``run_dir``."""
+    """Owns gamma per task (one FTA each); sequential FTA updates; persisted append-only log under ``run_dir``."""
+
+    #: No CPU (it does arithmetic and appends a log line). Ray restarts it after a crash (it restores itself from its
+    #: log) and retries the calls in flight: every command is idempotent (feedback by episode id, a round's reset
+    #: once), so a retried call changes nothing twice. Collectors find it by name.
+    actor_options = ActorOptions(max_restarts=-1, retry_calls=True, named=True, kills=("kill_after_seq",))
 
     def __init__(
         self, run_dir: str | os.PathLike[str], *, beta: float = DEFAULT_BETA, kill_after_seq: Sequence[int] = ()
@@ -60,7 +66,8 @@ class ThresholdServer:
         self._resets: dict[tuple[str, int], ThresholdReading] = {}
         self.path = RunDir(run_dir).threshold_log
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._gamma: dict[str, ThresholdReading] = {}
+        self._fta: dict[str, FeedbackGuidedThresholdAdaptation] = {}
+        self._version: dict[str, int] = {}
         self._seen: set[str] = set()
         self._closed: set[tuple[str, int]] = set()
         self._seq = 0
@@ -91,31 +98,8 @@ class ThresholdServer:
         self, task: str, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback
     ) -> ThresholdReading:
         """Apply one completed intervention's feedback (ignored if ``episode_id`` was already applied)."""
-        current = self.get(task)
-        if episode_id in self._seen:
-            return ThresholdReading(current.gamma, current.version, applied=False)
-        entry = self._feedback_entry(
-            task, self._seq, current.gamma, round=round, actor_id=actor_id, episode_id=episode_id, feedback=feedback
-        )
-        return self._commit([entry])[0]
-
-    def _feedback_entry(
-        self, task: str, seq: int, gamma: float, *, round: int, actor_id: int, episode_id: str, feedback: TimingFeedback
-    ) -> dict[str, Any]:
-        """The log entry of one feedback applied to ``gamma`` (FTA: gamma * exp(-beta * cue))."""
-        return {
-            "seq": seq,
-            "kind": "feedback",
-            "task": task,
-            "round": int(round),
-            "actor_id": int(actor_id),
-            "episode_id": episode_id,
-            "c": feedback.corrective_reversal,
-            "u": feedback.policy_expert_agreement,
-            "cue": feedback.cue,
-            "gamma_before": gamma,
-            "gamma_after": gamma * math.exp(-self.beta * feedback.cue),
-        }
+        report = {"round": round, "actor_id": actor_id, "episode_id": episode_id, "feedback": feedback}
+        return self.report_many(task, [report])[0]
 
     def report_many(self, task: str, reports: list[dict[str, Any]]) -> list[ThresholdReading]:
         """:meth:`report` for several interventions in the given order, logged with one sync (a group commit).
@@ -127,16 +111,18 @@ class ThresholdServer:
         readings: list[ThresholdReading] = []
         entries: list[dict[str, Any]] = []
         current = self.get(task)
-        seen, gamma, version = set(self._seen), current.gamma, current.version
+        # what the task's FTA will go through once the entries are on disk (the live one changes only after that)
+        pending = FeedbackGuidedThresholdAdaptation(current.gamma, beta=self.beta)
+        seen, version = set(self._seen), current.version
         for r in reports:
             if r["episode_id"] in seen:  # already applied (before, or earlier in this batch)
-                readings.append(ThresholdReading(gamma, version, applied=False))
+                readings.append(ThresholdReading(pending.threshold, version, applied=False))
                 continue
-            entry = self._feedback_entry(task, self._seq + len(entries), gamma, **r)
-            entries.append(entry)
+            seq, gamma_before = self._seq + len(entries), pending.threshold
+            entries.append(_feedback_entry(task, seq, gamma_before, pending.update(r["feedback"]), **r))
             seen.add(r["episode_id"])
-            gamma, version = float(entry["gamma_after"]), int(entry["seq"])
-            readings.append(ThresholdReading(gamma, version))
+            version = seq
+            readings.append(ThresholdReading(pending.threshold, version))
         self._commit(entries)
         return readings
 
@@ -157,11 +143,11 @@ class ThresholdServer:
     def get(self, task: str) -> ThresholdReading:
         """Current (gamma, version) of ``task``; collectors read it at every episode start."""
         try:
-            return self._gamma[task]
+            return ThresholdReading(self._fta[task].threshold, self._version[task])
         except KeyError:
             raise ValueError(
                 f"no threshold for task {task!r}: reset(task, gamma_B, round=...) first; "
-                f"known tasks: {sorted(self._gamma)}"
+                f"known tasks: {sorted(self._fta)}"
             ) from None
 
     def log(self) -> list[dict[str, Any]]:
@@ -179,16 +165,58 @@ class ThresholdServer:
         return [self._apply(entry) for entry in entries]
 
     def _apply(self, entry: dict[str, Any]) -> ThresholdReading:
+        """One log entry through the task's FTA (a restart restores the log this way); raises if it disagrees."""
         if entry["seq"] != self._seq:
             raise ValueError(f"{self.path}: log entry seq={entry['seq']} where {self._seq} was expected")
+        task, gamma = entry["task"], _apply_entry(self._fta, entry, self.beta)
+        if gamma != float(entry["gamma_after"]):
+            raise ValueError(
+                f"{self.path}: log entry seq={entry['seq']} has gamma_after={entry['gamma_after']!r}, but FTA with "
+                f"beta={self.beta} gives {gamma!r}: the log was written with another beta or edited"
+            )
         if entry["kind"] == "feedback":
             self._seen.add(entry["episode_id"])
-        reading = ThresholdReading(float(entry["gamma_after"]), int(entry["seq"]))
-        self._gamma[entry["task"]] = reading
+        self._version[task] = int(entry["seq"])
+        reading = ThresholdReading(gamma, int(entry["seq"]))
         if entry["kind"] == "reset":
-            self._resets.setdefault((entry["task"], int(entry["round"])), reading)
+            self._resets.setdefault((task, int(entry["round"])), reading)
         self._seq += 1
         return reading
+
+
+def _feedback_entry(
+    task: str,
+    seq: int,
+    gamma_before: float,
+    gamma_after: float,
+    *,
+    round: int,
+    actor_id: int,
+    episode_id: str,
+    feedback: TimingFeedback,
+) -> dict[str, Any]:
+    """The log entry of one feedback that took ``task``'s gamma from ``gamma_before`` to ``gamma_after``."""
+    return {
+        "seq": seq,
+        "kind": "feedback",
+        "task": task,
+        "round": int(round),
+        "actor_id": int(actor_id),
+        "episode_id": episode_id,
+        "c": feedback.corrective_reversal,
+        "u": feedback.policy_expert_agreement,
+        "cue": feedback.cue,
+        "gamma_before": gamma_before,
+        "gamma_after": gamma_after,
+    }
+
+
+def _apply_entry(fta: dict[str, FeedbackGuidedThresholdAdaptation], entry: dict[str, Any], beta: float) -> float:
+    """``entry`` applied to the FTA of its task in ``fta`` (a reset starts a new one at its gamma); the new gamma."""
+    if entry["kind"] == "reset":
+        fta[entry["task"]] = FeedbackGuidedThresholdAdaptation(float(entry["gamma_after"]), beta=beta)
+        return fta[entry["task"]].threshold
+    return fta[entry["task"]].update(int(entry["cue"]))
 
 
 def read_log(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
@@ -197,11 +225,8 @@ def read_log(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
 
 
 def replay(entries: list[dict[str, Any]], *, beta: float = DEFAULT_BETA) -> dict[str, float]:
-    """Recompute every task's gamma from a log with FTA's rule (a check that the log explains the state)."""
-    gamma: dict[str, float] = {}
+    """Every task's gamma after ``entries``, recomputed through FTA (a check that the log explains the state)."""
+    fta: dict[str, FeedbackGuidedThresholdAdaptation] = {}
     for e in entries:
-        if e["kind"] == "reset":
-            gamma[e["task"]] = float(e["gamma_after"])
-        else:
-            gamma[e["task"]] = gamma[e["task"]] * math.exp(-beta * int(e["cue"]))
-    return gamma
+        _apply_entry(fta, e, beta)
+    return {task: f.threshold for task, f in fta.items()}

@@ -18,11 +18,17 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from tdagger_dist.actors.backend import Backend, Handle, make_backend
+from tdagger_dist.actors.collector import Collector, CollectorSpec
+from tdagger_dist.actors.learner import Learner
+from tdagger_dist.actors.logger import CampaignLogger
+from tdagger_dist.actors.store_writer import StoreWriter
+from tdagger_dist.actors.threshold_server import ThresholdServer
 from tdagger_dist.campaign.collect import collect_round
 from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, save_config
 from tdagger_dist.campaign.driver_kill import DriverKill
@@ -233,10 +239,13 @@ class Campaign:
         tolerance = state.pop("agreement_tolerance", None)
         rule_threshold = state.pop("rule_threshold", None)
         state.update(rank=int(state["rank"]), threshold=float(state["threshold"]))
-        self._gate_state = BridgePCA.from_state_dict(state).state_dict()
-        self._tolerance = None if tolerance is None else float(tolerance)
-        self._rule_threshold = None if rule_threshold is None else float(rule_threshold)
-        self.scheduler.broadcast("set_gate", self._gate_state, self._tolerance, self._rule_threshold)
+        gate = {
+            "gate": BridgePCA.from_state_dict(state).state_dict(),
+            "agreement_tolerance": None if tolerance is None else float(tolerance),
+            "rule_threshold": None if rule_threshold is None else float(rule_threshold),
+        }
+        self._state.update(gate)
+        self.scheduler.broadcast("set_state", gate)
         return float(record["gamma_B"])
 
     def _gate(self, r: int) -> dict[str, Any]:
@@ -423,8 +432,8 @@ class Campaign:
             return
         self.learner.call("load", version)
         message = self.learner.submit("policy_message")  # one shared value (Ray: one object-store entry)
-        self._message = message  # a collector restarted while installing gets this one
-        installed = self.scheduler.broadcast("set_policy_message", message)
+        self._state["policy"] = message  # a collector restarted while installing gets this one
+        installed = self.scheduler.broadcast("set_state", {"policy": message})
         if set(installed.values()) != {version}:
             raise RuntimeError(f"collectors installed versions {installed}, expected {version}")
         self._published = version
@@ -442,52 +451,24 @@ class Campaign:
     def _reinstall(self, i: int) -> None:
         """State of restarted collector ``i``: a new incarnation, the published policy, the round's gate."""
         c = self.collectors[i]
-        c.call("set_incarnation", self.run_dir.next_incarnation(i))
-        if self._message is not None:
-            c.call("set_policy_message", self._message)
-        if self._gate_state is not None:
-            c.call("set_gate", self._gate_state, self._tolerance, self._rule_threshold)
+        c.call("set_state", {**self._state, "incarnation": self.run_dir.next_incarnation(i)})
         self._record_placement([c], "restart")
 
     def _start_actors(self) -> None:
-        cfg, backend, run_dir = self.config, self.backend, str(self.run_dir.root)
+        cfg, backend, run_dir, res = self.config, self.backend, str(self.run_dir.root), self.config.resources
         assert backend is not None  # set by run()
-        self._published, self._message, self._gate_state, self._tolerance = None, None, None, None
-        self._rule_threshold = None
-        res = cfg.resources
-        backend.place(central=res.central, spread_collectors=res.spread_collectors, learner_cpus=res.learner_cpus)
+        # what every collector holds (Collector.set_state): the published policy and the round's gate; a restarted
+        # one gets it again, with its new incarnation
+        self._published, self._state = None, {}
+        learner_cpus = res.learner_cpus
+        backend.place(central=res.central, spread_collectors=res.spread_collectors, learner_cpus=learner_cpus)
         self._placed = False
-        self.server = backend.threshold_server(
-            run_dir, beta=cfg.fta.beta, kill_after_seq=tuple(cfg.faults.server_kill_after_seq)
-        )
-        fta = {"reversal_cosine": cfg.fta.reversal_cosine, "min_motion": cfg.fta.min_motion}
-        if cfg.fta.tolerance != "calibrated":
-            fta["tolerance"] = float(cfg.fta.tolerance)
-        variants = [v.model_dump(mode="json") for v in cfg.variants]
-        self.collectors: list[Handle] = [
-            backend.collector(
-                self.server,
-                max_restarts=res.collector_max_restarts,
-                num_cpus=res.collector_cpus,
-                threshold_timeout_s=res.call_timeout_s,
-                task=cfg.task,
-                condition=cfg.collection.condition,
-                actor_id=i,
-                incarnation=self.run_dir.next_incarnation(i),
-                campaign_id=cfg.name,
-                campaign_seed=cfg.seed,
-                acquisition=cfg.acquisition.rule,
-                acquisition_params=cfg.acquisition.params(),
-                use_fta=cfg.fta.enabled,
-                fta=fta,
-                variants=variants,
-                sim_retries=cfg.collection.sim_retries,
-                faults=cfg.faults.model_dump(),
-                camera_size=cfg.camera_size if cfg.obs_mode == "rgb" else 0,
-                image_stride=cfg.camera_stride or cfg.policy.execute,
-            )
-            for i in range(cfg.resources.collectors)
-        ]
+        faults = cfg.faults
+        self.server = backend.spawn(
+            ThresholdServer, label="threshold_server", run_dir=run_dir, beta=cfg.fta.beta,
+            kill_after_seq=tuple(faults.server_kill_after_seq),
+        )  # fmt: skip
+        self.collectors = self._spawn_collectors()
         self.scheduler = Scheduler(
             backend,
             self.collectors,
@@ -498,34 +479,44 @@ class Campaign:
             on_finished=self._request_finished if self._kill.enabled else None,
         )
         dims = None if self.run_dir.has_store else self.collectors[0].call("dims")
-        self.writer = backend.store_writer(
-            str(self.run_dir.store),
-            dims=dims,
-            task=cfg.task,
-            family=get_task(cfg.task).family,
-            kill_at=dict(cfg.faults.writer_kill_at) or None,
-        )
-        self.learner = backend.learner(
-            run_dir,
-            cfg.task,
-            policy=cfg.policy.model_dump(mode="json"),
-            num_cpus=cfg.resources.learner_cpus,
-            threads=cfg.resources.learner_threads,
-            variants=variants,
-            kill_at_step=cfg.faults.learner_kill_at_step,
-        )
-        self.logger = backend.logger(
-            run_dir,
-            name=cfg.name,
-            config={**cfg.model_dump(mode="json"), "config_yaml": config_to_yaml(cfg)},
-            project=cfg.wandb.project,
-            mode=cfg.wandb.mode,
-            entity=cfg.wandb.entity,
-        )
+        self.writer = backend.spawn(
+            StoreWriter, str(self.run_dir.store), label="store_writer", dims=dims, task=cfg.task,
+            family=get_task(cfg.task).family, kill_at=dict(faults.writer_kill_at) or None,
+        )  # fmt: skip
+        self.learner = backend.spawn(
+            Learner, run_dir, cfg.task, label="learner", options=replace(Learner.actor_options, num_cpus=learner_cpus),
+            policy=cfg.policy.model_dump(mode="json"), threads=res.learner_threads,
+            variants=[v.model_dump(mode="json") for v in cfg.variants],
+            kill_at_step=faults.learner_kill_at_step,
+        )  # fmt: skip
+        self.logger = backend.spawn(
+            CampaignLogger, run_dir, label="logger", name=cfg.name, project=cfg.wandb.project, mode=cfg.wandb.mode,
+            entity=cfg.wandb.entity, config={**cfg.model_dump(mode="json"), "config_yaml": config_to_yaml(cfg)},
+        )  # fmt: skip
         for handle in (self.server, *self.collectors, self.writer, self.logger):
             handle.timeout_s = res.call_timeout_s
         self.learner.timeout_s = res.learner_timeout_s
         self._actors_up = True
+
+    def _spawn_collectors(self) -> list[Handle]:
+        """``resources.collectors`` collectors of :func:`collector_spec`, each reaching the threshold server."""
+        assert self.backend is not None
+        res = self.config.resources
+        client = self.backend.threshold_client(self.server, res.call_timeout_s)
+        spec = collector_spec(self.config)
+        options = replace(Collector.actor_options, num_cpus=res.collector_cpus, max_restarts=res.collector_max_restarts)
+        return [
+            self.backend.spawn(
+                Collector,
+                spec,
+                label=f"collector {i}",
+                options=options,
+                actor_id=i,
+                incarnation=self.run_dir.next_incarnation(i),
+                threshold_client=client,
+            )
+            for i in range(res.collectors)
+        ]
 
     def _stop_actors(self) -> None:
         if not self._actors_up or self.backend is None:
@@ -546,6 +537,28 @@ class Campaign:
                 eid = EpisodeId.parse(e["episode_id"])
                 last[eid.actor_id] = max(last.get(eid.actor_id, -1), eid.episode_seq)
         return [last.get(i, -1) + 1 for i in range(len(self.collectors))]
+
+
+def collector_spec(cfg: CampaignConfig) -> CollectorSpec:
+    """What every collector of the campaign ``cfg`` is built from, out of its config sections."""
+    fta: dict[str, float] = {"reversal_cosine": cfg.fta.reversal_cosine, "min_motion": cfg.fta.min_motion}
+    if cfg.fta.tolerance != "calibrated":
+        fta["tolerance"] = float(cfg.fta.tolerance)
+    return CollectorSpec(
+        task=cfg.task,
+        condition=cfg.collection.condition,
+        campaign_id=cfg.name,
+        campaign_seed=cfg.seed,
+        acquisition=cfg.acquisition.rule,
+        acquisition_params=cfg.acquisition.params(),
+        use_fta=cfg.fta.enabled,
+        fta=fta,
+        variants=[v.model_dump(mode="json") for v in cfg.variants],
+        sim_retries=cfg.collection.sim_retries,
+        faults=cfg.faults.model_dump(),
+        camera_size=cfg.camera_size if cfg.obs_mode == "rgb" else 0,
+        image_stride=cfg.camera_stride or cfg.policy.execute,
+    )
 
 
 def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -65,32 +65,28 @@ def timing_cue(corrective_reversal: bool, policy_expert_agreement: bool) -> int:
     return -1 if policy_expert_agreement else 0
 
 
-class FeedbackGuidedThresholdAdaptation:
-    """Sequential multiplicative threshold update ``gamma <- gamma * exp(-beta * y)``.
+class TimingFeedbackRule:
+    """FTA's feedback rule alone: the ``(cue, c, u)`` of one completed intervention; it holds no threshold.
 
-    ``threshold`` is the current gamma; ``history`` lists every gamma, starting with the initial one.
+    What a collector needs (gamma lives in the threshold server); :class:`FeedbackGuidedThresholdAdaptation` is this
+    rule plus the threshold it adapts.
     """
 
     def __init__(
         self,
-        initial_threshold: float,
         block_length: int = DEFAULT_BLOCK_LENGTH,
         *,
-        beta: float = DEFAULT_BETA,
         agreement_tolerance: float = DEFAULT_AGREEMENT_TOLERANCE,
         reversal_cosine_threshold: float = DEFAULT_REVERSAL_COSINE_THRESHOLD,
         min_motion: float = DEFAULT_MIN_MOTION,
     ) -> None:
-        self.threshold = positive("initial_threshold", initial_threshold)
         self.block_length = positive_int("block_length", block_length)
-        self.beta = positive("beta", beta)
         self.agreement_tolerance = non_negative("agreement_tolerance", agreement_tolerance)
         cos = float(reversal_cosine_threshold)
         if not -1.0 <= cos <= 1.0:
             raise ValueError(f"reversal_cosine_threshold={reversal_cosine_threshold!r} must lie in [-1, 1]")
         self.reversal_cosine_threshold = cos
         self.min_motion = non_negative("min_motion", min_motion)
-        self.history: list[float] = [self.threshold]
 
     def corrective_reversal(self, previous_robot_motion: ArrayLike | None, initial_expert_motion: ArrayLike) -> bool:
         """``c``: both displacements non-negligible and ``cos(before, after) <= reversal_cosine_threshold``."""
@@ -123,10 +119,38 @@ class FeedbackGuidedThresholdAdaptation:
         policy_actions: ArrayLike,
         expert_actions: ArrayLike,
     ) -> TimingFeedback:
-        """Compute ``(cue, c, u)`` for one completed intervention; does not change the threshold."""
+        """Compute ``(cue, c, u)`` for one completed intervention (no threshold changes)."""
         c = self.corrective_reversal(previous_robot_motion, initial_expert_motion)
         u = self.agreement(policy_actions, expert_actions)
         return TimingFeedback(cue=timing_cue(c, u), corrective_reversal=c, policy_expert_agreement=u)
+
+
+class FeedbackGuidedThresholdAdaptation(TimingFeedbackRule):
+    """Sequential multiplicative threshold update ``gamma <- gamma * exp(-beta * y)``, with FTA's feedback rule.
+
+    ``threshold`` is the current gamma; ``history`` lists every gamma, starting with the initial one. The only place
+    the update is written: the threshold server holds one of these per task and replays its log through it.
+    """
+
+    def __init__(
+        self,
+        initial_threshold: float,
+        block_length: int = DEFAULT_BLOCK_LENGTH,
+        *,
+        beta: float = DEFAULT_BETA,
+        agreement_tolerance: float = DEFAULT_AGREEMENT_TOLERANCE,
+        reversal_cosine_threshold: float = DEFAULT_REVERSAL_COSINE_THRESHOLD,
+        min_motion: float = DEFAULT_MIN_MOTION,
+    ) -> None:
+        self.threshold = positive("initial_threshold", initial_threshold)
+        super().__init__(
+            block_length,
+            agreement_tolerance=agreement_tolerance,
+            reversal_cosine_threshold=reversal_cosine_threshold,
+            min_motion=min_motion,
+        )
+        self.beta = positive("beta", beta)
+        self.history: list[float] = [self.threshold]
 
     def update(self, feedback: TimingFeedback | int) -> float:
         """Apply ``gamma <- gamma * exp(-beta * y)`` and return the new gamma. Accepts a feedback or a cue."""

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from tdagger_dist.core import FeedbackGuidedThresholdAdaptation, TimingFeedback
+from tdagger_dist.core import TimingFeedback, TimingFeedbackRule
 from tdagger_dist.core.episode import Episode, EpisodeId
 from tdagger_dist.rollouts.acquisition import AcquisitionRule, Query
 from tdagger_dist.rollouts.autonomous import ChunkPolicy, image_size_of, query
@@ -54,9 +54,7 @@ class GatedEpisode:
         """Executed actions."""
         return int(self.action.shape[0])
 
-    def timing_feedback(
-        self, fta: FeedbackGuidedThresholdAdaptation, scale: np.ndarray | None = None
-    ) -> TimingFeedback:
+    def timing_feedback(self, fta: TimingFeedbackRule, scale: np.ndarray | None = None) -> TimingFeedback:
         """FTA's ``(cue, c, u)``.
 
         Agreement is measured in normalised action units: by default ManiSkill's own normalised action space

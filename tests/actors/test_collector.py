@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from tdagger_dist.actors.collector import Collector
+from tdagger_dist.actors.collector import Collector, CollectorSpec
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.policy import Normalizer, PolicyConfig, make_policy, weights_to_numpy
 from tdagger_dist.rollouts.acquisition import DIFF_DAGGER_NOISE_SEED
@@ -34,18 +34,8 @@ class Server:
 
 
 def _collector(rule, params=None, **kwargs):
-    return Collector(
-        TASK,
-        "ood",
-        actor_id=0,
-        incarnation=0,
-        campaign_id="t",
-        campaign_seed=0,
-        threshold_client=Server(),
-        acquisition=rule,
-        acquisition_params=params,
-        **kwargs,
-    )
+    spec = CollectorSpec(TASK, "ood", "t", 0, acquisition=rule, acquisition_params=params or {}, **kwargs)
+    return Collector(spec, actor_id=0, incarnation=0, threshold_client=Server())
 
 
 @pytest.fixture(scope="module")
@@ -57,14 +47,20 @@ def policy_message():
     rng = np.random.default_rng(0)
     normalizer = Normalizer().fit(rng.normal(size=(50, obs_dim)), rng.uniform(-0.5, 0.5, size=(50, 7)))
     gate = BridgePCA(rank=2).fit(rng.normal(size=(40, config.d_model)))
-    return (0, weights_to_numpy(policy), config.model_dump(mode="json"), normalizer.state_dict()), gate.state_dict()
+    message = {
+        "version": 0,
+        "name": "vla_flow",
+        "weights": weights_to_numpy(policy),
+        "config": config.model_dump(mode="json"),
+        "normalizer": normalizer.state_dict(),
+    }
+    return message, gate.state_dict()
 
 
 def _ready(rule, message, params=None, rule_threshold=None, **kwargs):
     collector = _collector(rule, params, **kwargs)
     policy, gate = message
-    collector.set_policy(*policy)
-    collector.set_gate(gate, None, rule_threshold)
+    assert collector.set_state({"policy": policy, "gate": gate, "rule_threshold": rule_threshold}) == 0
     return collector
 
 
@@ -106,7 +102,7 @@ def test_diff_dagger_takes_over_after_patience_queries_and_reports_no_fta(policy
     collector = _ready("diff_dagger", policy_message, {"patience": 2})
     with pytest.raises(ValueError, match=r"'diff_dagger' needs its calibrated threshold"):
         collector.run_episode(0, 0)
-    collector.set_gate(policy_message[1], None, -1.0)  # every loss (>= 0) exceeds it: queries 0 and 5, fire at 5
+    collector.set_state({"rule_threshold": -1.0})  # every loss (>= 0) exceeds it: queries 0 and 5, fire at 5
     assert collector.rule_threshold == -1.0
     result = collector.run_episode(0, 1)
     ep = result.episode
@@ -154,3 +150,22 @@ def test_a_simulator_that_raises_is_retried_on_a_fresh_env_then_the_seed_is_skip
     assert doomed.server.reports == []  # nothing reached the threshold
     with pytest.raises(ValueError, match="sim_retries=-1"):
         _collector("offline_bc", sim_retries=-1)
+
+
+def test_state_round_trips_and_set_state_changes_only_what_it_holds(policy_message):
+    collector = _ready("timely", policy_message, fta={"tolerance": 0.2})
+    assert collector.feedback_rule().agreement_tolerance == 0.2  # the configured one: none calibrated
+    collector.set_state({"agreement_tolerance": 0.07, "incarnation": 3})
+    state = collector.get_state()
+    assert state["incarnation"] == 3 and state["agreement_tolerance"] == 0.07 and state["rule_threshold"] is None
+    assert state["policy"]["version"] == 0 and collector.feedback_rule().agreement_tolerance == 0.07
+    other = _collector("timely", fta={"tolerance": 0.2})
+    assert other.get_state() == {"incarnation": 0}  # nothing installed yet
+    assert other.set_state(state) == 0
+    again = other.get_state()
+    assert sorted(again) == sorted(state) and again["incarnation"] == 3 and again["agreement_tolerance"] == 0.07
+    assert all(np.array_equal(again["gate"][k], v, equal_nan=True) for k, v in state["gate"].items())
+    other.set_state({"agreement_tolerance": None})  # None: back to the configured tolerance
+    assert other.feedback_rule().agreement_tolerance == 0.2 and other.policy_version == 0
+    with pytest.raises(ValueError, match=r"unknown collector state keys \['gamma'\]"):
+        other.set_state({"gamma": 1.0})

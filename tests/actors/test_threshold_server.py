@@ -116,3 +116,32 @@ def test_a_group_of_reports_equals_the_same_reports_one_at_a_time(tmp_path):
     assert many.log() == one.log() and many.get("T") == one.get("T")
     again = ThresholdServer(tmp_path / "many", beta=0.1)  # a restart restores the group from the log
     assert again.get("T") == one.get("T") and replay(again.log(), beta=0.1)["T"] == pytest.approx(one.get("T").gamma)
+
+
+def test_replay_of_the_log_equals_the_live_gamma_across_a_reset_and_goes_through_fta(tmp_path, monkeypatch):
+    """Round 0's feedback, a reset for round 1, more feedback (some grouped): replay == live gamma, to the bit."""
+    server = ThresholdServer(tmp_path, beta=0.07)
+    server.reset("T", 2.0, round=0)
+    for i, fb in enumerate([ADV, POST, POST, KEEP]):
+        server.report("T", round=0, actor_id=0, episode_id=f"r0/e{i}", feedback=fb)
+    server.reset("T", 3.5, round=1)
+    server.report_many("T", [{"round": 1, "actor_id": 1, "episode_id": f"r1/e{i}", "feedback": fb}
+                             for i, fb in enumerate([POST, ADV, ADV])])  # fmt: skip
+    live = server.get("T").gamma
+    assert live == 3.5 * math.exp(-0.07 * -1) * math.exp(-0.07 * 1) * math.exp(-0.07 * 1)  # the same float order
+    updates = []
+    update = FeedbackGuidedThresholdAdaptation.update
+    monkeypatch.setattr(
+        FeedbackGuidedThresholdAdaptation, "update", lambda self, fb: updates.append(fb) or update(self, fb)
+    )
+    assert replay(server.log(), beta=0.07) == {"T": live}
+    assert updates == [1, -1, -1, 0, -1, 1, 1]  # every feedback entry went through FTA's update, none of the resets
+    assert ThresholdServer(tmp_path, beta=0.07).get("T") == server.get("T")  # a restart: the same path
+
+
+def test_a_log_its_beta_does_not_explain_is_refused_on_restart(tmp_path):
+    server = ThresholdServer(tmp_path, beta=0.05)
+    server.reset("T", 2.0, round=0)
+    server.report("T", round=0, actor_id=0, episode_id="e0", feedback=ADV)
+    with pytest.raises(ValueError, match=r"seq=1 has gamma_after=.* but FTA with beta=0.1 gives"):
+        ThresholdServer(tmp_path, beta=0.1)

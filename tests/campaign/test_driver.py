@@ -76,7 +76,7 @@ class CalibrationCollector:
     SCORES = {0: [0.1, 0.7], 1: [0.3], 2: [5.0, 9.0], 3: [0.2, 0.4, 0.6]}  # seed offset -> per-query scores
 
     def __init__(self):
-        self.kwargs, self.gates = [], []
+        self.kwargs, self.gates, self.states = [], [], []
 
     def rollout(self, condition, seed, *, with_bridge=False, with_scores=False):
         k = seed % 1000
@@ -89,11 +89,10 @@ class CalibrationCollector:
             out["scores"] = np.asarray(scores)
         return out
 
-    def set_gate(self, state, agreement_tolerance=None, rule_threshold=None):
-        self.gates.append((agreement_tolerance, rule_threshold))
-
-    def set_incarnation(self, incarnation):
-        self.incarnation = incarnation
+    def set_state(self, state):
+        self.states.append(state)
+        if "gate" in state:
+            self.gates.append((state["agreement_tolerance"], state["rule_threshold"]))
 
 
 def _gate_campaign(tmp_path, *overrides):
@@ -103,7 +102,7 @@ def _gate_campaign(tmp_path, *overrides):
     campaign.learner = Handle(backend, GateLearner(), "learner")
     campaign.collectors = [Handle(backend, collector, "collector-0")]
     campaign.scheduler = Scheduler(backend, campaign.collectors, max_in_flight=1)
-    campaign._message = None  # no policy published (set by _start_actors in a real campaign)
+    campaign._state = {}  # no policy published (set by _start_actors in a real campaign)
     return campaign, collector
 
 
@@ -120,8 +119,10 @@ def test_a_calibrating_rule_gets_its_threshold_from_the_successful_rollouts_scor
     assert record["rule_threshold"] == expected and record["calibration_successes"] == 3
     assert float(np.load(campaign.run_dir.gate(0))["rule_threshold"]) == expected
     assert collector.gates == [(None, expected)]
-    campaign._reinstall(0)  # a restarted collector gets the same threshold
+    campaign._reinstall(0)  # a restarted collector gets the same threshold, as a new incarnation, in one call
     assert collector.gates[-1] == (None, expected)
+    assert collector.states[-1]["incarnation"] == 0  # the first start recorded in this run dir
+    assert sorted(collector.states[-1]) == ["agreement_tolerance", "gate", "incarnation", "rule_threshold"]
     again, collector2 = _gate_campaign(
         tmp_path, "acquisition.rule=diff_dagger", "acquisition.quantile=0.5", "fta.enabled=false"
     )
@@ -152,9 +153,9 @@ class _CountingBackend(LocalBackend):
         super().__init__()
         self.started = []
 
-    def collector(self, *args, **kwargs):
-        self.started.append("collector")
-        return super().collector(*args, **kwargs)
+    def spawn(self, cls, *args, **kwargs):
+        self.started.append(cls.__name__)
+        return super().spawn(cls, *args, **kwargs)
 
 
 def test_a_store_of_another_task_is_refused_before_any_actor_starts(tmp_path):

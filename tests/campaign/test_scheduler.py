@@ -38,10 +38,10 @@ class DeferredBackend(Backend):
         self.restarted.append(handle.label)
         handle.target.hung, handle.target.dead = False, True
 
-    def threshold_server(self, run_dir, *, beta):  # pragma: no cover - not used here
+    def spawn(self, cls, *args, label, options=None, **init):  # pragma: no cover - not used here
         raise NotImplementedError
 
-    collector = store_writer = learner = logger = threshold_server
+    threshold_client = spawn
 
     def submit(self, handle, method, args, kwargs):
         ref = _Ref(handle, method, args, kwargs)

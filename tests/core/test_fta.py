@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from tdagger_dist.core import FeedbackGuidedThresholdAdaptation, TimingFeedback, timing_cue
+from tdagger_dist.core import FeedbackGuidedThresholdAdaptation, TimingFeedback, TimingFeedbackRule, timing_cue
 from tdagger_dist.core.fta import (
     DEFAULT_AGREEMENT_TOLERANCE,
     DEFAULT_BETA,
@@ -188,3 +188,12 @@ def test_default_reversal_cosine_is_inclusive():
     assert fta.corrective_reversal(before, np.array([-3.0, -0.01, 3.0])) is True  # slightly below
     fb = fta.timing_feedback(before, exact, np.zeros((5, 7)), np.ones((5, 7)))
     assert (fb.cue, fb.corrective_reversal, fb.policy_expert_agreement) == (1, True, False)
+
+
+def test_the_feedback_rule_needs_no_threshold_and_is_ftas():
+    rule = TimingFeedbackRule(5, agreement_tolerance=0.05)
+    assert not hasattr(rule, "threshold") and not hasattr(rule, "update")
+    for before, after, expert in ((FWD, BACK, ACTS + 0.01), (FWD, SIDE, ACTS), (None, BACK, ACTS + 1)):
+        assert rule.timing_feedback(before, after, ACTS, expert) == make().timing_feedback(before, after, ACTS, expert)
+    with pytest.raises(ValueError, match=r"block_length=0 must be an integer >= 1"):
+        TimingFeedbackRule(0)

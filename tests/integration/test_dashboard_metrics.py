@@ -9,7 +9,8 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from tdagger_dist.actors.factory import logger_actor  # noqa: E402
+from tdagger_dist.actors.logger import CampaignLogger  # noqa: E402
+from tdagger_dist.actors.ray_backend import RayBackend  # noqa: E402
 
 
 def _free_port() -> int:
@@ -32,10 +33,10 @@ def test_logger_metrics_are_exported_with_their_tags(tmp_path):
     port = _free_port()
     ray.init(num_cpus=1, include_dashboard=False, _metrics_export_port=port, log_to_driver=False)
     try:
-        log = logger_actor(str(tmp_path), name="m", config={}, mode="disabled")
+        log = RayBackend().spawn(CampaignLogger, str(tmp_path), label="logger", name="m", config={}, mode="disabled")
         for i in range(4):
             ledger = {"retained": 10 * i, "spent": 11 * i, "wasted": i}
-            ray.get(log.episode.remote("PickCube-Goal", 0, 3.0 - 0.5 * i, i % 2 == 0, ledger))
+            log.call("episode", "PickCube-Goal", 0, 3.0 - 0.5 * i, i % 2 == 0, ledger)
         deadline, lines = time.monotonic() + 120, []
         while time.monotonic() < deadline:
             lines = [x for x in _scrape(port).splitlines() if x.startswith("ray_tdagger_")]

@@ -4,14 +4,18 @@ The policy is untrained (seeded random weights) and the gate is fitted on its br
 gamma at their median score, so takeovers happen at varied steps; what is checked is the system's bookkeeping.
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 ray = pytest.importorskip("ray")
 
 from tdagger_dist.actors.backend import LocalBackend  # noqa: E402
+from tdagger_dist.actors.collector import Collector, CollectorSpec  # noqa: E402
 from tdagger_dist.actors.ray_backend import RayBackend  # noqa: E402
-from tdagger_dist.actors.threshold_server import read_log, replay  # noqa: E402
+from tdagger_dist.actors.store_writer import StoreWriter  # noqa: E402
+from tdagger_dist.actors.threshold_server import ThresholdServer, read_log, replay  # noqa: E402
 from tdagger_dist.campaign.collect import collect_round  # noqa: E402
 from tdagger_dist.campaign.scheduler import Scheduler  # noqa: E402
 from tdagger_dist.core import BridgePCA  # noqa: E402
@@ -52,32 +56,32 @@ def setup():
     runner = PolicyRunner(policy, normalizer, get_task(TASK).instruction)
     scores_gate = BridgePCA(rank=4).fit(runner.bridge(obs))
     gamma = float(np.median(scores_gate.score_batch(runner.bridge(obs))))
-    policy_msg = (0, weights_to_numpy(policy), config.model_dump(mode="json"), normalizer.state_dict())
-    return dims, policy_msg, scores_gate.state_dict(), gamma
-
-
-def _kwargs(actor_id):
-    return {
-        "task": TASK,
-        "condition": "ood",
-        "actor_id": actor_id,
-        "incarnation": 0,
-        "campaign_id": "it",
-        "campaign_seed": SEED,
+    policy_msg = {
+        "version": 0,
+        "name": "vla_flow",
+        "weights": weights_to_numpy(policy),
+        "config": config.model_dump(mode="json"),
+        "normalizer": normalizer.state_dict(),
     }
+    return dims, policy_msg, scores_gate.state_dict(), gamma
 
 
 def _system(backend, tmp_path, setup, n, budget=BUDGET, name="ray", max_restarts=2):
     """Threshold server (gamma_B set), store writer (budget set) and ``n`` collectors holding the policy and gate."""
     dims, policy_msg, gate_state, gamma = setup
-    server = backend.threshold_server(str(tmp_path / f"{name}_run"), beta=BETA)
-    writer = backend.store_writer(str(tmp_path / f"{name}_store"), dims=dims)
+    server = backend.spawn(ThresholdServer, str(tmp_path / f"{name}_run"), label="threshold_server", beta=BETA)
+    writer = backend.spawn(StoreWriter, str(tmp_path / f"{name}_store"), label="store_writer", dims=dims)
     server.call("reset", TASK, gamma, round=0)
     writer.call("set_round_budget", 0, budget, "truncate")
-    collectors = [backend.collector(server, max_restarts=max_restarts, num_cpus=1, **_kwargs(i)) for i in range(n)]
+    spec, client = CollectorSpec(TASK, "ood", "it", SEED), backend.threshold_client(server)
+    options = replace(Collector.actor_options, max_restarts=max_restarts)
+    collectors = [
+        backend.spawn(Collector, spec, label=f"collector {i}", options=options, actor_id=i, incarnation=0,
+                      threshold_client=client)
+        for i in range(n)
+    ]  # fmt: skip
     for c in collectors:
-        c.call("set_policy", *policy_msg)
-        c.call("set_gate", gate_state)
+        c.call("set_state", {"policy": policy_msg, "gate": gate_state})
     return server, writer, collectors
 
 
@@ -137,10 +141,7 @@ def test_a_killed_collector_restarts_as_a_new_incarnation_and_the_budget_stays_e
 
     def reinstall(i):
         restarted.append(i)
-        c = collectors[i]
-        c.call("set_incarnation", 1)
-        c.call("set_policy", *policy_msg)
-        c.call("set_gate", gate_state)
+        collectors[i].call("set_state", {"incarnation": 1, "policy": policy_msg, "gate": gate_state})
 
     scheduler = Scheduler(backend, collectors, on_restart=reinstall)
     stats = collect_round(scheduler, writer, round=0, on_result=kill_once)
@@ -226,6 +227,6 @@ def test_placement_refuses_what_no_node_can_hold_and_pins_the_central_actors_to_
     with pytest.raises(ValueError, match=r"learner_cpus=8 but the driver's node.* has 2 CPU"):
         backend.place(learner_cpus=8)
     backend.place()
-    server = backend.threshold_server(str(tmp_path / "run"), beta=0.05)
+    server = backend.spawn(ThresholdServer, str(tmp_path / "run"), label="threshold_server")
     assert backend.nodes_of([server]) == {"threshold_server": ray.get_runtime_context().get_node_id()}
     backend.stop([server])
