@@ -183,6 +183,7 @@ def _check_threshold_log(
     out: Verification, run_dir: RunDir, config: Any, phases: list[dict[str, Any]], records: list[dict[str, Any]]
 ) -> None:
     from tdagger_dist.actors.threshold_server import read_log
+    from tdagger_dist.core.fta import FeedbackGuidedThresholdAdaptation
 
     if not config.fta.enabled or config.acquisition.rule != "timely":
         out.add("threshold log", True, "FTA is off in this campaign: no feedback to check")
@@ -201,7 +202,7 @@ def _check_threshold_log(
             gamma[key] = float(e["gamma_after"])
             continue
         prev = gamma.get(key)
-        want = None if prev is None else prev * math.exp(-beta * int(e["cue"]))
+        want = None if prev is None else FeedbackGuidedThresholdAdaptation(prev, beta=beta).update(int(e["cue"]))
         if prev is None or not math.isclose(float(e["gamma_before"]), prev, rel_tol=GAMMA_RTOL):
             bad.append(f"seq {e['seq']}: gamma_before {e['gamma_before']} does not follow {prev}")
         elif not math.isclose(float(e["gamma_after"]), want, rel_tol=GAMMA_RTOL):
