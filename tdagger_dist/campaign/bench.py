@@ -62,7 +62,6 @@ from tdagger_dist.campaign.quality import (
     tasr_of_cell,
     tasr_references,
 )
-from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.yaml_file import load_yaml
 from tdagger_dist.sim import get_task, register_variants
@@ -319,7 +318,6 @@ class Bench:
             if self.config.detection_only:
                 self._run_detection_only()
                 return self.rows()
-            self._backfill_tasr()
             self._run_cells(self.sweep_cells())
             budget = self.table_budget(self.rows())
             tasks = list(dict.fromkeys([*self.config.sweep_tasks, *self.config.table_tasks]))
@@ -512,21 +510,6 @@ class Bench:
             self.archive.check(f"{cell.task}-tasr", {"references": npz_hash(path)})
         value, tolerance = tasr_of_cell(run_dir, references)
         return {"tasr": round(value, 4), "tasr_tolerance": round(tolerance, 4)}
-
-    def _backfill_tasr(self) -> None:
-        """Rows finished before TASR existed (or with it off) get it; the CSV is rewritten whole, in order."""
-        rows = self.rows()
-        if not rows or not self.config.quality.tasr:
-            return
-        missing = [r for r in rows if r.get("tasr") in (None, "")]
-        if not missing and list(rows[0]) == FIELDS:
-            return
-        for r in missing:
-            cell = Cell(r["task"], int(r["seed"]), r["rule"], int(r["budget"]), r["part"])
-            run_dir = RunDir(cell.path(self.root))
-            if run_dir.has_store:
-                r.update(self._tasr(cell, run_dir))
-        write_rows(self.results_path, FIELDS, rows)
 
     def _run_cell(self, cell: Cell) -> dict[str, Any]:
         config = cell_config(self.config, cell)

@@ -1,4 +1,4 @@
-"""Evaluation: success of policies and the campaign report, read from run directories (AUPRC, TASR, baselines next).
+"""Evaluation: the campaign and bench reports, failure-detection monitors and AUPRC, TASR, read from run directories.
 
 No ray. Autonomous success over seed blocks is ``rollouts.evaluate_success`` (re-exported here).
 """

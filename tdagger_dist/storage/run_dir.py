@@ -84,7 +84,6 @@ class RunDir:
     STORE: Final = "store"
     GATES: Final = "gates"
     CHECKPOINTS: Final = "checkpoints"
-    WANDB: Final = "wandb"
     REPORT: Final = "report.md"
     PLOTS: Final = "plots"
 
@@ -243,7 +242,3 @@ class RunDir:
         at = datetime.now(UTC).isoformat(timespec="seconds")
         entries = [{"event": event, "actor": actor, "node": node, "at": at} for actor, node in nodes.items()]
         append_jsonl_many(self.placement, entries)
-
-    def read_placement(self) -> list[dict[str, Any]]:
-        """The placement records (empty if absent)."""
-        return read_jsonl(self.placement)
