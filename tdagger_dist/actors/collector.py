@@ -25,12 +25,9 @@ from tdagger_dist.core.seeds import episode_seed
 from tdagger_dist.rollouts.acquisition import (
     Query,
     RuleContext,
-    RuleSpec,
-    check_params,
     get_acquisition,
     make_rule,
     make_scorer,
-    resolve_milestone,
 )
 from tdagger_dist.rollouts.autonomous import run_rollout
 from tdagger_dist.rollouts.gated import env_progress, run_gated_episode, to_episode
@@ -132,7 +129,7 @@ class Collector:
         self.faults = dict(faults or {})
         self.spec = get_task(task)
         self.acquisition, self.acquisition_params = acquisition, dict(acquisition_params or {})
-        self.rule_spec = _check_acquisition(self.spec, acquisition, self.acquisition_params)  # before the env
+        self.rule_spec = get_acquisition(acquisition)  # before the env; the campaign config checks the params
         self.condition = condition
         self.actor_id, self.incarnation = actor_id, incarnation
         self._first_incarnation = incarnation  # what Ray passes again to a restart, before set_incarnation
@@ -350,15 +347,3 @@ class Collector:
             seed=seed,
             instruction=self.spec.instruction,
         )
-
-
-def _check_acquisition(task: Any, name: str, params: dict[str, Any]) -> RuleSpec:
-    """The rule ``name``'s spec; unknown names, bad parameters and a missing milestone raise (nothing is built)."""
-    spec = get_acquisition(name)
-    check_params(params)
-    if spec.needs_milestone:
-        try:
-            resolve_milestone(name, params, getattr(task, "milestone", None))
-        except ValueError as err:
-            raise ValueError(f"task {task.name!r}: {err}; pass milestone_stage and milestone_step") from None
-    return spec

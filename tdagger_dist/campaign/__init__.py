@@ -1,2 +1,4 @@
-"""Campaigns: the config tree, the multi-round driver (Algorithm 1 over the local or the Ray backend), its
-scheduler and budgeted collection, and ``tdagger bench`` / ``tdagger verify``. No ray here: actors are handles."""
+"""Campaigns: the multi-round driver (Algorithm 1), its config tree, scheduler and budgeted collection, the bench.
+
+The driver talks to actor handles of either backend (``local`` in-process, ``ray``); no ray here.
+"""

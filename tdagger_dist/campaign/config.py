@@ -387,22 +387,6 @@ class CampaignConfig(_Frozen):
             raise ValueError(f"name={name!r} must be a non-empty string of letters, digits, '_', '.', '-'") from None
         return name
 
-    @model_validator(mode="before")
-    @classmethod
-    def _fta_block_is_execute(cls, tree: Any) -> Any:
-        """``fta.block_length`` (older configs) must equal ``policy.execute``, which now defines FTA's block."""
-        fta = tree.get("fta") if isinstance(tree, dict) else None
-        if isinstance(fta, dict) and "block_length" in fta:
-            policy = tree.get("policy") if isinstance(tree.get("policy"), dict) else {}
-            execute = policy.get("execute", PolicySection.model_fields["execute"].default)
-            if fta["block_length"] != execute:
-                raise ValueError(
-                    f"fta.block_length={fta['block_length']!r} differs from policy.execute={execute!r}: FTA compares "
-                    "the policy's execute steps, so set policy.execute and drop fta.block_length"
-                )
-            tree = {**tree, "fta": {k: v for k, v in fta.items() if k != "block_length"}}
-        return tree
-
     @model_validator(mode="after")
     def _check(self) -> CampaignConfig:
         if self.faults.kills and self.resources.backend != "ray":

@@ -29,9 +29,9 @@ Built in:
   phase, :attr:`RuleSpec.calibrates`). The chunk scored is the one the policy returns, i.e. clipped to the
   action bounds.
 
-Rule parameters (``RuleContext.params``, checked by :func:`check_params`): ``takeover_step`` (int >= 0),
-``patience`` (int >= 1), ``quantile`` (float in (0, 1)), ``milestone_stage`` (str or None) and ``milestone_step``
-(int >= 0 or None).
+Rule parameters (``RuleContext.params``; the campaign config's ``acquisition`` section validates them, user input
+enters there): ``takeover_step`` (int >= 0), ``patience`` (int >= 1), ``quantile`` (float in (0, 1)),
+``milestone_stage`` (str or None) and ``milestone_step`` (int >= 0 or None).
 """
 
 from __future__ import annotations
@@ -195,9 +195,7 @@ def make_rule(name: str, context: RuleContext) -> AcquisitionRule:
             f"acquisition rule {name!r} needs its calibrated threshold: run the gate phase (calibration rollouts "
             "with scores) and install the round's gate with its rule_threshold"
         )
-    if spec.needs_milestone:
-        resolve_milestone(name, context.params, context.milestone)  # raises when there is none
-    return spec.factory(context)
+    return spec.factory(context)  # a milestone rule raises here when there is no milestone
 
 
 def make_scorer(name: str, context: RuleContext) -> QueryScorer:
@@ -217,50 +215,18 @@ def _check_int(key: str, value: Any, minimum: int) -> int:
     return int(value)
 
 
-def _check_quantile(value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 < float(value) < 1:
-        raise ValueError(f"quantile={value!r} must be a number with 0 < quantile < 1")
-    return float(value)
-
-
-def _check_stage(value: Any) -> str | None:
-    if value is not None and (not isinstance(value, str) or not value):
-        raise ValueError(f"milestone_stage={value!r} must be a non-empty string or None")
-    return value
-
-
-_PARAM_CHECKS: dict[str, Callable[[Any], Any]] = {
-    "takeover_step": lambda v: _check_int("takeover_step", v, 0),
-    "patience": lambda v: _check_int("patience", v, 1),
-    "quantile": _check_quantile,
-    "milestone_stage": _check_stage,
-    "milestone_step": lambda v: None if v is None else _check_int("milestone_step", v, 0),
-}
-
-
-def check_params(params: Mapping[str, Any]) -> None:
-    """Raise on an unknown rule parameter or a value of the wrong type or range (naming the value)."""
-    unknown = sorted(set(params) - set(_PARAM_CHECKS))
-    if unknown:
-        raise ValueError(f"unknown acquisition parameters {unknown}; known: {sorted(_PARAM_CHECKS)}")
-    for key, value in params.items():
-        _PARAM_CHECKS[key](value)
-
-
 def resolve_milestone(name: str, params: Mapping[str, Any], task_milestone: MilestoneLike | None) -> Milestone:
     """The milestone rule ``name`` uses: the task's, with ``milestone_stage`` / ``milestone_step`` from params."""
-    stage = _check_stage(params.get("milestone_stage"))
-    step = params.get("milestone_step")
-    step = None if step is None else _check_int("milestone_step", step, 0)
+    stage, step = params.get("milestone_stage"), params.get("milestone_step")
     if task_milestone is not None:
         stage = task_milestone.stage if stage is None else stage
-        step = int(task_milestone.by_step) if step is None else step
+        step = task_milestone.by_step if step is None else step
     if stage is None or step is None:
         raise ValueError(
             f"acquisition rule {name!r} needs a milestone: the task defines none and the params give "
             f"milestone_stage={stage!r}, milestone_step={step!r}"
         )
-    return Milestone(stage, _check_int("milestone_step", step, 0))
+    return Milestone(stage, int(step))
 
 
 # -- rules -----------------------------------------------------------------------------------------------

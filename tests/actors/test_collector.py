@@ -4,7 +4,6 @@ The policy is small and untrained (seeded random weights); what is checked is wh
 threshold server, not the policy's quality.
 """
 
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -68,25 +67,9 @@ def _ready(rule, message, params=None, rule_threshold=None, **kwargs):
     return collector
 
 
-@pytest.mark.parametrize(
-    ("rule", "params", "message"),
-    [
-        ("nope", {}, r"unknown acquisition rule 'nope'; choose one of \["),
-        ("diff_dagger", {"patience": 0}, r"patience=0 must be an integer >= 1"),
-        ("fixed_step", {"takeover_step": -2}, r"takeover_step=-2 must be an integer >= 0"),
-        ("timely", {"quantile": 1.5}, r"quantile=1.5 must be a number with 0 < quantile < 1"),
-        ("timely", {"takover_step": 3}, r"unknown acquisition parameters \['takover_step'\]"),
-    ],
-)
-def test_bad_rules_and_params_raise_at_construction(rule, params, message):
-    with pytest.raises(ValueError, match=message):
-        _collector(rule, params)
-
-
-def test_the_milestone_rule_needs_a_milestone_of_the_task(monkeypatch):
-    monkeypatch.setattr("tdagger_dist.actors.collector.get_task", lambda name: SimpleNamespace(name=name))
-    with pytest.raises(ValueError, match=rf"task '{TASK}': acquisition rule 'milestone' needs a milestone"):
-        _collector("milestone")
+def test_an_unknown_rule_raises_at_construction():
+    with pytest.raises(ValueError, match=r"unknown acquisition rule 'nope'; choose one of \["):
+        _collector("nope")
 
 
 def test_calibration_scores_are_the_denoising_loss_at_every_query(policy_message):

@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, load_config, save_config
-from tdagger_dist.rollouts.acquisition import acquisition_names, check_params, get_acquisition
+from tdagger_dist.rollouts.acquisition import acquisition_names, get_acquisition
 from tdagger_dist.sim import get_task, task_names
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
@@ -44,16 +44,18 @@ def test_overrides_are_parsed_as_yaml_scalars_and_applied_in_order():
         ("rounds.x=1", "is a value, not a section"),
         ("policy.name=nope", "not a registered policy"),
         ("policy.execute=11", r"policy: execute=11 must be <= chunk=10"),
-        ("fta.block_length=3", r"fta\.block_length=3 differs from policy\.execute=5"),
+        ("fta.block_length=5", "block_length"),  # FTA's block is policy.execute
         ("fta.tolerance=-0.1", "fta.tolerance"),
         ("fta.tolerance=loose", "fta.tolerance"),
         ("fta.tolerance_quantile=1.0", "tolerance_quantile"),
         ("acquisition.rule=oracle", r"acquisition\.rule='oracle' is not registered; choose one of \['timely'"),
         ("acquisition.rule=never", "never takes over"),
-        ("acquisition.patience=0", "patience"),
-        ("acquisition.quantile=1.0", "quantile"),
+        ("acquisition.patience=0", r"acquisition\.patience: .*greater than or equal to 1 \(got 0\)"),
+        ("acquisition.takeover_step=-2", r"acquisition\.takeover_step: .*greater than or equal to 0 \(got -2\)"),
+        ("acquisition.takover_step=3", r"acquisition\.takover_step: Extra inputs are not permitted"),
+        ("acquisition.quantile=1.0", r"acquisition\.quantile: .*less than 1 \(got 1\.0\)"),
         ("acquisition.quantile=0", "quantile"),
-        ("acquisition.milestone_step=-1", "milestone_step"),
+        ("acquisition.milestone_step=-1", r"acquisition\.milestone_step: .*greater than or equal to 0 \(got -1\)"),
         ("acquisition.milestone_stage=", "milestone_stage"),
         ("resources.backend=spark", "backend"),
         ("collection.aggregate=some", "aggregate"),
@@ -121,13 +123,12 @@ def test_rounds_may_grow_on_resume_but_not_shrink(tmp_path):
 
 
 def test_every_knob_has_a_section_and_fta_block_is_the_policys_execute():
-    """policy, acquisition and the FTA knobs are config values; an old fta.block_length equal to execute is accepted."""
+    """policy, acquisition and the FTA knobs are config values."""
     cfg = load_config(
         CONFIGS / "tiny.yaml",
         [
             "policy.execute=4",
             "policy.chunk=8",
-            "fta.block_length=4",
             "fta.tolerance=0.05",
             "fta.reversal_cosine=-0.7",
             "acquisition.rule=fixed_step",
@@ -163,7 +164,6 @@ def test_acquisition_baseline_fields_and_their_params():
         "milestone_stage": None,
         "milestone_step": None,
     }
-    check_params(default.params())  # what a collector accepts
     cfg = load_config(
         CONFIGS / "tiny.yaml",
         [

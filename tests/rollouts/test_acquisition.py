@@ -14,7 +14,6 @@ from tdagger_dist.rollouts.acquisition import (
     RuleContext,
     acquisition_names,
     bridge_pca_rule,
-    check_params,
     diff_dagger_rule,
     fixed_step_rule,
     get_acquisition,
@@ -292,29 +291,3 @@ def test_diff_dagger_needs_a_policy_and_a_threshold():
         make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy(), threshold=float("inf")))
     with pytest.raises(ValueError, match=r"patience=0 must be an integer >= 1"):
         make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy(), threshold=1.0, params={"patience": 0}))
-
-
-# -- parameters ----------------------------------------------------------------------------------------------
-def test_check_params_accepts_the_configs_params():
-    check_params({})
-    check_params({"takeover_step": 0, "patience": 2, "quantile": 0.95, "milestone_stage": None, "milestone_step": None})
-    check_params({"takeover_step": np.int64(3), "milestone_stage": "grasp", "milestone_step": 0})
-
-
-@pytest.mark.parametrize(
-    ("params", "message"),
-    [
-        ({"takeover_step": -1}, r"takeover_step=-1 must be an integer >= 0"),
-        ({"takeover_step": 2.0}, r"takeover_step=2.0 must be an integer >= 0"),
-        ({"patience": 0}, r"patience=0 must be an integer >= 1"),
-        ({"patience": True}, r"patience=True must be an integer >= 1"),
-        ({"quantile": 1.0}, r"quantile=1.0 must be a number with 0 < quantile < 1"),
-        ({"quantile": "0.9"}, r"quantile='0.9' must be a number"),
-        ({"milestone_stage": ""}, r"milestone_stage='' must be a non-empty string or None"),
-        ({"milestone_step": -3}, r"milestone_step=-3 must be an integer >= 0"),
-        ({"takeover": 3}, r"unknown acquisition parameters \['takeover'\]; known: \["),
-    ],
-)
-def test_check_params_names_the_bad_value(params, message):
-    with pytest.raises(ValueError, match=message):
-        check_params(params)
