@@ -83,8 +83,7 @@ class EpisodeIdCollisionError(ValueError):
     """A commit reused an episode id that already names a different episode (in the store or the same batch).
 
     Raised before anything of the batch is written. Episodes are the same when their ``seed``, ``source``,
-    ``length`` (as committed, before any truncation) and ``data_hash`` (:func:`episode_data_hash`) agree; a
-    record written before ``data_hash`` existed is compared on ``seed``, ``source`` and ``length`` only.
+    ``length`` (as committed, before any truncation) and ``data_hash`` (:func:`episode_data_hash`) agree.
     """
 
 
@@ -151,7 +150,7 @@ class EpisodeStore:
         <root>/
           zarr.json                  root attributes: format, schema_version, obs_dim, act_dim, state_dim,
                                      time_chunk, budgeted_sources, round_budgets {round: {budget, policy}},
-                                     task and family (the task it was made for; absent in older stores),
+                                     task and family (the task it was made for, if ``create`` named one),
                                      image_size [H, W] (a camera store only)
           writer.lock                flock held by the one writer (mode "a")
           data/
@@ -181,9 +180,7 @@ class EpisodeStore:
     ``data_hash`` is :func:`episode_data_hash` of the episode as committed; ``truncated`` is True exactly when
     the decision is ``truncated`` (its stored rows stop before the end of the episode). ``success`` keeps
     meaning "the episode as run succeeded": the stored rows reach success only when
-    ``success and not truncated``. A record written before these fields existed has no ``data_hash`` and reads
-    (in memory; the file is never rewritten) with ``truncated`` derived from its status, so False unless the
-    status is ``truncated``.
+    ``success and not truncated``.
 
     An episode id names one episode. Re-committing an identical episode (same ``seed``, ``source``, ``length``
     and ``data_hash``) is an idempotent ``duplicate``; committing a different episode under an id already
@@ -203,8 +200,8 @@ class EpisodeStore:
     line and byte, in both modes, and changes nothing: cutting there would delete every later episode. Mode
     ``"a"`` repairs a torn tail: resets and drops those index entries first, then the record bytes, truncates
     data past the last valid end and removes leftover temporary files. Mode ``"r"`` never writes: it presents
-    the same repaired view. ``crc`` and ``batch`` live on disk only (not in :meth:`records`); records written
-    before them are accepted without (a missing index chunk under them reads as a torn tail).
+    the same repaired view. ``crc`` and ``batch`` live on disk only (not in :meth:`records`); a record line without
+    its ``crc`` is invalid.
     """
 
     # ---------------------------------------------------------------- construction
@@ -445,8 +442,6 @@ class EpisodeStore:
                 logger.warning("repaired a torn tail of %s: dropped %s", self._root, self.repaired)
             else:
                 logger.info("read-only view of %s ignores a torn tail: %s", self._root, self.repaired)
-        for rec in scan.records:  # a record written before the field existed: derive it from the status
-            rec.setdefault("truncated", rec.get("status") == DecisionStatus.TRUNCATED.value)
         self._records = scan.records
         self._records_bytes = scan.records_bytes
         self._stored = [i for i, rec in enumerate(self._records) if rec["n_steps"] > 0]
@@ -946,7 +941,9 @@ def _entry_problem(raw: bytes, offset: int, i: int, end: int, prev: int, max_end
         return {}, f"its record line is not JSON ({err})"
     if not isinstance(rec, dict):
         return {}, "its record line is not a JSON object"
-    if "crc" in rec and rec["crc"] != _record_crc(rec):
+    if "crc" not in rec:
+        return rec, "its record has no checksum (crc)"
+    if rec["crc"] != _record_crc(rec):
         return rec, f"its record's checksum {rec['crc']!r} does not match its content ({_record_crc(rec)!r})"
     if rec.get("index") != i or rec.get("end") != end:
         named = f"index {rec.get('index')!r} and end {rec.get('end')!r}"
@@ -963,8 +960,7 @@ def _unindexed_problem(raw: bytes, i: int) -> str:
 
     Index entries that are all the fill value past a valid prefix are a torn tail only when their record lines
     are the last commit's (every complete line names ``batch`` = ``i``; a final line may be half-written): a
-    missing index chunk under older, committed records is damage. Records written before ``batch`` existed
-    cannot tell, and are taken as a torn tail.
+    missing index chunk under older, committed records is damage.
     """
     lines = raw.split(b"\n")[:-1]  # complete lines only; what follows the last newline is a torn write
     for j, line in enumerate(lines):
@@ -973,11 +969,9 @@ def _unindexed_problem(raw: bytes, i: int) -> str:
         except ValueError:
             return f"record line {i + j + 1} is not JSON, and complete lines follow its index entry"
         batch = rec.get("batch") if isinstance(rec, dict) else None
-        if batch is not None and batch != i:
-            return (
-                f"the index entries from {i} on are missing (fill value -1) but record line {i + j + 1} was "
-                f"committed before them (commit starting at {batch})"
-            )
+        if batch != i:
+            commit = "names no commit" if batch is None else f"was committed before them (commit starting at {batch})"
+            return f"the index entries from {i} on are missing (fill value -1) but record line {i + j + 1} {commit}"
     return ""
 
 
@@ -1065,13 +1059,11 @@ def _identity(seed: Any, source: Any, length: Any, data_hash: Any) -> str:
 def _check_same_episode(ep: Episode, data_hash: str, held: dict[str, Any], *, in_batch: bool) -> None:
     """Raise :class:`EpisodeIdCollisionError` unless ``ep`` is the episode of record ``held`` (same id).
 
-    Same: equal ``seed``, ``source``, ``length`` and ``data_hash``; ``data_hash`` is skipped when ``held``
-    predates it (has none).
+    Same: equal ``seed``, ``source``, ``length`` and ``data_hash``.
     """
     new = {"seed": int(ep.seed), "source": ep.source, "length": ep.length, "data_hash": data_hash}
-    old = {name: held.get(name) for name in new}
-    compared = [name for name in new if not (name == "data_hash" and old[name] is None)]
-    differ = [name for name in compared if old[name] != new[name]]
+    old = {name: held[name] for name in new}
+    differ = [name for name in new if old[name] != new[name]]
     if not differ:
         return
     key = ep.episode_id.key
@@ -1082,9 +1074,8 @@ def _check_same_episode(ep: Episode, data_hash: str, held: dict[str, Any], *, in
     )
     first = "first" if in_batch else "stored"
     second = "second" if in_batch else "new"
-    note = "" if old["data_hash"] is not None else " (a record without data_hash: seed/source/length compared)"
     raise EpisodeIdCollisionError(
-        f"episode id {key!r} {where}: {first} {_identity(**old)}{note}; {second} {_identity(**new)}; they differ "
+        f"episode id {key!r} {where}: {first} {_identity(**old)}; {second} {_identity(**new)}; they differ "
         f"in {differ}. An id must name one episode (only an identical recommit is a no-op duplicate); nothing of "
         "this batch was written"
     )

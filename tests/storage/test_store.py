@@ -245,35 +245,18 @@ def test_collision_within_one_batch_raises_and_writes_nothing(tmp_path):
     assert store.n_records == state[0] + 2
 
 
-def _strip_new_fields(root: Path) -> None:
-    """Rewrite records.jsonl as a store older than ``data_hash``, ``truncated`` and ``crc`` wrote it."""
-    path = root / "meta" / "records.jsonl"
+def test_records_without_their_checksum_are_refused_not_cut(tmp_path):
+    """A record line without ``crc`` (no writer of this schema leaves one) is damage, never read or repaired."""
+    store = _create(tmp_path)
+    store.set_round_budget(0, 100)
+    store.commit_many([make_episode(0), make_episode(1)])
+    store.close()
+    path = tmp_path / "store" / "meta" / "records.jsonl"
     recs = [json.loads(line) for line in path.read_text().splitlines()]
     for rec in recs:
-        del rec["data_hash"], rec["truncated"], rec["crc"]
+        del rec["crc"]
     path.write_text("".join(json.dumps(rec) + "\n" for rec in recs))
-
-
-def test_records_without_data_hash_compare_seed_source_length(tmp_path):
-    store = _create(tmp_path)
-    store.set_round_budget(0, 10)
-    ep = make_episode(0)  # 8 expert actions: committed
-    store.commit(ep)
-    store.commit(make_episode(1))  # 8 more: 2 retained, truncated
-    store.close()
-    _strip_new_fields(tmp_path / "store")
-    old = EpisodeStore.open(tmp_path / "store", mode="a")
-    assert [r["truncated"] for r in old.records()] == [False, True]  # derived from the status
-    assert old.commit(make_episode(0, marker=9.0)).status is S.DUPLICATE  # data not comparable: same seed etc.
-    other = dataclasses.replace(ep, seed=ep.seed + 1)
-    message = (
-        f"(record 0): stored seed={ep.seed} source='correction' length=12 data_hash=None (a record without "
-        f"data_hash: seed/source/length compared); new {_ident(other)}; they differ in ['seed']."
-    )
-    with pytest.raises(EpisodeIdCollisionError, match=re.escape(message)):
-        old.commit(other)
-    led = old.ledger(0)
-    assert (led.retained, led.retained_complete, led.retained_truncated) == (10, 8, 2)
+    _refused_untouched(tmp_path / "store", r"index entry 0 of 2 .*: its record has no checksum \(crc\)\. 1 later")
 
 
 def test_truncated_suffix_is_recorded_truncated(tmp_path):
