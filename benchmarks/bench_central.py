@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import ray
 
+from tdagger_dist.actors.collector import CollectedEpisode
 from tdagger_dist.actors.factory import store_writer_actor, threshold_server_actor
 from tdagger_dist.actors.store_writer import StoreWriter
 from tdagger_dist.actors.threshold_server import ThresholdServer
@@ -128,15 +129,6 @@ class Replayer:
         return calls
 
 
-@dataclasses.dataclass
-class StubResult:
-    """What a collector's ``run_episode`` returns, as far as the driver's collection loop reads it."""
-
-    episode: Episode
-    env_steps: int
-    seconds: float = 0.0
-
-
 class StubCollector:
     """A collector without a simulator: ``run_episode`` returns a recorded takeover episode at once."""
 
@@ -147,11 +139,11 @@ class StubCollector:
         """Constructed."""
         return True
 
-    def run_episode(self, round: int, seq: int) -> StubResult:
+    def run_episode(self, round: int, seq: int) -> CollectedEpisode:
         """Episode ``seq`` of this stub: a recorded one under a fresh id."""
         ep = self.episodes[seq % len(self.episodes)]
         ep = dataclasses.replace(ep, episode_id=EpisodeId("central", round, self.actor_id, 0, seq))
-        return StubResult(ep, ep.length)
+        return CollectedEpisode(ep, None, ep.length)
 
 
 def driver_rate(root: Path, episodes: list[Episode], dims: dict[str, int], n: int, group: bool, m: int) -> float:

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from tdagger_dist.actors.backend import ActorLost, Handle
+from tdagger_dist.actors.collector import CollectedEpisode
 from tdagger_dist.campaign.scheduler import Request, Scheduler
 
 logger = logging.getLogger(__name__)
@@ -38,7 +39,6 @@ class CollectionStats:
     lost: int = 0  # episodes lost with a crashed collector
     skipped: int = 0  # requests that found the round closed and ran nothing
     collector_seconds: float = 0.0  # the collectors' own time on the finished episodes
-    next_seq: list[int] = field(default_factory=list)
     nonfinite: dict[str, int] = field(default_factory=dict)  # episodes with a non-finite value, by what it was
     sim_errors: int = 0  # simulator exceptions (each one cost an attempt; the seed ran again)
     skipped_seeds: list[dict[str, Any]] = field(default_factory=list)  # seeds given up, with the reason
@@ -52,7 +52,7 @@ def collect_round(
     round: int,
     max_episodes: int = 1000,
     start_seq: list[int] | None = None,
-    on_result: Callable[[Any, dict[str, Any]], None] | None = None,
+    on_result: Callable[[CollectedEpisode, dict[str, Any]], None] | None = None,
     on_full: Callable[[], None] | None = None,
     group_commit: bool = False,
 ) -> CollectionStats:
@@ -77,10 +77,10 @@ def collect_round(
     ledger = writer.call("ledger", round)
     state = {"full": bool(ledger["is_full"]), "submitted": sum(next_seq), "ledger": ledger}
     if state["full"]:
-        stats.next_seq, stats.filled = next_seq, True
+        stats.filled = True
         return stats
 
-    pending: list[Any] = []  # finished takeover episodes not committed yet (group commit)
+    pending: list[CollectedEpisode] = []  # finished takeover episodes not committed yet (group commit)
 
     def next_request(i: int) -> Request | None:
         if state["full"] or state["submitted"] >= max_episodes:
@@ -89,20 +89,18 @@ def collect_round(
         next_seq[i] += 1
         return Request("run_episode", (round, next_seq[i] - 1))
 
-    def handle(i: int, request: Request, result: Any) -> None:
-        errors = tuple(getattr(result, "errors", ()))
-        stats.sim_errors += len(errors)
-        if getattr(result, "skipped_seed", None) is not None:  # the simulator raised on every attempt
-            stats.skipped_seeds.append({"seed": result.skipped_seed, "actor": i, "reason": errors[-1]})
+    def handle(i: int, request: Request, result: CollectedEpisode) -> None:
+        stats.sim_errors += len(result.errors)
+        if result.skipped_seed is not None:  # the simulator raised on every attempt
+            stats.skipped_seeds.append({"seed": result.skipped_seed, "actor": i, "reason": result.errors[-1]})
             return
         if result.episode is None:  # queued when the round closed: never ran
             stats.skipped += 1
             return
         stats.episodes += 1
         stats.env_steps += result.env_steps
-        reason = getattr(result, "nonfinite", None)
-        if reason is not None:
-            stats.nonfinite[reason] = stats.nonfinite.get(reason, 0) + 1
+        if result.nonfinite is not None:
+            stats.nonfinite[result.nonfinite] = stats.nonfinite.get(result.nonfinite, 0) + 1
         stats.collector_seconds += result.seconds
         if result.episode.takeover_step is not None:
             stats.takeovers += 1
@@ -134,7 +132,7 @@ def collect_round(
 
     scheduler.run(next_request, handle, lost, on_batch=commit if group_commit else None)
     commit()  # nothing is left pending (a group is committed before new requests go out)
-    stats.next_seq, stats.filled = next_seq, bool(state["full"])
+    stats.filled = bool(state["full"])
     if not stats.filled:
         logger.warning(
             "round %d ended after max_episodes=%d episodes with %d of %d expert actions retained",

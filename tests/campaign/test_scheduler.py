@@ -6,11 +6,13 @@ so completion order differs from submission order, as it does under Ray.
 
 import random
 import time
+from dataclasses import replace
 from types import SimpleNamespace
 
 import pytest
 
 from tdagger_dist.actors.backend import ActorLost, Backend, Handle, LocalBackend
+from tdagger_dist.actors.collector import CollectedEpisode
 from tdagger_dist.campaign.collect import collect_round
 from tdagger_dist.campaign.scheduler import Request, Scheduler
 
@@ -205,9 +207,10 @@ class FakeCollector:
 
     def run_episode(self, round, seq):
         if server_closed(self.server):
-            return SimpleNamespace(episode=None)
+            return CollectedEpisode(episode=None, feedback=None, env_steps=0)
         self.seqs.append(seq)
-        return SimpleNamespace(episode=SimpleNamespace(seq=seq, takeover_step=3), env_steps=10, seconds=0.0)
+        episode = SimpleNamespace(seq=seq, takeover_step=3)  # what collect_round and FakeWriter read of an Episode
+        return CollectedEpisode(episode=episode, feedback=None, env_steps=10)
 
 
 def server_closed(server):
@@ -233,7 +236,7 @@ def test_collection_stops_at_the_budget_closes_the_round_once_and_continues_seqs
     # is submitted; 1, 7 and 8 had already run (late in-flight episodes, waste for a real writer).
     assert writer.target.commits == [5, 6, 0, 1, 7, 8]
     assert stats.episodes == 6 and stats.takeovers == 6 and stats.skipped == 0
-    assert stats.next_seq == [9, 2]
+    assert collectors[0].target.seqs == [5, 6, 7, 8] and collectors[1].target.seqs == [0, 1]
 
 
 def test_group_commit_commits_what_finished_together_in_one_call_with_the_same_bookkeeping():
@@ -269,7 +272,7 @@ def test_a_round_ends_short_at_max_episodes_counted_over_the_whole_round():
     stats = collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=3)
     assert not stats.filled and stats.episodes == 3 and writer.target.retained == 12
     resumed = collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=5, start_seq=[3])
-    assert resumed.episodes == 2 and resumed.next_seq == [5]  # 3 used before the resume + 2 = 5 in the round
+    assert resumed.episodes == 2 and collectors[0].target.seqs == [0, 1, 2, 3, 4]  # 3 before the resume + 2
     with pytest.raises(ValueError, match="max_episodes=0"):
         collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=0)
 
@@ -277,9 +280,7 @@ def test_a_round_ends_short_at_max_episodes_counted_over_the_whole_round():
 def test_episodes_with_a_non_finite_value_are_counted_by_what_it_was():
     class Flaky(FakeCollector):
         def run_episode(self, round, seq):
-            out = super().run_episode(round, seq)
-            out.nonfinite = {0: "policy", 2: "observation"}.get(seq)
-            return out
+            return replace(super().run_episode(round, seq), nonfinite={0: "policy", 2: "observation"}.get(seq))
 
     backend = LocalBackend()
     collectors = [Handle(backend, Flaky({"closed": False}), "c0")]
@@ -292,11 +293,9 @@ def test_a_seed_the_simulator_always_crashes_on_is_skipped_with_its_reason():
     class Crashy(FakeCollector):
         def run_episode(self, round, seq):
             if seq == 1:
-                return SimpleNamespace(episode=None, errors=("RuntimeError: boom", "RuntimeError: boom"),
-                                       skipped_seed=1234)  # fmt: skip
-            out = super().run_episode(round, seq)
-            out.errors = ("RuntimeError: once",) if seq == 2 else ()
-            return out
+                errors = ("RuntimeError: boom", "RuntimeError: boom")
+                return CollectedEpisode(episode=None, feedback=None, env_steps=0, errors=errors, skipped_seed=1234)
+            return replace(super().run_episode(round, seq), errors=("RuntimeError: once",) if seq == 2 else ())
 
     backend = LocalBackend()
     collectors = [Handle(backend, Crashy({"closed": False}), "c0")]
