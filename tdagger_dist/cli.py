@@ -167,7 +167,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Behaviour cloning on the store's ID demos (or fine-tuning with corrections) -> a checkpoint."""
-    from tdagger_dist.learner import TrainConfig, train_policy
+    from tdagger_dist.learner import TrainConfig, TrainProgress, train_policy
     from tdagger_dist.policy import PolicyConfig, load_checkpoint, save_checkpoint
     from tdagger_dist.sim import get_task
     from tdagger_dist.storage import EpisodeStore
@@ -188,11 +188,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         with _progress() as progress:
             bar = progress.add_task("train", total=config.steps, info="")
 
-            def tick(step: int, loss: float) -> None:
-                progress.update(bar, advance=1, info=f"loss {loss:.4f}")
+            def tick(p: TrainProgress) -> None:
+                progress.update(bar, completed=p.step, info=f"loss {p.loss:.4f}  {p.samples_per_s:.0f} samples/s")
 
             result = train_policy(
-                store, policy_config, config, ratio=ratio, init_weights=init, normalizer=normalizer, on_step=tick
+                store, policy_config, config, ratio=ratio, init_weights=init, normalizer=normalizer, on_progress=tick
             )
     out = save_checkpoint(
         args.out,
@@ -375,7 +375,7 @@ class _RichProgress:
                 bar = bars.add_task(label, total=total, info="")
 
                 def advance(n: int = 1, **fields) -> None:
-                    info = "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
+                    info = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
                     bars.update(bar, advance=n, info=info)
 
                 yield advance

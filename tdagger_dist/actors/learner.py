@@ -4,6 +4,11 @@ Version k is the policy after k rounds (0: behaviour cloning on D_ID). Every ver
 directory's ``checkpoints/v<k>`` written before it is published, so a resumed campaign reloads it instead of
 training again. :meth:`policy_message` is what collectors install (plain arrays, so under Ray it travels through the
 object store once per version and is shared by every collector).
+
+While it trains, the learner appends a progress report (step, total, loss, samples/s: ``learner.train.TrainProgress``)
+every ``DEFAULT_PROGRESS_EVERY`` steps to ``run_dir/train_progress.jsonl``, which it empties at every training's
+start; the driver reads it with :func:`read_train_progress` while the ``train`` call is in flight (a file, because
+under Ray an actor cannot call back into the driver, and an actor's method does not run while it trains).
 """
 
 from __future__ import annotations
@@ -13,11 +18,14 @@ import logging
 import os
 import signal
 from collections.abc import Iterator
-from typing import Any
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Final
 
 import numpy as np
 
-from tdagger_dist.learner.train import TrainConfig, train_policy
+from tdagger_dist.core.jsonl import append_jsonl, read_jsonl
+from tdagger_dist.learner.train import TrainConfig, TrainProgress, train_policy
 from tdagger_dist.policy import (
     PolicyConfig,
     PolicyRunner,
@@ -31,6 +39,17 @@ from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
 
 logger = logging.getLogger(__name__)
+
+#: The progress reports of the training in flight, in the run directory (one JSON line each).
+TRAIN_PROGRESS: Final = "train_progress.jsonl"
+
+
+def read_train_progress(run_dir: str | os.PathLike[str], version: int) -> list[dict[str, Any]]:
+    """The progress reports of the training of ``version`` so far (empty before its first one).
+
+    Each is ``{"version", "step", "total", "loss", "samples_per_s"}``; a retried training starts the list again.
+    """
+    return [e for e in read_jsonl(Path(run_dir) / TRAIN_PROGRESS) if e.get("version") == version]
 
 
 @contextlib.contextmanager
@@ -102,13 +121,21 @@ class Learner:
             ratio=tuple(train["ratio"]),
             seed=seed,
         )
+        progress_path = self.run_dir.root / TRAIN_PROGRESS
+        progress_path.write_text("")  # this training's reports only
+
+        def report(p: TrainProgress) -> None:
+            append_jsonl(progress_path, {"version": version, **asdict(p)}, fsync=False)
+
         with EpisodeStore.open(self.run_dir.store) as store:
             if version == 0:
                 dims = {"obs_dim": store.dims["obs_dim"], "act_dim": store.dims["act_dim"]}
                 if store.image_size is not None:  # a camera store: the policy takes its frames
                     dims["image_size"] = store.image_size[0]
                 config = PolicyConfig(**dims, **self.policy_shape)
-                result = train_policy(store, config, cfg, ratio=(1, 0), policy_name=self.policy_name)
+                result = train_policy(
+                    store, config, cfg, ratio=(1, 0), policy_name=self.policy_name, on_progress=report
+                )
             else:
                 self.load(version - 1)
                 if self.config is None:
@@ -123,6 +150,7 @@ class Learner:
                     rounds=rounds,
                     policy_name=self.policy_name,
                     on_step=self._maybe_kill if self.kill_at_step is not None else None,
+                    on_progress=report,
                 )
         save_checkpoint(
             self.run_dir.checkpoint(version),

@@ -12,7 +12,7 @@ import hashlib
 import logging
 import math
 import os
-from typing import Any
+from typing import Any, Final
 
 from tdagger_dist.actors.metrics import counter, gauge
 from tdagger_dist.core.jsonl import append_jsonl
@@ -21,6 +21,10 @@ from tdagger_dist.storage.run_dir import RunDir
 logger = logging.getLogger(__name__)
 
 METRICS_NAME = RunDir.METRICS
+#: A training's progress (``event: train``, logged by the driver from the learner's reports).
+TRAIN_STEP: Final = "train/step"
+TRAIN_LOSS: Final = "train/loss"
+TRAIN_SAMPLES_PER_S: Final = "train/samples_per_s"
 
 
 class CampaignLogger:

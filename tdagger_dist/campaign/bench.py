@@ -462,12 +462,21 @@ class Bench:
         fam_dir = RunDir(self.root / "prep" / f"{family}-s{seed}")
         config = _prep_config(self.config, task, seed)
         if fam_dir.done(Phase.BASE, None) is None:
+            self.progress.note(
+                f"prepare {family} s{seed}: D_ID ({config.demos.episodes} oracle demos), then pi_0 "
+                f"({config.base.steps} behaviour-cloning steps of batch {config.base.batch_size})"
+            )
             Campaign(config, fam_dir.root, progress=self.progress, backend=self.backend).prepare(
                 evaluate=False, gate=False
             )
             fam_dir.reload()
         task_dir = RunDir(self.root / "prep" / f"{task}-s{seed}")
         if task_dir.done(Phase.GATE, 0) is None:
+            ev = config.evaluation
+            self.progress.note(
+                f"prepare {task} s{seed}: pi_0's evaluation ({sum(map(ev.episodes_for, ev.conditions))} episodes), "
+                f"then round 0's gate ({config.gate.calibration_rollouts} calibration rollouts)"
+            )
             if task_dir.done(Phase.BASE, None) is None:
                 adopt(fam_dir, task_dir, [(Phase.DEMOS, None), (Phase.BASE, None)], task=task)
             Campaign(config, task_dir.root, progress=self.progress, backend=self.backend).prepare(gate=True)
@@ -487,6 +496,7 @@ class Bench:
             return
         start = time.perf_counter()
         q = self.config.quality
+        self.progress.note(f"detection {task} s{seed}: {2 * q.rollouts} ID/OOD rollouts to the horizon, every monitor")
         with self.progress.phase("detection rollouts", None, 2 * q.rollouts) as advance:
             summary = detect_setting(prep, task, seed, q, on_rollout=lambda r: advance(1))
         self._gather_detection()
@@ -504,6 +514,8 @@ class Bench:
     def _tasr(self, cell: Cell, run_dir: RunDir) -> dict[str, Any]:
         if not self.config.quality.tasr:
             return {"tasr": "", "tasr_tolerance": ""}
+        if not (self.root / "prep" / f"{cell.task}-tasr.npz").is_file():
+            self.progress.note(f"TASR {cell.task}: {self.config.quality.references} OOD oracle reference demos")
         references = tasr_references(self.root, cell.task, self.config.quality.references)
         if self.archive is not None:
             path = self.root / "prep" / f"{cell.task}-tasr.npz"
@@ -516,6 +528,11 @@ class Bench:
         prep = RunDir(self.root / "prep" / f"{cell.task}-s{cell.seed}")
         run_dir = RunDir(cell.path(self.root))
         start = time.perf_counter()
+        ev = config.evaluation
+        self.progress.note(
+            f"cell {cell.task} s{cell.seed} {cell.rule} B={cell.budget}: collect to B, fine-tune "
+            f"{config.finetune.steps} steps, evaluate {sum(map(ev.episodes_for, ev.conditions))} episodes"
+        )
         if run_dir.done(Phase.GATE, 0) is None:
             shutil.rmtree(run_dir.root, ignore_errors=True)  # a half-adopted cell starts over
             adopt(prep, run_dir, ADOPTED, keep_tolerance=config.fta.tolerance == "calibrated")

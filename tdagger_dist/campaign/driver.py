@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -23,6 +24,8 @@ from typing import Any
 import numpy as np
 
 from tdagger_dist.actors.backend import Backend, Handle, make_backend
+from tdagger_dist.actors.learner import read_train_progress
+from tdagger_dist.actors.logger import TRAIN_LOSS, TRAIN_SAMPLES_PER_S, TRAIN_STEP
 from tdagger_dist.campaign.collect import collect_round
 from tdagger_dist.campaign.config import CampaignConfig, config_to_yaml, save_config
 from tdagger_dist.campaign.driver_kill import DriverKill
@@ -39,6 +42,24 @@ from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import Phase, RunDir
 
 logger = logging.getLogger(__name__)
+
+
+@contextmanager
+def _every(interval_s: float, fn: Callable[[], None]) -> Iterator[None]:
+    """Call ``fn`` every ``interval_s`` seconds on a thread while the block runs (not after it)."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.wait(interval_s):
+            fn()
+
+    thread = threading.Thread(target=loop, name="train-progress", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 class Progress:
@@ -215,8 +236,7 @@ class Campaign:
         """pi_0: behaviour cloning on D_ID, then (``evaluate``) its autonomous ID/OOD success."""
 
         def train() -> dict[str, Any]:
-            with self.progress.phase("base", None, None):
-                return self.learner.call("train", 0, self.config.base.model_dump(mode="json"), seed=self.config.seed)
+            return self._train("base", None, 0, self.config.base.model_dump(mode="json"), seed=self.config.seed)
 
         self._once(Phase.BASE, None, train)
         if evaluate:
@@ -351,17 +371,39 @@ class Campaign:
         rounds = list(range(r + 1)) if self.config.collection.aggregate == "all" else [r]
 
         def train() -> dict[str, Any]:
-            with self.progress.phase("finetune", r, None):
-                out = self.learner.call(
-                    "train",
-                    r + 1,
-                    self.config.finetune.model_dump(mode="json"),
-                    seed=self.config.seed + r + 1,
-                    rounds=rounds,
-                )
+            train = self.config.finetune.model_dump(mode="json")
+            out = self._train("finetune", r, r + 1, train, seed=self.config.seed + r + 1, rounds=rounds)
             return {**out, "correction_rounds": rounds}
 
         return self._once(Phase.FINETUNE, r, train)
+
+    def _train(self, name: str, r: int | None, version: int, train: dict[str, Any], **kwargs: Any) -> dict[str, Any]:
+        """``learner.train`` of ``version`` under a phase bar over its steps, fed with the learner's progress reports.
+
+        A thread reads the reports (``actors.learner.read_train_progress``) every second while the call is in
+        flight, on either backend; each one also goes to the campaign logger (``train/loss``, ``train/samples_per_s``).
+        """
+        with self.progress.phase(name, r, train["steps"]) as advance:
+            seen, shown = 0, 0
+
+            def forward() -> None:
+                nonlocal seen, shown
+                reports = read_train_progress(self.run_dir.root, version)
+                seen = 0 if len(reports) < seen else seen  # a retried training starts its reports again
+                for p in reports[seen:]:
+                    self.logger.tell(
+                        "log",
+                        {"event": "train", "phase": name, "round": r, "policy_version": version,
+                         TRAIN_STEP: p["step"], TRAIN_LOSS: p["loss"], TRAIN_SAMPLES_PER_S: p["samples_per_s"]},
+                    )  # fmt: skip
+                    advance(max(0, p["step"] - shown), loss=p["loss"], samples_per_s=p["samples_per_s"])
+                    shown = max(shown, p["step"])
+                seen = len(reports)
+
+            with _every(1.0, forward):
+                out: dict[str, Any] = self.learner.call("train", version, train, **kwargs)
+            forward()  # the reports the thread had not read yet
+        return out
 
     def evaluate(self, r: int | None, *, version: int) -> dict[str, Any]:
         """Autonomous success of policy ``version`` on the held-out seeds of every evaluation condition."""

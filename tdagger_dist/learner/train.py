@@ -48,6 +48,23 @@ class TrainConfig(BaseModel):
         return self
 
 
+#: Optimiser steps between two :class:`TrainProgress` reports (and the last step is always reported).
+DEFAULT_PROGRESS_EVERY = 50
+
+
+@dataclass(frozen=True)
+class TrainProgress:
+    """A training's progress after ``step`` of ``total`` optimiser steps (what ``on_progress`` receives).
+
+    ``loss`` is the mean flow loss and ``samples_per_s`` the throughput, both over the steps since the last report.
+    """
+
+    step: int  # optimiser steps done, 1..total
+    total: int
+    loss: float
+    samples_per_s: float
+
+
 @dataclass
 class TrainResult:
     """A trained policy, its normaliser and the loss curve (mean flow loss per step)."""
@@ -98,13 +115,19 @@ def train_policy(
     rounds: list[int] | None = None,
     correction_sources: tuple[str, ...] = ("correction",),
     on_step: Callable[[int, float], None] | None = None,
+    on_progress: Callable[[TrainProgress], None] | None = None,
+    progress_every: int = DEFAULT_PROGRESS_EVERY,
     policy_name: str = "vla_flow",
 ) -> TrainResult:
     """Train from ``init_weights`` (a torch state dict; None: from scratch) with a fresh AdamW optimiser.
 
     ``ratio`` overrides ``config.ratio`` ((1, 0) is behaviour cloning on ID demos alone). ``on_step(step, loss)``
-    is called after every optimiser step (progress bars, logging). ``policy_name`` is a registered architecture.
+    is called after every optimiser step (``step`` from 0), ``on_progress`` with a :class:`TrainProgress` every
+    ``progress_every`` steps and after the last (progress bars, logging). ``policy_name`` is a registered
+    architecture.
     """
+    if isinstance(progress_every, bool) or not isinstance(progress_every, int) or progress_every < 1:
+        raise ValueError(f"progress_every={progress_every!r} must be an integer >= 1")
     ratio = config.ratio if ratio is None else ratio
     torch.manual_seed(config.seed)
     normalizer = normalizer if normalizer is not None else fit_normalizer(store)
@@ -131,7 +154,8 @@ def train_policy(
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, _cosine_with_warmup(config.warmup_steps, config.steps))
     generator = torch.Generator().manual_seed(config.seed)
     result = TrainResult(policy=policy, normalizer=normalizer)
-    start = time.perf_counter()
+    start = last = time.perf_counter()
+    reported = 0  # steps covered by the last progress report
     policy.train()
     for step in range(config.steps):
         loss = _train_step(policy, sampler.sample(), normalizer, instr_of, optimiser, generator, config.grad_clip)
@@ -139,6 +163,13 @@ def train_policy(
         result.losses.append(loss)
         if on_step is not None:
             on_step(step, loss)
+        done = step + 1
+        if on_progress is not None and (done % progress_every == 0 or done == config.steps):
+            now = time.perf_counter()
+            window = result.losses[reported:]
+            sps = len(window) * config.batch_size / (now - last) if now > last else float("nan")
+            on_progress(TrainProgress(done, config.steps, float(np.mean(window)), sps))
+            reported, last = done, now
     policy.eval()
     result.seconds = time.perf_counter() - start
     result.samples = config.steps * config.batch_size

@@ -1,15 +1,19 @@
 """The driver's phase bookkeeping with stand-in actors (no sim, no Ray): one place decides "done?", aggregation."""
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tdagger_dist.actors.backend import Handle, LocalBackend
+from tdagger_dist.actors.learner import TRAIN_PROGRESS
+from tdagger_dist.actors.logger import TRAIN_LOSS, TRAIN_SAMPLES_PER_S, TRAIN_STEP
 from tdagger_dist.campaign.config import load_config
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.scheduler import Scheduler
 from tdagger_dist.core import BridgePCA
+from tdagger_dist.core.jsonl import append_jsonl
 from tdagger_dist.storage.run_dir import Phase
 
 
@@ -62,6 +66,46 @@ def test_a_recorded_phase_is_skipped_and_not_run_again(tmp_path):
     again, progress = _campaign(tmp_path)  # a resumed campaign on the same run dir
     assert again.finetune(0) == first
     assert again.learner.target.calls == [] and progress.skipped_phases == [("finetune", 0)]
+
+
+class ReportingLearner(FakeLearner):
+    """Writes two progress reports of 4 steps, as the learner does while it trains (and a stale one first)."""
+
+    def __init__(self, run_dir):
+        super().__init__()
+        self.path = Path(run_dir) / TRAIN_PROGRESS
+
+    def train(self, version, train, *, seed, rounds=None):
+        append_jsonl(self.path, {"version": version - 1, "step": 9, "total": 9, "loss": 9.0, "samples_per_s": 9.0})
+        for step in (2, 4):
+            report = {"version": version, "step": step, "total": 4, "loss": 1 / step, "samples_per_s": 50.0}
+            append_jsonl(self.path, report)
+        return super().train(version, train, seed=seed, rounds=rounds)
+
+
+class Bars(Progress):
+    def __init__(self):
+        self.bars = []
+
+    @contextmanager
+    def phase(self, name, round, total):
+        advances = []
+        self.bars.append((name, round, total, advances))
+        yield lambda n=1, **fields: advances.append((n, fields))
+
+
+def test_a_training_phase_bar_counts_the_steps_the_learner_reports_and_logs_loss_and_rate(tmp_path):
+    progress = Bars()
+    campaign = Campaign(load_config(None, ["finetune.steps=4"]), tmp_path, progress=progress)
+    backend = LocalBackend()
+    campaign.learner = Handle(backend, ReportingLearner(tmp_path), "learner")
+    campaign.logger = Handle(backend, FakeLogger(), "logger")
+    campaign.finetune(0)
+    fields = [{"loss": 0.5, "samples_per_s": 50.0}, {"loss": 0.25, "samples_per_s": 50.0}]
+    assert progress.bars == [("finetune", 0, 4, [(2, fields[0]), (2, fields[1])])]  # of version 1 only
+    train = [m for m in campaign.logger.target.logged if m["event"] == "train"]
+    assert [(m[TRAIN_STEP], m[TRAIN_LOSS], m[TRAIN_SAMPLES_PER_S]) for m in train] == [(2, 0.5, 50.0), (4, 0.25, 50.0)]
+    assert train[0]["phase"] == "finetune" and train[0]["round"] == 0 and train[0]["policy_version"] == 1
 
 
 class GateLearner(FakeLearner):
