@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from tdagger_dist.core.episode import SOURCES
-from tdagger_dist.extras.lerobot import import_lerobot
+from tdagger_dist.extras.lerobot import LEROBOT_VERSION, import_lerobot
 from tdagger_dist.storage.store import SCHEMA_VERSION, EpisodeStore
 
 logger = logging.getLogger(__name__)
@@ -57,6 +57,38 @@ def export_npz(store: EpisodeStore, out_dir: str | os.PathLike[str]) -> Path:
 #: The file under a LeRobot export's ``meta/`` with what LeRobot has no place for: the store's records of the
 #: exported episodes (in ``episode_index`` order), every decision, the per-round budget ledgers.
 LEROBOT_META = "tdagger.json"
+
+
+#: The export's own README (the dataset card's place): what it holds and how to load it in this project's venv.
+LEROBOT_README = "README.md"
+#: What to run before importing lerobot in this project's venv (see ``extras.lerobot``: torchvision's compiled
+#: operators do not load beside the CPU torch, and ``import torchvision`` then fails on ``torchvision::nms``).
+PREPARE_LINE = "from tdagger_dist.extras.lerobot import prepare_torchvision; prepare_torchvision()"
+
+
+def _lerobot_readme(repo_id: str, root: Path, episodes: int, frames: int) -> str:
+    return f"""# {repo_id}
+
+A LeRobotDataset v3.0 exported by tdagger_dist (`tdagger export --format lerobot`): {episodes} episodes,
+{frames} frames. `meta/{LEROBOT_META}` holds the store's records, every budget decision and the per-round ledgers.
+
+## Loading
+
+In the tdagger_dist environment (lerobot {LEROBOT_VERSION} beside a CPU torch, torchvision built for CUDA), run this
+line first, or importing lerobot fails with `RuntimeError: operator torchvision::nms does not exist`:
+
+```python
+{PREPARE_LINE}
+```
+
+then:
+
+```python
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+dataset = LeRobotDataset("{repo_id}", root="{root}")
+```
+"""
 
 
 def _lerobot_dataset_class() -> Any:
@@ -115,8 +147,9 @@ def export_lerobot(
     Through LeRobot's recording API (``LeRobotDataset.create``, ``add_frame``, ``save_episode``, ``finalize``); the
     columns are :func:`lerobot_features`, each frame's ``task`` the episode's instruction (its task name when the
     instruction is empty). ``meta/tdagger.json`` (:data:`LEROBOT_META`) holds the exported episodes' store records,
-    every record and the budget ledgers. ``LeRobotDataset(repo_id, root=root)`` reads it back offline. Needs the
-    lerobot route (``make setup EXTRAS=dev,lerobot``); ``root`` must not exist yet.
+    every record and the budget ledgers; ``README.md`` (:data:`LEROBOT_README`) says what the dataset holds and how
+    to load it: ``LeRobotDataset(repo_id, root=root)`` reads it back offline, in this project's venv after
+    :data:`PREPARE_LINE`. Needs the lerobot route (``make setup EXTRAS=dev,lerobot``); ``root`` must not exist yet.
     """
     if isinstance(fps, bool) or not isinstance(fps, int) or fps < 1:
         raise ValueError(f"fps={fps!r} must be an integer >= 1")
@@ -170,5 +203,8 @@ def export_lerobot(
         "ledgers": {str(r): ledger.summary() for r, ledger in store.ledgers().items()},
     }
     (Path(root) / "meta" / LEROBOT_META).write_text(json.dumps(meta, indent=1, allow_nan=False))
+    frames = sum(int(r["n_steps"]) for r in exported)
+    readme = _lerobot_readme(repo_id, Path(root).resolve(), len(exported), frames)
+    (Path(root) / LEROBOT_README).write_text(readme)
     logger.info("exported %d episodes to LeRobotDataset %s at %s", len(exported), repo_id, root)
     return dataset

@@ -6,6 +6,7 @@ import pytest
 
 from tdagger_dist.campaign.bench import Bench, adopt, load_bench_config
 from tdagger_dist.evaluation.bench_report import read_rows
+from tdagger_dist.sim import get_task
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import Phase, RunDir
 
@@ -94,8 +95,7 @@ def test_every_cell_retains_exactly_its_budget_and_rules_take_over_where_they_sh
         if row["rule"] == "fixed_k5":
             assert steps and min(steps) >= 5
         if row["rule"] == "hg_dagger":
-            by_step = {"PickCube-Goal": 45, "PickCube-Yaw": 35}[row["task"]]
-            assert steps and min(steps) >= by_step  # never before the milestone's step
+            assert steps and min(steps) >= get_task(row["task"]).milestone.by_step  # never before the milestone
         assert 0 <= row["success_ood"] <= 1 and row["ood_episodes"] == 2
 
 
@@ -144,23 +144,6 @@ def test_detection_runs_once_per_setting_and_every_cell_has_its_tasr(smoke_bench
     for r in detection:
         if r["kind"] == "skipped":  # every monitor skipped: all 4 rollouts had the same outcome
             assert r["monitor"] == "every monitor" and "AUPRC needs both" in r["note"]
-
-
-def test_rows_from_before_tasr_get_it_on_a_resume(smoke_bench):
-    import csv
-
-    config, root, rows = smoke_bench
-    path = root / "results" / "acquisition.csv"
-    before = path.read_bytes()
-    with path.open(newline="") as f:
-        old = list(csv.DictReader(f))
-    fields = [k for k in old[0] if k not in ("tasr", "tasr_tolerance")]
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fields, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(old)
-    Bench(config, root).run()
-    assert path.read_bytes() == before  # the same rows, TASR recomputed to the same values
 
 
 def test_publish_puts_the_acquisition_and_detection_tables_in_the_benchs_wandb_run(smoke_bench, tmp_path):

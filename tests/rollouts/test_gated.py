@@ -158,7 +158,10 @@ def test_takeover_that_ends_within_one_expert_block(env):
     assert np.all(np.isfinite(ep.initial_expert_motion)) and np.linalg.norm(ep.initial_expert_motion) > 0
     assert ep.previous_robot_motion is not None
     fb = ep.timing_feedback(FeedbackGuidedThresholdAdaptation(1.0, 5))
-    assert fb.cue in (-1, 0, 1)
+    # After 96 steps of +x the TCP no longer moves (measured: zero motion over the last policy block), so there is
+    # no reversal; the policy's +x at 0.3 is far from the oracle's first actions, so no agreement either: y = 0.
+    assert np.linalg.norm(ep.previous_robot_motion) < 1e-3
+    assert (fb.cue, fb.corrective_reversal, fb.policy_expert_agreement) == (0, False, False)
     assert fb == ep.timing_feedback(FeedbackGuidedThresholdAdaptation(1.0, 6))
 
 

@@ -93,6 +93,26 @@ def test_lerobots_own_loader_returns_exactly_what_the_store_holds(store, tmp_pat
     assert meta["ledgers"]["0"]["retained"] == 12 and len(meta["records"]) == 4
 
 
+@pytest.mark.skipif(not HAS_LEROBOT, reason="the lerobot route is not installed (make setup EXTRAS=dev,lerobot)")
+def test_the_exports_readme_loads_it_in_a_fresh_interpreter(store, tmp_path):
+    """The README's code blocks, run as written in a fresh interpreter (its prepare line first), load the dataset."""
+    import os
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = tmp_path / "lr"
+    export_lerobot(store, "local/readme", root, fps=20)
+    readme = (root / "README.md").read_text()
+    assert "3 episodes" in readme and "25 frames" in readme
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    code = "".join(blocks) + "print(dataset.num_episodes)\n"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().splitlines()[-1] == "3", out.stderr[-2000:]
+
+
 def test_the_export_command_writes_either_format_and_names_a_missing_route(store, tmp_path, capsys, request):
     from tdagger_dist.cli import main
 
