@@ -6,7 +6,7 @@ training again. :meth:`policy_message` is what collectors install (plain arrays,
 object store once per version and is shared by every collector).
 
 While it trains, the learner appends a progress report (step, total, loss, samples/s: ``learner.train.TrainProgress``)
-every ``DEFAULT_PROGRESS_EVERY`` steps to ``run_dir/train_progress.jsonl``, which it empties at every training's
+every ``DEFAULT_PROGRESS_EVERY`` steps to ``RunDir.train_progress``, which it empties at every training's
 start; the driver reads it with :func:`read_train_progress` while the ``train`` call is in flight (a file, because
 under Ray an actor cannot call back into the driver, and an actor's method does not run while it trains).
 """
@@ -19,8 +19,7 @@ import os
 import signal
 from collections.abc import Iterator
 from dataclasses import asdict
-from pathlib import Path
-from typing import Any, Final
+from typing import Any
 
 import numpy as np
 
@@ -40,16 +39,13 @@ from tdagger_dist.storage.run_dir import RunDir
 
 logger = logging.getLogger(__name__)
 
-#: The progress reports of the training in flight, in the run directory (one JSON line each).
-TRAIN_PROGRESS: Final = "train_progress.jsonl"
-
 
 def read_train_progress(run_dir: str | os.PathLike[str], version: int) -> list[dict[str, Any]]:
     """The progress reports of the training of ``version`` so far (empty before its first one).
 
     Each is ``{"version", "step", "total", "loss", "samples_per_s"}``; a retried training starts the list again.
     """
-    return [e for e in read_jsonl(Path(run_dir) / TRAIN_PROGRESS) if e.get("version") == version]
+    return [e for e in read_jsonl(RunDir(run_dir).train_progress) if e.get("version") == version]
 
 
 @contextlib.contextmanager
@@ -121,7 +117,7 @@ class Learner:
             ratio=tuple(train["ratio"]),
             seed=seed,
         )
-        progress_path = self.run_dir.root / TRAIN_PROGRESS
+        progress_path = self.run_dir.train_progress
         progress_path.write_text("")  # this training's reports only
 
         def report(p: TrainProgress) -> None:

@@ -10,6 +10,7 @@ Every other module asks a :class:`RunDir` for a path instead of spelling a file 
       placement.jsonl        the node each actor ran on, at the start and after every collector restart
       threshold_log.jsonl    the threshold server's log (gamma per task, every FTA update)
       metrics.jsonl          what the campaign logger recorded (also sent to W&B)
+      train_progress.jsonl   the learner's progress reports of the training in flight (emptied at each start)
       store/                 the EpisodeStore: D_ID demos and every round's corrections, budget ledgers
       gates/round_<r>.npz    the round's fitted and calibrated gate
       checkpoints/v<k>/      policy version k (after k rounds)
@@ -81,6 +82,7 @@ class RunDir:
     PLACEMENT: Final = "placement.jsonl"
     THRESHOLD_LOG: Final = "threshold_log.jsonl"
     METRICS: Final = "metrics.jsonl"
+    TRAIN_PROGRESS: Final = "train_progress.jsonl"
     STORE: Final = "store"
     GATES: Final = "gates"
     CHECKPOINTS: Final = "checkpoints"
@@ -160,6 +162,11 @@ class RunDir:
     def metrics(self) -> Path:
         """The logger's JSON-lines record."""
         return self.root / self.METRICS
+
+    @property
+    def train_progress(self) -> Path:
+        """The learner's progress reports of the training in flight."""
+        return self.root / self.TRAIN_PROGRESS
 
     @property
     def store(self) -> Path:

@@ -4,7 +4,6 @@ The policy is small and untrained (seeded random weights); what is checked is wh
 threshold server, not the policy's quality.
 """
 
-
 import numpy as np
 import pytest
 import torch

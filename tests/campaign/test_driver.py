@@ -7,14 +7,13 @@ import numpy as np
 import pytest
 
 from tdagger_dist.actors.backend import Handle, LocalBackend
-from tdagger_dist.actors.learner import TRAIN_PROGRESS
 from tdagger_dist.actors.logger import TRAIN_LOSS, TRAIN_SAMPLES_PER_S, TRAIN_STEP
 from tdagger_dist.campaign.config import load_config
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.scheduler import Scheduler
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.jsonl import append_jsonl
-from tdagger_dist.storage.run_dir import Phase
+from tdagger_dist.storage.run_dir import Phase, RunDir
 
 
 class FakeLearner:
@@ -73,7 +72,7 @@ class ReportingLearner(FakeLearner):
 
     def __init__(self, run_dir):
         super().__init__()
-        self.path = Path(run_dir) / TRAIN_PROGRESS
+        self.path = RunDir(run_dir).train_progress
 
     def train(self, version, train, *, seed, rounds=None):
         append_jsonl(self.path, {"version": version - 1, "step": 9, "total": 9, "loss": 9.0, "samples_per_s": 9.0})

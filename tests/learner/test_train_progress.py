@@ -9,11 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from tdagger_dist.actors.learner import TRAIN_PROGRESS, Learner, read_train_progress
+from tdagger_dist.actors.learner import Learner, read_train_progress
 from tdagger_dist.core.episode import Episode, EpisodeId
 from tdagger_dist.learner import TrainConfig, train_policy
 from tdagger_dist.policy import PolicyConfig
 from tdagger_dist.storage import EpisodeStore
+from tdagger_dist.storage.run_dir import RunDir
 
 OBS_DIM, ACT_DIM = 6, 7
 SHAPE = {"d_model": 16, "n_heads": 2, "instruction_dim": 8, "flow_steps": 2, "chunk": 4, "execute": 2}
@@ -65,7 +66,7 @@ def test_progress_reports_come_every_n_steps_and_after_the_last(store):
 def test_the_learner_writes_each_trainings_reports_to_the_run_dir(store, tmp_path):
     learner = Learner(tmp_path, "StackCube-Green", policy={"name": "vla_flow", **SHAPE}, threads=1)
     train = {"steps": 60, "batch_size": 4, "lr": 1e-3, "ratio": [1, 0]}  # reports at 50 and 60
-    (tmp_path / TRAIN_PROGRESS).write_text('{"version": 0, "step": 99, "total": 99}\n')  # an older training's
+    RunDir(tmp_path).train_progress.write_text('{"version": 0, "step": 99, "total": 99}\n')  # an older training's
     out = learner.train(0, train, seed=0)
     reports = read_train_progress(tmp_path, 0)
     assert [(r["version"], r["step"], r["total"]) for r in reports] == [(0, 50, 60), (0, 60, 60)]
