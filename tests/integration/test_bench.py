@@ -131,13 +131,19 @@ def test_detection_runs_once_per_setting_and_every_cell_has_its_tasr(smoke_bench
     with (root / "results" / "detection.csv").open() as f:
         detection = list(csv.DictReader(f))
     assert {r["task"] for r in detection} == {"PickCube-Goal", "PickCube-Yaw"}
-    for task in {r["task"] for r in detection if r["kind"] != "skipped"}:  # rollouts holding both outcomes
+    with_both = {r["task"] for r in detection if r["kind"] != "skipped"}  # rollouts holding both outcomes
+    assert with_both == {"PickCube-Goal", "PickCube-Yaw"}  # measured: 2 and 1 failures in 4 rollouts
+    for task in with_both:
         mine = [r for r in detection if r["task"] == task]
         assert {r["monitor"] for r in mine} == {"bridge_pca", "diff_dagger", "stac", "acc", "length_only", "is_ood",
                                                 "random", "gate_bridge_pca"}  # fmt: skip
         gate = next(r for r in mine if r["kind"] == "gate")  # the campaign's own gate at its gamma_B
         assert float(gate["threshold"]) > 0 and "gamma_B" in gate["note"]
-        assert all(0 <= float(r["auprc"]) <= 1 for r in mine)
+        failed = {r["rollout"]: r["success"] == "False" for r in scores if r["task"] == task}
+        assert len(failed) == 4 and all(int(r["failures"]) == sum(failed.values()) for r in mine)
+        assert all(float(r["chance"]) == sum(failed.values()) / 4 for r in mine)  # chance AUPRC: the failure rate
+        auprc = {r["monitor"]: float(r["auprc"]) for r in mine}
+        assert auprc["bridge_pca"] > auprc["random"], auprc  # measured: 1.0 against 0.42 and 0.25
         assert len([r for r in scores if r["task"] == task]) == 4 * len(mine)  # every rollout, every row
     for row in read_rows(root / "results" / "acquisition.csv"):
         assert 0 <= float(row["tasr"]) <= 1 and float(row["tasr_tolerance"]) > 0, row
