@@ -1,1 +1,4 @@
-"""Campaigns: the in-process reference of Algorithm 1 (the Ray multi-round driver builds on it). No ray here."""
+"""Campaigns: the multi-round driver (Algorithm 1), its config tree, scheduler and budgeted collection, the bench.
+
+The driver talks to actor handles of either backend (``local`` in-process, ``ray``); no ray here.
+"""

@@ -46,7 +46,6 @@ from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint
 from tdagger_dist.campaign.config import CampaignConfig, describe_errors, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.quality import QualityConfig, detect_setting, gather_detection, tasr_of_cell, tasr_references
-from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.yaml_file import load_yaml
 from tdagger_dist.sim import get_task, register_variants
@@ -299,7 +298,6 @@ class Bench:
             if self.config.detection_only:
                 self._run_detection_only()
                 return self.rows()
-            self._backfill_tasr()
             self._run_cells(self.sweep_cells())
             budget = self.table_budget(self.rows())
             tasks = list(dict.fromkeys([*self.config.sweep_tasks, *self.config.table_tasks]))
@@ -443,12 +441,21 @@ class Bench:
         fam_dir = self.dir.prep(self.dir.setting(family, seed))
         config = _prep_config(self.config, task, seed)
         if fam_dir.done(Phase.BASE, None) is None:
+            self.progress.note(
+                f"prepare {family} s{seed}: D_ID ({config.demos.episodes} oracle demos), then pi_0 "
+                f"({config.base.steps} behaviour-cloning steps of batch {config.base.batch_size})"
+            )
             Campaign(config, fam_dir.root, progress=self.progress, backend=self.backend).prepare(
                 evaluate=False, gate=False
             )
             fam_dir.reload()
         task_dir = self.dir.prep(name)
         if task_dir.done(Phase.GATE, 0) is None:
+            ev = config.evaluation
+            self.progress.note(
+                f"prepare {task} s{seed}: pi_0's evaluation ({sum(map(ev.episodes_for, ev.conditions))} episodes), "
+                f"then round 0's gate ({config.gate.calibration_rollouts} calibration rollouts)"
+            )
             if task_dir.done(Phase.BASE, None) is None:
                 adopt(fam_dir, task_dir, [(Phase.DEMOS, None), (Phase.BASE, None)], task=task)
             Campaign(config, task_dir.root, progress=self.progress, backend=self.backend).prepare(gate=True)
@@ -470,6 +477,7 @@ class Bench:
             return
         start = time.perf_counter()
         q = self.config.quality
+        self.progress.note(f"detection {task} s{seed}: {2 * q.rollouts} ID/OOD rollouts to the horizon, every monitor")
         prep = Campaign(
             _prep_config(self.config, task, seed), self.dir.prep(setting).root, progress=self.progress,
             backend=self.backend,
@@ -489,6 +497,8 @@ class Bench:
     def _tasr(self, cell: Cell, run_dir: RunDir) -> dict[str, Any]:
         if not self.config.quality.tasr:
             return {"tasr": "", "tasr_tolerance": ""}
+        if not self.dir.tasr_references(cell.task).is_file():
+            self.progress.note(f"TASR {cell.task}: {self.config.quality.references} OOD oracle reference demos")
         references = tasr_references(self.dir, cell.task, self.config.quality.references)
         if self.archive is not None:
             path = self.dir.tasr_references(cell.task)
@@ -496,26 +506,16 @@ class Bench:
         value, tolerance = tasr_of_cell(run_dir, references)
         return {"tasr": round(value, 4), "tasr_tolerance": round(tolerance, 4)}
 
-    def _backfill_tasr(self) -> None:
-        """Rows finished before TASR existed (or with it off) get it; the CSV is rewritten whole, in order."""
-        rows = self.rows()
-        if not rows or not self.config.quality.tasr:
-            return
-        missing = [r for r in rows if r.get("tasr") in (None, "")]
-        if not missing and list(rows[0]) == FIELDS:
-            return
-        for r in missing:
-            cell = Cell(r["task"], int(r["seed"]), r["rule"], int(r["budget"]), r["part"])
-            run_dir = self.dir.cell(*cell.key)
-            if run_dir.has_store:
-                r.update(self._tasr(cell, run_dir))
-        write_rows(self.results_path, FIELDS, rows)
-
     def _run_cell(self, cell: Cell) -> dict[str, Any]:
         config = cell_config(self.config, cell)
         prep = self.dir.prep(self.dir.setting(cell.task, cell.seed))
         run_dir = self.dir.cell(*cell.key)
         start = time.perf_counter()
+        ev = config.evaluation
+        self.progress.note(
+            f"cell {cell.task} s{cell.seed} {cell.rule} B={cell.budget}: collect to B, fine-tune "
+            f"{config.finetune.steps} steps, evaluate {sum(map(ev.episodes_for, ev.conditions))} episodes"
+        )
         if run_dir.done(Phase.GATE, 0) is None:
             shutil.rmtree(run_dir.root, ignore_errors=True)  # a half-adopted cell starts over
             adopt(prep, run_dir, ADOPTED, keep_tolerance=config.fta.tolerance == "calibrated")

@@ -6,6 +6,7 @@ import pytest
 
 from tdagger_dist.campaign.bench import Bench, adopt, load_bench_config
 from tdagger_dist.evaluation.bench_report import read_rows
+from tdagger_dist.sim import get_task
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
 
@@ -94,8 +95,7 @@ def test_every_cell_retains_exactly_its_budget_and_rules_take_over_where_they_sh
         if row["rule"] == "fixed_k5":
             assert steps and min(steps) >= 5
         if row["rule"] == "hg_dagger":
-            by_step = {"PickCube-Goal": 45, "PickCube-Yaw": 35}[row["task"]]
-            assert steps and min(steps) >= by_step  # never before the milestone's step
+            assert steps and min(steps) >= get_task(row["task"]).milestone.by_step  # never before the milestone
         assert 0 <= row["success_ood"] <= 1 and row["ood_episodes"] == 2
 
 
@@ -131,13 +131,19 @@ def test_detection_runs_once_per_setting_and_every_cell_has_its_tasr(smoke_bench
     with (root / "results" / "detection.csv").open() as f:
         detection = list(csv.DictReader(f))
     assert {r["task"] for r in detection} == {"PickCube-Goal", "PickCube-Yaw"}
-    for task in {r["task"] for r in detection if r["kind"] != "skipped"}:  # rollouts holding both outcomes
+    with_both = {r["task"] for r in detection if r["kind"] != "skipped"}  # rollouts holding both outcomes
+    assert with_both == {"PickCube-Goal", "PickCube-Yaw"}  # measured: 2 and 1 failures in 4 rollouts
+    for task in with_both:
         mine = [r for r in detection if r["task"] == task]
         assert {r["monitor"] for r in mine} == {"bridge_pca", "diff_dagger", "stac", "acc", "length_only", "is_ood",
                                                 "random", "gate_bridge_pca"}  # fmt: skip
         gate = next(r for r in mine if r["kind"] == "gate")  # the campaign's own gate at its gamma_B
         assert float(gate["threshold"]) > 0 and "gamma_B" in gate["note"]
-        assert all(0 <= float(r["auprc"]) <= 1 for r in mine)
+        failed = {r["rollout"]: r["success"] == "False" for r in scores if r["task"] == task}
+        assert len(failed) == 4 and all(int(r["failures"]) == sum(failed.values()) for r in mine)
+        assert all(float(r["chance"]) == sum(failed.values()) / 4 for r in mine)  # chance AUPRC: the failure rate
+        auprc = {r["monitor"]: float(r["auprc"]) for r in mine}
+        assert auprc["bridge_pca"] > auprc["random"], auprc  # measured: 1.0 against 0.42 and 0.25
         assert len([r for r in scores if r["task"] == task]) == 4 * len(mine)  # every rollout, every row
     for row in read_rows(root / "results" / "acquisition.csv"):
         assert 0 <= float(row["tasr"]) <= 1 and float(row["tasr_tolerance"]) > 0, row
@@ -168,23 +174,6 @@ def test_the_detection_rollouts_run_on_the_collectors_are_the_ones_the_driver_wo
         for name, a in s.arrays.items():
             want = np.asarray(getattr(h, name))
             assert np.array_equal(a, want.astype(a.dtype)), name
-
-
-def test_rows_from_before_tasr_get_it_on_a_resume(smoke_bench):
-    import csv
-
-    config, root, rows = smoke_bench
-    path = root / "results" / "acquisition.csv"
-    before = path.read_bytes()
-    with path.open(newline="") as f:
-        old = list(csv.DictReader(f))
-    fields = [k for k in old[0] if k not in ("tasr", "tasr_tolerance")]
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fields, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(old)
-    Bench(config, root).run()
-    assert path.read_bytes() == before  # the same rows, TASR recomputed to the same values
 
 
 def test_publish_puts_the_acquisition_and_detection_tables_in_the_benchs_wandb_run(smoke_bench, tmp_path):
