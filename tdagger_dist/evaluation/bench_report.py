@@ -25,6 +25,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from tdagger_dist.core.csv_file import write_rows
+from tdagger_dist.evaluation.seed_report import DEFAULT_SWITCH_COST, seed_sections
 
 PARTS = ("sweep", "timing", "table")
 #: The score traces the report drew, kept so that it can draw them again without the cells' stores.
@@ -96,10 +97,11 @@ def _cell(points: dict, key: tuple[str, str, int]) -> str:
     return _fmt(pooled(points[key]), seed_sd(points[key]))
 
 
-def write_bench_report(root: str | os.PathLike[str]) -> Path:
+def write_bench_report(root: str | os.PathLike[str], *, switch_cost: float = DEFAULT_SWITCH_COST) -> Path:
     """Write ``<root>/results/results.md`` and ``<root>/results/*.png`` from ``<root>/results/acquisition.csv``.
 
-    Without cells (a detection-only bench) the report is the failure-detection section alone.
+    Without cells (a detection-only bench) the report is the failure-detection section alone. ``switch_cost`` is the
+    effort charged per intervention, in expert actions (:mod:`tdagger_dist.evaluation.seed_report`).
     """
     out = Path(root) / "results"
     csv_path = out / "acquisition.csv"
@@ -113,10 +115,14 @@ def write_bench_report(root: str | os.PathLike[str]) -> Path:
     points = _points(rows)
     rules = list(dict.fromkeys(r["rule"] for r in rows if not r["rule"].startswith("fixed_k")))
     lines = [f"# Acquisition benchmark ({len(rows)} cells)", ""]
-    lines += ["OOD success in % [95 % Wilson interval over the pooled episodes], sd of the per-seed successes (seeds)."]
+    lines += [
+        "OOD success in % [95 % Wilson interval over the pooled episodes], sd of the per-seed successes (seeds); "
+        "the seed-level statistics (bootstrap over seeds, paired tests) follow Table I and decide the claims."
+    ]
     spec_path = out / "table.json"
     spec = json.loads(spec_path.read_text()) if spec_path.exists() else None
     lines += _table_section(rows, points, rules, spec)
+    lines += seed_sections(rows, out, switch_cost=switch_cost)
     lines += _sweep_section(rows, points, rules, out)
     lines += _timing_section(rows, points, out)
     lines += _fta_section(rows, points)

@@ -1,0 +1,60 @@
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from tdagger_dist.evaluation.stats import min_detectable_difference, paired_test, seed_mean_ci
+
+
+def test_seed_mean_ci_brackets_the_mean_and_is_the_value_when_seeds_agree():
+    s = seed_mean_ci([0.84, 0.05, 0.46])
+    assert s.mean == pytest.approx(0.45)
+    assert s.n == 3
+    # a bootstrap over three values cannot leave their range
+    assert 0.05 <= s.low < s.mean < s.high <= 0.84
+    same = seed_mean_ci([0.3, 0.3, 0.3])
+    assert (same.low, same.mean, same.high) == (0.3, 0.3, 0.3)
+
+
+def test_seed_mean_ci_is_reproducible_and_refuses_bad_values():
+    assert seed_mean_ci([0.1, 0.5, 0.7, 0.2]) == seed_mean_ci([0.1, 0.5, 0.7, 0.2])
+    with pytest.raises(ValueError, match=r"values=\[0.1, nan\] must be finite"):
+        seed_mean_ci([0.1, math.nan])
+    with pytest.raises(ValueError, match="non-empty"):
+        seed_mean_ci([])
+
+
+def test_paired_test_matches_scipy_on_the_common_seeds_only():
+    a = {0: 0.8, 1: 0.7, 2: 0.9, 3: 0.6, 9: 0.0}
+    b = {0: 0.6, 1: 0.65, 2: 0.7, 3: 0.5, 7: 1.0}
+    r = paired_test(a, b)
+    x, y = [0.8, 0.7, 0.9, 0.6], [0.6, 0.65, 0.7, 0.5]
+    assert r.n == 4
+    assert r.diff == pytest.approx(0.1375)
+    assert r.p_t == pytest.approx(sps.ttest_rel(x, y).pvalue)
+    assert r.p_wilcoxon == pytest.approx(sps.wilcoxon(x, y).pvalue)
+    assert r.win  # p_t = 0.03
+    assert not paired_test(b, a).win  # the same p, the other direction
+
+
+def test_paired_test_on_identical_rules_and_on_a_constant_gap():
+    same = paired_test({0: 0.5, 1: 0.2}, {0: 0.5, 1: 0.2})
+    assert same.diff == 0 and same.p_t == 1.0 and math.isnan(same.p_wilcoxon) and not same.win
+    gap = paired_test({0: 0.6, 1: 0.3, 2: 0.9}, {0: 0.5, 1: 0.2, 2: 0.8})
+    assert gap.p_t == 0.0 and gap.win and math.isnan(gap.mdd)
+    with pytest.raises(ValueError, match="no common seed"):
+        paired_test({0: 0.5}, {1: 0.5})
+
+
+def test_the_minimum_detectable_difference_has_the_stated_power():
+    sd, n = 0.1, 8
+    mdd = min_detectable_difference(sd, n)
+    rng = np.random.default_rng(0)
+    draws = rng.normal(mdd, sd, size=(4000, n))
+    power = np.mean(sps.ttest_1samp(draws, 0.0, axis=1).pvalue < 0.05)
+    assert power == pytest.approx(0.8, abs=0.02)
+    # more seeds detect less; no spread or one seed states nothing
+    assert min_detectable_difference(sd, 16) < mdd < min_detectable_difference(sd, 4)
+    assert math.isnan(min_detectable_difference(0.0, 8))
+    assert math.isnan(min_detectable_difference(0.1, 1))
