@@ -7,9 +7,12 @@ Equations (TimelyDAgger, Method, "Offline Gate Construction"):
     threshold = Quantile_{1-alpha}({ max_t score(z_t) : tau in successful held-out ID rollouts })
 
 The principal directions come from an SVD of the centred reference matrix, which equals the eigenvectors of
-the covariance without forming a d x d matrix. The quantile uses ``method="higher"`` (an observed maximum is
-always the threshold). This is an implementation choice for a conservative empirical threshold, not a formal
-coverage guarantee: the calibration rollouts are not exchangeable with OOD rollouts.
+the covariance without forming a d x d matrix. The quantile (:func:`upper_quantile`) is the reference's by
+default: ``np.quantile(maxima, 1 - alpha, method="higher")`` (an observed maximum is always the threshold; with 30
+rollouts and alpha = 0.05 the second largest). ``quantile="conformal"`` takes the ceil((n + 1)(1 - alpha))-th
+smallest of the n maxima instead (split conformal: for a new ID rollout exchangeable with the calibration ones, the
+probability that its maximum exceeds the threshold is at most alpha; with 30 rollouts the largest). Neither is a
+guarantee on OOD rollouts, which are not exchangeable with the calibration ones.
 """
 
 from __future__ import annotations
@@ -25,6 +28,30 @@ from tdagger_dist.core._validate import FloatArray, finite_array, open_unit, pos
 #: Default upper-tail calibration level. Not the paper's tuned value (the paper does not state one); it is the
 #: public reference implementation's default.
 DEFAULT_ALPHA = 0.05
+#: How the (1 - alpha) upper quantile of calibration maxima is taken (:func:`upper_quantile`).
+QUANTILE_METHODS = ("reference", "conformal")
+
+
+def upper_quantile(values: ArrayLike, alpha: float, method: str = "reference") -> float:
+    """The (1 - alpha) upper quantile of ``values`` (n,) by ``method`` (one of :data:`QUANTILE_METHODS`).
+
+    ``reference``: ``np.quantile(values, 1 - alpha, method="higher")``. ``conformal``: the k-th smallest value,
+    k = ceil((n + 1)(1 - alpha)); raises when k > n (too few values for that alpha: n >= 1/alpha - 1 is needed).
+    """
+    alpha = open_unit("alpha", alpha)
+    v = finite_array("values", values, ndim=1)
+    if v.size == 0:
+        raise ValueError("values must hold at least one value, got 0")
+    if method == "reference":
+        return float(np.quantile(v, 1.0 - alpha, method="higher"))
+    if method == "conformal":
+        k = int(np.ceil((v.size + 1) * (1.0 - alpha) - 1e-12))
+        if k > v.size:
+            raise ValueError(
+                f"conformal quantile at alpha={alpha} needs n >= {int(np.ceil(1 / alpha - 1))} values, got n={v.size}"
+            )
+        return float(np.sort(v)[k - 1])
+    raise ValueError(f"method={method!r} must be one of {list(QUANTILE_METHODS)}")
 
 
 class BridgePCA:
@@ -81,12 +108,13 @@ class BridgePCA:
         return float(self.score_batch(z[None, :])[0])
 
     # -- calibration -----------------------------------------------------------------------------------
-    def calibrate(self, rollouts: Sequence[ArrayLike], *, alpha: float = DEFAULT_ALPHA) -> float:
-        """Set ``threshold_`` to the (1-alpha) quantile (method="higher") of per-rollout maximum scores.
+    def calibrate(
+        self, rollouts: Sequence[ArrayLike], *, alpha: float = DEFAULT_ALPHA, quantile: str = "reference"
+    ) -> float:
+        """Set ``threshold_`` to the (1-alpha) upper quantile (:func:`upper_quantile`) of per-rollout maximum scores.
 
         ``rollouts`` are the bridge features (T_i, d) of successful, held-out ID rollouts. Returns the threshold.
         """
-        alpha = open_unit("alpha", alpha)
         if len(rollouts) == 0:
             raise ValueError("rollouts must hold at least one calibration rollout, got 0")
         maxima = []
@@ -95,7 +123,7 @@ class BridgePCA:
             if feats.shape[0] == 0:
                 raise ValueError(f"rollouts[{i}] has no features (shape {feats.shape})")
             maxima.append(self.score_batch(feats).max())
-        self.threshold_ = float(np.quantile(np.asarray(maxima), 1.0 - alpha, method="higher"))
+        self.threshold_ = upper_quantile(np.asarray(maxima), alpha, quantile)
         return self.threshold_
 
     def requests_help(self, feature: ArrayLike, threshold: float | None = None) -> bool:
