@@ -625,7 +625,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=30, help="rollouts per condition")
     p.add_argument("--condition", choices=["id", "ood", "both"], default="both")
     p.add_argument("--samples", type=int, default=0, help="extra stochastic chunks per query (STAC: >= 2)")
-    p.add_argument("--seed", type=int, default=0, help="seed offset (detection seeds start at 2,000,000)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="campaign seed 0..199 (detection seeds start at 2,000,000 + 10,000,000 x seed)",
+    )
     p.add_argument("--out", required=True, help="rollout set directory (must not exist)")
     p.set_defaults(func=cmd_rollouts)
     p = sub.add_parser("detect", help="score every failure monitor on a rollout set (AUPRC, AUROC, per-rollout)")

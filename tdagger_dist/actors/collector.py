@@ -23,6 +23,7 @@ from tdagger_dist.core import BridgePCA, TimingFeedback, TimingFeedbackRule
 from tdagger_dist.core.episode import Episode, EpisodeId
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.seeds import episode_seed
+from tdagger_dist.core.time_threshold import TimeIndexedThreshold
 from tdagger_dist.rollouts.acquisition import (
     Query,
     RuleContext,
@@ -124,7 +125,7 @@ class CollectorSpec:
 
 
 #: The keys of a collector's state (:meth:`Collector.get_state` / :meth:`Collector.set_state`).
-STATE_KEYS = ("incarnation", "policy", "gate", "agreement_tolerance", "rule_threshold")
+STATE_KEYS = ("incarnation", "policy", "gate", "agreement_tolerance", "rule_threshold", "profile")
 
 
 class Collector:
@@ -170,6 +171,7 @@ class Collector:
         self._policy_message: dict[str, Any] | None = None
         self.gate: BridgePCA | None = None
         self.rule_threshold: float | None = None
+        self.profile: TimeIndexedThreshold | None = None
         # Rollouts (calibration, evaluation) and demos run on their own envs that rebuild the scene at every reset,
         # so their outcome depends on the seed alone, not on which collector ran what before (see TaskEnv).
         self._fresh_envs: dict[str, TaskEnv] = {}
@@ -185,6 +187,7 @@ class Collector:
             state["gate"] = self.gate.state_dict()
             state["agreement_tolerance"] = self._fta_kwargs["agreement_tolerance"]
             state["rule_threshold"] = self.rule_threshold
+            state["profile"] = None if self.profile is None else self.profile.state_dict()
         return state
 
     def set_state(self, state: dict[str, Any]) -> int:
@@ -194,7 +197,8 @@ class Collector:
         one's); ``policy``: the learner's ``policy_message`` (``version``, ``name``, ``weights`` as plain arrays,
         ``config``, ``normalizer``); ``gate``: the round's fitted Bridge-PCA (its ``state_dict``);
         ``agreement_tolerance``: FTA's, as the gate phase calibrated it (None: the configured one);
-        ``rule_threshold``: the acquisition rule's score threshold, if the rule calibrates one (None: none).
+        ``rule_threshold``: the acquisition rule's score threshold, if the rule calibrates one (None: none);
+        ``profile``: a time-indexed rule's per-query threshold profile (its ``state_dict``; None: none).
         Returns the policy version installed (-1: none yet).
         """
         unknown = sorted(set(state) - set(STATE_KEYS))
@@ -214,6 +218,9 @@ class Collector:
             )
         if "rule_threshold" in state:
             self.rule_threshold = None if state["rule_threshold"] is None else float(state["rule_threshold"])
+        if "profile" in state:
+            p = state["profile"]
+            self.profile = None if p is None else TimeIndexedThreshold.from_state_dict(p)
         return self.policy_version
 
     def _install_policy(self, message: dict[str, Any]) -> None:
@@ -248,6 +255,7 @@ class Collector:
             policy=self.runner,
             milestone=self.milestone,
             threshold=self.rule_threshold,
+            profile=self.profile,
         )
 
     def feedback_rule(self) -> TimingFeedbackRule:
@@ -369,7 +377,9 @@ class Collector:
         """``episodes`` detection rollouts of the installed policy in ``condition`` (``record_rollouts``, in order)."""
         if self.runner is None:
             raise RuntimeError(f"collector {self.actor_id}: set_policy before record")
-        return record_rollouts(self.runner, self.spec.name, episodes, conditions=(condition,), samples=samples)
+        return record_rollouts(
+            self.runner, self.spec.name, episodes, conditions=(condition,), seed=self.campaign_seed, samples=samples
+        )
 
     def demo(self, seed: int, episode_id: EpisodeId) -> Episode | None:
         """One ID oracle demonstration with ``seed`` as a store episode (None if the oracle failed)."""

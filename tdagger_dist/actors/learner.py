@@ -33,7 +33,7 @@ from tdagger_dist.policy import (
     save_checkpoint,
     weights_to_numpy,
 )
-from tdagger_dist.rollouts.gate import agreement_distances, calibrate_agreement_tolerance, fit_gate
+from tdagger_dist.rollouts.gate import agreement_distances, calibrate_agreement_tolerance, demo_query_scores, fit_gate
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
@@ -205,11 +205,14 @@ class Learner:
             "normalizer": self.normalizer.state_dict(),
         }
 
-    def construct_gate(self, rank: int, tolerance_quantile: float | None = None) -> dict[str, Any]:
+    def construct_gate(
+        self, rank: int, tolerance_quantile: float | None = None, *, demo_scores: bool = False
+    ) -> dict[str, Any]:
         """The current policy's Bridge-PCA on D_ID and, with ``tolerance_quantile``, FTA's calibrated tolerance.
 
         Returns ``{"gate": state_dict, "agreement": {...}}``; ``agreement`` holds the quantiles of the ID-demo
-        block distances and ``tolerance`` (None when not calibrated).
+        block distances and ``tolerance`` (None when not calibrated). With ``demo_scores`` also ``"demo_scores"``:
+        the gate's score at each ID demo's query rows (a time-indexed threshold's reference, ``demo_query_scores``).
         """
         if self.policy is None or self.config is None:
             raise RuntimeError("the learner has no policy yet: train or load a version first")
@@ -217,6 +220,7 @@ class Learner:
         with torch_threads(self.threads), EpisodeStore.open(self.run_dir.store) as store:
             gate = fit_gate(runner, store, rank)
             distances = agreement_distances(runner, store, self.config.execute)
+            scores = demo_query_scores(runner, store, gate, self.config.execute) if demo_scores else None
         agreement = {
             "blocks": int(distances.size),
             "median": float(np.median(distances)),
@@ -226,4 +230,7 @@ class Learner:
         }
         if tolerance_quantile is not None:
             agreement["tolerance"] = calibrate_agreement_tolerance(distances, tolerance_quantile)
-        return {"gate": gate.state_dict(), "agreement": agreement}
+        out = {"gate": gate.state_dict(), "agreement": agreement}
+        if scores is not None:
+            out["demo_scores"] = scores
+        return out

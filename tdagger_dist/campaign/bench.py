@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tdagger_dist.actors.backend import Backend, make_backend
 from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint
@@ -65,6 +65,12 @@ DEFAULT_RULES: dict[str, dict[str, Any]] = {
         "acquisition": {"rule": "timely"},
         "fta": {"enabled": True, "tolerance": DEFAULT_AGREEMENT_TOLERANCE},
     },
+}
+#: Every rule a bench may name (``rules: [name, ...]``): the defaults and the rules beyond the paper.
+KNOWN_RULES: dict[str, dict[str, Any]] = {
+    **DEFAULT_RULES,
+    # a threshold per query index (rollouts.acquisition, core.time_threshold), with FTA as ``timely``
+    "timely_t": {"acquisition": {"rule": "timely_t"}, "fta": {"enabled": True, "tolerance": "calibrated"}},
 }
 FIELDS = [
     "task", "kind", "seed", "rule", "budget", "part", "retained", "wasted", "episodes", "takeovers",
@@ -109,8 +115,21 @@ class BenchConfig(_Frozen):
     finetune: FinetuneScaling = FinetuneScaling()
     quality: QualityConfig = QualityConfig()
     concurrent_cells: int = Field(default=1, ge=1)
+    #: The report's expert effort charges this many expert actions per intervention (``evaluation.seed_report``).
+    switch_cost: float = Field(default=10.0, ge=0)
     #: Only each setting's preparation and failure-detection tables (``quality``): no cell runs.
     detection_only: bool = False
+
+    @field_validator("rules", mode="before")
+    @classmethod
+    def _named_rules(cls, value: Any) -> Any:
+        """``rules`` as a list of names picks them from :data:`KNOWN_RULES`; a mapping gives the overrides."""
+        if isinstance(value, list):
+            unknown = [n for n in value if n not in KNOWN_RULES]
+            if unknown:
+                raise ValueError(f"rules {unknown} are not known; name them from {list(KNOWN_RULES)} or give overrides")
+            return {n: copy.deepcopy(KNOWN_RULES[n]) for n in value}
+        return value
 
     @model_validator(mode="after")
     def _check(self) -> BenchConfig:
@@ -336,7 +355,7 @@ class Bench:
         """``results/results.md`` and its figures from the CSV, and the same to the bench's W&B run."""
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
-        report = write_bench_report(self.dir.root)
+        report = write_bench_report(self.dir.root, switch_cost=self.config.switch_cost)
         assert self.backend is not None
         wandb = self.config.campaign.get("wandb", {})
         log = self.backend.logger(
@@ -536,7 +555,7 @@ class Bench:
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
         if self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
-            write_bench_report(self.dir.root)
+            write_bench_report(self.dir.root, switch_cost=self.config.switch_cost)
         self.archive.save(self.dir)
 
     def _append(self, row: dict[str, Any]) -> None:

@@ -35,6 +35,7 @@ from tdagger_dist.core.fta import (
     DEFAULT_REVERSAL_COSINE_THRESHOLD,
     DEFAULT_TOLERANCE_QUANTILE,
 )
+from tdagger_dist.core.seeds import MAX_CAMPAIGN_SEED
 from tdagger_dist.core.yaml_file import load_yaml, parse_yaml
 from tdagger_dist.policy.config import PolicyConfig, policy_names
 from tdagger_dist.rollouts.acquisition import acquisition_names, get_acquisition, resolve_milestone
@@ -70,6 +71,9 @@ class GateConfig(_Frozen):
     #: gamma_B is the (1 - alpha) quantile of the per-rollout max score over successful ID rollouts.
     alpha: float = Field(default=0.05, gt=0, lt=1)
     calibration_rollouts: int = Field(default=30, ge=1)
+    #: How that quantile is taken (``core.bridge_pca.upper_quantile``): ``reference`` (the reference's
+    #: ``method="higher"``) or ``conformal`` (the ceil((n+1)(1-alpha))-th smallest; needs n >= 1/alpha - 1).
+    quantile: Literal["reference", "conformal"] = "reference"
 
 
 #: ``PolicyConfig``'s shape fields (all but the env's ``obs_dim`` / ``act_dim``), with their defaults and bounds.
@@ -328,7 +332,8 @@ class CampaignConfig(_Frozen):
     #: Frames every ``camera_stride`` steps of demos and expert suffixes (None: ``policy.execute``, the query
     #: steps); 1 renders every step: 5x the camera training rows for about 50 ms more per step.
     camera_stride: int | None = Field(default=None, ge=1)
-    seed: int = Field(default=0, ge=0)
+    #: The campaign seed: collection seeds and every fixed seed block derive from it (``core.seeds``).
+    seed: int = Field(default=0, ge=0, le=MAX_CAMPAIGN_SEED)
     rounds: int = Field(default=2, ge=1)
     demos: DemoConfig = DemoConfig()
     policy: PolicySection = PolicySection()

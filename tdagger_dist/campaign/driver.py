@@ -13,6 +13,7 @@ prints: progress goes to a :class:`Progress` the caller passes.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import threading
@@ -36,6 +37,8 @@ from tdagger_dist.campaign.driver_kill import DriverKill
 from tdagger_dist.campaign.scheduler import Request, Scheduler
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.episode import EpisodeId
+from tdagger_dist.core.seeds import seed_block
+from tdagger_dist.core.time_threshold import TimeIndexedThreshold
 from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
@@ -223,7 +226,9 @@ class Campaign:
                 if offset > 2 * n + 10:
                     raise RuntimeError(f"the oracle failed too often on {self.config.task}: {len(kept)} of {offset}")
                 batch = range(offset, offset + n - len(kept))
-                calls = [Request("demo", (DEMO_SEED_BASE + k, self._demo_id(k))) for k in batch]
+                calls = [
+                    Request("demo", (seed_block(DEMO_SEED_BASE, self.config.seed) + k, self._demo_id(k))) for k in batch
+                ]
                 for k, episode in zip(batch, self.scheduler.map(calls, lambda _: advance()), strict=True):
                     if episode is not None:
                         kept[k] = episode
@@ -259,6 +264,7 @@ class Campaign:
             "gate": saved.bridge_pca().state_dict(),
             "agreement_tolerance": saved.agreement_tolerance,
             "rule_threshold": saved.rule_threshold,
+            "profile": None if saved.profile is None else TimeIndexedThreshold.of(saved.profile).state_dict(),
         }
         self._state.update(gate)
         self.scheduler.broadcast("set_state", gate)
@@ -267,10 +273,11 @@ class Campaign:
     def _gate(self, r: int) -> dict[str, Any]:
         cfg, fta = self.config.gate, self.config.fta
         quantile = fta.tolerance_quantile if fta.tolerance == "calibrated" else None
-        built = self.learner.call("construct_gate", cfg.rank, quantile)
+        rule = get_acquisition(self.config.acquisition.rule)
+        built = self.learner.call("construct_gate", cfg.rank, quantile, demo_scores=rule.needs_profile)
         gate = BridgePCA.from_state_dict(built["gate"])
-        seeds = calibration_seeds(r, cfg.calibration_rollouts)
-        calibrates = get_acquisition(self.config.acquisition.rule).calibrates
+        seeds = calibration_seeds(r, cfg.calibration_rollouts, self.config.seed)
+        calibrates = rule.calibrates
         with self.progress.phase("calibrate", r, len(seeds)) as advance:
             kwargs = {"with_bridge": True, **({"with_scores": True} if calibrates else {})}
             requests = [Request("rollout", ("id", s), kwargs) for s in seeds]
@@ -281,7 +288,7 @@ class Campaign:
                 f"round {r}: none of {len(seeds)} ID calibration rollouts succeeded, so gamma_B is undefined "
                 "(the policy fails in distribution; train the base policy longer or on more demos)"
             )
-        gamma_b = gate.calibrate(features, alpha=cfg.alpha)
+        gamma_b = gate.calibrate(features, alpha=cfg.alpha, quantile=cfg.quantile)
         agreement = built["agreement"]
         record = {
             "gamma_B": gamma_b,
@@ -297,6 +304,14 @@ class Campaign:
         saved = GateFile.of(
             gate, agreement_tolerance=agreement["tolerance"], rule_threshold=record.get("rule_threshold")
         )
+        if rule.needs_profile:  # a threshold per query index: gamma_B is the profile's scale (core.time_threshold)
+            profile = TimeIndexedThreshold().fit(built["demo_scores"])
+            record["gamma_B_global"] = gamma_b
+            record["gamma_B"] = profile.calibrate(
+                [gate.score_batch(f) for f in features], alpha=cfg.alpha, quantile=cfg.quantile
+            )
+            record["profile"] = [round(float(p), 6) for p in profile.profile_]
+            saved = dataclasses.replace(saved, gamma_b=record["gamma_B"], profile=profile.profile_)
         self.run_dir.save_gate(r, saved)
         return record
 
@@ -410,7 +425,11 @@ class Campaign:
         self.publish(version)
         cfg = self.config.evaluation
         counts = {c: cfg.episodes_for(c) for c in cfg.conditions}
-        requests = [Request("rollout", (c, EVAL_SEED_BASE + i), tag=c) for c, n in counts.items() for i in range(n)]
+        requests = [
+            Request("rollout", (c, seed_block(EVAL_SEED_BASE, self.config.seed) + i), tag=c)
+            for c, n in counts.items()
+            for i in range(n)
+        ]
         with self.progress.phase("evaluate", r, len(requests)) as advance:
             outs = self.scheduler.map(requests, lambda _: advance())
         if any(o["version"] != version for o in outs):

@@ -184,8 +184,9 @@ def _check_threshold_log(
 ) -> None:
     from tdagger_dist.actors.threshold_server import read_log
     from tdagger_dist.core.fta import FeedbackGuidedThresholdAdaptation
+    from tdagger_dist.rollouts.acquisition import get_acquisition
 
-    if not config.fta.enabled or config.acquisition.rule != "timely":
+    if not config.fta.enabled or not get_acquisition(config.acquisition.rule).uses_fta:
         out.add("threshold log", True, "FTA is off in this campaign: no feedback to check")
         return
     try:

@@ -57,6 +57,11 @@ class TimeIndexedThreshold:
         self.floor = float(floor)
         self.profile_: FloatArray | None = None
 
+    @classmethod
+    def of(cls, profile: ArrayLike) -> TimeIndexedThreshold:
+        """A fitted threshold with the given ``profile`` (K,) (finite, > 0), e.g. as a gate file holds it."""
+        return cls.from_state_dict({"profile": profile, "min_episodes": DEFAULT_MIN_EPISODES, "floor": DEFAULT_FLOOR})
+
     def fit(self, reference: Sequence[ArrayLike]) -> TimeIndexedThreshold:
         """Fit the profile to per-query score sequences (T_i,) of the reference episodes (the ID demos)."""
         seqs = _sequences("reference", reference)

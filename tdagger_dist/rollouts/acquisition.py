@@ -11,6 +11,10 @@ Built in:
 
 * ``timely``: the Bridge-PCA gate, take over when ``score(z) > gamma`` (strict); FTA on or off is the campaign's
   ``fta.enabled`` (TimelyDAgger and "TimelyDAgger without FTA"). The only rule that uses FTA;
+* ``timely_t`` (beyond the paper): the Bridge-PCA gate with a threshold per query index, take over at query k
+  when ``score(z) > gamma * profile[k]`` (strict; ``core.time_threshold``: the profile from the ID demos' scores,
+  gamma_B calibrated by a max-statistic so the episode's false-alarm rate is alpha as under the global gamma). FTA
+  scales gamma, hence every index's threshold, as for ``timely``;
 * ``fixed_step``: take over at the first query at or after ``takeover_step`` (the timing study); the gate's
   score is still recorded when a gate is installed;
 * ``never``: never take over (autonomous rollouts; it cannot fill a collection budget);
@@ -45,6 +49,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from tdagger_dist.core import BridgePCA
+from tdagger_dist.core.time_threshold import TimeIndexedThreshold
 from tdagger_dist.policy import image_kwargs
 
 #: The seed of the flow-matching noise of the Diff-DAgger score: the same for every query, so a score depends on
@@ -98,7 +103,8 @@ class RuleContext:
     """What a rule factory may use: the round's gate, the episode's gamma, the rule's parameters and the rest.
 
     ``policy`` is the installed policy (a ``PolicyRunner``), ``milestone`` the task's (None if it has none) and
-    ``threshold`` the score threshold the rule calibrated in the gate phase (None when it calibrates nothing).
+    ``threshold`` the score threshold the rule calibrated in the gate phase (None when it calibrates nothing) and
+    ``profile`` the per-query-index threshold profile of a time-indexed rule (None otherwise).
     """
 
     gate: BridgePCA | None = None
@@ -107,14 +113,17 @@ class RuleContext:
     policy: Any = None
     milestone: MilestoneLike | None = None
     threshold: float | None = None
+    profile: TimeIndexedThreshold | None = None
 
 
 @dataclass(frozen=True)
 class RuleSpec:
     """A registered rule: its factory and what it needs (gate, gamma, policy, milestone, a calibrated threshold).
 
-    ``uses_fta``: FTA's feedback adapts gamma for this rule (only ``timely``). ``calibrates``: the gate phase
-    calibrates ``RuleContext.threshold`` from ``scorer``'s scores of the successful ID calibration rollouts.
+    ``uses_fta``: FTA's feedback adapts gamma for this rule (``timely``, ``timely_t``). ``needs_profile``: the
+    rule compares with a threshold per query index (``RuleContext.profile``, the gate phase fits it).
+    ``calibrates``: the gate phase calibrates ``RuleContext.threshold`` from ``scorer``'s scores of the successful
+    ID calibration rollouts.
     """
 
     name: str
@@ -127,6 +136,7 @@ class RuleSpec:
     needs_milestone: bool = False
     calibrates: bool = False
     scorer: Callable[[RuleContext], QueryScorer] | None = None
+    needs_profile: bool = False
 
 
 ACQUISITION_RULES: dict[str, RuleSpec] = {}
@@ -141,6 +151,7 @@ def register_acquisition(
     uses_fta: bool = False,
     needs_policy: bool = False,
     needs_milestone: bool = False,
+    needs_profile: bool = False,
     scorer: Callable[[RuleContext], QueryScorer] | None = None,
 ) -> Callable[[Callable[[RuleContext], AcquisitionRule]], Callable[[RuleContext], AcquisitionRule]]:
     """Decorator: record a rule factory ``factory(context) -> rule`` under ``name``.
@@ -162,6 +173,7 @@ def register_acquisition(
             needs_milestone=needs_milestone,
             calibrates=scorer is not None,
             scorer=scorer,
+            needs_profile=needs_profile,
         )
         return factory
 
@@ -190,6 +202,10 @@ def make_rule(name: str, context: RuleContext) -> AcquisitionRule:
         raise ValueError(f"acquisition rule {name!r} needs the threshold gamma")
     if spec.needs_policy and context.policy is None:
         raise ValueError(f"acquisition rule {name!r} needs the policy: install it first")
+    if spec.needs_profile and context.profile is None:
+        raise ValueError(
+            f"acquisition rule {name!r} needs its per-query threshold profile: install the round's gate with it"
+        )
     if spec.calibrates and context.threshold is None:
         raise ValueError(
             f"acquisition rule {name!r} needs its calibrated threshold: run the gate phase (calibration rollouts "
@@ -240,6 +256,20 @@ def bridge_pca_rule(gate: BridgePCA, gamma: float) -> AcquisitionRule:
     def rule(query: Query) -> tuple[bool, float]:
         score = gate.score(query.bridge)
         return score > gamma, score
+
+    return rule
+
+
+def time_indexed_rule(gate: BridgePCA, profile: TimeIndexedThreshold, gamma: float) -> AcquisitionRule:
+    """Take over at the k-th query of the episode when ``score(z) > gamma * profile[k]`` (strict; stateful)."""
+    k = 0  # queries so far in this episode
+
+    def rule(query: Query) -> tuple[bool, float]:
+        nonlocal k
+        score = gate.score(query.bridge)
+        fire = profile.exceeds(score, k, gamma)
+        k += 1
+        return fire, score
 
     return rule
 
@@ -306,6 +336,12 @@ def diff_dagger_rule(scorer: QueryScorer, threshold: float, patience: int = 2) -
 def _timely(context: RuleContext) -> AcquisitionRule:
     assert context.gate is not None and context.gamma is not None  # checked by make_rule
     return bridge_pca_rule(context.gate, context.gamma)
+
+
+@register_acquisition("timely_t", needs_gate=True, needs_gamma=True, uses_fta=True, needs_profile=True)
+def _timely_t(context: RuleContext) -> AcquisitionRule:
+    assert context.gate is not None and context.gamma is not None and context.profile is not None  # make_rule
+    return time_indexed_rule(context.gate, context.profile, context.gamma)
 
 
 @register_acquisition("fixed_step", needs_gate=False, needs_gamma=False)

@@ -19,19 +19,20 @@ import numpy as np
 
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.fta import DEFAULT_TOLERANCE_QUANTILE
+from tdagger_dist.core.seeds import seed_block
 from tdagger_dist.policy import PolicyRunner, image_kwargs
 from tdagger_dist.rollouts.autonomous import image_size_of, run_rollout
 from tdagger_dist.sim.factory import camera_kwargs, make_env
 from tdagger_dist.storage import EpisodeStore
 
 #: Seeds of the calibration rollouts of round r: CALIBRATION_SEED_BASE + 1000 r + i (demos use 1,000,000+,
-#: evaluation 0+, so the blocks never overlap).
+#: evaluation 0+, so the blocks never overlap), shifted per campaign seed (``core.seeds.seed_block``).
 CALIBRATION_SEED_BASE = 500_000
 
 
-def calibration_seeds(round: int, n: int) -> list[int]:
-    """The seeds of round ``round``'s ``n`` calibration rollouts."""
-    return [CALIBRATION_SEED_BASE + 1000 * int(round) + i for i in range(n)]
+def calibration_seeds(round: int, n: int, campaign_seed: int = 0) -> list[int]:
+    """The seeds of round ``round``'s ``n`` calibration rollouts of campaign seed ``campaign_seed``."""
+    return [seed_block(CALIBRATION_SEED_BASE, campaign_seed) + 1000 * int(round) + i for i in range(n)]
 
 
 def _id_demos(store: EpisodeStore) -> list[int]:
@@ -68,6 +69,23 @@ def _seen_demo_rows(
     if any(e.image_mask is None for e in eps):
         raise ValueError(f"the store at {store.path} holds no camera frames, but the policy takes them")
     return [(e.obs[e.image_mask], e.image[e.image_mask], e.action[e.image_mask]) for e in eps]
+
+
+def demo_query_scores(runner: PolicyRunner, store: EpisodeStore, gate: BridgePCA, block: int) -> list[np.ndarray]:
+    """Per ID demo, the gate's score at the rows a rollout would query, (Q_i,) each.
+
+    Every ``block``-th row of a state policy (queries come every Δ = ``execute`` steps), every row with a frame of a
+    camera one. The reference of a time-indexed threshold's profile (``core.time_threshold``).
+    """
+    if isinstance(block, bool) or not isinstance(block, int) or block < 1:
+        raise ValueError(f"block={block!r} must be an integer >= 1 (the policy's execute)")
+    out = []
+    for obs, frames, _ in _seen_demo_rows(runner, store):
+        if frames is None:
+            out.append(gate.score_batch(runner.bridge(obs[::block].astype(np.float32))))
+        else:
+            out.append(gate.score_batch(runner.bridge(obs.astype(np.float32), image=frames)))
+    return out
 
 
 def demo_rows(runner: PolicyRunner, store: EpisodeStore) -> tuple[np.ndarray, np.ndarray | None]:

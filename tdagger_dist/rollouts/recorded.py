@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tdagger_dist.core.seeds import seed_block
 from tdagger_dist.policy import PolicyRunner, image_kwargs
 from tdagger_dist.policy.taps import BridgeTap
 from tdagger_dist.rollouts.acquisition import DIFF_DAGGER_NOISE_SEED
@@ -134,7 +135,8 @@ def record_rollouts(
 ) -> list[RecordedRollout]:
     """``episodes`` recorded rollouts per condition, one env per condition.
 
-    Seeds are ``DETECTION_SEED_BASE + seed + i``, the same for every condition.
+    Seeds are ``seed_block(DETECTION_SEED_BASE, seed) + i`` (``seed``: the campaign seed), the same for every
+    condition.
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
@@ -144,7 +146,7 @@ def record_rollouts(
         try:
             for i in range(episodes):
                 r = record_rollout(
-                    env, runner, DETECTION_SEED_BASE + seed + i, condition=condition,
+                    env, runner, seed_block(DETECTION_SEED_BASE, seed) + i, condition=condition,
                     execute=runner.config.execute, samples=samples,
                 )  # fmt: skip
                 out.append(r)

@@ -82,7 +82,9 @@ class GateFile:
     The file's arrays: the Bridge-PCA's ``state_dict`` (``rank``, ``mean``, ``components``, and ``threshold``,
     which is gamma_B), then ``agreement_tolerance`` (FTA's calibrated tolerance; absent when it was not
     calibrated, or for a cell with a fixed one) and ``rule_threshold`` (the acquisition rule's calibrated score
-    threshold; absent when the rule calibrates none). ``mean`` and ``components`` keep the dtype they were saved
+    threshold; absent when the rule calibrates none) and ``profile`` (K,) (a time-indexed rule's per-query threshold
+    profile, ``core.time_threshold``; then ``threshold`` is that rule's gamma_B, the profile's scale; absent for
+    every other rule). ``mean`` and ``components`` keep the dtype they were saved
     with, so a file loaded and saved again holds the same arrays (its ``npz_hash`` is a bench fingerprint).
     """
 
@@ -92,13 +94,20 @@ class GateFile:
     gamma_b: float
     agreement_tolerance: float | None = None
     rule_threshold: float | None = None
+    profile: np.ndarray | None = None
 
     REQUIRED: ClassVar = ("rank", "mean", "components", "threshold")
     OPTIONAL: ClassVar = ("agreement_tolerance", "rule_threshold")
+    ARRAYS: ClassVar = ("profile",)
 
     @classmethod
     def of(
-        cls, gate: BridgePCA, *, agreement_tolerance: float | None = None, rule_threshold: float | None = None
+        cls,
+        gate: BridgePCA,
+        *,
+        agreement_tolerance: float | None = None,
+        rule_threshold: float | None = None,
+        profile: np.ndarray | None = None,
     ) -> GateFile:
         """The file of a calibrated ``gate`` and what else its gate phase calibrated."""
         if gate.threshold_ is None:
@@ -108,6 +117,7 @@ class GateFile:
             int(state["rank"]), state["mean"], state["components"], float(state["threshold"]),
             None if agreement_tolerance is None else float(agreement_tolerance),
             None if rule_threshold is None else float(rule_threshold),
+            None if profile is None else np.asarray(profile, dtype=np.float64),
         )  # fmt: skip
 
     @classmethod
@@ -116,13 +126,14 @@ class GateFile:
         with np.load(path) as data:
             arrays = {key: data[key] for key in data.files}
         missing = [k for k in cls.REQUIRED if k not in arrays]
-        unknown = sorted(set(arrays) - {*cls.REQUIRED, *cls.OPTIONAL})
+        unknown = sorted(set(arrays) - {*cls.REQUIRED, *cls.OPTIONAL, *cls.ARRAYS})
         if missing or unknown:
             raise ValueError(f"gate file {str(path)!r} lacks {missing} or holds unknown arrays {unknown}")
         tolerance, rule = arrays.get("agreement_tolerance"), arrays.get("rule_threshold")
         return cls(
             int(arrays["rank"]), arrays["mean"], arrays["components"], float(arrays["threshold"]),
             None if tolerance is None else float(tolerance), None if rule is None else float(rule),
+            arrays.get("profile"),
         )  # fmt: skip
 
     def to_arrays(self) -> dict[str, np.ndarray]:
@@ -137,6 +148,8 @@ class GateFile:
             value = getattr(self, key)
             if value is not None:
                 arrays[key] = np.asarray(value, dtype=np.float64)
+        if self.profile is not None:
+            arrays["profile"] = np.asarray(self.profile, dtype=np.float64)
         return arrays
 
     def bridge_pca(self) -> BridgePCA:

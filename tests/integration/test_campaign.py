@@ -354,3 +354,26 @@ def test_ray_with_one_collector_reproduces_the_local_backend(killed_local_campai
         mine, theirs = local.done(phase, r), remote.done(phase, r)
         keys = ("success", "policy_version") if phase == "evaluate" else ("gamma_B", "fta_tolerance", "agreement")
         assert {k: mine[k] for k in keys} == {k: theirs[k] for k in keys}, (phase, r)
+
+
+@pytest.mark.timeout(600)
+def test_a_time_indexed_gate_calibrates_its_profile_and_feeds_fta(tmp_path, adopt_tiny_base):
+    """timely_t on the local backend: gamma_B is the profile's scale, the gate file holds the profile, FTA applies."""
+    import numpy as np
+
+    config = load_config(
+        TINY, [*LOCAL, "rounds=1", "acquisition.rule=timely_t", "gate.quantile=conformal", "gate.alpha=0.3"]
+    )
+    adopt_tiny_base(tmp_path / "run")
+    Campaign(config, tmp_path / "run").run()
+    check_campaign(tmp_path / "run", config)
+    run = RunDir(tmp_path / "run")
+    gate = run.done("gate", 0)
+    saved = run.load_gate(0)
+    assert saved.profile is not None and np.array_equal(np.round(saved.profile, 6), gate["profile"])
+    assert np.all(saved.profile > 0) and saved.gamma_b == gate["gamma_B"] != gate["gamma_B_global"]
+    log = read_log(run.threshold_log)
+    assert log[0]["kind"] == "reset" and log[0]["gamma_after"] == gate["gamma_B"]
+    assert any(e["kind"] == "feedback" for e in log)  # FTA scales the time-indexed gamma as it does the global one
+    assert replay(log)[config.task] == pytest.approx(log[-1]["gamma_after"])
+    assert verify_run_dir(tmp_path / "run").ok

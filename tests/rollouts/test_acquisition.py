@@ -41,7 +41,7 @@ def query(step, bridge=(0.0,) * 6, progress=frozenset(), obs=None):
 def test_builtin_names_in_registration_order():
     names = acquisition_names()
     assert [n for n in names if n in ("timely", "fixed_step", "never")] == ["timely", "fixed_step", "never"]
-    assert names[:3] == ["timely", "fixed_step", "never"]
+    assert names[:4] == ["timely", "timely_t", "fixed_step", "never"]
 
 
 def test_builtin_specs():
@@ -145,11 +145,12 @@ BASELINES = ("offline_bc", "milestone", "diff_dagger")
 
 
 def test_baselines_are_registered_after_the_builtins():
-    assert acquisition_names()[:6] == ["timely", "fixed_step", "never", *BASELINES]
+    assert acquisition_names()[:7] == ["timely", "timely_t", "fixed_step", "never", *BASELINES]
 
 
-def test_only_timely_uses_fta_and_only_diff_dagger_calibrates():
-    assert [n for n in acquisition_names() if get_acquisition(n).uses_fta] == ["timely"]
+def test_only_the_timely_rules_use_fta_and_only_diff_dagger_calibrates():
+    assert [n for n in acquisition_names() if get_acquisition(n).uses_fta] == ["timely", "timely_t"]
+    assert [n for n in acquisition_names() if get_acquisition(n).needs_profile] == ["timely_t"]
     assert [n for n in acquisition_names() if get_acquisition(n).calibrates] == ["diff_dagger"]
     diff = get_acquisition("diff_dagger")
     assert diff.scorer is not None and diff.needs_policy and not diff.needs_gate and not diff.needs_gamma
@@ -291,3 +292,21 @@ def test_diff_dagger_needs_a_policy_and_a_threshold():
         make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy(), threshold=float("inf")))
     with pytest.raises(ValueError, match=r"patience=0 must be an integer >= 1"):
         make_rule("diff_dagger", RuleContext(policy=ScriptedPolicy(), threshold=1.0, params={"patience": 0}))
+
+
+# -- timely_t ------------------------------------------------------------------------------------------------
+def test_timely_t_compares_the_kth_query_with_gamma_times_the_kth_profile_value(gate):
+    from tdagger_dist.core.time_threshold import TimeIndexedThreshold
+
+    z = np.array([1.0, -2.0, 0.5, 3.0, 0.0, -1.0])
+    s = gate.score(z)
+    profile = TimeIndexedThreshold.of([s / 2, s, 2 * s])  # gamma = 1.5: thresholds 0.75 s, 1.5 s, 3 s, 3 s, ...
+    with pytest.raises(ValueError, match=r"'timely_t' needs its per-query threshold profile"):
+        make_rule("timely_t", RuleContext(gate=gate, gamma=1.5))
+    rule = make_rule("timely_t", RuleContext(gate=gate, gamma=1.5, profile=profile))
+    # the index is the query count of the episode, not the env step; the score recorded is the raw one
+    assert [rule(query(step, z)) for step in (0, 5, 10, 15)] == [(True, s), (False, s), (False, s), (False, s)]
+    at = make_rule("timely_t", RuleContext(gate=gate, gamma=2.0, profile=profile))
+    assert at(query(0, z)) == (False, s)  # s == 2.0 * s / 2: strict, not above
+    fresh = make_rule("timely_t", RuleContext(gate=gate, gamma=1.5, profile=profile))
+    assert fresh(query(0, z)) == (True, s)  # a new episode starts at index 0 again
