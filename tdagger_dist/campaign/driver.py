@@ -268,13 +268,13 @@ class Campaign:
         }
         self._state.update(gate)
         self.scheduler.broadcast("set_state", gate)
-        return float(record["gamma_B"])
+        return rule_gamma_b(record, get_acquisition(self.config.acquisition.rule).needs_profile)
 
     def _gate(self, r: int) -> dict[str, Any]:
         cfg, fta = self.config.gate, self.config.fta
         quantile = fta.tolerance_quantile if fta.tolerance == "calibrated" else None
         rule = get_acquisition(self.config.acquisition.rule)
-        built = self.learner.call("construct_gate", cfg.rank, quantile, demo_scores=rule.needs_profile)
+        built = self.learner.call("construct_gate", cfg.rank, quantile, demo_scores=True)
         gate = BridgePCA.from_state_dict(built["gate"])
         seeds = calibration_seeds(r, cfg.calibration_rollouts, self.config.seed)
         calibrates = rule.calibrates
@@ -304,14 +304,14 @@ class Campaign:
         saved = GateFile.of(
             gate, agreement_tolerance=agreement["tolerance"], rule_threshold=record.get("rule_threshold")
         )
-        if rule.needs_profile:  # a threshold per query index: gamma_B is the profile's scale (core.time_threshold)
-            profile = TimeIndexedThreshold().fit(built["demo_scores"])
-            record["gamma_B_global"] = gamma_b
-            record["gamma_B"] = profile.calibrate(
-                [gate.score_batch(f) for f in features], alpha=cfg.alpha, quantile=cfg.quantile
-            )
-            record["profile"] = [round(float(p), 6) for p in profile.profile_]
-            saved = dataclasses.replace(saved, gamma_b=record["gamma_B"], profile=profile.profile_)
+        # a threshold per query index (core.time_threshold), calibrated on the same rollouts for every rule, so a
+        # bench's cells of any rule adopt one gate: gamma_B_t is its scale, what a time-indexed rule starts from
+        profile = TimeIndexedThreshold().fit(built["demo_scores"])
+        record["gamma_B_t"] = profile.calibrate(
+            [gate.score_batch(f) for f in features], alpha=cfg.alpha, quantile=cfg.quantile
+        )
+        record["profile"] = [round(float(p), 6) for p in profile.profile_]
+        saved = dataclasses.replace(saved, profile=profile.profile_, profile_gamma_b=record["gamma_B_t"])
         self.run_dir.save_gate(r, saved)
         return record
 
@@ -629,6 +629,11 @@ def collector_spec(cfg: CampaignConfig) -> CollectorSpec:
         camera_size=cfg.camera_size if cfg.obs_mode == "rgb" else 0,
         image_stride=cfg.camera_stride or cfg.policy.execute,
     )
+
+
+def rule_gamma_b(gate_record: dict[str, Any], time_indexed: bool) -> float:
+    """The gamma_B a rule starts its round from: ``gamma_B_t`` (the profile's scale) for a time-indexed rule."""
+    return float(gate_record["gamma_B_t"] if time_indexed else gate_record["gamma_B"])
 
 
 def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

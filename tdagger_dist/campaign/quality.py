@@ -26,6 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from tdagger_dist.core.csv_file import write_rows
+from tdagger_dist.core.time_threshold import TimeIndexedThreshold
 from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, alarm_summary, detect, policy_reference
 from tdagger_dist.evaluation.detection import detection_metrics, stored_query_record, window_scores
 from tdagger_dist.evaluation.tasr import TasrReference, cell_tasr, reference
@@ -92,8 +93,8 @@ def detect_setting(
         params.setdefault("fidel", {}).setdefault("first_token", runner.config.image_token_slice.start)
     result = detect(rollout_set, ref, monitors=config.monitors, params=params)
     if result.rows and prep.gate(0).is_file():
-        row, scores = gate_row(prep, rollout_set, result.window)
-        result.rows.append(row)
+        rows, scores = gate_rows(prep, rollout_set, result.window)
+        result.rows += rows
         result.scores += scores
     out = bench.detection(setting)
     out.mkdir(parents=True, exist_ok=True)
@@ -108,33 +109,51 @@ def detect_setting(
     return {"window": result.window, "best": best, "skipped": result.skipped}
 
 
-def gate_row(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """The campaign's own gate on the rollout set: AUPRC at ``window`` and the out-of-sample ID false-alarm rate.
+def gate_rows(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The campaign's own gates on the rollout set: AUPRC at ``window`` and the out-of-sample ID false-alarm rate.
 
-    The gate is round 0's Bridge-PCA with its gamma_B, calibrated on seeds held out from the detection rollouts.
-    Returns its detection row and its per-rollout score rows.
+    ``gate_bridge_pca`` is round 0's Bridge-PCA at its global gamma_B; ``gate_bridge_pca_t`` (when the gate file has
+    a profile) the same score against the time-indexed threshold gamma_B_t * profile[k] (``timely_t``): its alarms
+    and delays are those of ``score_k / profile[k]`` against gamma_B_t. Both are calibrated on seeds held out from
+    the detection rollouts, so their ID false-alarm rates are out of sample. Returns the rows and the score rows.
     """
     saved = prep.load_gate(0)
     gate = saved.bridge_pca()
     stored = rollout_set.rollouts()
     records = [stored_query_record(r, rollout_set.execute) for r in stored]
     per_query = [gate.score_batch(r.bridge) for r in records]
+    alpha = (prep.done(Phase.GATE, 0) or {}).get("alpha", "")
+    rows, score_rows = [], []
+    gates = [("gate_bridge_pca", per_query, saved.gamma_b, f"round 0's gate at gamma_B (alpha {alpha})")]
+    if saved.profile is not None and saved.profile_gamma_b is not None:
+        profile = TimeIndexedThreshold.of(saved.profile)
+        normalised = [s / np.array([profile.at(k) for k in range(s.size)]) for s in per_query]
+        gates.append(("gate_bridge_pca_t", normalised, saved.profile_gamma_b,
+                      f"round 0's time-indexed gate: score / profile[k] at gamma_B_t (alpha {alpha})"))  # fmt: skip
+    for name, scores_k, threshold, note in gates:
+        row, scores = _gate_row(name, records, stored, scores_k, threshold, window)
+        rows.append({**row, "note": note})
+        score_rows += scores
+    return rows, score_rows
+
+
+def _gate_row(
+    name: str, records: list[Any], stored: list[Any], per_query: list[np.ndarray], threshold: float, window: int
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     failed = np.asarray([not r.success for r in records])
     scores = window_scores(per_query, window)
     metrics = detection_metrics(failed, scores, [r.condition for r in records])
     onsets = {r.key: r.shift_step for r in stored if r.condition == "ood" and r.shift_step >= 0}
     steps = {r.key: r.success_step for r in stored if r.condition == "id"}
-    alpha = (prep.done(Phase.GATE, 0) or {}).get("alpha", "")
     score_rows = [
         {"rollout": r.key, "condition": r.condition, "success": r.success, "length": r.length,
-         "monitor": "gate_bridge_pca", "score": float(v)}
+         "monitor": name, "score": float(v)}
         for r, v in zip(records, scores, strict=True)
     ]  # fmt: skip
     return {
-        "monitor": "gate_bridge_pca", "kind": "gate", "window": window, "auprc": metrics.auprc,
+        "monitor": name, "kind": "gate", "window": window, "auprc": metrics.auprc,
         "auroc": metrics.auroc, "chance": metrics.chance, "n_id": metrics.n_id, "n_ood": metrics.n_ood,
-        "failures": metrics.failures, **alarm_summary(records, per_query, saved.gamma_b, onsets, steps),
-        "note": f"round 0's gate at gamma_B (alpha {alpha})",
+        "failures": metrics.failures, **alarm_summary(records, per_query, threshold, onsets, steps),
     }, score_rows  # fmt: skip
 
 

@@ -183,6 +183,7 @@ def _check_threshold_log(
     out: Verification, run_dir: RunDir, config: Any, phases: list[dict[str, Any]], records: list[dict[str, Any]]
 ) -> None:
     from tdagger_dist.actors.threshold_server import read_log
+    from tdagger_dist.campaign.driver import rule_gamma_b
     from tdagger_dist.core.fta import FeedbackGuidedThresholdAdaptation
     from tdagger_dist.rollouts.acquisition import get_acquisition
 
@@ -221,8 +222,9 @@ def _check_threshold_log(
     for rec in phases:
         r = rec.get("round")
         if rec["phase"] == Phase.GATE and r is not None and "gamma_B" in rec and r in resets:
-            same = math.isclose(resets[r], float(rec["gamma_B"]), rel_tol=GAMMA_RTOL)
-            out.add(f"round {r} gamma_B", same, f"log reset {resets[r]}, gate record {rec['gamma_B']}")
+            want = rule_gamma_b(rec, get_acquisition(config.acquisition.rule).needs_profile)
+            same = math.isclose(resets[r], want, rel_tol=GAMMA_RTOL)
+            out.add(f"round {r} gamma_B", same, f"log reset {resets[r]}, gate record {want}")
         if rec["phase"] == Phase.COLLECT and r is not None:
             keys = by_round.get(int(r), [])
             wrong = [k for k in keys if feedback[k] != 1]

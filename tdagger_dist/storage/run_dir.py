@@ -82,10 +82,10 @@ class GateFile:
     The file's arrays: the Bridge-PCA's ``state_dict`` (``rank``, ``mean``, ``components``, and ``threshold``,
     which is gamma_B), then ``agreement_tolerance`` (FTA's calibrated tolerance; absent when it was not
     calibrated, or for a cell with a fixed one) and ``rule_threshold`` (the acquisition rule's calibrated score
-    threshold; absent when the rule calibrates none) and ``profile`` (K,) (a time-indexed rule's per-query threshold
-    profile, ``core.time_threshold``; then ``threshold`` is that rule's gamma_B, the profile's scale; absent for
-    every other rule). ``mean`` and ``components`` keep the dtype they were saved
-    with, so a file loaded and saved again holds the same arrays (its ``npz_hash`` is a bench fingerprint).
+    threshold; absent when the rule calibrates none), ``profile_gamma_b`` and ``profile`` (K,) (the per-query
+    threshold profile of a time-indexed rule, ``core.time_threshold``, and its gamma_B, the profile's scale; absent in
+    gates saved before the profile existed). ``mean`` and ``components`` keep the dtype they were saved with, so a
+    file loaded and saved again holds the same arrays (its ``npz_hash`` is a bench fingerprint).
     """
 
     rank: int
@@ -95,19 +95,15 @@ class GateFile:
     agreement_tolerance: float | None = None
     rule_threshold: float | None = None
     profile: np.ndarray | None = None
+    profile_gamma_b: float | None = None
 
     REQUIRED: ClassVar = ("rank", "mean", "components", "threshold")
-    OPTIONAL: ClassVar = ("agreement_tolerance", "rule_threshold")
+    OPTIONAL: ClassVar = ("agreement_tolerance", "rule_threshold", "profile_gamma_b")
     ARRAYS: ClassVar = ("profile",)
 
     @classmethod
     def of(
-        cls,
-        gate: BridgePCA,
-        *,
-        agreement_tolerance: float | None = None,
-        rule_threshold: float | None = None,
-        profile: np.ndarray | None = None,
+        cls, gate: BridgePCA, *, agreement_tolerance: float | None = None, rule_threshold: float | None = None
     ) -> GateFile:
         """The file of a calibrated ``gate`` and what else its gate phase calibrated."""
         if gate.threshold_ is None:
@@ -117,7 +113,6 @@ class GateFile:
             int(state["rank"]), state["mean"], state["components"], float(state["threshold"]),
             None if agreement_tolerance is None else float(agreement_tolerance),
             None if rule_threshold is None else float(rule_threshold),
-            None if profile is None else np.asarray(profile, dtype=np.float64),
         )  # fmt: skip
 
     @classmethod
@@ -130,10 +125,11 @@ class GateFile:
         if missing or unknown:
             raise ValueError(f"gate file {str(path)!r} lacks {missing} or holds unknown arrays {unknown}")
         tolerance, rule = arrays.get("agreement_tolerance"), arrays.get("rule_threshold")
+        kappa = arrays.get("profile_gamma_b")
         return cls(
             int(arrays["rank"]), arrays["mean"], arrays["components"], float(arrays["threshold"]),
             None if tolerance is None else float(tolerance), None if rule is None else float(rule),
-            arrays.get("profile"),
+            arrays.get("profile"), None if kappa is None else float(kappa),
         )  # fmt: skip
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -108,9 +108,13 @@ def test_a_training_phase_bar_counts_the_steps_the_learner_reports_and_logs_loss
 
 
 class GateLearner(FakeLearner):
-    def construct_gate(self, rank, tolerance_quantile=None):
+    #: the ID demos' scores at their query rows: 12 demos, the profile is their median per index, [1, 2, 4]
+    DEMO_SCORES = [np.array([1.0, 2.0, 4.0])] * 12
+
+    def construct_gate(self, rank, tolerance_quantile=None, *, demo_scores=False):
         gate = BridgePCA(rank=2).fit(np.random.default_rng(0).normal(size=(30, 4)))
-        return {"gate": gate.state_dict(), "agreement": {"tolerance": None, "blocks": 0}}
+        out = {"gate": gate.state_dict(), "agreement": {"tolerance": None, "blocks": 0}}
+        return {**out, "demo_scores": self.DEMO_SCORES} if demo_scores else out
 
 
 class CalibrationCollector:
@@ -165,7 +169,7 @@ def test_a_calibrating_rule_gets_its_threshold_from_the_successful_rollouts_scor
     campaign._reinstall(0)  # a restarted collector gets the same threshold, as a new incarnation, in one call
     assert collector.gates[-1] == (None, expected)
     assert collector.states[-1]["incarnation"] == 0  # the first start recorded in this run dir
-    assert sorted(collector.states[-1]) == ["agreement_tolerance", "gate", "incarnation", "rule_threshold"]
+    assert sorted(collector.states[-1]) == ["agreement_tolerance", "gate", "incarnation", "profile", "rule_threshold"]
     again, collector2 = _gate_campaign(
         tmp_path, "acquisition.rule=diff_dagger", "acquisition.quantile=0.5", "fta.enabled=false"
     )
@@ -214,3 +218,26 @@ def test_a_store_of_another_task_is_refused_before_any_actor_starts(tmp_path):
     with pytest.raises(StoreTaskError, match=f"holds episodes of task 'PickCube-Yaw', not task='{config.task}'"):
         Campaign(config, run, backend=backend).run()
     assert backend.started == []
+
+
+def test_every_gate_phase_calibrates_the_time_indexed_threshold_and_timely_t_starts_from_it(tmp_path):
+    from tdagger_dist.core.bridge_pca import upper_quantile
+
+    campaign, collector = _gate_campaign(tmp_path, "acquisition.rule=timely_t", "gate.alpha=0.4")
+    gamma_b = campaign.construct_gate(0)
+    record = campaign.run_dir.done(Phase.GATE, 0)
+    gate = BridgePCA.from_state_dict(collector.states[0]["gate"])
+    profile = np.array([1.0, 2.0, 4.0])
+    # the successful rollouts (offsets 0, 1, 3): their per-query scores over the profile, maximum per rollout
+    maxima = []
+    for k in (0, 1, 3):
+        s = gate.score_batch(np.random.default_rng(k).normal(size=(len(CalibrationCollector.SCORES[k]), 4)))
+        maxima.append(float(np.max(s / profile[: s.size])))
+    assert record["profile"] == [1.0, 2.0, 4.0]
+    assert gamma_b == record["gamma_B_t"] == upper_quantile(np.array(maxima), 0.4)
+    assert record["gamma_B"] == gate.threshold_ != gamma_b  # the global gamma_B stays what it was
+    saved = campaign.run_dir.load_gate(0)
+    assert np.array_equal(saved.profile, profile) and saved.profile_gamma_b == gamma_b
+    assert np.array_equal(collector.states[0]["profile"]["profile"], profile)
+    timely, _ = _gate_campaign(tmp_path, "acquisition.rule=timely")
+    assert timely.construct_gate(0) == record["gamma_B"]  # the same gate file; the global rule reads gamma_B

@@ -136,9 +136,12 @@ def test_detection_runs_once_per_setting_and_every_cell_has_its_tasr(smoke_bench
     for task in with_both:
         mine = [r for r in detection if r["task"] == task]
         assert {r["monitor"] for r in mine} == {"bridge_pca", "diff_dagger", "stac", "acc", "length_only", "is_ood",
-                                                "random", "gate_bridge_pca"}  # fmt: skip
-        gate = next(r for r in mine if r["kind"] == "gate")  # the campaign's own gate at its gamma_B
-        assert float(gate["threshold"]) > 0 and "gamma_B" in gate["note"]
+                                                "random", "gate_bridge_pca", "gate_bridge_pca_t"}  # fmt: skip
+        gates = {r["monitor"]: r for r in mine if r["kind"] == "gate"}  # the campaign's own gates at their gamma_B
+        assert float(gates["gate_bridge_pca"]["threshold"]) > 0 and "gamma_B" in gates["gate_bridge_pca"]["note"]
+        assert (
+            float(gates["gate_bridge_pca_t"]["threshold"]) > 0 and "time-indexed" in gates["gate_bridge_pca_t"]["note"]
+        )
         failed = {r["rollout"]: r["success"] == "False" for r in scores if r["task"] == task}
         assert len(failed) == 4 and all(int(r["failures"]) == sum(failed.values()) for r in mine)
         assert all(float(r["chance"]) == sum(failed.values()) / 4 for r in mine)  # chance AUPRC: the failure rate

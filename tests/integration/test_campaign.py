@@ -371,9 +371,9 @@ def test_a_time_indexed_gate_calibrates_its_profile_and_feeds_fta(tmp_path, adop
     gate = run.done("gate", 0)
     saved = run.load_gate(0)
     assert saved.profile is not None and np.array_equal(np.round(saved.profile, 6), gate["profile"])
-    assert np.all(saved.profile > 0) and saved.gamma_b == gate["gamma_B"] != gate["gamma_B_global"]
+    assert np.all(saved.profile > 0) and saved.profile_gamma_b == gate["gamma_B_t"] and saved.gamma_b == gate["gamma_B"]
     log = read_log(run.threshold_log)
-    assert log[0]["kind"] == "reset" and log[0]["gamma_after"] == gate["gamma_B"]
+    assert log[0]["kind"] == "reset" and log[0]["gamma_after"] == gate["gamma_B_t"] != gate["gamma_B"]
     assert any(e["kind"] == "feedback" for e in log)  # FTA scales the time-indexed gamma as it does the global one
     assert replay(log)[config.task] == pytest.approx(log[-1]["gamma_after"])
     assert verify_run_dir(tmp_path / "run").ok

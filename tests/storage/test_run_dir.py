@@ -94,11 +94,16 @@ def test_a_gate_file_saves_atomically_and_loads_back_the_same_arrays(tmp_path):
         rd.load_gate(2)
     with pytest.raises(ValueError, match="not calibrated"):
         GateFile.of(BridgePCA(2).fit(rng.normal(size=(20, 4))))
-    timed = GateFile.of(gate, profile=np.array([1.0, 2.0, 3.0]))  # a time-indexed rule's gate
+    import dataclasses
+
+    timed = dataclasses.replace(saved, profile=np.array([1.0, 2.0, 3.0]), profile_gamma_b=1.5)  # + its profile
     rd.save_gate(3, timed)
     with np.load(rd.gate(3)) as data:
-        assert data.files == ["rank", "mean", "components", "threshold", "profile"]
-    assert np.array_equal(rd.load_gate(3).profile, [1.0, 2.0, 3.0]) and rd.load_gate(1).profile is None
+        assert data.files == ["rank", "mean", "components", "threshold", "agreement_tolerance", "profile_gamma_b",
+                              "profile"]  # fmt: skip
+    back = rd.load_gate(3)
+    assert np.array_equal(back.profile, [1.0, 2.0, 3.0]) and back.profile_gamma_b == 1.5
+    assert rd.load_gate(1).profile is None
 
 
 def test_bench_paths_follow_the_documented_tree(tmp_path):
