@@ -3,7 +3,7 @@
 import pytest
 import yaml
 
-from tdagger_dist.campaign.bench import DEFAULT_RULES, Bench, FinetuneScaling, cell_config, load_bench_config
+from tdagger_dist.campaign.bench import DEFAULT_RULES, Bench, Cell, FinetuneScaling, cell_config, load_bench_config
 
 
 def test_default_grid_is_the_sweep_the_timing_study_and_the_table():
@@ -88,3 +88,15 @@ def test_a_run_dir_keeps_its_bench_config(tmp_path):
         Bench(load_bench_config(None, ["budgets=[50]", "campaign.evaluation.episodes=7"]), tmp_path).save_config()
     with pytest.raises(ValueError, match=r"differ in rules\.timely"):
         Bench(load_bench_config(None, ["rules.timely.fta.enabled=false"]), tmp_path).save_config()
+
+
+def test_the_v3_grid_names_its_rules_and_has_240_cells_on_independent_seeds():
+    config = load_bench_config("configs/bench_v3.yaml")
+    assert list(config.rules) == ["offline_bc", "hg_dagger", "timely_no_fta", "timely", "timely_t"]
+    assert config.rules["timely_t"] == {"acquisition": {"rule": "timely_t"},
+                                        "fta": {"enabled": True, "tolerance": "calibrated"}}  # fmt: skip
+    assert len(Bench(config, "/nonexistent/bench").sweep_cells()) == 3 * 8 * 5 * 2
+    seeds = {cell_config(config, Cell("StackCube-Green", s, "timely", 100, "sweep")).seed for s in config.seeds}
+    assert seeds == set(range(8))
+    with pytest.raises(ValueError, match=r"rules \['timely_x'\] are not known; name them from \["):
+        load_bench_config(None, ["rules=[offline_bc,timely_x]"])
