@@ -30,7 +30,7 @@ from tdagger_dist.actors.threshold_server import ThresholdServer
 from tdagger_dist.campaign.collect import collect_round
 from tdagger_dist.campaign.scheduler import Scheduler
 from tdagger_dist.core import BridgePCA
-from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, make_policy, weights_to_numpy
+from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, make_policy, policy_message
 from tdagger_dist.sim import get_task
 from tdagger_dist.sim.demos import collect_oracle_demos
 from tdagger_dist.sim.factory import make_env, task_dims
@@ -98,13 +98,7 @@ def main() -> None:
     runner = PolicyRunner(policy, normalizer, get_task(args.task).instruction)
     gate = BridgePCA(rank=4).fit(runner.bridge(obs))
     gamma = float(np.median(gate.score_batch(runner.bridge(obs))))
-    msg = {
-        "version": 0,
-        "name": "vla_flow",
-        "weights": weights_to_numpy(policy),
-        "config": config.model_dump(mode="json"),
-        "normalizer": normalizer.state_dict(),
-    }
+    msg = policy_message(policy, "vla_flow", config, normalizer, 0)
     raw = raw_steps_per_s(args.task, args.raw_steps)
     setting = (args.task, args.budget, msg, gate.state_dict(), gamma, dims, root)
     local, _, n0 = collection_rate(LocalBackend(), 1, *setting)

@@ -30,8 +30,8 @@ from tdagger_dist.policy import (
     PolicyConfig,
     PolicyRunner,
     load_checkpoint,
+    policy_message,
     save_checkpoint,
-    weights_to_numpy,
 )
 from tdagger_dist.rollouts.gate import agreement_distances, calibrate_agreement_tolerance, demo_query_scores, fit_gate
 from tdagger_dist.sim import get_task, register_variants
@@ -197,13 +197,7 @@ class Learner:
         """The current version as collectors install it: version, name, weights (numpy), config, normaliser."""
         if self.policy is None or self.config is None:
             raise RuntimeError("the learner has no policy yet: train or load a version first")
-        return {
-            "version": self.version,
-            "name": self.policy_name,
-            "weights": weights_to_numpy(self.policy),
-            "config": self.config.model_dump(mode="json"),
-            "normalizer": self.normalizer.state_dict(),
-        }
+        return policy_message(self.policy, self.policy_name, self.config, self.normalizer, self.version)
 
     def construct_gate(
         self, rank: int, tolerance_quantile: float | None = None, *, demo_scores: bool = False

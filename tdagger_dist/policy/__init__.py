@@ -5,6 +5,7 @@ from tdagger_dist.policy.checkpoint import (
     load_runner,
     load_weights_bytes,
     load_weights_numpy,
+    policy_message,
     save_checkpoint,
     weights_to_bytes,
     weights_to_numpy,
@@ -39,5 +40,6 @@ __all__ = [
     "register_policy",
     "save_checkpoint",
     "weights_to_bytes",
+    "policy_message",
     "weights_to_numpy",
 ]

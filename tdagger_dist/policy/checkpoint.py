@@ -149,6 +149,20 @@ def weights_to_numpy(policy: nn.Module) -> dict[str, np.ndarray]:
     return {k: v.detach().cpu().numpy().copy() for k, v in policy.state_dict().items()}
 
 
+def policy_message(policy: nn.Module, name: str, config: Any, normalizer: Any, version: int) -> dict[str, Any]:
+    """A policy as collectors install it (``Collector.set_state``'s ``policy``): plain arrays and JSON only.
+
+    ``config`` is the policy's pydantic config, ``normalizer`` its ``Normalizer``, ``name`` its registered name.
+    """
+    return {
+        "version": int(version),
+        "name": name,
+        "weights": weights_to_numpy(policy),
+        "config": config.model_dump(mode="json"),
+        "normalizer": normalizer.state_dict(),
+    }
+
+
 def load_weights_numpy(policy: nn.Module, weights: Mapping[str, ArrayLike], *, source: str = "weights") -> None:
     """Load a dict name -> array into ``policy`` after checking names, shapes and finiteness (raises ValueError)."""
     arrays = {k: np.asarray(v) for k, v in weights.items()}

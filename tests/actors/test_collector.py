@@ -10,7 +10,8 @@ import torch
 
 from tdagger_dist.actors.collector import Collector, CollectorSpec
 from tdagger_dist.core import BridgePCA
-from tdagger_dist.policy import Normalizer, PolicyConfig, make_policy, weights_to_numpy
+from tdagger_dist.policy import Normalizer, PolicyConfig, make_policy
+from tdagger_dist.policy import policy_message as make_message
 from tdagger_dist.rollouts.acquisition import DIFF_DAGGER_NOISE_SEED
 from tdagger_dist.rollouts.gate import calibration_seeds
 from tdagger_dist.sim.factory import task_dims
@@ -45,13 +46,7 @@ def policy_message():
     rng = np.random.default_rng(0)
     normalizer = Normalizer().fit(rng.normal(size=(50, obs_dim)), rng.uniform(-0.5, 0.5, size=(50, 7)))
     gate = BridgePCA(rank=2).fit(rng.normal(size=(40, config.d_model)))
-    message = {
-        "version": 0,
-        "name": "vla_flow",
-        "weights": weights_to_numpy(policy),
-        "config": config.model_dump(mode="json"),
-        "normalizer": normalizer.state_dict(),
-    }
+    message = make_message(policy, "vla_flow", config, normalizer, 0)
     return message, gate.state_dict()
 
 

@@ -25,7 +25,7 @@ from tdagger_dist.policy import (  # noqa: E402
     PolicyConfig,
     PolicyRunner,
     make_policy,
-    weights_to_numpy,
+    policy_message,
 )
 from tdagger_dist.sim import get_task  # noqa: E402
 from tdagger_dist.sim.demos import collect_oracle_demos  # noqa: E402
@@ -56,13 +56,7 @@ def setup():
     runner = PolicyRunner(policy, normalizer, get_task(TASK).instruction)
     scores_gate = BridgePCA(rank=4).fit(runner.bridge(obs))
     gamma = float(np.median(scores_gate.score_batch(runner.bridge(obs))))
-    policy_msg = {
-        "version": 0,
-        "name": "vla_flow",
-        "weights": weights_to_numpy(policy),
-        "config": config.model_dump(mode="json"),
-        "normalizer": normalizer.state_dict(),
-    }
+    policy_msg = policy_message(policy, "vla_flow", config, normalizer, 0)
     return dims, policy_msg, scores_gate.state_dict(), gamma
 
 
