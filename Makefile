@@ -9,7 +9,7 @@ endif
 RUN_DIR ?= runs/quickstart
 CONFIG ?= configs/quickstart.yaml
 
-.PHONY: setup demo test lint typecheck
+.PHONY: setup demo test test-all lint typecheck
 
 setup:
 	@VENV=$(VENV) bash scripts/setup.sh
@@ -19,11 +19,17 @@ demo: setup
 	$(VENV)/bin/tdagger campaign --config $(CONFIG) --run-dir $(RUN_DIR) $(foreach s,$(SET),--set $(s))
 
 # The layers contract (pyproject.toml [tool.importlinter]) first, then the tests; the lerobot route is installed
-# for them (scripts/setup.sh), so none of its tests are skipped.
-test: export EXTRAS := dev,lerobot
+# for them (scripts/setup.sh), so none of its tests are skipped. `test` is the fast tier (the tests not marked
+# slow, a few minutes); `test-all` runs everything, prints the slowest tests and fails when a fast-tier test
+# grew past 30 s (tests/conftest.py); CI (.ci/run) runs `test-all`.
+test test-all: export EXTRAS := dev,lerobot
 test: setup
 	$(VENV)/bin/lint-imports --no-cache
-	WANDB_MODE=disabled $(PY) -m pytest -q --timeout=900 $(PYTEST_ARGS)
+	WANDB_MODE=disabled $(PY) -m pytest -q -m "not slow" --timeout=600 --durations=10 $(PYTEST_ARGS)
+
+test-all: setup
+	$(VENV)/bin/lint-imports --no-cache
+	WANDB_MODE=disabled $(PY) -m pytest -q --timeout=900 --durations=30 --fast-tier-limit=30 $(PYTEST_ARGS)
 
 lint: setup
 	$(PY) -m ruff check tdagger_dist tests benchmarks

@@ -17,37 +17,38 @@ def hide_lerobot(monkeypatch):
 
 # -- the fast tier's check ---------------------------------------------------------------------------------------
 # `make test` runs the tests not marked `slow` (the fast tier); `make test-all` runs every test with
-# `--fast-tier-limit 30`, which fails the run when a fast-tier test (set-up, call and tear-down together, so a heavy
-# fixture counts against the first test that uses it) takes longer than that many seconds.
+# `--fast-tier-limit 30`, which fails the run when a fast-tier test's call takes longer than that many seconds, or its
+# set-up longer than three times that (a session fixture shared by the tier, e.g. `tiny_base`, is paid once, by the
+# first test that uses it). Slow tests carry `@pytest.mark.slow` (or a module's `pytestmark`).
 def pytest_addoption(parser):
     parser.addoption(
         "--fast-tier-limit",
         type=float,
         default=None,
-        help="fail the run when a test not marked slow takes longer than this many seconds (setup+call+teardown)",
+        help="fail the run when a test not marked slow takes longer than this many seconds (its set-up: 3 times)",
     )
 
 
-_FAST_TIME: dict[str, float] = {}
+_FAST: dict[tuple[str, str], float] = {}
 
 
 def pytest_runtest_logreport(report):
     if "slow" not in report.keywords:
-        _FAST_TIME[report.nodeid] = _FAST_TIME.get(report.nodeid, 0.0) + report.duration
+        _FAST[(report.nodeid, report.when)] = report.duration
 
 
 def pytest_sessionfinish(session, exitstatus):
     limit = session.config.getoption("--fast-tier-limit")
-    if limit is None:
-        return
-    over = sorted(((t, n) for n, t in _FAST_TIME.items() if t > limit), reverse=True)
     reporter = session.config.pluginmanager.get_plugin("terminalreporter")
-    if over and reporter is not None:
-        reporter.write_sep("=", f"{len(over)} fast-tier test(s) over {limit:g} s: mark them slow or make them faster")
-        for t, n in over:
-            reporter.write_line(f"{t:7.1f} s  {n}")
-    if over and session.exitstatus == 0:
-        session.exitstatus = pytest.ExitCode.TESTS_FAILED
-    if reporter is not None:
-        total = sum(_FAST_TIME.values())
-        reporter.write_line(f"fast tier: {len(_FAST_TIME)} tests, {total:.0f} s of test time")
+    if limit is None or reporter is None:
+        return
+    allowed = {"setup": 3 * limit, "call": limit, "teardown": limit}
+    over = sorted(((t, n, when) for (n, when), t in _FAST.items() if t > allowed[when]), reverse=True)
+    if over:
+        reporter.write_sep("=", f"{len(over)} fast-tier test phase(s) over the limit: mark them slow or make them faster")
+        for t, n, when in over:
+            reporter.write_line(f"{t:7.1f} s  {when:8s} {n}  (limit {allowed[when]:g} s)")
+        if session.exitstatus == 0:
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED
+    tests = {n for n, _ in _FAST}
+    reporter.write_line(f"fast tier: {len(tests)} tests, {sum(_FAST.values()):.0f} s of test time (limit {limit:g} s)")

@@ -17,6 +17,8 @@ from tdagger_dist.policy import load_runner
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import Phase, RunDir
 
+pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
+
 TINY = Path(__file__).resolve().parents[2] / "configs" / "tiny.yaml"
 
 

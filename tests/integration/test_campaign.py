@@ -27,6 +27,8 @@ from tdagger_dist.core.budget import DecisionStatus  # noqa: E402
 from tdagger_dist.storage import EpisodeStore  # noqa: E402
 from tdagger_dist.storage.run_dir import RunDir  # noqa: E402
 
+pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
+
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ROOT / "configs" / "tiny.yaml"
 OVERRIDES = ["demos.episodes=20", "evaluation.episodes=2"]

@@ -12,6 +12,8 @@ ray = pytest.importorskip("ray")
 from tdagger_dist.actors.logger import CampaignLogger  # noqa: E402
 from tdagger_dist.actors.ray_backend import RayBackend  # noqa: E402
 
+pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
+
 
 def _free_port() -> int:
     with socket.socket() as s:

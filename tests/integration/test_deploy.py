@@ -29,6 +29,8 @@ import pytest
 import ray
 import yaml
 
+pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
+
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"
 VENV = Path(sys.prefix)  # the tests run with the venv's python, the one the scripts use

@@ -19,7 +19,7 @@ from tdagger_dist.storage.run_dir import Phase, RunDir
 
 TINY = Path(__file__).resolve().parents[2] / "configs" / "tiny.yaml"
 NO_ROUTE = "the lerobot route is not installed (make setup EXTRAS=dev,lerobot)"
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("lerobot") is None, reason=NO_ROUTE)
+pytestmark = [pytest.mark.skipif(importlib.util.find_spec("lerobot") is None, reason=NO_ROUTE), pytest.mark.slow]
 
 
 @pytest.mark.timeout(900)

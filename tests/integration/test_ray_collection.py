@@ -97,6 +97,7 @@ def test_two_collectors_fill_the_budget_exactly(ray_cluster, setup, tmp_path):
     assert len(log) - 1 == stats.takeovers  # one reset, then one feedback per completed intervention
 
 
+@pytest.mark.slow
 def test_one_collector_equals_the_local_backend(ray_cluster, setup, tmp_path):
     """Sequential equivalence: the Ray system with one collector == the same classes in-process (local backend)."""
     runs = {}
@@ -118,6 +119,7 @@ def test_one_collector_equals_the_local_backend(ray_cluster, setup, tmp_path):
         assert a.ledger(0).retained == b.ledger(0).retained == BUDGET
 
 
+@pytest.mark.slow
 def test_a_killed_collector_restarts_as_a_new_incarnation_and_the_budget_stays_exact(ray_cluster, setup, tmp_path):
     """Kill collector 1 after the first result: Ray restarts it, its state is reinstalled, B is still met exactly.
 
@@ -150,6 +152,7 @@ def test_a_killed_collector_restarts_as_a_new_incarnation_and_the_budget_stays_e
         assert store.ledger(0).retained == sum(store.episode(i).n_expert_actions for i in range(store.n_episodes))
 
 
+@pytest.mark.slow
 def test_a_collector_out_of_restarts_is_dropped_the_round_fills_and_with_none_left_one_clear_error(
     ray_cluster, setup, tmp_path
 ):
@@ -176,6 +179,7 @@ def test_a_collector_out_of_restarts_is_dropped_the_round_fills_and_with_none_le
     writer.call("close")
 
 
+@pytest.mark.slow
 def test_a_call_past_its_timeout_names_what_it_waited_for_and_a_hung_collector_is_restarted(ray_cluster, tmp_path):
     from tdagger_dist.actors.backend import Handle, WaitTimeout
     from tdagger_dist.campaign.scheduler import Request
@@ -212,6 +216,7 @@ def test_a_call_past_its_timeout_names_what_it_waited_for_and_a_hung_collector_i
     assert backend.finished([hanging, done]) == [done]  # without waiting: only what has finished
 
 
+@pytest.mark.slow
 def test_placement_refuses_what_no_node_can_hold_and_pins_the_central_actors_to_the_driver(ray_cluster, tmp_path):
     """resource:NAME needs a node advertising NAME; the learner's CPUs must fit the central node; by default the
     central actors run on the driver's node (one node here, so this is the bookkeeping, not the spread)."""

@@ -20,6 +20,8 @@ import json, os, sys
 import psutil, ray
 from tdagger_dist.actors.ray_backend import RayBackend
 
+pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
+
 backend = RayBackend(runtime_env={"env_vars": {"WANDB_API_KEY": sys.argv[1]}})
 port = int(backend.dashboard_url.rsplit(":", 1)[1])
 listeners = sorted({c.laddr.ip for c in psutil.net_connections(kind="tcp")
