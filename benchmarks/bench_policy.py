@@ -25,7 +25,7 @@ import torch
 from tdagger_dist.core import BridgePCA
 from tdagger_dist.policy import Normalizer, PolicyConfig, PolicyRunner, make_policy
 
-ENV_STEPS_PER_S_PER_CORE = 450.0  # DESIGN §5
+ENV_STEPS_PER_S_PER_CORE = 450.0  # docs/design.md §5
 
 
 def timed(fn, n: int, warmup: int = 20) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Benchmark the episode store: commit throughput and latency, reopen time, sampler throughput.
 
-Compares against 450 env steps/s, one simulated CPU core's throughput (DESIGN §5): the store writer must never
+Compares against 450 env steps/s, one simulated CPU core's throughput (docs/design.md §5): the store writer must never
 be the bottleneck of a collection round. Writes only under --out (default: a fresh temp dir).
 
     python benchmarks/bench_store.py [--out DIR] [--episodes 400] [--length 50]

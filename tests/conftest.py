@@ -45,7 +45,7 @@ def pytest_sessionfinish(session, exitstatus):
     allowed = {"setup": 3 * limit, "call": limit, "teardown": limit}
     over = sorted(((t, n, when) for (n, when), t in _FAST.items() if t > allowed[when]), reverse=True)
     if over:
-        reporter.write_sep("=", f"{len(over)} fast-tier test phase(s) over the limit: mark them slow or make them faster")
+        reporter.write_sep("=", f"{len(over)} fast-tier test phase(s) over the limit: mark them slow or speed them up")
         for t, n, when in over:
             reporter.write_line(f"{t:7.1f} s  {when:8s} {n}  (limit {allowed[when]:g} s)")
         if session.exitstatus == 0:

@@ -1,4 +1,4 @@
-"""The threshold server: the single owner of the takeover threshold gamma, one value per task (DESIGN §4).
+"""The threshold server: the single owner of the takeover threshold gamma, one value per task (docs/design.md §4).
 
 A plain class (the backend's ``spawn`` makes it a Ray actor), so it also runs in-process. Each task's gamma is a
 :class:`~tdagger_dist.core.fta.FeedbackGuidedThresholdAdaptation`; feedback from completed interventions goes through

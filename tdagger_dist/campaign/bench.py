@@ -1,4 +1,4 @@
-"""``tdagger bench``: acquisition rules compared at a matched retained expert-action budget (DESIGN §6).
+"""``tdagger bench``: acquisition rules compared at a matched retained expert-action budget (docs/design.md §6).
 
 The grid is (variant, seed) x rule x budget; every *cell* is one campaign round (:class:`Campaign`, ``rounds=1``)
 in its own run directory. What a cell does not change is done once and adopted by every cell:
@@ -54,7 +54,7 @@ from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
 
 logger = logging.getLogger(__name__)
 
-#: The paper's baselines and ablations, as campaign-config overrides (DESIGN §6).
+#: The paper's baselines and ablations, as campaign-config overrides (docs/design.md §6).
 DEFAULT_RULES: dict[str, dict[str, Any]] = {
     "offline_bc": {"acquisition": {"rule": "offline_bc"}, "fta": {"enabled": False}},
     "hg_dagger": {"acquisition": {"rule": "milestone"}, "fta": {"enabled": False}},

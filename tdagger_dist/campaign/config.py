@@ -65,7 +65,7 @@ class TrainingConfig(_Frozen):
 
 
 class GateConfig(_Frozen):
-    """Bridge-PCA gate construction and calibration (DESIGN §3)."""
+    """Bridge-PCA gate construction and calibration (docs/design.md §3)."""
 
     rank: int = Field(default=16, ge=1)
     #: gamma_B is the (1 - alpha) quantile of the per-rollout max score over successful ID rollouts.

@@ -1,4 +1,4 @@
-"""The bench's supervision-quality phases: failure detection per (variant, seed), TASR per cell (DESIGN §6).
+"""The bench's supervision-quality phases: failure detection per (variant, seed), TASR per cell (docs/design.md §6).
 
 **Detection.** For each (variant, seed), the base policy pi_0 of the preparation runs ``rollouts`` ID and
 ``rollouts`` OOD detection rollouts to the horizon (``tdagger rollouts``; held-out seeds from 2,000,000, stochastic

@@ -1,6 +1,6 @@
 """The one scheduler of every parallel phase: demos, calibration, collection, evaluation, detection rollouts.
 
-At most ``max_in_flight`` requests per collector (DESIGN §4: 2), results handled in completion order
+At most ``max_in_flight`` requests per collector (docs/design.md §4: 2), results handled in completion order
 (``backend.wait``), requests supplied on demand by the phase (``next_request(collector)``: None when it has
 nothing more for that collector, e.g. the budget is full). When a collector dies under a request
 (:class:`~tdagger_dist.actors.backend.ActorLost`), the first failure of that incarnation waits for the backend
@@ -51,7 +51,7 @@ class Scheduler:
         on_finished: Callable[[], None] | None = None,
     ) -> None:
         if not 1 <= max_in_flight <= 2:
-            raise ValueError(f"max_in_flight={max_in_flight} must be 1 or 2 (DESIGN §4)")
+            raise ValueError(f"max_in_flight={max_in_flight} must be 1 or 2 (docs/design.md §4)")
         if not collectors:
             raise ValueError("the scheduler needs at least one collector")
         self.backend, self.collectors, self.max_in_flight = backend, collectors, max_in_flight

@@ -1,4 +1,4 @@
-"""Exact expert-action budget accounting for one round (DESIGN §4).
+"""Exact expert-action budget accounting for one round (docs/design.md §4).
 
 B is the number of *retained* expert actions per round (the paper's matched budget). Decisions, in arrival
 order, for an episode that spent ``n >= 1`` expert actions:

@@ -18,7 +18,7 @@ Rendering costs tens of milliseconds a frame on a CPU, so a collector renders on
 policy's query steps, and the same stride in expert suffixes and demos); the mask says which rows those are.
 Both are None in a state episode.
 
-Expert control is a suffix: once the expert takes over it finishes the episode (DESIGN §3), so for every
+Expert control is a suffix: once the expert takes over it finishes the episode (docs/design.md §3), so for every
 source ``expert[t] == (t >= takeover_step)`` and ``takeover_step`` is the index of the first expert action
 (None when the expert never acted). Per source:
 
@@ -83,7 +83,7 @@ def _non_negative_int(name: str, value: object) -> int:
 
 @dataclass(frozen=True, order=True)
 class EpisodeId:
-    """Globally unique, restart-safe id of one episode (DESIGN §4).
+    """Globally unique, restart-safe id of one episode (docs/design.md §4).
 
     A restarted collector gets a new ``incarnation``, so ids never repeat across restarts; the store writer
     commits each id at most once. ``key`` is the stable string form, e.g. ``"camp/r0/a1/i0/e12"``.

@@ -1,4 +1,4 @@
-"""Episode seeds derived only from ``(campaign_seed, round, actor_id, episode_seq)`` (DESIGN §4).
+"""Episode seeds derived only from ``(campaign_seed, round, actor_id, episode_seq)`` (docs/design.md §4).
 
 Never from restart-sensitive counters: a restarted collector (new incarnation) that is asked for the same
 ``episode_seq`` gets the same seed. The fixed blocks of seeds (evaluation 0+, calibration 500,000+, ID demos

@@ -1,4 +1,4 @@
-"""Failure-detection metrics that neither episode length nor post-success states can decide (DESIGN §6).
+"""Failure-detection metrics that neither episode length nor post-success states can decide (docs/design.md §6).
 
 Failure is the positive class. A rollout's score is the maximum of its per-query monitor scores over a *fixed*
 window of its first ``W`` queries, the same ``W`` for every rollout of a setting, and the rollouts run to the

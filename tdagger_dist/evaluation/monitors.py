@@ -1,4 +1,4 @@
-"""Failure-detection monitors scored on recorded per-query rollout data: one interface, one registry (DESIGN §6).
+"""Failure-detection monitors scored on recorded per-query rollout data: one registry (docs/design.md §6).
 
 A monitor sees an autonomous rollout as a :class:`QueryRecord` (one row per policy query) and fits on a
 :class:`Reference` (the ID demonstration states and the policy's outputs there). Every monitor is a

@@ -1,4 +1,4 @@
-"""TASR: the share of retained expert actions that land where the variant's shift matters (DESIGN §6).
+"""TASR: the share of retained expert actions that land where the variant's shift matters (docs/design.md §6).
 
 For every retained suffix (the oracle's actions from the takeover to the end, as stored), find its nearest
 *reference* — a successful OOD oracle demonstration held out from everything else — by a monotone alignment, and

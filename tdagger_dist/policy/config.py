@@ -18,8 +18,8 @@ class PolicyConfig(BaseModel):
     """Shape and size of the default VLA-style flow-matching policy (:class:`~tdagger_dist.policy.model.VLAFlowPolicy`).
 
     Defaults are this project's choices for ManiSkill3 state observations, not values from the paper, except
-    ``chunk`` = 10 / ``execute`` = 5, which follow the public TimelyDAgger reference implementation (DESIGN §3; a
-    scratch prototype here measured H = 10 executing 5 as best, DESIGN §5).
+    ``chunk`` = 10 / ``execute`` = 5, which follow the public TimelyDAgger reference implementation
+    (docs/design.md §3; a scratch prototype measured H = 10 executing 5 as best, docs/design.md §5).
 
     Fields: ``obs_dim`` flat state-observation width; ``act_dim`` action width (7: ``pd_ee_delta_pose`` dx, dy, dz,
     drx, dry, drz, gripper); ``chunk`` H actions predicted per query; ``execute`` Δ of them executed before the next

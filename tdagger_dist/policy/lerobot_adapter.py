@@ -1,6 +1,6 @@
 """Bridge taps for lerobot policies (the lerobot route: ``make setup EXTRAS=dev,lerobot``).
 
-lerobot is imported lazily, only when a tap is requested. Which tensor is the "bridge" (DESIGN §3: what the
+lerobot is imported lazily, only when a tap is requested. Which tensor is the "bridge" (docs/design.md §3: what the
 perception part hands to the action generator), read off lerobot's ``modeling_act.py`` / ``modeling_diffusion.py``:
 
 - **ACT** (``ACTPolicy``, ``policy.name == "act"``): the output of the transformer encoder ``policy.model.encoder``

@@ -6,7 +6,7 @@ Shaped like π0.5 / SmolVLA, scaled down to state observations and, optionally, 
     instr (B, I) ──Linear──► 1 instruction token ──┤  (concatenated in this order: token indices
     image (B, S, S, 3) ──ImageStem──► P patch tokens ┘   0 .. n_obs_tokens, then config.image_token_slice)
         ─► + learned positions ─► TransformerEncoder trunk (B, T, d)      ◄── the trunk tokens (FIDeL's patches)
-        ─► mean over tokens ─► self.bridge (LayerNorm) ─► z (B, d)          ◄── the bridge feature (DESIGN §3)
+        ─► mean over tokens ─► self.bridge (LayerNorm) ─► z (B, d)          ◄── the bridge feature (docs/design.md §3)
     z, t, x_t (B, H·A) ─► action expert (FiLM residual MLP) ─► velocity (B, H·A)  ◄── "action expert"
 
 The image branch exists only when ``config.image_size`` S > 0 (P = (S / image_patch)² tokens, T = n_tokens); with

@@ -1,4 +1,4 @@
-"""Acquisition rules: who decides, at each policy query, that the oracle expert takes over (DESIGN §1, §6).
+"""Acquisition rules: who decides, at each policy query, that the oracle expert takes over (docs/design.md §1, §6).
 
 A rule is ``rule(query) -> (take_over, score)``; ``score`` is stored per query step (NaN when the rule scores
 nothing). Rules are registered by name with :func:`register_acquisition` and built per episode by

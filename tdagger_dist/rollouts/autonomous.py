@@ -1,4 +1,4 @@
-"""Autonomous policy rollouts: query a chunk every Δ steps, execute Δ of its H actions (DESIGN §3, §5)."""
+"""Autonomous policy rollouts: query a chunk every Δ steps, execute Δ of its H actions (docs/design.md §3, §5)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Detection rollouts: autonomous, to the horizon, recording at every query what every failure monitor needs.
 
-One rollout per (checkpoint, variant, condition, seed) serves every monitor (DESIGN §6): at each policy query
+One rollout per (checkpoint, variant, condition, seed) serves every monitor (docs/design.md §6): at each policy query
 (every Δ = ``execute`` steps) it records the observation, the bridge feature, the executed deterministic chunk,
 ``samples`` extra stochastic chunks (STAC), the flow-matching loss of the policy on its own chunk (Diff-DAgger),
 the trunk's output tokens (FIDeL) and the phase a *shadow* oracle would be in at that state (the oracle is

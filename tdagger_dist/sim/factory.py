@@ -13,7 +13,7 @@ import numpy as np
 
 from tdagger_dist.sim.registry import TaskSpec, check_condition, get_task
 
-#: ManiSkill settings every suite env uses (DESIGN §5): CPU physics, state observations, no renderer.
+#: ManiSkill settings every suite env uses (docs/design.md §5): CPU physics, state observations, no renderer.
 SIM_KWARGS = {
     "obs_mode": "state",
     "control_mode": "pd_ee_delta_pose",

@@ -1,6 +1,6 @@
 """``RolloutSet``: the detection rollouts of one (task, checkpoint), per policy query, on Zarr 3.
 
-Every failure monitor is scored on the same rollouts (DESIGN §6), so they are recorded once and kept. A set is
+Every failure monitor is scored on the same rollouts (docs/design.md §6), so they are recorded once and kept. A set is
 written whole: into ``<path>.partial``, which is renamed to ``<path>`` when every rollout is in. A set that exists is
 complete; a killed writer leaves only the ``.partial`` directory, which the next write replaces. The tree::
 

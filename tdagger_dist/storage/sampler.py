@@ -1,4 +1,4 @@
-"""Mixed ID/correction mini-batches of fixed-length action-chunk windows (DESIGN §3, policy update).
+"""Mixed ID/correction mini-batches of fixed-length action-chunk windows (docs/design.md §3, policy update).
 
 Each batch holds a fixed number of samples from each pool, in the configured ratio (default 1:1, the paper's
 setting): ``batch_size * a / (a + b)`` rounded to the nearest integer from the ID pool, the rest from the
@@ -38,7 +38,7 @@ class MixedChunkSampler:
     Args:
         store: the episode store to read (any mode).
         batch_size: samples per batch (>= 1).
-        chunk: action-chunk length H (>= 1); DESIGN §5 measured H = 10 (executing 5) as the good setting.
+        chunk: action-chunk length H (>= 1); docs/design.md §5 measured H = 10 (executing 5) as the good setting.
         ratio: ``(id, correction)`` weights, non-negative integers, not both 0. A pool with weight 0 is not
             sampled and may be empty.
         rounds: keep only episodes of these rounds (both pools); None keeps all.

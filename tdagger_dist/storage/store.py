@@ -1,4 +1,4 @@
-"""The crash-safe Zarr episode store with exact expert-action budget accounting (DESIGN §4).
+"""The crash-safe Zarr episode store with exact expert-action budget accounting (docs/design.md §4).
 
 ``EpisodeStore`` is the only code that knows the on-disk layout; everything else reads and writes episodes
 through it. See the class docstring for the tree and the crash-safety argument.
@@ -411,7 +411,7 @@ class EpisodeStore:
         return scan
 
     def _refuse_damage_before_the_tail(self, scan: _Scan, raw: bytes, ends: NDArray[np.int64], why: str) -> None:
-        """Raise :class:`StoreCorruptError` unless what failed the scan is a torn tail (DESIGN §4).
+        """Raise :class:`StoreCorruptError` unless what failed the scan is a torn tail (docs/design.md §4).
 
         An append writes rows, then record lines, then index entries, and a repair resets index entries before it
         cuts records; so a killed writer leaves either a damaged *last* index entry or index entries that are all
