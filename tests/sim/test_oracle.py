@@ -9,7 +9,15 @@ from tdagger_dist.sim.factory import run_oracle_episode
 SEEDS = range(1000, 1004)  # held out from the seeds other tests use
 
 
-@pytest.mark.parametrize("task", task_names())
+#: The fast tier's variants (one per family, a static and a stage-triggered shift); the rest run in `make test-all`.
+FAST = ("PickCube-Goal", "StackCube-Green-Late")
+
+
+def _tasks() -> list:
+    return [pytest.param(t, marks=() if t in FAST else pytest.mark.slow) for t in task_names()]
+
+
+@pytest.mark.parametrize("task", _tasks())
 @pytest.mark.parametrize("condition", ["id", "ood"])
 def test_oracle_solves_every_variant(task, condition, env_cache):
     env = env_cache(task, condition)
@@ -18,7 +26,7 @@ def test_oracle_solves_every_variant(task, condition, env_cache):
     assert all(r.length < env.horizon // 2 for r in results)
 
 
-@pytest.mark.parametrize("task", task_names())
+@pytest.mark.parametrize("task", _tasks())
 def test_fresh_oracle_takes_over_after_ten_random_actions(task, env_cache):
     outcomes = []
     for condition in ("id", "ood"):

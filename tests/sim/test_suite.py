@@ -62,7 +62,9 @@ def _range(samples, key):
     return min(vals), max(vals)
 
 
-@pytest.mark.parametrize("task", STATIC)
+@pytest.mark.parametrize(
+    "task", [pytest.param(t, marks=() if t == "PickCube-Yaw" else pytest.mark.slow) for t in STATIC]
+)
 def test_static_variant_id_and_ood_initial_states_are_disjoint(task, env_cache):
     samples = {}
     for condition in ("id", "ood"):
