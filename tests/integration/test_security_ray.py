@@ -14,13 +14,13 @@ import pytest
 
 pytest.importorskip("ray")
 
+pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
+
 CANARY = "tdagger-canary-7d0e2b4c9a615f38"
 SCRIPT = """
 import json, os, sys
 import psutil, ray
 from tdagger_dist.actors.ray_backend import RayBackend
-
-pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
 
 backend = RayBackend(runtime_env={"env_vars": {"WANDB_API_KEY": sys.argv[1]}})
 port = int(backend.dashboard_url.rsplit(":", 1)[1])
