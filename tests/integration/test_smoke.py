@@ -25,7 +25,8 @@ def test_a_local_campaign_killed_mid_collection_resumes_to_an_exact_budget(tmp_p
     cmd = [sys.executable, "-c", CLI, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
     for o in [*MICRO, "faults.driver_kill_at=[collect/0/2]"]:
         cmd += ["--set", o]
-    env = {"WANDB_MODE": "disabled", "RAY_ADDRESS": "", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
+    env = {"WANDB_MODE": "disabled", "RAY_ADDRESS": "", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path),
+           "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1", "HF_HUB_OFFLINE": "1"}  # fmt: skip
     killed = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     phases = [(e["phase"], e["round"]) for e in RunDir(run_dir).phases]
