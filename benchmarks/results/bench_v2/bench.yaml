@@ -89,4 +89,5 @@ quality:
   tasr: true
   references: 10
 concurrent_cells: 1
+switch_cost: 10.0
 detection_only: false
