@@ -21,7 +21,7 @@ demo: setup
 # The layers contract (pyproject.toml [tool.importlinter]) first, then the tests; the lerobot route is installed
 # for them (scripts/setup.sh), so none of its tests are skipped. `test` is the fast tier (the tests not marked
 # slow, a few minutes); `test-all` runs everything, prints the slowest tests and fails when a fast-tier test
-# grew past 30 s (tests/conftest.py); CI (.ci/run) runs `test-all`.
+# grew past 60 s (tests/conftest.py; CI machines run about 1.4x slower than this one); CI (.ci/run) runs `test-all`.
 test test-all: export EXTRAS := dev,lerobot
 test: setup
 	$(VENV)/bin/lint-imports --no-cache
@@ -29,7 +29,7 @@ test: setup
 
 test-all: setup
 	$(VENV)/bin/lint-imports --no-cache
-	WANDB_MODE=disabled $(PY) -m pytest -q --timeout=900 --durations=30 --fast-tier-limit=30 $(PYTEST_ARGS)
+	WANDB_MODE=disabled $(PY) -m pytest -q --timeout=900 --durations=30 --fast-tier-limit=60 $(PYTEST_ARGS)
 
 lint: setup
 	$(PY) -m ruff check tdagger_dist tests benchmarks

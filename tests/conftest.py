@@ -17,7 +17,7 @@ def hide_lerobot(monkeypatch):
 
 # -- the fast tier's check ---------------------------------------------------------------------------------------
 # `make test` runs the tests not marked `slow` (the fast tier); `make test-all` runs every test with
-# `--fast-tier-limit 30`, which fails the run when a fast-tier test's call takes longer than that many seconds, or its
+# `--fast-tier-limit 60`, which fails the run when a fast-tier test's call takes longer than that many seconds, or its
 # set-up longer than three times that (a session fixture shared by the tier, e.g. `tiny_base`, is paid once, by the
 # first test that uses it). Slow tests carry `@pytest.mark.slow` (or a module's `pytestmark`).
 def pytest_addoption(parser):
