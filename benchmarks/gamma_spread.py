@@ -55,7 +55,7 @@ def rollout_scores(bench: BenchDir, task: str, seed: int, count: int) -> tuple[l
                 s = gate.score_batch(r.bridge)
                 raw.append(s)
                 if profile is not None:
-                    normalised.append(s / np.array([profile.at(k) for k in range(s.size)]))
+                    normalised.append(profile.normalise(s))
     finally:
         env.close()
     return raw, normalised

@@ -199,14 +199,12 @@ class Learner:
             raise RuntimeError("the learner has no policy yet: train or load a version first")
         return policy_message(self.policy, self.policy_name, self.config, self.normalizer, self.version)
 
-    def construct_gate(
-        self, rank: int, tolerance_quantile: float | None = None, *, demo_scores: bool = False
-    ) -> dict[str, Any]:
+    def construct_gate(self, rank: int, tolerance_quantile: float | None = None) -> dict[str, Any]:
         """The current policy's Bridge-PCA on D_ID and, with ``tolerance_quantile``, FTA's calibrated tolerance.
 
-        Returns ``{"gate": state_dict, "agreement": {...}}``; ``agreement`` holds the quantiles of the ID-demo
-        block distances and ``tolerance`` (None when not calibrated). With ``demo_scores`` also ``"demo_scores"``:
-        the gate's score at each ID demo's query rows (a time-indexed threshold's reference, ``demo_query_scores``).
+        Returns ``{"gate": state_dict, "agreement": {...}, "demo_scores": [...]}``; ``agreement`` holds the
+        quantiles of the ID-demo block distances and ``tolerance`` (None when not calibrated); ``demo_scores`` the
+        gate's score at each ID demo's query rows (a time-indexed threshold's reference, ``demo_query_scores``).
         """
         if self.policy is None or self.config is None:
             raise RuntimeError("the learner has no policy yet: train or load a version first")
@@ -214,7 +212,7 @@ class Learner:
         with torch_threads(self.threads), EpisodeStore.open(self.run_dir.store) as store:
             gate = fit_gate(runner, store, rank)
             distances = agreement_distances(runner, store, self.config.execute)
-            scores = demo_query_scores(runner, store, gate, self.config.execute) if demo_scores else None
+            scores = demo_query_scores(runner, store, gate, self.config.execute)
         agreement = {
             "blocks": int(distances.size),
             "median": float(np.median(distances)),
@@ -224,7 +222,4 @@ class Learner:
         }
         if tolerance_quantile is not None:
             agreement["tolerance"] = calibrate_agreement_tolerance(distances, tolerance_quantile)
-        out = {"gate": gate.state_dict(), "agreement": agreement}
-        if scores is not None:
-            out["demo_scores"] = scores
-        return out
+        return {"gate": gate.state_dict(), "agreement": agreement, "demo_scores": scores}

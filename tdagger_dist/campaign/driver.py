@@ -274,7 +274,7 @@ class Campaign:
         cfg, fta = self.config.gate, self.config.fta
         quantile = fta.tolerance_quantile if fta.tolerance == "calibrated" else None
         rule = get_acquisition(self.config.acquisition.rule)
-        built = self.learner.call("construct_gate", cfg.rank, quantile, demo_scores=True)
+        built = self.learner.call("construct_gate", cfg.rank, quantile)
         gate = BridgePCA.from_state_dict(built["gate"])
         seeds = calibration_seeds(r, cfg.calibration_rollouts, self.config.seed)
         calibrates = rule.calibrates

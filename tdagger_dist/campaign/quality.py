@@ -127,7 +127,7 @@ def gate_rows(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[list[
     gates = [("gate_bridge_pca", per_query, saved.gamma_b, f"round 0's gate at gamma_B (alpha {alpha})")]
     if saved.profile is not None and saved.profile_gamma_b is not None:
         profile = TimeIndexedThreshold.of(saved.profile)
-        normalised = [s / np.array([profile.at(k) for k in range(s.size)]) for s in per_query]
+        normalised = [profile.normalise(s) for s in per_query]
         gates.append(("gate_bridge_pca_t", normalised, saved.profile_gamma_b,
                       f"round 0's time-indexed gate: score / profile[k] at gamma_B_t (alpha {alpha})"))  # fmt: skip
     for name, scores_k, threshold, note in gates:

@@ -91,14 +91,18 @@ class TimeIndexedThreshold:
             raise ValueError(f"query index k={k!r} must be an integer >= 0")
         return float(profile[min(int(k), profile.size - 1)])
 
+    def normalise(self, scores: ArrayLike) -> FloatArray:
+        """scores[k] / profile[k] of one episode's per-query scores (T,) -> (T,)."""
+        s = finite_array("scores", scores, ndim=1)
+        profile = self._profile()
+        return np.asarray(s / profile[np.minimum(np.arange(s.size), profile.size - 1)], dtype=np.float64)
+
     def normalised_max(self, scores: ArrayLike) -> float:
         """max_k scores[k] / profile[k] of one episode's per-query scores (T,)."""
-        s = finite_array("scores", scores, ndim=1)
+        s = self.normalise(scores)
         if s.size == 0:
             raise ValueError("scores has no queries")
-        profile = self._profile()
-        p = profile[np.minimum(np.arange(s.size), profile.size - 1)]
-        return float(np.max(s / p))
+        return float(np.max(s))
 
     def calibrate(
         self, rollouts: Sequence[ArrayLike], *, alpha: float = DEFAULT_ALPHA, quantile: str = "reference"

@@ -143,8 +143,7 @@ def _verdict(res: PairedResult, a: str, o: str) -> str:
         return f"{a} wins"
     if res.diff < 0 and np.isfinite(res.p_t) and res.p_t < 0.05:
         return f"{o} wins"
-    mdd = f"{100 * res.mdd:.0f}" if np.isfinite(res.mdd) else "–"
-    return f"no difference detectable (MDD {mdd})"
+    return f"no difference detectable (MDD {_pct(res.mdd)})"
 
 
 def _paired_section(cells: Cells, same: dict) -> list[str]:
@@ -166,7 +165,7 @@ def _paired_section(cells: Cells, same: dict) -> list[str]:
             lines.append(f"| {t} | {b} | {a} | {o} | {n} | 0 | – | – | – | identical cells |")
             continue
         res = paired_test(_success(cells, (t, a, b)), _success(cells, (t, o, b)))
-        mdd = f"{100 * res.mdd:.0f}" if np.isfinite(res.mdd) else "–"
+        mdd = _pct(res.mdd)
         lines.append(
             f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f} | {_p(res.p_t)} | {_p(res.p_wilcoxon)} | "
             f"{mdd} | {_verdict(res, a, o)} |"
@@ -196,7 +195,7 @@ def _verdicts(cells: Cells, same: dict) -> list[str]:
                 lines.append(f"- {t}: offline_bc beats {a} at B = {b} by {-100 * res.diff:.1f} points, "
                              f"{_p_is(res.p_t)} (paired t, {res.n} seeds).")  # fmt: skip
             else:
-                mdd = f"{100 * res.mdd:.0f}" if np.isfinite(res.mdd) else "–"
+                mdd = _pct(res.mdd)
                 lines.append(
                     f"- {t}: no difference between {a} and offline_bc detectable at B = {b} with {res.n} seeds "
                     f"({a} − offline_bc = {100 * res.diff:+.1f} points, {_p_is(res.p_t)}); the design detects "

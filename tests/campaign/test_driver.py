@@ -111,10 +111,10 @@ class GateLearner(FakeLearner):
     #: the ID demos' scores at their query rows: 12 demos, the profile is their median per index, [1, 2, 4]
     DEMO_SCORES = [np.array([1.0, 2.0, 4.0])] * 12
 
-    def construct_gate(self, rank, tolerance_quantile=None, *, demo_scores=False):
+    def construct_gate(self, rank, tolerance_quantile=None):
         gate = BridgePCA(rank=2).fit(np.random.default_rng(0).normal(size=(30, 4)))
         out = {"gate": gate.state_dict(), "agreement": {"tolerance": None, "blocks": 0}}
-        return {**out, "demo_scores": self.DEMO_SCORES} if demo_scores else out
+        return {**out, "demo_scores": self.DEMO_SCORES}
 
 
 class CalibrationCollector:
