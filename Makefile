@@ -21,7 +21,7 @@ demo: setup
 # The layers contract (pyproject.toml [tool.importlinter]) first, then the tests; the lerobot route is installed
 # for them (scripts/setup.sh), so none of its tests are skipped. `test` is the fast tier (the tests not marked
 # slow, a few minutes); `test-all` runs everything, prints the slowest tests and fails when a fast-tier test
-# grew past 60 s (tests/conftest.py; CI machines run about 1.4x slower than this one); CI (.ci/run) runs `test-all`.
+# grew past 60 s (tests/conftest.py; CI has run 1.1-1.3x slower than this machine); CI (.ci/run) runs `test-all`.
 test test-all: export EXTRAS := dev,lerobot
 test: setup
 	$(VENV)/bin/lint-imports --no-cache
