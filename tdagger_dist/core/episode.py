@@ -18,6 +18,10 @@ Rendering costs tens of milliseconds a frame on a CPU, so a collector renders on
 policy's query steps, and the same stride in expert suffixes and demos); the mask says which rows those are.
 Both are None in a state episode.
 
+With an expert pool (``experts:`` in the campaign config) ``experts`` says who drove each part of the suffix:
+segments ``(first step, kind, who)``, e.g. ``((40, "human", "ana"), (71, "oracle", "oracle"))`` when a person's
+page closed at step 71 and the scripted oracle finished; empty without a pool (the campaign's own oracle).
+
 Expert control is a suffix: once the expert takes over it finishes the episode (docs/design.md §3), so for every
 source ``expert[t] == (t >= takeover_step)`` and ``takeover_step`` is the index of the first expert action
 (None when the expert never acted). Per source:
@@ -44,6 +48,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 SOURCES: Final = ("id_demo", "correction", "rollout", "offline_bc")
+#: Who can drive an expert suffix (:attr:`Episode.experts`).
+EXPERT_KINDS: Final = ("oracle", "human")
 CONDITIONS: Final = ("id", "ood")
 
 # The time-first arrays of an episode: key -> (dtype, trailing shape name or None for 1-D).
@@ -156,6 +162,10 @@ class Episode:
     instruction: str = ""
     image: NDArray[np.uint8] | None = None
     image_mask: NDArray[np.bool_] | None = None
+    #: Who drove the expert suffix: segments ``(first step, kind, who)`` in step order, the first at
+    #: ``takeover_step``; ``kind`` is ``oracle`` or ``human``, ``who`` the pool expert's id or the person's name.
+    #: Empty: the campaign's own scripted oracle (no expert pool), and every episode without expert steps.
+    experts: tuple[tuple[int, str, str], ...] = ()
 
     def __post_init__(self) -> None:
         self.validate()
@@ -170,6 +180,8 @@ class Episode:
             kwargs["image"] = np.asarray(kwargs["image"], dtype=np.uint8)
         if kwargs.get("image_mask") is not None:
             kwargs["image_mask"] = np.asarray(kwargs["image_mask"], dtype=np.bool_)
+        if "experts" in kwargs:
+            kwargs["experts"] = expert_segments(kwargs["experts"])
         return cls(**kwargs)
 
     # ---------------------------------------------------------------- validation
@@ -266,6 +278,27 @@ class Episode:
             raise ValueError(f"an {self.source!r} episode must be all expert (takeover_step=0), got {ts}")
         if self.source == "rollout" and ts is not None:
             raise ValueError(f"a 'rollout' episode must have no expert action, got takeover_step={ts}")
+        self._validate_segments()
+
+    def _validate_segments(self) -> None:
+        segs = self.experts
+        if not isinstance(segs, tuple) or any(not isinstance(g, tuple) or len(g) != 3 for g in segs):
+            raise ValueError(f"experts={segs!r} must be a tuple of (first step, kind, who) tuples")
+        if not segs:
+            return
+        if self.takeover_step is None:
+            raise ValueError(f"experts={segs!r} names expert segments, but the episode has no expert step")
+        starts = [g[0] for g in segs]
+        if starts[0] != self.takeover_step or any(b <= a for a, b in zip(starts, starts[1:], strict=False)):
+            raise ValueError(
+                f"experts starts {starts} must begin at takeover_step={self.takeover_step} and increase strictly"
+            )
+        if starts[-1] >= self.length:
+            raise ValueError(f"experts segment start {starts[-1]} must be < T={self.length}")
+        for _, kind, who in segs:
+            if kind not in EXPERT_KINDS or not isinstance(who, str) or not who:
+                raise ValueError(f"experts segment ({kind!r}, {who!r}): kind must be one of {list(EXPERT_KINDS)}, "
+                                 "who a non-empty string")  # fmt: skip
 
     # ---------------------------------------------------------------- views
     @property
@@ -291,6 +324,15 @@ class Episode:
         }
 
     @property
+    def human_mask(self) -> NDArray[np.bool_]:
+        """(T,) bool: True on the expert steps a person drove (segments of kind ``human``)."""
+        mask = np.zeros(self.length, dtype=np.bool_)
+        bounds = [g[0] for g in self.experts[1:]] + [self.length]
+        for (start, kind, _), stop in zip(self.experts, bounds, strict=True):
+            mask[start:stop] = kind == "human"
+        return mask
+
+    @property
     def image_size(self) -> tuple[int, int] | None:
         """``(H, W)`` of the camera frames, None in a state episode."""
         return None if self.image is None else (int(self.image.shape[1]), int(self.image.shape[2]))
@@ -308,6 +350,10 @@ class Episode:
         for f in dataclasses.fields(self):
             if f.name != "episode_id" and f.name not in DATA_KEYS and f.name not in IMAGE_KEYS:
                 out[f.name] = _plain(getattr(self, f.name))
+        if self.experts:  # JSON-ready lists; absent when empty, so stores without an expert pool read as before
+            out["experts"] = [list(g) for g in self.experts]
+        else:
+            del out["experts"]
         return out
 
     def truncated(self, n_steps: int) -> Episode:
@@ -331,6 +377,7 @@ class Episode:
             phase=self.phase[:n].copy(),
             env_state=self.env_state[:n].copy(),
             takeover_step=ts,
+            experts=tuple(g for g in self.experts if g[0] < n),
             image=None if self.image is None else self.image[:n].copy(),
             image_mask=None if self.image_mask is None else self.image_mask[:n].copy(),
         )
@@ -341,6 +388,14 @@ class Episode:
             return False
         mine, theirs = self.arrays(), other.arrays()
         return all(np.array_equal(mine[k], theirs[k], equal_nan=k == "gate_score") for k in mine)
+
+
+def expert_segments(value: Any) -> tuple[tuple[int, str, str], ...]:
+    """``value`` (a sequence of ``(first step, kind, who)``, e.g. from JSON lists) as :attr:`Episode.experts`."""
+    try:
+        return tuple((int(step), str(kind), str(who)) for step, kind, who in (value or ()))
+    except (TypeError, ValueError):
+        raise ValueError(f"experts={value!r} must be a sequence of (first step, kind, who)") from None
 
 
 def _convert(key: str, value: Any) -> NDArray[Any]:

@@ -89,6 +89,7 @@ class ExpertPool:
         if kind in ("oracle", "mixed"):
             for i in range(count):
                 self._experts[f"oracle-{i}"] = _Expert(f"oracle-{i}", "oracle")
+        self._info: dict[str, Any] = {}  # shown on every page (set_info: the campaign's budget left, round)
         self._requests: dict[str, _Request] = {}
         self._queue: list[str] = []  # waiting tickets, in arrival order
         self._reset_period()
@@ -227,6 +228,11 @@ class ExpertPool:
             return {"connected": True, "engaged": e.engaged, "action": e.action, "age_s": age, "seq": e.action_seq,
                     "done": e.done}  # fmt: skip
 
+    def set_info(self, **info: Any) -> None:
+        """Campaign facts every page shows beside its robot's status (e.g. ``budget_left``, ``round``)."""
+        with self._lock:
+            self._info.update(info)
+
     # -- people ------------------------------------------------------------------------------------------------
     def join(self, person: str = "") -> str:
         """A person's page connected: a new human expert's id. Raises when the pool takes no (more) people."""
@@ -269,7 +275,7 @@ class ExpertPool:
                 "context": req.context,
                 "waiting": len(self._queue),
                 "frame": e.frame,
-                "status": e.status,
+                "status": {**self._info, **e.status},
             }
 
     def send(self, expert: str, *, action: list[float] | None = None, seq: int = -1, engage: bool = False,

@@ -97,6 +97,7 @@ class TaskEnv:
         fresh_scene_each_reset: bool = False,
         obs_mode: str = "state",
         camera_size: int = 64,
+        view_size: int = 0,
     ) -> None:
         _quiet_imports()
         import gymnasium as gym
@@ -109,7 +110,13 @@ class TaskEnv:
             raise ValueError(f"camera_size={camera_size!r} must be an integer in [8, 512] (pixels, square)")
         self.spec: TaskSpec = get_task(task)
         self.condition = check_condition(condition)
-        self.obs_mode, self.camera_size = obs_mode, camera_size
+        if (
+            isinstance(view_size, bool)
+            or not isinstance(view_size, int)
+            or not (view_size == 0 or 8 <= view_size <= 512)
+        ):
+            raise ValueError(f"view_size={view_size!r} must be 0 (no view) or an integer in [8, 512] (pixels, square)")
+        self.obs_mode, self.camera_size, self.view_size = obs_mode, camera_size, view_size
         env_class(self.spec)  # registers the variant with ManiSkill on first use
         kwargs: dict[str, Any] = dict(SIM_KWARGS)
         if obs_mode == "rgb":
@@ -118,6 +125,9 @@ class TaskEnv:
             pose = sapien_utils.look_at(eye=list(CAMERA_EYE), target=list(CAMERA_TARGET))
             camera = {"width": camera_size, "height": camera_size, "pose": pose, "fov": CAMERA_FOV}
             kwargs.update(obs_mode="rgb", render_backend="cpu", sensor_configs=camera)
+        if view_size:  # a person's view (ManiSkill's render camera), rendered only when :meth:`view` asks
+            view = {"width": view_size, "height": view_size}
+            kwargs.update(render_backend="cpu", render_mode="rgb_array", human_render_camera_configs=view)
         try:
             self._env = gym.make(self.spec.env_id, condition=condition, **kwargs)
         except RuntimeError as err:
@@ -212,6 +222,19 @@ class TaskEnv:
             self.raw.render_wanted = False
         return data[CAMERA]["rgb"].detach().numpy().reshape(self.camera_size, self.camera_size, 3).astype(np.uint8)
 
+    def view(self) -> np.ndarray:
+        """What a person sees of the current state: (view_size, view_size, 3) uint8 from ManiSkill's render camera.
+
+        Renders now (about 60 ms at 160 px here, the first call some seconds more: the renderer warms up); the
+        policy never sees it. Needs ``view_size > 0``.
+        """
+        if not self.view_size:
+            raise ValueError("view() needs an env made with view_size > 0 (a person's view)")
+        frame = self._env.render()
+        return np.asarray(frame.detach().numpy() if hasattr(frame, "detach") else frame, dtype=np.uint8).reshape(
+            self.view_size, self.view_size, 3
+        )
+
     def close(self) -> None:
         """Release the simulator."""
         self._env.close()
@@ -285,11 +308,22 @@ def run_seed_block(
 
 
 def make_env(
-    task: str, condition: str, *, fresh_scene_each_reset: bool = False, obs_mode: str = "state", camera_size: int = 64
+    task: str,
+    condition: str,
+    *,
+    fresh_scene_each_reset: bool = False,
+    obs_mode: str = "state",
+    camera_size: int = 64,
+    view_size: int = 0,
 ) -> TaskEnv:
     """Build the env of a registered task in a condition (``id`` or ``ood``); see :class:`TaskEnv`."""
     return TaskEnv(
-        task, condition, fresh_scene_each_reset=fresh_scene_each_reset, obs_mode=obs_mode, camera_size=camera_size
+        task,
+        condition,
+        fresh_scene_each_reset=fresh_scene_each_reset,
+        obs_mode=obs_mode,
+        camera_size=camera_size,
+        view_size=view_size,
     )
 
 

@@ -28,7 +28,16 @@ from zarr.core.sync import sync
 from zarr.storage import LocalStore
 
 from tdagger_dist.core.budget import BudgetDecision, BudgetLedger, BudgetPolicy, DecisionStatus, WasteReason
-from tdagger_dist.core.episode import DATA_DTYPES, DATA_KEYS, DATA_WIDTHS, IMAGE_KEYS, SOURCES, Episode, EpisodeId
+from tdagger_dist.core.episode import (
+    DATA_DTYPES,
+    DATA_KEYS,
+    DATA_WIDTHS,
+    IMAGE_KEYS,
+    SOURCES,
+    Episode,
+    EpisodeId,
+    expert_segments,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -1085,7 +1094,7 @@ def _episode_from(rec: dict[str, Any], arrays: dict[str, Any]) -> Episode:
     """Rebuild a stored episode from its record and rows."""
     eid = EpisodeId(rec["campaign_id"], rec["round"], rec["actor_id"], rec["incarnation"], rec["episode_seq"])
     fields = {name: rec[name] for name in _EPISODE_FIELDS}
-    return Episode(episode_id=eid, **fields, **arrays)
+    return Episode(episode_id=eid, **fields, experts=expert_segments(rec.get("experts")), **arrays)
 
 
 def _as_set(name: str, value: Any, kind: type) -> set[Any] | None:
