@@ -111,6 +111,13 @@ class Backend(abc.ABC):
     def threshold_client(self, server: Handle, timeout_s: float | None = None) -> Any:
         """What a collector holds to reach ``server`` (it waits at most ``timeout_s`` for each call)."""
 
+    def client(self, handle: Handle, timeout_s: float | None = None) -> Any:
+        """What another actor (or a thread) holds to call ``handle``'s methods and wait for them (the expert pool).
+
+        The local backend gives the object itself; Ray a client that finds the named actor by name.
+        """
+        return handle.target
+
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:
         """The campaign logger (``spawn`` of :class:`~tdagger_dist.actors.logger.CampaignLogger`)."""
         from tdagger_dist.actors.logger import CampaignLogger

@@ -24,6 +24,7 @@ from tdagger_dist.core.episode import Episode, EpisodeId
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.seeds import episode_seed
 from tdagger_dist.core.time_threshold import TimeIndexedThreshold
+from tdagger_dist.experts.takeover import PoolClient, PooledTakeover, TakeoverSettings
 from tdagger_dist.rollouts.acquisition import (
     Query,
     RuleContext,
@@ -67,6 +68,8 @@ class CollectedEpisode:
     nonfinite: str | None = None  # what was not finite ("policy", "observation", "expert"), see rollouts.gated
     errors: tuple[str, ...] = ()  # simulator exceptions met on this seed (each attempt after one ran it again)
     skipped_seed: int | None = None  # the seed, when every attempt raised: the episode was given up, not run
+    wait_s: float = 0.0  # seconds the robot held still waiting for a pool expert
+    gave_up: bool = False  # the gate fired but no pool expert came (experts.wait): stored as a failed rollout
 
 
 class InjectedFault(RuntimeError):
@@ -115,6 +118,8 @@ class CollectorSpec:
     faults: dict[str, Any] = field(default_factory=dict)
     camera_size: int = 0
     image_stride: int = 5
+    #: The robot-side settings of an expert pool (``TakeoverSettings`` fields); None: the scripted oracle at once.
+    takeover: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         stride, retries = self.image_stride, self.sim_retries
@@ -141,7 +146,13 @@ class Collector:
     actor_options = ActorOptions(num_cpus=1.0, max_restarts=2, central=False)
 
     def __init__(
-        self, spec: CollectorSpec, *, actor_id: int, incarnation: int, threshold_client: ThresholdClient
+        self,
+        spec: CollectorSpec,
+        *,
+        actor_id: int,
+        incarnation: int,
+        threshold_client: ThresholdClient,
+        pool_client: PoolClient | None = None,
     ) -> None:
         register_variants(spec.variants)  # a user's variants (the campaign config's), in this worker too
         self._camera = camera_kwargs(spec.camera_size)  # {} for state observations
@@ -155,6 +166,10 @@ class Collector:
         self._first_incarnation = incarnation  # what Ray passes again to a restart, before set_state
         seed = [int(self.faults.get("seed", 0)), actor_id, incarnation]
         self._fault_rng = np.random.default_rng(seed)  # one stream of injected faults per collector incarnation
+        self.takeover = None if spec.takeover is None else TakeoverSettings(**spec.takeover)
+        if self.takeover is not None and pool_client is None:
+            raise ValueError(f"collector {actor_id}: an expert pool's settings (takeover) need a pool_client")
+        self.pool = pool_client
         self.env = self._make_gated_env()
         self.campaign_id, self.campaign_seed = spec.campaign_id, spec.campaign_seed
         self.server = threshold_client
@@ -280,7 +295,8 @@ class Collector:
             try:
                 execute = self.runner.config.execute
                 stride = self.image_stride
-                ep = run_gated_episode(self.env, self.runner, rule, seed, execute=execute, image_stride=stride)
+                ep = run_gated_episode(self.env, self.runner, rule, seed, execute=execute, image_stride=stride,
+                                       takeover_by=self._takeover(), status=self._status(gamma, round))  # fmt: skip
                 break
             except Exception as err:  # noqa: BLE001 - whatever the simulator raises; our own errors re-raise below
                 if isinstance(err, ValueError | TypeError):
@@ -312,8 +328,20 @@ class Collector:
             threshold_version=version,
         )
         return CollectedEpisode(
-            episode, feedback, ep.length, time.perf_counter() - start, ep.nonfinite, errors=tuple(errors)
-        )
+            episode, feedback, ep.length, time.perf_counter() - start, ep.nonfinite, errors=tuple(errors),
+            wait_s=ep.wait_s, gave_up=ep.gave_up,
+        )  # fmt: skip
+
+    def _takeover(self) -> PooledTakeover | None:
+        """A pool takeover for the next episode (None: the scripted oracle at once)."""
+        if self.takeover is None or self.pool is None:
+            return None
+        return PooledTakeover(self.pool, f"collector-{self.actor_id}", self.takeover)
+
+    def _status(self, gamma: float, round: int) -> dict[str, Any]:
+        """What a person is shown of this robot's episode."""
+        return {"task": self.spec.name, "instruction": self.spec.instruction, "gamma": float(gamma), "round": round,
+                "robot": f"collector-{self.actor_id}"}  # fmt: skip
 
     def _maybe_kill(self, episode_seq: int) -> None:
         """Injected collector death (``faults.collector_kill_p`` / ``collector_kill_at``): SIGKILL this process."""
@@ -324,7 +352,8 @@ class Collector:
             os.kill(os.getpid(), signal.SIGKILL)
 
     def _make_gated_env(self) -> TaskEnv:
-        env = make_env(self.spec.name, self.condition, **self._camera)
+        view = self.takeover.view_size if self.takeover is not None else 0  # a person's frames
+        env = make_env(self.spec.name, self.condition, view_size=view, **self._camera)
         p = float(self.faults.get("sim_error_p", 0.0))
         if p > 0:  # injected simulator faults (``faults:`` in the campaign config)
             inject_sim_faults(env, p, self._fault_rng)

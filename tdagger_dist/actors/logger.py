@@ -69,6 +69,7 @@ class CampaignLogger:
         self._budget = gauge("tdagger_budget_actions", "expert actions of the round's budget", ("round", "kind"))
         self._interventions = counter("tdagger_interventions", "expert takeovers", ("task",))
         self._episodes = counter("tdagger_episodes", "gated episodes finished", ("task",))
+        self._experts = gauge("tdagger_experts", "the expert pool's figures of the round", ("round", "figure"))
 
     def log(self, metrics: dict[str, Any]) -> None:
         """Record one flat dict (JSON numbers/strings) in metrics.jsonl and W&B."""
@@ -95,6 +96,13 @@ class CampaignLogger:
                 **{f"budget/{k}": ledger.get(k, 0) for k in ("retained", "spent", "wasted")},
             }
         )
+
+    def experts(self, round: int, figures: dict[str, float]) -> None:
+        """The expert pool's figures of a round (wait, utilization, queue, interventions, ROHE) for the dashboard."""
+        for key, value in figures.items():
+            if isinstance(value, int | float) and math.isfinite(value):
+                self._experts.set(float(value), {"round": str(round), "figure": key})
+        self.log({"event": "experts", "round": round, **{f"experts/{k}": v for k, v in figures.items()}})
 
     def table(self, key: str, rows: list[dict[str, Any]], images: dict[str, str] | None = None) -> None:
         """A results table (one dict per row, the same keys) and figures (name -> PNG path) as W&B media."""

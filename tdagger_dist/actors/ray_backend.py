@@ -91,6 +91,37 @@ class RemoteThresholdClient:
         return self._get(ref, "report")
 
 
+class RemoteClient:
+    """Blocking calls on a named actor, any method: ``client.poll(ticket)`` is ``ray.get(actor.poll.remote(ticket))``.
+
+    Like :class:`RemoteThresholdClient`, only the name is pickled; the handle is looked up on first use.
+    """
+
+    def __init__(self, name: str, timeout_s: float | None = None) -> None:
+        self.name, self.timeout_s = name, timeout_s
+        self._handle: Any = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"name": self.name, "timeout_s": self.timeout_s, "_handle": None}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+
+    def __getattr__(self, method: str) -> Any:
+        if method.startswith("_"):
+            raise AttributeError(method)
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            if self._handle is None:
+                self._handle = ray.get_actor(self.name)
+            try:
+                return ray.get(getattr(self._handle, method).remote(*args, **kwargs), timeout=self.timeout_s)
+            except ray.exceptions.GetTimeoutError:
+                raise WaitTimeout(f"{self.name}.{method} did not answer within {self.timeout_s:.0f} s") from None
+
+        return call
+
+
 class RayBackend(Backend):
     """Actors on a Ray cluster (embedded or remote)."""
 
@@ -195,6 +226,12 @@ class RayBackend(Backend):
         if server.actor_name is None:
             raise ValueError(f"{server.label} is not a named actor: collectors cannot find it (spawn it named)")
         return RemoteThresholdClient(server.actor_name, timeout_s)
+
+    def client(self, handle: Handle, timeout_s: float | None = None) -> Any:
+        """A :class:`RemoteClient` of ``handle``, a named actor."""
+        if handle.actor_name is None:
+            raise ValueError(f"{handle.label} is not a named actor: other actors cannot find it (spawn it named)")
+        return RemoteClient(handle.actor_name, timeout_s)
 
     # -- calls -----------------------------------------------------------------------------------------
     def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:

@@ -43,6 +43,9 @@ class CollectionStats:
     sim_errors: int = 0  # simulator exceptions (each one cost an attempt; the seed ran again)
     skipped_seeds: list[dict[str, Any]] = field(default_factory=list)  # seeds given up, with the reason
     filled: bool = False  # False: the round ended at max_episodes, short of its budget
+    successes: int = 0  # episodes that ended in success (autonomous or with the expert)
+    gave_up: int = 0  # episodes whose gate fired but no pool expert came (experts.wait)
+    wait_s: float = 0.0  # summed seconds robots held still waiting for a pool expert
 
 
 def collect_round(
@@ -99,6 +102,9 @@ def collect_round(
             return
         stats.episodes += 1
         stats.env_steps += result.env_steps
+        stats.successes += bool(result.episode.success)
+        stats.gave_up += bool(result.gave_up)
+        stats.wait_s += result.wait_s
         if result.nonfinite is not None:
             stats.nonfinite[result.nonfinite] = stats.nonfinite.get(result.nonfinite, 0) + 1
         stats.collector_seconds += result.seconds

@@ -308,6 +308,53 @@ class ResourcesConfig(_Frozen):
         raise ValueError(f"central={value!r} must be 'driver', 'any' or 'resource:NAME' (a custom resource's name)")
 
 
+class ExpertsConfig(_Frozen):
+    """Who takes over: the scripted oracle at once, or an expert pool shared by the collectors (docs/design.md §12).
+
+    ``kind``: ``none`` (no pool, the default and every bench's: the scripted oracle, at once, free), ``oracle``
+    (``count`` scripted oracles acting at ``rate_hz`` in real time), ``human`` (up to ``count`` people, each on a
+    browser page: ``tdagger teleop``), ``mixed`` (``count`` oracles, and up to ``count`` people preferred when
+    free). ``allocation``: ``fifo`` or ``priority`` (largest gate margin s - gamma first). ``wait``: a robot whose
+    gate fired holds still until an expert is free (``hold``, at most ``max_wait_s``), or gives the episode up at
+    once (``give_up``). ``on_disconnect``: after a person's page closes mid-takeover, the scripted ``oracle``
+    finishes, or the robot holds and asks again (``hold``). ``deadman_s``: a person's input older than this holds
+    the arm. ``teleop_host`` / ``teleop_port``: where the page is served (127.0.0.1: this machine only; port 0
+    picks a free one); its URL, with a fresh token, is logged and written to ``<run_dir>/teleop.json``.
+    """
+
+    kind: Literal["none", "oracle", "human", "mixed"] = "none"
+    count: int = Field(default=1, ge=1)
+    allocation: Literal["fifo", "priority"] = "fifo"
+    rate_hz: float = Field(default=10.0, gt=0, le=100)
+    wait: Literal["hold", "give_up"] = "hold"
+    max_wait_s: float = Field(default=600.0, gt=0)
+    deadman_s: float = Field(default=0.5, gt=0)
+    on_disconnect: Literal["oracle", "hold"] = "oracle"
+    idle_timeout_s: float = Field(default=120.0, gt=0)
+    view_size: int = Field(default=160, ge=8, le=512)
+    #: Show the scripted oracle's action on the page (for tests and training people; off by default).
+    hint: bool = False
+    teleop_host: str = "127.0.0.1"
+    teleop_port: int = Field(default=0, ge=0, le=65535)
+
+    @property
+    def pooled(self) -> bool:
+        """True when takeovers go through an expert pool."""
+        return self.kind != "none"
+
+    @property
+    def has_people(self) -> bool:
+        """True when people can join (``human`` or ``mixed``): the teleoperation page is served."""
+        return self.kind in ("human", "mixed")
+
+    def takeover_settings(self) -> dict[str, Any]:
+        """The robot-side settings (``experts.takeover.TakeoverSettings`` fields)."""
+        keys = ("rate_hz", "wait", "max_wait_s", "deadman_s", "on_disconnect", "idle_timeout_s", "view_size", "hint")
+        out = {k: getattr(self, k) for k in keys}
+        out["view_size"] = self.view_size if self.has_people else 0
+        return out
+
+
 class WandbConfig(_Frozen):
     """The W&B run owned by the logger actor; ``mode`` None means ``$WANDB_MODE`` (offline when unset)."""
 
@@ -346,6 +393,7 @@ class CampaignConfig(_Frozen):
     collection: CollectionConfig = CollectionConfig()
     evaluation: EvalConfig = EvalConfig()
     resources: ResourcesConfig = ResourcesConfig()
+    experts: ExpertsConfig = ExpertsConfig()
     wandb: WandbConfig = WandbConfig()
 
     @field_validator("task")
@@ -404,6 +452,11 @@ class CampaignConfig(_Frozen):
             raise ValueError(
                 f"gate.rank={self.gate.rank} must be < policy.d_model={self.policy.d_model} (the bridge feature's "
                 "dimension: a subspace of full rank leaves no residual to score)"
+            )
+        if self.experts.pooled and self.experts.kind != "human" and self.experts.count >= self.resources.collectors:
+            raise ValueError(
+                f"experts.count={self.experts.count} must be < resources.collectors={self.resources.collectors}: an "
+                "expert pool is for fewer experts than robots (with as many, use experts.kind=none, the oracle at once)"
             )
         if self.finetune.ratio[1] == 0:
             raise ValueError(f"finetune.ratio={self.finetune.ratio} must give corrections a share (second entry > 0)")

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from tdagger_dist.actors.backend import Backend, Handle, make_backend
+from tdagger_dist.actors.backend import ActorOptions, Backend, Handle, make_backend
 from tdagger_dist.actors.collector import Collector, CollectorSpec
 from tdagger_dist.actors.learner import Learner, read_train_progress
 from tdagger_dist.actors.logger import TRAIN_LOSS, TRAIN_SAMPLES_PER_S, TRAIN_STEP, CampaignLogger
@@ -39,6 +39,7 @@ from tdagger_dist.core import BridgePCA
 from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.core.seeds import seed_block
 from tdagger_dist.core.time_threshold import TimeIndexedThreshold
+from tdagger_dist.experts import ExpertPool
 from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
@@ -107,6 +108,8 @@ class Campaign:
         faults = config.faults
         self._kill = DriverKill(self.run_dir.root, p=faults.driver_kill_p, at=faults.driver_kill_at, seed=faults.seed)
         self._point, self._finished = "-", 0  # the running phase's kill-point prefix, its finished requests
+        self.pool: Handle | None = None  # the expert pool (experts.kind != none)
+        self.teleop: Any = None  # the people's page (experts.kind human / mixed)
 
     # -- the campaign ----------------------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
@@ -334,6 +337,9 @@ class Campaign:
         self.writer.call("set_round_budget", r, cfg.budget, cfg.budget_policy)
         start_seq = self._next_seqs(r, log)
         ledger0 = self.writer.call("ledger", r)
+        if self.pool is not None:
+            self.pool.call("stats", reset=True)  # the round's accounting period starts now
+            self.pool.call("set_info", budget_left=ledger0["budget"] - ledger0["retained"], round=r)
         start = time.perf_counter()
         with self.progress.phase("collect", r, cfg.budget) as advance:
             advance(ledger0["retained"])
@@ -342,6 +348,8 @@ class Campaign:
             def on_result(result: Any, ledger: dict[str, Any]) -> None:
                 ep = result.episode
                 self.logger.tell("episode", task, r, ep.threshold, ep.takeover_step is not None, ledger)
+                if self.pool is not None:  # what every person's page shows
+                    self.pool.tell("set_info", budget_left=ledger["budget"] - ledger["retained"], round=r)
                 advance(ledger["retained"] - retained[0], gamma=ep.threshold)
                 retained[0] = ledger["retained"]
 
@@ -376,7 +384,22 @@ class Campaign:
             "seconds": time.perf_counter() - start,
             "gamma_final": float(self.server.call("get", task)[0]),
             "resumed_from_retained": ledger0["retained"],
+            "successes": stats.successes,
+            **({"experts": self._expert_stats(r, stats)} if self.pool is not None else {}),
         }
+
+    def _expert_stats(self, r: int, stats: Any) -> dict[str, float]:
+        """The pool's figures of round ``r`` (``ExpertPool.stats``), robot waits and ROHE.
+
+        ROHE, Fleet-DAgger's return on human effort (Hoque et al. 2022): here successful episodes per minute of
+        expert time. Logged to W&B (``experts/...``) and set as Ray gauges (``tdagger_experts``).
+        """
+        out = dict(self.pool.call("stats", reset=True))
+        busy_min = out["expert_busy_s"] / 60.0
+        out |= {"gave_up": stats.gave_up, "robot_wait_s": stats.wait_s, "successes": stats.successes,
+                "rohe_per_min": stats.successes / busy_min if busy_min > 0 else float("nan")}  # fmt: skip
+        self.logger.tell("experts", r, out)
+        return out
 
     def finetune(self, r: int) -> dict[str, Any]:
         """pi_{r+1}: fine-tune pi_r on D_ID and the corrections (of rounds 0..r, or of round r) at the ratio."""
@@ -538,6 +561,7 @@ class Campaign:
             ThresholdServer, label="threshold_server", run_dir=run_dir, beta=cfg.fta.beta,
             kill_after_seq=tuple(faults.server_kill_after_seq),
         )  # fmt: skip
+        self._start_pool()
         self.collectors = self._spawn_collectors()
         self.scheduler = Scheduler(
             backend,
@@ -568,11 +592,31 @@ class Campaign:
         self.learner.timeout_s = res.learner_timeout_s
         self._actors_up = True
 
+    def _start_pool(self) -> None:
+        """The expert pool (a named actor) and, when people can join, their page in this process."""
+        ex, backend = self.config.experts, self.backend
+        if not ex.pooled or backend is None:
+            return
+        self.pool = backend.spawn(ExpertPool, ex.kind, ex.count, ex.allocation, label="expert_pool",
+                                  options=ActorOptions(named=True))  # fmt: skip
+        self.pool.timeout_s = self.config.resources.call_timeout_s
+        if ex.has_people:
+            from tdagger_dist.experts.teleop import TeleopServer, make_app, new_token
+
+            token = new_token()
+            app = make_app(backend.client(self.pool, self.pool.timeout_s), token, rate_hz=ex.rate_hz)
+            self.teleop = TeleopServer(app, host=ex.teleop_host, port=ex.teleop_port).start()
+            url = self.teleop.url(token)
+            self.run_dir.write_teleop({"url": url, "host": ex.teleop_host, "port": self.teleop.port,
+                                       "pool": self.pool.actor_name, "backend": backend.name})  # fmt: skip
+            self.progress.note(f"teleoperation page: {url}")
+
     def _spawn_collectors(self) -> list[Handle]:
         """``resources.collectors`` collectors of :func:`collector_spec`, each reaching the threshold server."""
         assert self.backend is not None
         res = self.config.resources
         client = self.backend.threshold_client(self.server, res.call_timeout_s)
+        pool = None if self.pool is None else self.backend.client(self.pool, res.call_timeout_s)
         spec = collector_spec(self.config)
         options = replace(Collector.actor_options, num_cpus=res.collector_cpus, max_restarts=res.collector_max_restarts)
         return [
@@ -584,6 +628,7 @@ class Campaign:
                 actor_id=i,
                 incarnation=self.run_dir.next_incarnation(i),
                 threshold_client=client,
+                pool_client=pool,
             )
             for i in range(res.collectors)
         ]
@@ -597,7 +642,12 @@ class Campaign:
                 handle.call(method)
             except Exception as err:  # keep the original error, if any, in front
                 logger.warning("shutting down %s failed: %s", handle.label, err)
-        self.backend.stop([*self.collectors, self.learner, self.writer, self.logger, self.server])
+        if self.teleop is not None:
+            self.teleop.stop()
+            self.teleop = None
+        pool = [self.pool] if self.pool is not None else []
+        self.backend.stop([*self.collectors, self.learner, self.writer, self.logger, self.server, *pool])
+        self.pool = None
 
     def _next_seqs(self, r: int, log: list[dict[str, Any]]) -> list[int]:
         """First unused episode_seq per collector in round ``r`` (after the store's records and the server's log)."""
@@ -628,6 +678,7 @@ def collector_spec(cfg: CampaignConfig) -> CollectorSpec:
         faults=cfg.faults.model_dump(),
         camera_size=cfg.camera_size if cfg.obs_mode == "rgb" else 0,
         image_stride=cfg.camera_stride or cfg.policy.execute,
+        takeover=cfg.experts.takeover_settings() if cfg.experts.pooled else None,
     )
 
 

@@ -2,8 +2,9 @@
 
 The policy runs in blocks of Δ actions; before each block the *acquisition rule* sees the step, the observation, the
 policy's chunk and bridge feature and the task's progress, and decides whether the expert takes over. After a
-takeover a fresh oracle controls the rest of the episode, while the frozen policy also predicts actions at the
-expert's first Δ observations (never executed) for FTA's agreement signal. The acquisition rule
+takeover the expert controls the rest of the episode (by default a fresh scripted oracle, at once; with an expert
+pool, the one the pool grants, perhaps a person: ``experts.takeover``), while the frozen policy also predicts
+actions at the expert's first Δ observations (never executed) for FTA's agreement signal. The acquisition rule
 (``rollouts.acquisition``) is the only thing the baselines change.
 
 Non-finite values fail safe (``GatedEpisode.nonfinite`` says which): a policy query whose bridge feature or chunk
@@ -21,10 +22,10 @@ import numpy as np
 
 from tdagger_dist.core import TimingFeedback, TimingFeedbackRule
 from tdagger_dist.core.episode import Episode, EpisodeId
+from tdagger_dist.experts.takeover import ScriptedTakeover, Takeover
 from tdagger_dist.rollouts.acquisition import AcquisitionRule, Query
 from tdagger_dist.rollouts.autonomous import ChunkPolicy, image_size_of, query
 from tdagger_dist.sim.factory import TaskEnv, frame_arrays
-from tdagger_dist.sim.oracle import make_oracle
 
 
 @dataclass
@@ -48,6 +49,9 @@ class GatedEpisode:
     nonfinite: str | None = None  # "policy", "observation" or "expert": what was not finite (None: nothing)
     image: np.ndarray | None = None  # (T, H, W, 3) uint8: the frames a camera policy saw, zeros elsewhere
     image_mask: np.ndarray | None = None  # (T,) bool: rows with a frame
+    experts: tuple[tuple[int, str, str], ...] = ()  # who drove the suffix (Episode.experts); () the scripted oracle
+    gave_up: bool = False  # the rule fired but no expert came (experts.wait): no expert step, not a success
+    wait_s: float = 0.0  # seconds the robot held still waiting for an expert
 
     @property
     def length(self) -> int:
@@ -101,6 +105,7 @@ def to_episode(
         instruction=instruction,
         image=ep.image,
         image_mask=ep.image_mask,
+        experts=ep.experts,
     )
 
 
@@ -127,11 +132,15 @@ def run_gated_episode(
     *,
     execute: int,
     image_stride: int | None = None,
+    takeover_by: Takeover | None = None,
+    status: dict[str, Any] | None = None,
 ) -> GatedEpisode:
-    """Reset with ``seed``, run the policy in blocks of ``execute`` until the rule fires, then the oracle finishes.
+    """Reset with ``seed``, run the policy in blocks of ``execute`` until the rule fires, then the expert finishes.
 
-    A camera policy's expert suffix keeps a frame every ``image_stride`` steps (default ``execute``) past the first
-    block, the rows it trains on.
+    ``takeover_by`` says who the expert is (``experts.takeover``; default the scripted oracle, at once);
+    ``status`` what a person is shown of the episode (``task``, ``instruction``, ``gamma``), to which the gate's
+    scores so far and the step are added. A camera policy's expert suffix keeps a frame every ``image_stride`` steps
+    (default ``execute``) past the first block, the rows it trains on.
     """
     if execute < 1:
         raise ValueError(f"execute={execute} must be >= 1")
@@ -141,7 +150,7 @@ def run_gated_episode(
     obs = env.reset(seed)
     rows: dict[str, list] = {k: [] for k in _ROW_DTYPES}
     frames: dict[int, np.ndarray] = {}  # row -> the frame a camera policy saw there
-    success, takeover, prev_motion, score = False, None, None, float("nan")
+    success, takeover, prev_motion, score, gave_up = False, None, None, float("nan"), False
     nonfinite: str | None = None if _finite(obs) else "observation"
     while nonfinite is None and not success and env.steps < env.horizon:
         chunk, z, frame = query(env, policy, obs)
@@ -167,16 +176,37 @@ def run_gated_episode(
                 break
         prev_motion = env.tcp_position() - block_start_tcp
     fta_inputs: dict[str, Any] = {}
+    who = takeover_by if takeover_by is not None else ScriptedTakeover()
     if takeover is not None:
-        success, fta_inputs = _expert_suffix(env, policy, obs, rows, execute, score, frames, stride)
-        fta_inputs["previous_robot_motion"] = None if takeover == 0 else prev_motion
-        nonfinite = nonfinite or fta_inputs.pop("nonfinite")
-        fta_inputs.pop("nonfinite", None)
+        shown = _status(status, rows, score, env)
+        if who.start(env, margin=score - float(shown.get("gamma") or 0.0), status=shown):
+            try:
+                success, fta_inputs = _expert_suffix(env, policy, obs, rows, execute, score, frames, stride, who, shown)
+            finally:
+                who.finish()
+            fta_inputs["previous_robot_motion"] = None if takeover == 0 else prev_motion
+            nonfinite = nonfinite or fta_inputs.pop("nonfinite")
+            fta_inputs.pop("nonfinite", None)
+        else:  # no expert came: the episode ends here, with the policy's rows only
+            takeover, gave_up = None, True
+        if not any(rows["expert"]):  # the expert never acted (it gave up, or ended at once)
+            takeover, fta_inputs = None, {}
     arrays = {k: np.asarray(v, dtype=_ROW_DTYPES[k]) for k, v in rows.items()}
     size = image_size_of(policy)
     if size:
         arrays |= frame_arrays(frames, len(rows["obs"]), size)
-    return GatedEpisode(seed=seed, **arrays, takeover_step=takeover, success=success, nonfinite=nonfinite, **fta_inputs)
+    segments = tuple(g for g in who.segments if g[0] < len(rows["obs"])) if takeover is not None else ()
+    return GatedEpisode(seed=seed, **arrays, takeover_step=takeover, success=success, nonfinite=nonfinite,
+                        experts=segments, gave_up=gave_up, wait_s=who.wait_s, **fta_inputs)  # fmt: skip
+
+
+def _status(status: dict[str, Any] | None, rows: dict[str, list], score: float, env: TaskEnv) -> dict[str, Any]:
+    """What a person is shown at the takeover: ``status`` plus the gate's scores so far, the step and horizon."""
+    scores = [float(v) for v in rows["gate_score"] if np.isfinite(v)]
+    if np.isfinite(score):
+        scores.append(float(score))
+    return {**(status or {}), "scores": scores, "step": int(env.steps), "horizon": int(env.horizon),
+            "takeover_step": int(env.steps)}  # fmt: skip
 
 
 def _finite(x: Any) -> bool:
@@ -203,8 +233,12 @@ def _expert_suffix(
     score: float,
     frames: dict[int, np.ndarray],
     stride: int,
+    expert: Takeover,
+    status: dict[str, Any],
 ) -> tuple[bool, dict[str, np.ndarray | None]]:
-    """The oracle finishes the episode; the frozen policy predicts at its first ``execute`` observations.
+    """The expert finishes the episode; the frozen policy predicts at its first ``execute`` observations.
+
+    ``expert`` gives one action per control tick (None: hold, no step; done: it ended the takeover).
 
     Returns (success, FTA inputs): the expert's TCP displacement over its first block (or until the episode
     ended, if sooner) and the paired (policy, expert) actions of that block. The takeover step's score is stamped
@@ -212,12 +246,15 @@ def _expert_suffix(
     first block, one every ``stride`` steps (the rows a camera policy trains on).
     """
     camera = image_size_of(policy) > 0
-    oracle = make_oracle(env.spec.family, env.raw)
     start_tcp, policy_preds, expert_acts, success = env.tcp_position(), [], [], False
     initial_motion = None
     nonfinite: str | None = None
     while not success and env.steps < env.horizon:
-        a = oracle.act()
+        a, phase, done = expert.next_action(env, obs, {**status, "step": int(env.steps)})
+        if done:
+            break
+        if a is None:  # hold: no step, nothing spent
+            continue
         if not _finite(a):  # the expert failed: the episode ends here, failed, without this row
             success, nonfinite = False, "expert"
             break
@@ -231,9 +268,7 @@ def _expert_suffix(
                 frames[env.steps] = frame
         elif camera and env.steps % stride == 0:
             frames[env.steps] = env.image()
-        _record(
-            rows, env, obs, a, expert=True, score=score if first else np.nan, phase=oracle.phases.index(oracle.phase)
-        )
+        _record(rows, env, obs, a, expert=True, score=score if first else np.nan, phase=phase)
         obs, success = env.step(a)
         if not _finite(obs):
             success, nonfinite = False, "observation"

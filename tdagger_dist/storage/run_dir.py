@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import json
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -179,6 +180,7 @@ class RunDir:
     CHECKPOINTS: Final = "checkpoints"
     REPORT: Final = "report.md"
     PLOTS: Final = "plots"
+    TELEOP: Final = "teleop.json"
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root).resolve()
@@ -350,6 +352,21 @@ class RunDir:
         self.root.mkdir(parents=True, exist_ok=True)
         append_jsonl(self.incarnations, {"actor_id": int(actor_id), "incarnation": n})
         return n
+
+    @property
+    def teleop(self) -> Path:
+        """``teleop.json``: where a running campaign serves the people's page (its URL holds the token: mode 0600)."""
+        return self.root / self.TELEOP
+
+    def write_teleop(self, info: dict[str, Any]) -> Path:
+        """Write ``teleop.json`` readable by its owner only (the URL's token lets a page drive a robot)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = self.teleop.with_suffix(".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            json.dump(info, f, indent=1)
+        os.replace(tmp, self.teleop)
+        return self.teleop
 
     def record_placement(self, nodes: dict[str, str | None], event: str) -> None:
         """Append where each actor runs (label -> node id) for ``event`` (``start``, ``restart``)."""

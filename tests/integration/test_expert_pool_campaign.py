@@ -1,0 +1,47 @@
+"""A campaign whose takeovers go through an expert pool (``experts:``): fewer experts than robots, budget exact."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tdagger_dist.campaign.config import load_config
+from tdagger_dist.campaign.verify import verify_run_dir
+from tdagger_dist.storage import EpisodeStore
+from tdagger_dist.storage.run_dir import RunDir
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ROOT / "configs" / "tiny.yaml"
+CLI = "import sys\nfrom tdagger_dist.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+POOL = ["demos.episodes=20", "evaluation.episodes=2", "resources.backend=local", "resources.collectors=2", "rounds=1",
+        "collection.budget=40", "experts.kind=oracle", "experts.count=1", "experts.rate_hz=100"]  # fmt: skip
+
+
+def test_a_pool_of_one_oracle_serves_two_collectors_to_an_exact_budget(tmp_path, adopt_tiny_base):
+    run_dir = tmp_path / "run"
+    adopt_tiny_base(run_dir)
+    cmd = [sys.executable, "-c", CLI, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
+    for o in POOL:
+        cmd += ["--set", o]
+    env = {"WANDB_MODE": "disabled", "RAY_ADDRESS": "", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path),
+           "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1", "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    run = RunDir(run_dir)
+    collect = run.done("collect", 0)
+    budget = load_config(TINY, POOL).collection.budget
+    with EpisodeStore.open(run.store) as store:
+        corrections = [store.episode(int(i)) for i in store.episode_indices(source=["correction"], round=0)]
+        ledger = store.ledger(0)
+    assert ledger.retained == budget == sum(e.n_expert_actions for e in corrections) and ledger.is_full
+    # every suffix was driven by the pool's one oracle, from the takeover step on
+    assert corrections and all(e.experts == ((e.takeover_step, "oracle", "oracle-0"),) for e in corrections)
+    assert not any(e.human_mask.any() for e in corrections)
+    figures = collect["experts"]
+    assert figures["interventions"] == collect["takeovers"] >= len(corrections)
+    assert figures["experts"] == 1 and 0 < figures["utilization"] <= 1
+    assert figures["expert_busy_s"] > 0 and figures["rohe_per_min"] >= 0
+    assert verify_run_dir(run_dir).ok
