@@ -533,6 +533,39 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def cmd_teleop(args: argparse.Namespace) -> int:
+    """Join a running campaign's expert pool as a person: serve the teleoperation page, print its URL."""
+    import json
+    import time
+
+    from tdagger_dist.storage.run_dir import RunDir
+
+    path = RunDir(args.run_dir).teleop
+    if not path.is_file():
+        raise ValueError(
+            f"no {path.name} in {args.run_dir}: start a campaign with experts.kind=human or mixed there first (it "
+            "writes the file when its page is up)"
+        )
+    info = json.loads(path.read_text())
+    console = _console()
+    if info.get("backend") != "ray":
+        console.print(f"the campaign (local backend) serves its own page: {info['url']}", highlight=False)
+        return 0
+    from tdagger_dist.actors.ray_backend import RayBackend, RemoteClient
+    from tdagger_dist.experts.teleop import TeleopServer, make_app, new_token
+
+    RayBackend(address=args.address or info.get("ray_address"))
+    token = new_token()
+    app = make_app(RemoteClient(info["pool"], timeout_s=30.0), token, rate_hz=float(info.get("rate_hz", 10.0)))
+    server = TeleopServer(app, host=args.host, port=args.port).start()
+    console.print(f"teleoperation page: {server.url(token)}  (Ctrl-C to leave)", highlight=False)
+    try:
+        while True:
+            time.sleep(1.0)
+    finally:
+        server.stop()
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a store (or a run dir's store) as an npz bundle or a LeRobotDataset v3.0."""
     from tdagger_dist.storage import EpisodeStore
@@ -667,6 +700,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", nargs="+", help="campaign run dir, or a bench run dir (every cell under it)")
     p.add_argument("--all", action="store_true", help="print every check, not only violations and notes")
     p.set_defaults(func=cmd_verify)
+    p = sub.add_parser("teleop", help="join a running campaign's expert pool as a person (a browser page)")
+    p.add_argument("--run-dir", required=True, help="the run dir of a campaign with experts.kind human or mixed")
+    p.add_argument("--address", help="the campaign's Ray cluster (default: the one in <run-dir>/teleop.json)")
+    p.add_argument("--host", default="127.0.0.1", help="bind address of the page (default: this machine only)")
+    p.add_argument("--port", type=int, default=0, help="port of the page (default 0: a free one)")
+    p.set_defaults(func=cmd_teleop)
     p = sub.add_parser("export", help="export a store as an npz bundle or a LeRobotDataset v3.0 (lerobot route)")
     p.add_argument("store", help="an episode store, or a run dir holding one")
     p.add_argument("--out", required=True, help="directory to write (for lerobot: must not exist)")

@@ -150,6 +150,8 @@ class RayBackend(Backend):
                 )
             self._owns_ray = True
             self.dashboard_url = context.dashboard_url or None
+        #: The cluster's GCS address (what another process connects to, e.g. ``tdagger teleop``).
+        self.address: str | None = ray.get_runtime_context().gcs_address
         self._central: dict[str, Any] = {}
         self._spread: dict[str, Any] = {}
 

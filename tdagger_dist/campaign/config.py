@@ -309,7 +309,7 @@ class ResourcesConfig(_Frozen):
 
 
 class ExpertsConfig(_Frozen):
-    """Who takes over: the scripted oracle at once, or an expert pool shared by the collectors (docs/design.md §12).
+    """Who takes over: the scripted oracle at once, or an expert pool shared by the collectors (docs/design.md §7).
 
     ``kind``: ``none`` (no pool, the default and every bench's: the scripted oracle, at once, free), ``oracle``
     (``count`` scripted oracles acting at ``rate_hz`` in real time), ``human`` (up to ``count`` people, each on a

@@ -608,7 +608,8 @@ class Campaign:
             self.teleop = TeleopServer(app, host=ex.teleop_host, port=ex.teleop_port).start()
             url = self.teleop.url(token)
             self.run_dir.write_teleop({"url": url, "host": ex.teleop_host, "port": self.teleop.port,
-                                       "pool": self.pool.actor_name, "backend": backend.name})  # fmt: skip
+                                       "pool": self.pool.actor_name, "backend": backend.name, "rate_hz": ex.rate_hz,
+                                       "ray_address": getattr(backend, "address", None)})  # fmt: skip
             self.progress.note(f"teleoperation page: {url}")
 
     def _spawn_collectors(self) -> list[Handle]:

@@ -3,7 +3,7 @@
 A collector whose gate fires does not get an expert for free: it :meth:`ExpertPool.request` one and
 :meth:`~ExpertPool.poll` until it is granted (its robot holds still meanwhile: the env is not stepped), drives
 the takeover with it, and :meth:`~ExpertPool.release` it. When several robots wait and an expert frees up, the
-allocation rule picks one (docs/design.md §12):
+allocation rule picks one (docs/design.md §7):
 
 * ``fifo``: the longest-waiting robot first;
 * ``priority``: the largest gate margin ``s - gamma`` first (Fleet-DAgger's priority allocation, Hoque et al.

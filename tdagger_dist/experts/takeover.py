@@ -41,7 +41,7 @@ DISCONNECT_MODES = ("hold", "oracle")
 class TakeoverSettings:
     """The robot-side settings of ``experts:`` (see the module docstring; times in seconds, rates in Hz)."""
 
-    rate_hz: float = 10.0  # a pool expert's control rate (docs/design.md §12; ManiSkill's control is 20 Hz)
+    rate_hz: float = 10.0  # a pool expert's control rate (docs/design.md §7; ManiSkill's control is 20 Hz)
     wait: str = "hold"
     max_wait_s: float = 600.0
     deadman_s: float = 0.5
