@@ -7,6 +7,8 @@
 #   5. with `lerobot` in $EXTRAS: lerobot ($LEROBOT_SPEC) and torchvision ($TORCHVISION_SPEC) without their
 #      dependencies (lerobot 0.4.4 pins torch < 2.11, which would replace the project's torch with a CUDA build);
 #      the dependencies that fit come with the package's `lerobot` extra. See tdagger_dist/extras/lerobot.py.
+#   6. with `dev` in $EXTRAS: Debian's chromium (/usr/bin/chromium) for the teleoperation page's browser tests
+#      (tests/experts/test_teleop_browser.py; Playwright cannot download its own browser everywhere).
 # Each step is skipped when already done. Override: TORCH_SPEC="torch==2.5.1" make setup, or TORCH_SPEC=skip
 # to keep a torch you installed yourself.
 set -euo pipefail
@@ -79,6 +81,22 @@ setup_lerobot() {
   log "lerobot: $("$VENV/bin/python" -c 'from importlib.metadata import version; print(version("lerobot"))') imports"
 }
 
+setup_browser() {
+  # The teleoperation page's browser tests drive Debian's chromium through Playwright; without it they are skipped.
+  if [ -x /usr/bin/chromium ]; then log "chromium: present (/usr/bin/chromium)"; return 0; fi
+  if ! grep -q '^ID=debian' /etc/os-release 2>/dev/null; then
+    log "chromium: not Debian; install a chromium at /usr/bin/chromium yourself, or the browser tests are skipped"
+    return 0
+  fi
+  if ! as_root true 2>/dev/null; then
+    log "chromium: absent and no root; run as root once to install it, or the browser tests are skipped"; return 0
+  fi
+  log "apt: installing chromium (the teleoperation page's browser tests)"
+  as_root apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq chromium >/dev/null
+  [ -x /usr/bin/chromium ] && log "chromium: ok" || log "chromium: still absent; the browser tests will be skipped"
+}
+
 setup_venv() {
   if [ ! -x "$VENV/bin/python" ]; then
     command -v "$PYTHON" >/dev/null || PYTHON=python3
@@ -106,4 +124,5 @@ PY
 }
 
 setup_system
+if [[ ",$EXTRAS," == *",dev,"* ]]; then setup_browser; fi
 setup_venv
