@@ -202,3 +202,21 @@ def test_teleop_server_serves_on_a_free_port_and_stops():
         port = server.port
     with pytest.raises(httpx.ConnectError):
         httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1.0)
+
+
+def test_stopping_the_server_closes_open_sockets_and_their_people_leave():
+    from websockets.sync.client import connect
+
+    pool = ExpertPool(kind="human", count=2)
+    server = TeleopServer(make_app(pool, TOKEN)).start()
+    try:
+        with connect(f"ws://127.0.0.1:{server.port}/ws?token={TOKEN}&person=ada", open_timeout=5) as ws:
+            assert json.loads(ws.recv(timeout=5))["type"] == "hello"
+            assert pool.stats()["experts"] == 1
+            t0 = time.monotonic()
+            server.stop()
+            took = time.monotonic() - t0
+            assert took < 3.0, f"stop took {took:.2f} s"
+            assert pool.stats()["experts"] == 0
+    finally:
+        server.stop()

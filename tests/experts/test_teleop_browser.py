@@ -232,3 +232,31 @@ def test_two_pages_one_robot_only_one_is_asked(browser, served, robots):
     assert states == ["asked", "idle"], states
     for p in pages:
         p.close()
+
+
+FAKE_PAD = """
+window.__pad = {id: "fake pad", index: 0, connected: true, mapping: "standard", axes: [0, 0, 0, 0],
+                buttons: Array.from({length: 17}, () => ({pressed: false, touched: false, value: 0}))};
+Object.defineProperty(navigator, "getGamepads", {value: () => [window.__pad], configurable: true});
+"""
+
+
+def test_a_gamepad_drives_and_its_a_button_toggles_the_gripper(browser, served, robots):
+    pool, server = served
+    page = browser.new_page()
+    page.add_init_script(FAKE_PAD)
+    page.goto(server.url(TOKEN))
+    page.wait_for_selector("#state.idle")
+    robot = robots(pool)
+    page.wait_for_selector("#state.asked", timeout=5000)
+    page.keyboard.press("Space")
+    page.wait_for_selector("#state.driving", timeout=5000)
+    page.evaluate("window.__pad.axes[1] = -1.0")  # left stick up: +x
+    wait_for(lambda: robot.pos[0] > 0.005, timeout=3.0, what="the stick to move the robot")
+    page.evaluate("window.__pad.axes[1] = 0.0")
+    with robot.lock:
+        assert robot.pos[1] == 0.0 and robot.pos[2] == 0.0, robot.pos
+    page.evaluate("window.__pad.buttons[0] = {pressed: true, touched: true, value: 1}")
+    page.wait_for_selector("#gripper:text('closed')", timeout=2000)
+    wait_for(lambda: pool.command(robot.ticket)["action"][6] == -1.0, timeout=2.0, what="the gripper command")
+    page.close()
