@@ -201,7 +201,8 @@ def make_app(
         await websocket.accept()
         name = person.strip()[:MAX_PERSON] or f"{person_prefix}-{next(anonymous)}"
         try:
-            expert = await run_in_threadpool(pool.join, name)
+            with anyio.CancelScope(shield=True):  # a person who joined always leaves (the finally below)
+                expert = await run_in_threadpool(pool.join, name)
         except ValueError as exc:
             log.info("teleop: %s cannot join: %s", name, exc)
             await websocket.send_json({"type": "error", "message": str(exc)})
