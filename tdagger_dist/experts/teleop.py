@@ -154,6 +154,11 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
+def new_token() -> str:
+    """A fresh page token (192 random bits, URL-safe)."""
+    return secrets.token_urlsafe(24)
+
+
 def _token_ok(given: str | None, token: str) -> bool:
     return given is not None and secrets.compare_digest(given.encode(), token.encode())
 

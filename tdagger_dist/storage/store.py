@@ -1094,7 +1094,10 @@ def _episode_from(rec: dict[str, Any], arrays: dict[str, Any]) -> Episode:
     """Rebuild a stored episode from its record and rows."""
     eid = EpisodeId(rec["campaign_id"], rec["round"], rec["actor_id"], rec["incarnation"], rec["episode_seq"])
     fields = {name: rec[name] for name in _EPISODE_FIELDS}
-    return Episode(episode_id=eid, **fields, experts=expert_segments(rec.get("experts")), **arrays)
+    # the record names every segment as executed; a suffix the budget truncated keeps those that began in its rows
+    n = len(arrays["obs"])
+    experts = tuple(g for g in expert_segments(rec.get("experts")) if g[0] < n)
+    return Episode(episode_id=eid, **fields, experts=experts, **arrays)
 
 
 def _as_set(name: str, value: Any, kind: type) -> set[Any] | None:

@@ -49,3 +49,14 @@ def test_the_store_keeps_the_segments_through_a_budget_truncation(tmp_path):
         back = s.episode(0)
     assert back.n_expert_actions == 6  # 8 expert actions, 6 retained
     assert back.experts == SEGMENTS and back.human_mask.sum() == 5  # steps 4-8 the person's, 9 the oracle's
+
+
+def test_a_record_names_every_segment_as_executed_and_the_stored_rows_those_they_hold(tmp_path):
+    store = EpisodeStore.create(tmp_path / "s", obs_dim=OBS_DIM, act_dim=ACT_DIM, state_dim=STATE_DIM)
+    store.set_round_budget(0, 3)
+    store.commit(dataclasses.replace(make_episode(0, length=12, takeover_step=4), experts=SEGMENTS))
+    store.close()
+    with EpisodeStore.open(tmp_path / "s") as s:
+        assert s.records()[0]["experts"] == [[4, "human", "ana"], [9, "oracle", "oracle"]]
+        back = s.episode(0)
+    assert back.length == 7 and back.experts == ((4, "human", "ana"),)  # the oracle's part was cut by the budget
