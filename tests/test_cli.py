@@ -209,3 +209,24 @@ def test_no_vulkan_device_is_one_message_that_says_how_to_install_one(tmp_path, 
     assert "Traceback" not in done.stderr and done.stderr.count("error:") == 1, done.stderr
     assert "needs a Vulkan device" in done.stderr and "mesa-vulkan-drivers" in done.stderr, done.stderr
     assert not (tmp_path / "store").exists()  # nothing written
+
+
+def test_teleop_without_a_running_page_says_what_to_start(capsys, tmp_path):
+    assert main(["teleop", "--run-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "no teleop.json" in err and "experts.kind=human or mixed" in err
+
+
+def test_teleop_of_a_local_campaign_points_to_its_own_page(capsys, tmp_path):
+    from tdagger_dist.storage.run_dir import RunDir
+
+    RunDir(tmp_path).write_teleop({"url": "http://127.0.0.1:1234/?token=t", "backend": "local"})
+    assert main(["teleop", "--run-dir", str(tmp_path)]) == 0
+    assert "serves its own page: http://127.0.0.1:1234/?token=t" in capsys.readouterr().out
+
+
+def test_an_expert_pool_needs_fewer_experts_than_robots(capsys, tmp_path):
+    argv = ["campaign", "--run-dir", str(tmp_path / "r"), "--set", "experts.kind=oracle", "--set", "experts.count=2"]
+    assert main(argv) == 2
+    assert "experts.count=2 must be < resources.collectors=2" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
