@@ -45,3 +45,29 @@ def test_a_pool_of_one_oracle_serves_two_collectors_to_an_exact_budget(tmp_path,
     assert figures["experts"] == 1 and 0 < figures["utilization"] <= 1
     assert figures["expert_busy_s"] > 0 and figures["rohe_per_min"] >= 0
     assert verify_run_dir(run_dir).ok
+
+
+def test_on_ray_two_robots_share_one_paced_oracle_and_wait_for_it(tmp_path, adopt_tiny_base):
+    run_dir = tmp_path / "run"
+    adopt_tiny_base(run_dir)
+    over = [o for o in POOL if not o.startswith(("resources.backend", "experts.rate_hz"))]
+    over += ["resources.backend=ray", "experts.rate_hz=10", "experts.allocation=priority"]
+    cmd = [sys.executable, "-c", CLI, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
+    for o in over:
+        cmd += ["--set", o]
+    env = {"WANDB_MODE": "disabled", "RAY_ADDRESS": "", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path),
+           "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1", "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    run = RunDir(run_dir)
+    collect = run.done("collect", 0)
+    with EpisodeStore.open(run.store) as store:
+        ledger = store.ledger(0)
+        corrections = [store.episode(int(i)) for i in store.episode_indices(source=["correction"], round=0)]
+    assert ledger.retained == load_config(TINY, over).collection.budget and ledger.is_full
+    assert all(e.experts[0][1:] == ("oracle", "oracle-0") for e in corrections)
+    figures = collect["experts"]
+    # one expert for two robots at 10 Hz: someone waited, the expert was busy most of the phase
+    assert figures["wait_s_max"] > 0 and figures["queue_max"] >= 1 and figures["robot_wait_s"] > 0
+    assert 0.3 < figures["utilization"] <= 1
+    assert collect["lost"] == 0 and verify_run_dir(run_dir).ok

@@ -236,9 +236,9 @@ def test_a_non_finite_observation_or_expert_action_ends_the_episode_failed_unrec
     assert ep.nonfinite == "observation" and not ep.success and ep.length == 4 and _all_finite(ep)
     monkeypatch.undo()
 
-    import tdagger_dist.rollouts.gated as gated
+    import tdagger_dist.experts.takeover as takeover
 
-    real_oracle = gated.make_oracle
+    real_oracle = takeover.make_oracle
 
     def broken_oracle(family, raw):
         oracle = real_oracle(family, raw)
@@ -252,6 +252,6 @@ def test_a_non_finite_observation_or_expert_action_ends_the_episode_failed_unrec
         oracle.act = act_nan
         return oracle
 
-    monkeypatch.setattr(gated, "make_oracle", broken_oracle)
+    monkeypatch.setattr(takeover, "make_oracle", broken_oracle)
     ep = run_gated_episode(env, ConstantPolicy(), fixed_step_rule(5), seed=3, execute=5)
     assert ep.nonfinite == "expert" and not ep.success and ep.length == 5 + 3 and _all_finite(ep)
