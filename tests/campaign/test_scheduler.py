@@ -209,7 +209,10 @@ class FakeCollector:
         if server_closed(self.server):
             return CollectedEpisode(episode=None, feedback=None, env_steps=0)
         self.seqs.append(seq)
-        episode = SimpleNamespace(seq=seq, takeover_step=3, success=True)  # what collect_round and FakeWriter read of an Episode
+        # what collect_round and FakeWriter read of an Episode
+        episode = SimpleNamespace(
+            seq=seq, takeover_step=3, success=True
+        )  # what collect_round and FakeWriter read of an Episode
         return CollectedEpisode(episode=episode, feedback=None, env_steps=10)
 
 

@@ -3,6 +3,7 @@ import time
 
 import httpx
 import pytest
+from experts_helpers import wait_for
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
@@ -11,16 +12,6 @@ from tdagger_dist.experts.keys import input_to_action
 from tdagger_dist.experts.teleop import TeleopServer, make_app, parse_message
 
 TOKEN = "s3cret-token"
-
-
-def wait_for(pred, timeout=5.0, what="the condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.005)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def recv_until(ws, pred, limit=500):

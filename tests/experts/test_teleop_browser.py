@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+from experts_helpers import wait_for
 from PIL import Image, ImageDraw
 
 from tdagger_dist.experts import ExpertPool
@@ -17,16 +18,6 @@ from tdagger_dist.experts.teleop import TeleopServer, make_app
 CHROMIUM = "/usr/bin/chromium"
 TOKEN = "browser-token"
 HINT = [0.5, -0.5, 0.5, 0.0, 0.0, 0.0, 1.0]  # the scripted expert's suggestion: +x, -y, +z
-
-
-def wait_for(pred, timeout=5.0, what="the condition"):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def jpeg(tick: int) -> bytes:

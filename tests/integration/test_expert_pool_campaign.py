@@ -1,10 +1,9 @@
 """A campaign whose takeovers go through an expert pool (``experts:``): fewer experts than robots, budget exact."""
 
 import subprocess
-import sys
-from pathlib import Path
 
 import pytest
+from cli_helpers import ROOT, TINY, campaign_cmd, clean_env
 
 from tdagger_dist.campaign.config import load_config
 from tdagger_dist.campaign.verify import verify_run_dir
@@ -13,9 +12,6 @@ from tdagger_dist.storage.run_dir import RunDir
 
 pytestmark = pytest.mark.slow
 
-ROOT = Path(__file__).resolve().parents[2]
-TINY = ROOT / "configs" / "tiny.yaml"
-CLI = "import sys\nfrom tdagger_dist.cli import main\nsys.exit(main(sys.argv[1:]))\n"
 POOL = ["demos.episodes=20", "evaluation.episodes=2", "resources.backend=local", "resources.collectors=2", "rounds=1",
         "collection.budget=40", "experts.kind=oracle", "experts.count=1", "experts.rate_hz=100"]  # fmt: skip
 
@@ -23,11 +19,8 @@ POOL = ["demos.episodes=20", "evaluation.episodes=2", "resources.backend=local",
 def test_a_pool_of_one_oracle_serves_two_collectors_to_an_exact_budget(tmp_path, adopt_tiny_base):
     run_dir = tmp_path / "run"
     adopt_tiny_base(run_dir)
-    cmd = [sys.executable, "-c", CLI, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
-    for o in POOL:
-        cmd += ["--set", o]
-    env = {"WANDB_MODE": "disabled", "RAY_ADDRESS": "", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path),
-           "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1", "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    cmd = campaign_cmd(run_dir, list(POOL))
+    env = clean_env(tmp_path)
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     run = RunDir(run_dir)
@@ -52,11 +45,8 @@ def test_on_ray_two_robots_share_one_paced_oracle_and_wait_for_it(tmp_path, adop
     adopt_tiny_base(run_dir)
     over = [o for o in POOL if not o.startswith(("resources.backend", "experts.rate_hz"))]
     over += ["resources.backend=ray", "experts.rate_hz=10", "experts.allocation=priority"]
-    cmd = [sys.executable, "-c", CLI, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
-    for o in over:
-        cmd += ["--set", o]
-    env = {"WANDB_MODE": "disabled", "RAY_ADDRESS": "", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path),
-           "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1", "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    cmd = campaign_cmd(run_dir, list(over))
+    env = clean_env(tmp_path)
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     run = RunDir(run_dir)

@@ -4,29 +4,23 @@ shared base policy (``conftest.tiny_base``). The Ray smoke run is ``test_ray_col
 
 import signal
 import subprocess
-import sys
-from pathlib import Path
+
+from cli_helpers import ROOT, TINY, campaign_cmd, clean_env
 
 from tdagger_dist.campaign.config import load_config
 from tdagger_dist.campaign.verify import verify_run_dir
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
 
-ROOT = Path(__file__).resolve().parents[2]
-TINY = ROOT / "configs" / "tiny.yaml"
 BASE_OVERRIDES = ["demos.episodes=20", "evaluation.episodes=2"]  # conftest.tiny_base's
-CLI = "import sys\nfrom tdagger_dist.cli import main\nsys.exit(main(sys.argv[1:]))\n"
 MICRO = [*BASE_OVERRIDES, "resources.backend=local", "resources.collectors=1", "rounds=1", "collection.budget=40"]
 
 
 def test_a_local_campaign_killed_mid_collection_resumes_to_an_exact_budget(tmp_path, adopt_tiny_base):
     run_dir = tmp_path / "run"
     adopt_tiny_base(run_dir)
-    cmd = [sys.executable, "-c", CLI, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
-    for o in [*MICRO, "faults.driver_kill_at=[collect/0/2]"]:
-        cmd += ["--set", o]
-    env = {"WANDB_MODE": "disabled", "RAY_ADDRESS": "", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path),
-           "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1", "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    cmd = campaign_cmd(run_dir, [*MICRO, "faults.driver_kill_at=[collect/0/2]"])
+    env = clean_env(tmp_path)
     killed = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-2000:]
     phases = [(e["phase"], e["round"]) for e in RunDir(run_dir).phases]

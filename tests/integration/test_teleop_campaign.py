@@ -11,12 +11,12 @@ the rest of the round.
 import json
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import ROOT, TINY, campaign_cmd, clean_env
 
 from tdagger_dist.campaign.config import load_config
 from tdagger_dist.campaign.verify import verify_run_dir
@@ -26,9 +26,6 @@ from tdagger_dist.storage.run_dir import RunDir
 pytestmark = pytest.mark.slow
 
 CHROMIUM = Path("/usr/bin/chromium")
-ROOT = Path(__file__).resolve().parents[2]
-TINY = ROOT / "configs" / "tiny.yaml"
-CLI = "import sys\nfrom tdagger_dist.cli import main\nsys.exit(main(sys.argv[1:]))\n"
 PEOPLE = ["demos.episodes=20", "evaluation.episodes=2", "resources.backend=local", "rounds=1",
           "collection.budget=80", "experts.kind=mixed", "experts.count=1", "experts.hint=true",
           "experts.on_disconnect=oracle", "experts.view_size=96"]  # fmt: skip
@@ -102,11 +99,8 @@ def test_a_person_in_the_browser_drives_takeovers_and_a_closed_page_loses_nothin
 
     run_dir = tmp_path / "run"
     adopt_tiny_base(run_dir)
-    cmd = [sys.executable, "-c", CLI, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
-    for o in PEOPLE:
-        cmd += ["--set", o]
-    env = {"WANDB_MODE": "disabled", "RAY_ADDRESS": "", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path),
-           "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1", "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    cmd = campaign_cmd(run_dir, list(PEOPLE))
+    env = clean_env(tmp_path)
     log = (tmp_path / "campaign.log").open("w")
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
     try:
