@@ -556,7 +556,8 @@ def cmd_teleop(args: argparse.Namespace) -> int:
 
     RayBackend(address=args.address or info.get("ray_address"))
     token = new_token()
-    app = make_app(RemoteClient(info["pool"], timeout_s=30.0), token, rate_hz=float(info.get("rate_hz", 10.0)))
+    pool = RemoteClient(info["pool"], timeout_s=30.0, namespace=info.get("ray_namespace"))
+    app = make_app(pool, token, rate_hz=float(info.get("rate_hz", 10.0)))
     server = TeleopServer(app, host=args.host, port=args.port).start()
     console.print(f"teleoperation page: {server.url(token)}  (Ctrl-C to leave)", highlight=False)
     try:

@@ -97,12 +97,12 @@ class RemoteClient:
     Like :class:`RemoteThresholdClient`, only the name is pickled; the handle is looked up on first use.
     """
 
-    def __init__(self, name: str, timeout_s: float | None = None) -> None:
-        self.name, self.timeout_s = name, timeout_s
+    def __init__(self, name: str, timeout_s: float | None = None, namespace: str | None = None) -> None:
+        self.name, self.timeout_s, self.namespace = name, timeout_s, namespace
         self._handle: Any = None
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"name": self.name, "timeout_s": self.timeout_s, "_handle": None}
+        return {"name": self.name, "timeout_s": self.timeout_s, "namespace": self.namespace, "_handle": None}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
@@ -112,8 +112,8 @@ class RemoteClient:
             raise AttributeError(method)
 
         def call(*args: Any, **kwargs: Any) -> Any:
-            if self._handle is None:
-                self._handle = ray.get_actor(self.name)
+            if self._handle is None:  # named actors live in their driver's namespace (another process names it)
+                self._handle = ray.get_actor(self.name, namespace=self.namespace)
             try:
                 return ray.get(getattr(self._handle, method).remote(*args, **kwargs), timeout=self.timeout_s)
             except ray.exceptions.GetTimeoutError:
@@ -150,8 +150,11 @@ class RayBackend(Backend):
                 )
             self._owns_ray = True
             self.dashboard_url = context.dashboard_url or None
-        #: The cluster's GCS address (what another process connects to, e.g. ``tdagger teleop``).
-        self.address: str | None = ray.get_runtime_context().gcs_address
+        #: The cluster's GCS address and this driver's namespace (what another process needs to reach its named
+        #: actors, e.g. ``tdagger teleop``).
+        context = ray.get_runtime_context()
+        self.address: str | None = context.gcs_address
+        self.namespace: str | None = context.namespace
         self._central: dict[str, Any] = {}
         self._spread: dict[str, Any] = {}
 

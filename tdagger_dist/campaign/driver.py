@@ -609,7 +609,8 @@ class Campaign:
             url = self.teleop.url(token)
             self.run_dir.write_teleop({"url": url, "host": ex.teleop_host, "port": self.teleop.port,
                                        "pool": self.pool.actor_name, "backend": backend.name, "rate_hz": ex.rate_hz,
-                                       "ray_address": getattr(backend, "address", None)})  # fmt: skip
+                                       "ray_address": getattr(backend, "address", None),
+                                       "ray_namespace": getattr(backend, "namespace", None)})  # fmt: skip
             self.progress.note(f"teleoperation page: {url}")
 
     def _spawn_collectors(self) -> list[Handle]:

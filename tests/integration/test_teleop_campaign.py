@@ -168,4 +168,5 @@ def test_a_person_in_the_browser_drives_takeovers_and_a_closed_page_loses_nothin
     feedback = [e for e in run.read_threshold_log() if e["kind"] == "feedback"]
     assert len(feedback) == collect["takeovers"] >= 3  # FTA heard every takeover, the person's too
     assert collect["experts"]["disconnects"] == 1 and collect["experts"]["interventions"] == collect["takeovers"]
+    assert collect["lost"] == 0 and collect["skipped_seeds"] == []  # no request lost with the page
     assert verify_run_dir(run_dir).ok
