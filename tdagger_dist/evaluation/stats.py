@@ -44,7 +44,7 @@ class PairedResult(NamedTuple):
 
     ``diff`` = mean(a - b); ``p_t`` the paired t-test's two-sided p, ``p_wilcoxon`` the signed-rank test's (NaN when
     every difference is 0); ``mdd`` the smallest true mean difference the design detects with power 0.8 at
-    alpha = 0.05 given the observed spread of the differences (NaN below 2 seeds or with no spread).
+    alpha = 0.05 given the observed spread of the differences (NaN below 3 seeds or with no spread).
     """
 
     diff: float
@@ -81,9 +81,11 @@ def min_detectable_difference(sd_diff: float, n: int, *, alpha: float = ALPHA, p
     """Smallest true mean paired difference a two-sided paired t-test at ``alpha`` detects with ``power``.
 
     Solves power(delta) = P(|T| > t_crit) for T noncentral t with n - 1 degrees of freedom and noncentrality
-    delta * sqrt(n) / sd_diff. NaN below 2 seeds or with ``sd_diff`` = 0 (no spread measured).
+    delta * sqrt(n) / sd_diff. NaN below 3 seeds (with one degree of freedom the critical t is 12.7 and scipy's
+    noncentral t is NaN at some noncentralities: measured at ncp = 20), with ``sd_diff`` = 0 (no spread measured),
+    or where the power cannot be evaluated.
     """
-    if n < 2 or not math.isfinite(sd_diff) or sd_diff <= 0:
+    if n < 3 or not math.isfinite(sd_diff) or sd_diff <= 0:
         return math.nan
     df = n - 1
     t_crit = stats.t.ppf(1 - alpha / 2, df)
@@ -93,9 +95,14 @@ def min_detectable_difference(sd_diff: float, n: int, *, alpha: float = ALPHA, p
         return float(stats.nct.sf(t_crit, df, ncp) + stats.nct.cdf(-t_crit, df, ncp)) - power
 
     hi = sd_diff
-    while shortfall(hi) < 0:
+    while (gap := shortfall(hi)) < 0:
         hi *= 2
-    return float(optimize.brentq(shortfall, 0.0, hi, xtol=1e-9))
+    if not math.isfinite(gap):
+        return math.nan
+    try:
+        return float(optimize.brentq(shortfall, 0.0, hi, xtol=1e-9))
+    except ValueError:  # the power was NaN somewhere inside the bracket
+        return math.nan
 
 
 def paired_test(a: dict[int, float], b: dict[int, float]) -> PairedResult:

@@ -58,3 +58,13 @@ def test_the_minimum_detectable_difference_has_the_stated_power():
     assert min_detectable_difference(sd, 16) < mdd < min_detectable_difference(sd, 4)
     assert math.isnan(min_detectable_difference(0.0, 8))
     assert math.isnan(min_detectable_difference(0.1, 1))
+
+
+def test_two_seeds_detect_nothing_and_never_stop_the_report():
+    # with one degree of freedom scipy's noncentral t is NaN at some noncentralities: the bench_v3 grid's
+    # report once stopped on it, after its second seed's first cell
+    assert math.isnan(min_detectable_difference(0.2, 2))
+    result = paired_test({0: 0.46, 1: 0.64}, {0: 0.30, 1: 0.70})
+    assert result.n == 2 and math.isnan(result.mdd) and math.isfinite(result.p_t)
+    for sd in (0.01, 0.1, 0.3, 1.0):
+        assert math.isfinite(min_detectable_difference(sd, 3))
