@@ -55,16 +55,23 @@ class CampaignLogger:
             import wandb
 
             run_id = f"{name}-{hashlib.sha1(str(self.run_dir.resolve()).encode()).hexdigest()[:8]}"
-            self._run = wandb.init(
-                project=project,
-                entity=entity,
-                name=name,
-                id=run_id,
-                resume="allow",
-                dir=str(rd.wandb),
-                mode=self.mode,  # type: ignore[arg-type]
-                config=config,
-            )
+            try:
+                self._run = wandb.init(
+                    project=project,
+                    entity=entity,
+                    name=name,
+                    id=run_id,
+                    resume="allow",
+                    dir=str(rd.wandb),
+                    mode=self.mode,  # type: ignore[arg-type]
+                    config=config,
+                )
+            except Exception as err:  # noqa: BLE001 - monitoring must not stop a campaign; metrics.jsonl has it all
+                # e.g. wandb-core not answering within its 30 s on a saturated machine (measured: 2 cores, a bench
+                # and a fleet run beside it)
+                logger.warning("W&B did not start (%s: %s); continuing without it, every metric is in %s",
+                               type(err).__name__, err, self.path)  # fmt: skip
+                self._run = None
         self._gamma = gauge("tdagger_gamma", "current takeover threshold gamma", ("task",))
         self._budget = gauge("tdagger_budget_actions", "expert actions of the round's budget", ("round", "kind"))
         self._interventions = counter("tdagger_interventions", "expert takeovers", ("task",))

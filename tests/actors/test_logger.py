@@ -40,3 +40,18 @@ def test_bad_mode_is_rejected(tmp_path):
     """An unknown W&B mode names the value and the choices."""
     with pytest.raises(ValueError, match="mode='sometimes'"):
         CampaignLogger(tmp_path, name="t", config={}, mode="sometimes")
+
+
+def test_a_wandb_that_does_not_start_leaves_the_campaign_running(tmp_path, monkeypatch, caplog):
+    """W&B's service not answering (seen on a saturated machine) is a warning; metrics.jsonl still gets it all."""
+    wandb = pytest.importorskip("wandb")
+
+    def init(**kwargs):
+        raise RuntimeError("Failed to read port info after 30.0 seconds")
+
+    monkeypatch.setattr(wandb, "init", init)
+    log = CampaignLogger(tmp_path, name="t", config={}, mode="offline")
+    log.log({"event": "phase", "x": 1})
+    log.finish()
+    assert "W&B did not start" in caplog.text and "port info" in caplog.text
+    assert json.loads((tmp_path / METRICS_NAME).read_text()) == {"event": "phase", "x": 1}
