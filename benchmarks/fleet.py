@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,11 @@ def run_cell(
             adopt(prep, run_dir, ADOPTED, keep_tolerance=config.fta.tolerance == "calibrated")
         Campaign(config, run_dir.root, backend=backend).run()
         run_dir.reload()
+    return row_of(cell, run_dir)
+
+
+def row_of(cell: dict[str, Any], run_dir: RunDir) -> dict[str, Any]:
+    """A finished cell's row: the pool's figures, the ledger and the evaluation after fine-tuning."""
     collect, ev = run_dir.done(Phase.COLLECT, 0), run_dir.done(Phase.EVALUATE, 0)
     ex, ledger = collect["experts"], collect["ledger"]
     return {
@@ -92,6 +98,22 @@ def run_cell(
         "success_ood": ev["success"].get("ood"),
         "success_id": ev["success"].get("id"),
     }
+
+
+def finished_rows(root: Path) -> list[dict[str, Any]]:
+    """The rows of every finished cell under ``root`` (its evaluate phase recorded), by (N, M, rule, allocation)."""
+    rows = []
+    for path in sorted((root / "cells").glob("N*-M*-*")):
+        n, m, rest = path.name.split("-", 2)
+        rule, allocation = rest.rsplit("-", 1)
+        run_dir = RunDir(path)
+        if run_dir.done(Phase.EVALUATE, 0) is None:
+            continue
+        budget = run_dir.done(Phase.COLLECT, 0)["ledger"]["budget"]
+        cell = {"collectors": int(n[1:]), "experts": int(m[1:]), "rule": rule, "allocation": allocation,
+                "budget": budget}  # fmt: skip
+        rows.append(row_of(cell, run_dir))
+    return sorted(rows, key=lambda r: (r["collectors"], r["experts"], r["rule"], r["allocation"]))
 
 
 def write_results(rows: list[dict[str, Any]], out: Path, command: str) -> None:
@@ -142,11 +164,16 @@ def main() -> None:
     ap.add_argument("--allocation", nargs="+", default=["fifo", "priority"])
     ap.add_argument("--budget", type=int, default=100)
     ap.add_argument("--out", default="benchmarks/results/fleet")
+    ap.add_argument("--report-only", action="store_true", help="write the results of the finished cells, run none")
     args = ap.parse_args()
     unknown = [r for r in args.rules if r not in KNOWN_RULES]
     if unknown:
         raise SystemExit(f"error: rules {unknown} are not known; choose from {list(KNOWN_RULES)}")
     root = Path(args.run_dir)
+    command = " ".join(["python benchmarks/fleet.py", *sys.argv[1:]])
+    if args.report_only:
+        write_results(finished_rows(root), Path(args.out), command)
+        return
     backend = make_backend("ray")
     prep = prepare(args.config, args.set, root, backend)
     cells = [
@@ -159,7 +186,7 @@ def main() -> None:
         start = time.perf_counter()
         rows.append(run_cell(args.config, args.set, prep, root, backend, cell))
         print(f"[{i + 1}/{len(cells)}] {cell} {time.perf_counter() - start:.0f} s", flush=True)  # noqa: T201
-        write_results(rows, Path(args.out), " ".join(["python benchmarks/fleet.py", *__import__("sys").argv[1:]]))
+        write_results(rows, Path(args.out), command)
     backend.shutdown()
 
 
