@@ -118,9 +118,10 @@ class ExpertPool:
         """The accounting period's figures (since construction or the last ``reset=True``).
 
         ``wait_s_mean`` / ``wait_s_max``: robot waits, request to grant (cancelled requests included, to their
-        cancel); ``utilization``: experts' busy time / (experts x period), people counted while joined;
-        ``queue_mean`` (time-averaged) and ``queue_max``: waiting robots; ``interventions``: grants;
-        ``expert_busy_s``: summed busy seconds; ``cancelled``, ``disconnects``; ``period_s``.
+        cancel); ``utilization``: experts' busy time / (experts x period), the experts present at the call (a
+        person who left is in neither); ``queue_mean`` (time-averaged) and ``queue_max``: waiting robots;
+        ``interventions``: grants; ``expert_busy_s``: summed busy seconds; ``cancelled``, ``disconnects``;
+        ``period_s``.
         """
         with self._lock:
             now = self._clock()
