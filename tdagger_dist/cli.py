@@ -551,12 +551,12 @@ def cmd_teleop(args: argparse.Namespace) -> int:
     if info.get("backend") != "ray":
         console.print(f"the campaign (local backend) serves its own page: {info['url']}", highlight=False)
         return 0
-    from tdagger_dist.actors.ray_backend import RayBackend, RemoteClient
+    from tdagger_dist.actors.backend import make_backend
     from tdagger_dist.experts.teleop import TeleopServer, make_app, new_token
 
-    RayBackend(address=args.address or info.get("ray_address"))
+    backend = make_backend("ray", address=args.address or info.get("ray_address"))
     token = new_token()
-    pool = RemoteClient(info["pool"], timeout_s=30.0, namespace=info.get("ray_namespace"))
+    pool = backend.named_client(info["pool"], timeout_s=30.0, namespace=info.get("ray_namespace"))
     app = make_app(pool, token, rate_hz=float(info.get("rate_hz", 10.0)))
     server = TeleopServer(app, host=args.host, port=args.port).start()
     console.print(f"teleoperation page: {server.url(token)}  (Ctrl-C to leave)", highlight=False)

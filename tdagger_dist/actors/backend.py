@@ -118,6 +118,10 @@ class Backend(abc.ABC):
         """
         return handle.target
 
+    def named_client(self, name: str, timeout_s: float | None = None, namespace: str | None = None) -> Any:
+        """A client of an actor another process made, found by its ``name`` (and its driver's ``namespace``)."""
+        raise ValueError(f"the {self.name} backend's actors live in their own process: none can be found by name")
+
     def logger(self, run_dir: str, **kwargs: Any) -> Handle:
         """The campaign logger (``spawn`` of :class:`~tdagger_dist.actors.logger.CampaignLogger`)."""
         from tdagger_dist.actors.logger import CampaignLogger

@@ -238,6 +238,10 @@ class RayBackend(Backend):
             raise ValueError(f"{handle.label} is not a named actor: other actors cannot find it (spawn it named)")
         return RemoteClient(handle.actor_name, timeout_s)
 
+    def named_client(self, name: str, timeout_s: float | None = None, namespace: str | None = None) -> Any:
+        """A :class:`RemoteClient` of the named actor ``name`` in ``namespace`` (e.g. another campaign's pool)."""
+        return RemoteClient(name, timeout_s, namespace)
+
     # -- calls -----------------------------------------------------------------------------------------
     def submit(self, handle: Handle, method: str, args: tuple[Any, ...], kwargs: dict[str, Any]) -> Any:
         """``actor.method.remote(*args, **kwargs)``; a dict argument holding references goes by ``__ray_call__``."""
