@@ -92,8 +92,8 @@ setup_browser() {
     log "chromium: absent and no root; run as root once to install it, or the browser tests are skipped"; return 0
   fi
   log "apt: installing chromium (the teleoperation page's browser tests)"
-  as_root apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq chromium >/dev/null
+  as_root apt-get update -qq || log "apt: update failed; trying the install with the lists there are"
+  DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq chromium >/dev/null || log "apt: chromium failed to install"
   [ -x /usr/bin/chromium ] && log "chromium: ok" || log "chromium: still absent; the browser tests will be skipped"
 }
 
