@@ -139,9 +139,11 @@ def _identical_on_every_seed(cells: Cells, same: dict, t: str, b: int, a: str, o
 def _verdict(res: PairedResult, a: str, o: str) -> str:
     if res.n < 2:
         return "one seed: no test"
+    if not res.decides:
+        return f"{res.n} seeds: too few to decide"
     if res.win:
         return f"{a} wins"
-    if res.diff < 0 and np.isfinite(res.p_t) and res.p_t < 0.05:
+    if res.loss:
         return f"{o} wins"
     return f"no difference detectable (MDD {_pct(res.mdd)})"
 
@@ -186,12 +188,13 @@ def _verdicts(cells: Cells, same: dict) -> list[str]:
                 lines.append(f"- {t}: {a} and offline_bc are the same cells at B = {b} (the gate fires at step 0).")
                 continue
             res = paired_test(_success(cells, (t, a, b)), _success(cells, (t, "offline_bc", b)))
-            if res.n < 2:
-                lines.append(f"- {t}: one seed at B = {b}; no test.")
+            if not res.decides:
+                lines.append(f"- {t}: {res.n} seed(s) at B = {b}, too few to decide ({a} − offline_bc = "
+                             f"{100 * res.diff:+.1f} points so far).")  # fmt: skip
             elif res.win:
                 lines.append(f"- {t}: {a} beats offline_bc at B = {b} by {100 * res.diff:.1f} points, "
                              f"{_p_is(res.p_t)} (paired t, {res.n} seeds).")  # fmt: skip
-            elif res.diff < 0 and res.p_t < 0.05:
+            elif res.loss:
                 lines.append(f"- {t}: offline_bc beats {a} at B = {b} by {-100 * res.diff:.1f} points, "
                              f"{_p_is(res.p_t)} (paired t, {res.n} seeds).")  # fmt: skip
             else:

@@ -39,6 +39,10 @@ class SeedSummary(NamedTuple):
     n: int
 
 
+#: Seeds a paired comparison needs before it may call a winner (two give the t-test one degree of freedom).
+MIN_SEEDS = 3
+
+
 class PairedResult(NamedTuple):
     """Paired comparison of rule a against rule b over the seeds both have.
 
@@ -54,9 +58,19 @@ class PairedResult(NamedTuple):
     n: int
 
     @property
+    def decides(self) -> bool:
+        """Enough seeds to decide anything: at least :data:`MIN_SEEDS` (with two, one degree of freedom)."""
+        return self.n >= MIN_SEEDS
+
+    @property
     def win(self) -> bool:
-        """Rule a beats rule b: a higher mean and the primary (paired t) p below 0.05."""
-        return self.diff > 0 and math.isfinite(self.p_t) and self.p_t < ALPHA
+        """Rule a beats rule b: enough seeds, a higher mean and the primary (paired t) p below 0.05."""
+        return self.decides and self.diff > 0 and math.isfinite(self.p_t) and self.p_t < ALPHA
+
+    @property
+    def loss(self) -> bool:
+        """Rule b beats rule a (as :attr:`win`, the other way)."""
+        return self.decides and self.diff < 0 and math.isfinite(self.p_t) and self.p_t < ALPHA
 
 
 def _values(values: Sequence[float], name: str) -> np.ndarray:

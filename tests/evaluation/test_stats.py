@@ -68,3 +68,12 @@ def test_two_seeds_detect_nothing_and_never_stop_the_report():
     assert result.n == 2 and math.isnan(result.mdd) and math.isfinite(result.p_t)
     for sd in (0.01, 0.1, 0.3, 1.0):
         assert math.isfinite(min_detectable_difference(sd, 3))
+
+
+def test_two_seeds_never_call_a_winner_however_small_p():
+    # +15 and +16 points on two seeds: paired t p = 0.04 with one degree of freedom (the bench_v3 grid's first two
+    # seeds called such a pair a win); a winner needs three seeds
+    two = paired_test({0: 0.65, 1: 0.66}, {0: 0.50, 1: 0.50})
+    assert two.p_t < 0.05 and not two.decides and not two.win and not two.loss
+    three = paired_test({0: 0.65, 1: 0.66, 2: 0.64}, {0: 0.50, 1: 0.50, 2: 0.50})
+    assert three.decides and three.win and not three.loss
