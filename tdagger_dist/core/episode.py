@@ -377,7 +377,7 @@ class Episode:
             phase=self.phase[:n].copy(),
             env_state=self.env_state[:n].copy(),
             takeover_step=ts,
-            experts=tuple(g for g in self.experts if g[0] < n),
+            experts=expert_segments(self.experts, n),
             image=None if self.image is None else self.image[:n].copy(),
             image_mask=None if self.image_mask is None else self.image_mask[:n].copy(),
         )
@@ -390,12 +390,16 @@ class Episode:
         return all(np.array_equal(mine[k], theirs[k], equal_nan=k == "gate_score") for k in mine)
 
 
-def expert_segments(value: Any) -> tuple[tuple[int, str, str], ...]:
-    """``value`` (a sequence of ``(first step, kind, who)``, e.g. from JSON lists) as :attr:`Episode.experts`."""
+def expert_segments(value: Any, length: int | None = None) -> tuple[tuple[int, str, str], ...]:
+    """``value`` (a sequence of ``(first step, kind, who)``, e.g. from JSON lists) as :attr:`Episode.experts`.
+
+    ``length``: keep only the segments that begin within the first ``length`` steps (a truncated suffix).
+    """
     try:
-        return tuple((int(step), str(kind), str(who)) for step, kind, who in (value or ()))
+        segs = tuple((int(step), str(kind), str(who)) for step, kind, who in (value or ()))
     except (TypeError, ValueError):
         raise ValueError(f"experts={value!r} must be a sequence of (first step, kind, who)") from None
+    return segs if length is None else tuple(g for g in segs if g[0] < length)
 
 
 def _convert(key: str, value: Any) -> NDArray[Any]:

@@ -143,6 +143,7 @@ class PooledTakeover:
         self._kind = ""
         self._oracle: Any = None  # the acting oracle (pool oracle or the fallback), or a person's hint
         self._next_tick = 0.0
+        self._paced = True  # False for the scripted fallback after a person left: it acts at once
         self._last_applied = -1
         self._last_input_t = 0.0
         self._margin = float("nan")
@@ -210,17 +211,16 @@ class PooledTakeover:
         logger.info("%s: the person %s at step %d (%s)", self.robot, why, env.steps, self.settings.on_disconnect)
         self._release()
         if self.settings.on_disconnect == "oracle":
-            self._kind = "oracle"
+            self._kind, self._paced = "oracle", False
             self._begin(env, "oracle", "oracle")
-            self._next_tick = float("-inf")  # the scripted fallback acts at once
             return self.next_action(env, obs, status)
         if not self._acquire(env, status):
             return None, -1, True
         return None, -1, False
 
     def _tick(self) -> None:
-        if self._kind == "oracle" and self.segments[-1][2] == "oracle":
-            return  # the scripted fallback is not paced
+        if not self._paced:
+            return
         now = time.monotonic()
         if self._next_tick > now:
             self._sleep(self._next_tick - now)

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from tdagger_dist.core import TimingFeedback, TimingFeedbackRule
-from tdagger_dist.core.episode import Episode, EpisodeId
+from tdagger_dist.core.episode import Episode, EpisodeId, expert_segments
 from tdagger_dist.experts.takeover import ScriptedTakeover, Takeover
 from tdagger_dist.rollouts.acquisition import AcquisitionRule, Query
 from tdagger_dist.rollouts.autonomous import ChunkPolicy, image_size_of, query
@@ -195,7 +195,7 @@ def run_gated_episode(
     size = image_size_of(policy)
     if size:
         arrays |= frame_arrays(frames, len(rows["obs"]), size)
-    segments = tuple(g for g in who.segments if g[0] < len(rows["obs"])) if takeover is not None else ()
+    segments = expert_segments(who.segments, len(rows["obs"])) if takeover is not None else ()
     return GatedEpisode(seed=seed, **arrays, takeover_step=takeover, success=success, nonfinite=nonfinite,
                         experts=segments, gave_up=gave_up, wait_s=who.wait_s, **fta_inputs)  # fmt: skip
 

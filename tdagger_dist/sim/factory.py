@@ -307,24 +307,9 @@ def run_seed_block(
     return successes, lengths, time.perf_counter() - start
 
 
-def make_env(
-    task: str,
-    condition: str,
-    *,
-    fresh_scene_each_reset: bool = False,
-    obs_mode: str = "state",
-    camera_size: int = 64,
-    view_size: int = 0,
-) -> TaskEnv:
-    """Build the env of a registered task in a condition (``id`` or ``ood``); see :class:`TaskEnv`."""
-    return TaskEnv(
-        task,
-        condition,
-        fresh_scene_each_reset=fresh_scene_each_reset,
-        obs_mode=obs_mode,
-        camera_size=camera_size,
-        view_size=view_size,
-    )
+def make_env(task: str, condition: str, **options: Any) -> TaskEnv:
+    """Build the env of a registered task in a condition (``id`` or ``ood``); ``options`` are :class:`TaskEnv`'s."""
+    return TaskEnv(task, condition, **options)
 
 
 @dataclass

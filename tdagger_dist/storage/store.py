@@ -1095,8 +1095,7 @@ def _episode_from(rec: dict[str, Any], arrays: dict[str, Any]) -> Episode:
     eid = EpisodeId(rec["campaign_id"], rec["round"], rec["actor_id"], rec["incarnation"], rec["episode_seq"])
     fields = {name: rec[name] for name in _EPISODE_FIELDS}
     # the record names every segment as executed; a suffix the budget truncated keeps those that began in its rows
-    n = len(arrays["obs"])
-    experts = tuple(g for g in expert_segments(rec.get("experts")) if g[0] < n)
+    experts = expert_segments(rec.get("experts"), len(arrays["obs"]))
     return Episode(episode_id=eid, **fields, experts=experts, **arrays)
 
 

@@ -1,9 +1,7 @@
 """A campaign whose takeovers go through an expert pool (``experts:``): fewer experts than robots, budget exact."""
 
-import subprocess
-
 import pytest
-from cli_helpers import ROOT, TINY, campaign_cmd, clean_env
+from cli_helpers import TINY, run_campaign
 
 from tdagger_dist.campaign.config import load_config
 from tdagger_dist.campaign.verify import verify_run_dir
@@ -19,9 +17,7 @@ POOL = ["demos.episodes=20", "evaluation.episodes=2", "resources.backend=local",
 def test_a_pool_of_one_oracle_serves_two_collectors_to_an_exact_budget(tmp_path, adopt_tiny_base):
     run_dir = tmp_path / "run"
     adopt_tiny_base(run_dir)
-    cmd = campaign_cmd(run_dir, list(POOL))
-    env = clean_env(tmp_path)
-    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    done = run_campaign(run_dir, list(POOL), tmp_path, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     run = RunDir(run_dir)
     collect = run.done("collect", 0)
@@ -45,9 +41,7 @@ def test_on_ray_two_robots_share_one_paced_oracle_and_wait_for_it(tmp_path, adop
     adopt_tiny_base(run_dir)
     over = [o for o in POOL if not o.startswith(("resources.backend", "experts.rate_hz"))]
     over += ["resources.backend=ray", "experts.rate_hz=10", "experts.allocation=priority"]
-    cmd = campaign_cmd(run_dir, list(over))
-    env = clean_env(tmp_path)
-    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    done = run_campaign(run_dir, list(over), tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     run = RunDir(run_dir)
     collect = run.done("collect", 0)
