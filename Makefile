@@ -22,14 +22,18 @@ demo: setup
 # for them (scripts/setup.sh), so none of its tests are skipped. `test` is the fast tier (the tests not marked
 # slow, a few minutes); `test-all` runs everything, prints the slowest tests and fails when a fast-tier test
 # grew past 60 s (tests/conftest.py; CI has run 1.1-1.3x slower than this machine); CI (.ci/run) runs `test-all`.
+# Two pytest-xdist workers (TEST_WORKERS=0: one process), test by test, the slow ones first (tests/conftest.py);
+# a module whose fixtures are module-scoped is marked xdist_group and runs on one worker (--dist loadgroup).
+TEST_WORKERS ?= 2
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup)
 test test-all: export EXTRAS := dev,lerobot
 test: setup
 	$(VENV)/bin/lint-imports --no-cache
-	WANDB_MODE=disabled $(PY) -m pytest -q -m "not slow" --timeout=600 --durations=10 $(PYTEST_ARGS)
+	WANDB_MODE=disabled $(PY) -m pytest -q -m "not slow" $(XDIST) --timeout=600 --durations=10 $(PYTEST_ARGS)
 
 test-all: setup
 	$(VENV)/bin/lint-imports --no-cache
-	WANDB_MODE=disabled $(PY) -m pytest -q --timeout=900 --durations=30 --fast-tier-limit=60 $(PYTEST_ARGS)
+	WANDB_MODE=disabled $(PY) -m pytest -q $(XDIST) --timeout=900 --durations=30 --fast-tier-limit=60 $(PYTEST_ARGS)
 
 lint: setup
 	$(PY) -m ruff check tdagger_dist tests benchmarks

@@ -6,6 +6,15 @@ import pytest
 os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ["WANDB_MODE"] = "disabled"
+# Two pytest-xdist workers share two cores: OpenMP threads that spin while they wait (torch's default) slowed a
+# campaign test five-fold beside another one; passive threads sleep. Set before torch loads, inherited by Ray workers.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first (stable: a module's tests stay in order), so xdist's workers start the long ones early
+    and fill the end with short ones, instead of one worker finishing a long test alone."""
+    items.sort(key=lambda item: "slow" not in item.keywords)
 
 
 @pytest.fixture
@@ -38,6 +47,8 @@ def pytest_runtest_logreport(report):
 
 
 def pytest_sessionfinish(session, exitstatus):
+    if hasattr(session.config, "workerinput"):  # a pytest-xdist worker: the controller sees every report
+        return
     limit = session.config.getoption("--fast-tier-limit")
     reporter = session.config.pluginmanager.get_plugin("terminalreporter")
     if limit is None or reporter is None:

@@ -67,6 +67,14 @@ def torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+def _usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS reports one)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 class Learner:
     """Owns the current policy; reads the store (read-only snapshots) to train and to construct the gate.
 
@@ -89,8 +97,9 @@ class Learner:
         variants: list[dict[str, Any]] | None = None,
         kill_at_step: int | None = None,
     ) -> None:
-        # Ray sets OMP_NUM_THREADS=1 in workers without CPUs: train on the node's cores unless told otherwise.
-        self.threads = threads if threads > 0 else os.cpu_count() or 1
+        # Ray sets OMP_NUM_THREADS=1 in workers without CPUs: train on the cores this process may run on (all the
+        # node's, unless it was pinned, e.g. `taskset -c 1`, which its Ray workers inherit) unless told otherwise.
+        self.threads = threads if threads > 0 else _usable_cores()
         self.run_dir = RunDir(run_dir)
         register_variants(variants or [])  # a user's variants (the campaign config's), in this worker too
         self.spec = get_task(task)

@@ -276,8 +276,8 @@ class ResourcesConfig(_Frozen):
     collectors: int = Field(default=2, ge=1)
     collector_cpus: float = Field(default=1.0, ge=0)
     learner_cpus: float = Field(default=0.0, ge=0)
-    #: Torch threads in the learner (0: all the node's cores), set for each training and gate call (on the local
-    #: backend the collectors in the same process run on one).
+    #: Torch threads in the learner (0: as many as the cores the process may run on, its CPU affinity), set for
+    #: each training and gate call (on the local backend the collectors in the same process run on one).
     learner_threads: int = Field(default=0, ge=0)
     #: Restarts of a crashed collector (a new incarnation; its in-flight episode is lost, nothing partial is kept).
     #: A collector out of restarts is dropped and the phase goes on with the others; with none left it stops.

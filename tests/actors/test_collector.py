@@ -16,6 +16,8 @@ from tdagger_dist.rollouts.acquisition import DIFF_DAGGER_NOISE_SEED
 from tdagger_dist.rollouts.gate import calibration_seeds
 from tdagger_dist.sim.factory import task_dims
 
+pytestmark = pytest.mark.xdist_group("test_collector")  # one xdist worker: module fixtures built once
+
 TASK = "PickCube-Goal"
 
 

@@ -12,6 +12,8 @@ from tdagger_dist.core.fta import TimingFeedback
 from tdagger_dist.evaluation.report import PHASES_NAME, read_phases, write_report
 from tdagger_dist.storage import EpisodeStore
 
+pytestmark = pytest.mark.xdist_group("test_report")  # one xdist worker: module fixtures built once
+
 TASK = "StackCube-Green"
 OBS_DIM, ACT_DIM, STATE_DIM = 3, 2, 2
 LENGTH, DELTA = 40, 5

@@ -15,6 +15,8 @@ from PIL import Image, ImageDraw
 from tdagger_dist.experts import ExpertPool
 from tdagger_dist.experts.teleop import TeleopServer, make_app
 
+pytestmark = pytest.mark.xdist_group("test_teleop_browser")  # one xdist worker: module fixtures built once
+
 CHROMIUM = "/usr/bin/chromium"
 TOKEN = "browser-token"
 HINT = [0.5, -0.5, 0.5, 0.0, 0.0, 0.0, 1.0]  # the scripted expert's suggestion: +x, -y, +z

@@ -6,9 +6,11 @@ adopts these phases (``campaign.bench.adopt``) instead of training its own; the 
 backends (``test_ray_with_one_collector_reproduces_the_local_backend``) still train theirs.
 """
 
+import shutil
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
 from tdagger_dist.campaign.bench import adopt
 from tdagger_dist.campaign.config import load_config
@@ -20,10 +22,22 @@ BASE_OVERRIDES = ["demos.episodes=20", "evaluation.episodes=2"]
 
 
 @pytest.fixture(scope="session")
-def tiny_base(tmp_path_factory) -> RunDir:
-    """The prepared run dir (phases demos, base, evaluate of the base)."""
-    run_dir = tmp_path_factory.mktemp("tiny_base") / "run"
-    Campaign(load_config(TINY, [*BASE_OVERRIDES, "resources.backend=local"]), run_dir).prepare(gate=False)
+def tiny_base(tmp_path_factory, worker_id) -> RunDir:
+    """The prepared run dir (phases demos, base, evaluate of the base).
+
+    Under pytest-xdist the workers share one: the first to need it prepares it under the session's common temp dir
+    while the others wait on a file lock (and then read it; adopters only copy from it).
+    """
+    if worker_id == "master":
+        root = tmp_path_factory.mktemp("tiny_base")
+    else:
+        root = tmp_path_factory.getbasetemp().parent / "tiny_base"
+        root.mkdir(exist_ok=True)
+    run_dir = root / "run"
+    with FileLock(str(root / "prepare.lock")):
+        if RunDir(run_dir).done(Phase.EVALUATE, None) is None:
+            shutil.rmtree(run_dir, ignore_errors=True)  # a worker that died half way leaves a partial one
+            Campaign(load_config(TINY, [*BASE_OVERRIDES, "resources.backend=local"]), run_dir).prepare(gate=False)
     return RunDir(run_dir)
 
 

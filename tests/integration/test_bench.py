@@ -10,7 +10,8 @@ from tdagger_dist.sim import get_task
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
 
-pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
+# minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py); one xdist worker builds the smoke bench
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_bench")]
 
 SMOKE = [
     "name=smoke",

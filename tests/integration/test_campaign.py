@@ -20,12 +20,13 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from tdagger_dist.actors.threshold_server import read_log, replay  # noqa: E402
+from tdagger_dist.campaign.bench import adopt  # noqa: E402
 from tdagger_dist.campaign.config import load_config  # noqa: E402
 from tdagger_dist.campaign.driver import Campaign, Progress  # noqa: E402
 from tdagger_dist.campaign.verify import verify_run_dir  # noqa: E402
 from tdagger_dist.core.budget import DecisionStatus  # noqa: E402
 from tdagger_dist.storage import EpisodeStore  # noqa: E402
-from tdagger_dist.storage.run_dir import RunDir  # noqa: E402
+from tdagger_dist.storage.run_dir import Phase, RunDir  # noqa: E402
 
 pytestmark = pytest.mark.slow  # minutes: `make test-all` (the fast tier has tests/integration/test_smoke.py)
 
@@ -154,13 +155,15 @@ sys.exit(rc)
 
 
 @pytest.fixture(scope="module")
-def killed_local_campaign(tmp_path_factory):
+def killed_local_campaign(tmp_path_factory, tiny_base):
     """``tdagger campaign`` (local backend, one collector) SIGKILLed during round 1's collection, then rerun.
 
-    Both runs go through ``NO_RAY``: the CLI in a fresh interpreter that reports whether ``ray`` was imported.
-    Returns (run dir, the rerun's completed process).
+    The run dir starts from the session's D_ID and pi_0 (``conftest.tiny_base``). Both runs go through ``NO_RAY``:
+    the CLI in a fresh interpreter that reports whether ``ray`` was imported. Returns (run dir, the rerun's completed
+    process).
     """
     run_dir = tmp_path_factory.mktemp("killed") / "run"
+    adopt(tiny_base, RunDir(run_dir), [(Phase.DEMOS, None), (Phase.BASE, None), (Phase.EVALUATE, None)])
     cmd = [sys.executable, "-c", NO_RAY, "campaign", "--config", str(TINY), "--run-dir", str(run_dir)]
     for o in [*LOCAL, *ONE_COLLECTOR]:
         cmd += ["--set", o]

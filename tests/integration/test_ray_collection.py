@@ -32,6 +32,8 @@ from tdagger_dist.sim.demos import collect_oracle_demos  # noqa: E402
 from tdagger_dist.sim.factory import task_dims  # noqa: E402
 from tdagger_dist.storage import EpisodeStore  # noqa: E402
 
+pytestmark = pytest.mark.xdist_group("test_ray_collection")  # one xdist worker: module fixtures built once
+
 TASK, BUDGET, BETA, SEED = "PickCube-Goal", 120, 0.2, 7
 
 

@@ -9,6 +9,8 @@ from tdagger_dist.rollouts.acquisition import Query, bridge_pca_rule, fixed_step
 from tdagger_dist.rollouts.gated import env_progress, run_gated_episode, to_episode
 from tdagger_dist.sim.factory import make_env
 
+pytestmark = pytest.mark.xdist_group("test_gated")  # one xdist worker: module fixtures built once
+
 
 class ConstantPolicy:
     """Moves the TCP along +x; its bridge feature is the observation's first 4 entries."""

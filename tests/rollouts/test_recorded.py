@@ -10,6 +10,8 @@ from tdagger_dist.rollouts.recorded import record_rollout, sample_seed
 from tdagger_dist.sim.factory import make_env, task_dims
 from tdagger_dist.sim.oracle import make_oracle
 
+pytestmark = pytest.mark.xdist_group("test_recorded")  # one xdist worker: module fixtures built once
+
 TASK = "PickCube-Goal"
 
 

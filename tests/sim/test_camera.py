@@ -5,6 +5,8 @@ import pytest
 
 from tdagger_dist.sim.factory import make_env
 
+pytestmark = pytest.mark.xdist_group("test_camera")  # one xdist worker: module fixtures built once
+
 
 @pytest.fixture(scope="module")
 def rgb_env():
