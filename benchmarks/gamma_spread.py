@@ -10,7 +10,9 @@ share of the held-out successful rollouts whose maximum score exceeds it (its fa
     .venv/bin/python benchmarks/gamma_spread.py --bench-dir runs/bench_v3 --tasks StackCube-Green PickCube-Goal-Late \\
         --seeds 0 1 2 3 4 --out benchmarks/results/gamma_spread
 
-Writes ``rows.csv`` (one row per task, seed, n, group, threshold kind and quantile) and ``summary.md``.
+Writes ``rows.csv`` (one row per task, seed, n, group, threshold kind and quantile) and ``summary.md``. The rollouts'
+scores are cached under ``--cache`` (default ``--out/cache``): give ``onset_gate.py`` the same one and both use the
+same ID rollouts.
 """
 
 from __future__ import annotations
@@ -20,45 +22,26 @@ import time
 from pathlib import Path
 
 import numpy as np
+from onset_gate import scored_rollouts, split  # benchmarks/onset_gate.py: the same ID rollouts, one cache
 
 from tdagger_dist.core.bridge_pca import upper_quantile
 from tdagger_dist.core.csv_file import write_rows
-from tdagger_dist.core.seeds import seed_block
 from tdagger_dist.core.time_threshold import TimeIndexedThreshold
-from tdagger_dist.policy import load_runner
-from tdagger_dist.rollouts.autonomous import image_size_of, run_rollout
-from tdagger_dist.sim import get_task
-from tdagger_dist.sim.factory import camera_kwargs, make_env
-from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import BenchDir
 
-SEED_BASE = 4_000_000
 FIELDS = ("task", "seed", "n", "group", "threshold", "quantile", "gamma_b", "held_out", "false_alarms", "alpha")
 
 
-def rollout_scores(bench: BenchDir, task: str, seed: int, count: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Per successful rollout: its per-query Bridge-PCA scores and those scores over the gate's profile."""
-    prep = bench.prep(bench.setting(task, seed))
-    with EpisodeStore.open(prep.store) as store:
-        dims = store.dims
-    runner, _ = load_runner(prep.checkpoint(0), get_task(task).instruction, obs_dim=dims["obs_dim"],
-                            act_dim=dims["act_dim"])  # fmt: skip
-    saved = prep.load_gate(0)
-    gate = saved.bridge_pca()
+def rollout_scores(bench: BenchDir, task: str, seed: int, count: int, cache: Path):
+    """Per successful rollout: its per-query Bridge-PCA scores and those scores over the gate's profile.
+
+    The rollouts are ``onset_gate.scored_rollouts``' ID ones (the same seeds), read from ``cache`` if there.
+    """
+    data = scored_rollouts(bench, task, task, "id", seed, count, cache)
+    saved = bench.prep(bench.setting(task, seed)).load_gate(0)
     profile = None if saved.profile is None else TimeIndexedThreshold.of(saved.profile)
-    env = make_env(task, "id", fresh_scene_each_reset=True, **camera_kwargs(image_size_of(runner)))
-    raw, normalised = [], []
-    try:
-        for i in range(count):
-            r = run_rollout(env, runner, seed_block(SEED_BASE, seed) + i, execute=runner.config.execute)
-            if r.success:
-                s = gate.score_batch(r.bridge)
-                raw.append(s)
-                if profile is not None:
-                    normalised.append(profile.normalise(s))
-    finally:
-        env.close()
-    return raw, normalised
+    raw = [s for (s, _), ok in zip(split(data), data["success"], strict=True) if ok]
+    return raw, [] if profile is None else [profile.normalise(s) for s in raw]
 
 
 def rows_of(task: str, seed: int, scores: list[np.ndarray], kind: str, ns: list[int], held_out: int, alpha: float):
@@ -110,15 +93,18 @@ def main() -> None:
     p.add_argument("--held-out", type=int, default=100)
     p.add_argument("--alpha", type=float, default=0.05)
     p.add_argument("--out", required=True)
+    p.add_argument("--cache", help="where rollout scores are cached (default: OUT/cache; share it between the scripts)")
     args = p.parse_args()
     bench, out = BenchDir(args.bench_dir), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    cache = Path(args.cache) if args.cache else out / "cache"
     rows: list[dict] = []
     for task in args.tasks:
         for seed in args.seeds:
             start = time.monotonic()
             # successes are fewer than rollouts: 15 % spare so that max(n) + held_out successful ones remain
-            raw, norm = rollout_scores(bench, task, seed, int(1.15 * (max(args.n) + args.held_out)))
+            count = int(1.15 * (max(args.n) + args.held_out))
+            raw, norm = rollout_scores(bench, task, seed, count, cache)
             for kind, scores in (("global", raw), ("time_indexed", norm)):
                 if len(scores) > args.held_out:
                     rows += rows_of(task, seed, scores, kind, args.n, args.held_out, args.alpha)

@@ -25,7 +25,7 @@ fingerprints, the same gate) can borrow that one's preparation: ``--setting Stac
 
 Writes ``rows.csv`` (one row per task, seed, kind and point), ``delays.csv`` (one row per OOD rollout and kind) and
 ``summary.md`` (means over seeds, and a paired Wilcoxon test over seeds of caught share, time-indexed vs global, at
-the matched point). Rollout scores are cached under ``--out/cache`` (rerunning resumes).
+the matched point). Rollout scores are cached under ``--cache`` (default ``--out/cache``; rerunning resumes).
 """
 
 from __future__ import annotations
@@ -58,12 +58,16 @@ def scored_rollouts(bench: BenchDir, prep_task: str, task: str, condition: str, 
     """``count`` rollouts of the preparation's pi_0 on ``task``'s ``condition``: per-query scores, steps, outcome.
 
     Cached as ``cache/<task>-s<seed>-<condition>.npz`` (scores and query steps concatenated, ``lengths`` splits
-    them).
+    them); a cache of at least ``count`` rollouts answers with its first ``count``, a shorter one is run again.
     """
     path = cache / f"{task}-s{seed}-{condition}.npz"
     if path.is_file():
         with np.load(path) as z:
-            return dict(z)
+            data = dict(z)
+        if data["lengths"].size >= count:  # the first ``count`` of a longer run are the same rollouts
+            rows = int(data["lengths"][:count].sum())
+            return {"scores": data["scores"][:rows], "steps": data["steps"][:rows],
+                    **{k: data[k][:count] for k in ("lengths", "success", "onset")}}  # fmt: skip
     prep = bench.prep(bench.setting(prep_task, seed))
     with EpisodeStore.open(prep.store) as store:
         dims = store.dims
@@ -194,9 +198,11 @@ def main() -> None:
     p.add_argument("--ood", type=int, default=50, help="OOD rollouts per setting")
     p.add_argument("--alpha", type=float, default=0.05)
     p.add_argument("--out", required=True)
+    p.add_argument("--cache", help="where rollout scores are cached (default: OUT/cache; share it between the scripts)")
     args = p.parse_args()
     bench, out = BenchDir(args.bench_dir), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    cache = Path(args.cache) if args.cache else out / "cache"
     rows, delays = [], []
     for spec in args.setting:
         task, _, prep_task = spec.partition("=")
@@ -205,8 +211,8 @@ def main() -> None:
             raise SystemExit(f"--setting {spec}: {task} and {prep_task} are of different families")
         for seed in args.seeds:
             start = time.monotonic()
-            ids = scored_rollouts(bench, prep_task, prep_task, "id", seed, args.id, out / "cache")
-            oods = scored_rollouts(bench, prep_task, task, "ood", seed, args.ood, out / "cache")
+            ids = scored_rollouts(bench, prep_task, prep_task, "id", seed, args.id, cache)
+            oods = scored_rollouts(bench, prep_task, task, "ood", seed, args.ood, cache)
             saved = bench.prep(bench.setting(prep_task, seed)).load_gate(0)
             r, d = setting_rows(task, prep_task, seed, ids, oods, saved, args.alpha)
             rows += r

@@ -341,9 +341,16 @@ def cmd_detect(args: argparse.Namespace) -> int:
             w.writeheader()
             w.writerows({"task": spec.name, "seed": args.seed, **r} for r in rows)
     console = _console()
-    console.print(f"{spec.name}: {len(rollout_set)} rollouts, window W = {result.window} queries")
+    console.print(
+        f"{spec.name}: {len(rollout_set)} rollouts, {len(result.calibration)} successful ID ones held out to "
+        f"calibrate (W = {result.window} queries and the thresholds), the rest scored"
+    )
     for r in result.rows:
-        console.print(f"  {r['monitor']:<12} AUPRC {r['auprc']:.3f}  AUROC {r['auroc']:.3f}  ({r['kind']})")
+        ci = f"[{r['auprc_lo']}, {r['auprc_hi']}]" if r["auprc_lo"] != "" else ""
+        within = f"  within OOD {r['auroc_ood']:.3f}" if r["auroc_ood"] != "" else ""
+        console.print(
+            f"  {r['monitor']:<12} AUPRC {r['auprc']:.3f} {ci}  AUROC {r['auroc']:.3f}{within}  ({r['kind']})"
+        )
     console.print(f"  chance (share of failures) {result.rows[0]['chance']:.3f}")
     for name, why in result.skipped.items():
         console.print(f"  {name} skipped: {why}")

@@ -28,7 +28,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.core.time_threshold import TimeIndexedThreshold
 from tdagger_dist.evaluation.detect import DETECTION_FIELDS, SCORE_FIELDS, alarm_summary, detect, policy_reference
-from tdagger_dist.evaluation.detection import detection_metrics, stored_query_record, window_scores
+from tdagger_dist.evaluation.detection import (
+    detection_metrics,
+    metric_intervals,
+    stored_query_record,
+    window_scores,
+)
 from tdagger_dist.evaluation.tasr import TasrReference, cell_tasr, reference
 from tdagger_dist.policy import load_runner
 from tdagger_dist.rollouts.recorded import RecordedRollout
@@ -53,6 +58,7 @@ class QualityConfig(BaseModel):
     detection: bool = True
     rollouts: int = Field(default=30, ge=1)  # per condition
     samples: int = Field(default=4, ge=0)  # stochastic chunks per query (STAC needs >= 2)
+    resamples: int = Field(default=1000, ge=10)  # bootstrap resamples of each AUPRC/AUROC interval
     monitors: list[str] | None = None  # None: every registered monitor
     params: dict[str, dict[str, Any]] = Field(default_factory=dict)  # monitor name -> constructor arguments
     tasr: bool = True
@@ -91,9 +97,10 @@ def detect_setting(
     params = {k: dict(v) for k, v in config.params.items()}
     if runner.config.image_size:  # FIDeL on the frame's patches (the reference image tokens), unless set
         params.setdefault("fidel", {}).setdefault("first_token", runner.config.image_token_slice.start)
-    result = detect(rollout_set, ref, monitors=config.monitors, params=params)
+    result = detect(rollout_set, ref, monitors=config.monitors, params=params, resamples=config.resamples)
     if result.rows and prep.gate(0).is_file():
-        rows, scores = gate_rows(prep, rollout_set, result.window)
+        rows, scores = gate_rows(prep, rollout_set, result.window, exclude=set(result.calibration),
+                                 resamples=config.resamples)  # fmt: skip
         result.rows += rows
         result.scores += scores
     out = bench.detection(setting)
@@ -109,8 +116,12 @@ def detect_setting(
     return {"window": result.window, "best": best, "skipped": result.skipped}
 
 
-def gate_rows(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def gate_rows(
+    prep: RunDir, rollout_set: RolloutSet, window: int, *, exclude: set[str] = frozenset(), resamples: int = 1000
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """The campaign's own gates on the rollout set: AUPRC at ``window`` and the out-of-sample ID false-alarm rate.
+
+    ``exclude``: keys of rollouts not scored (the monitors' calibration rollouts, so every row ranks the same ones).
 
     ``gate_bridge_pca`` is round 0's Bridge-PCA at its global gamma_B; ``gate_bridge_pca_t`` (when the gate file has
     a profile) the same score against the time-indexed threshold gamma_B_t * profile[k] (``timely_t``): its alarms
@@ -119,7 +130,7 @@ def gate_rows(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[list[
     """
     saved = prep.load_gate(0)
     gate = saved.bridge_pca()
-    stored = rollout_set.rollouts()
+    stored = [r for r in rollout_set.rollouts() if r.key not in exclude]
     records = [stored_query_record(r, rollout_set.execute) for r in stored]
     per_query = [gate.score_batch(r.bridge) for r in records]
     alpha = (prep.done(Phase.GATE, 0) or {}).get("alpha", "")
@@ -131,18 +142,26 @@ def gate_rows(prep: RunDir, rollout_set: RolloutSet, window: int) -> tuple[list[
         gates.append(("gate_bridge_pca_t", normalised, saved.profile_gamma_b,
                       f"round 0's time-indexed gate: score / profile[k] at gamma_B_t (alpha {alpha})"))  # fmt: skip
     for name, scores_k, threshold, note in gates:
-        row, scores = _gate_row(name, records, stored, scores_k, threshold, window)
+        row, scores = _gate_row(name, records, stored, scores_k, threshold, window, resamples)
+        row["n_calibration"] = len(exclude)
         rows.append({**row, "note": note})
         score_rows += scores
     return rows, score_rows
 
 
 def _gate_row(
-    name: str, records: list[Any], stored: list[Any], per_query: list[np.ndarray], threshold: float, window: int
+    name: str,
+    records: list[Any],
+    stored: list[Any],
+    per_query: list[np.ndarray],
+    threshold: float,
+    window: int,
+    resamples: int,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     failed = np.asarray([not r.success for r in records])
     scores = window_scores(per_query, window)
-    metrics = detection_metrics(failed, scores, [r.condition for r in records])
+    conditions = [r.condition for r in records]
+    metrics = detection_metrics(failed, scores, conditions)
     onsets = {r.key: r.shift_step for r in stored if r.condition == "ood" and r.shift_step >= 0}
     steps = {r.key: r.success_step for r in stored if r.condition == "id"}
     score_rows = [
@@ -154,6 +173,7 @@ def _gate_row(
         "monitor": name, "kind": "gate", "window": window, "auprc": metrics.auprc,
         "auroc": metrics.auroc, "chance": metrics.chance, "n_id": metrics.n_id, "n_ood": metrics.n_ood,
         "failures": metrics.failures, **alarm_summary(records, per_query, threshold, onsets, steps),
+        **metric_intervals(failed, scores, conditions, resamples=resamples),
     }, score_rows  # fmt: skip
 
 

@@ -318,7 +318,7 @@ def _detection_section(out: Path) -> list[str]:
               for t in tasks if any(r["task"] == t and r["chance"] != "" for r in det)]  # fmt: skip
     if chance:
         lines += ["", "Chance (share of failed rollouts): " + ", ".join(chance) + "."]
-    lines += ["", *_detection_claims(det, tasks), *_alarm_section(det, tasks)]
+    lines += ["", *_detection_claims(det, tasks), *_within_ood_section(det, tasks, names), *_alarm_section(det, tasks)]
     windows = sorted({(r["task"], r["seed"], r["window"]) for r in det})
     lines += ["", "Windows W (task, seed, W): " + ", ".join(f"{t} s{s} {w}" for t, s, w in windows) + "."]
     skipped = sorted({(r["task"], r["seed"], r["monitor"], r["note"]) for r in det if r["kind"] == "skipped"})
@@ -365,6 +365,30 @@ def _pr_curves(out: Path, tasks: list[str]) -> list[str]:
     return ["", "![precision-recall per monitor](pr_curves.png)"]
 
 
+def _within_ood_section(det: list[dict[str, str]], tasks: list[str], names: list[str]) -> list[str]:
+    """AUROC among OOD rollouts alone and the seeds' bootstrap intervals (tables with those columns only)."""
+    if not any(r.get("auroc_ood", "") != "" for r in det):
+        return []
+    lines = ["", "### Failure within OOD, and intervals (mean over seeds)", ""]
+    lines += ["AUROC among the OOD rollouts alone: does the score rank OOD failures above OOD successes (0.5: it "
+              "only tells OOD from ID)? AUPRC with the mean of the seeds' 95 % bootstrap intervals over rollouts "
+              "(per seed in `detection.csv`). The window and every threshold come from half of the successful ID "
+              "rollouts, which are not scored.", ""]  # fmt: skip
+    lines += ["| monitor | " + " | ".join(f"{t}: AUROC within OOD | AUPRC [95 % CI]" for t in tasks) + " |",
+              "|---|" + "---|---|" * len(tasks)]  # fmt: skip
+    for name in names:
+        cells = []
+        for t in tasks:
+            sel = [r for r in det if r["task"] == t and r["monitor"] == name and r.get("auroc_ood", "") != ""]
+            ood = f"{np.mean([float(r['auroc_ood']) for r in sel]):.2f}" if sel else "-"
+            ci = [r for r in det if r["task"] == t and r["monitor"] == name and r.get("auprc_lo", "") != ""]
+            m = {k: np.mean([float(r[k]) for r in ci]) for k in ("auprc", "auprc_lo", "auprc_hi")} if ci else {}
+            auprc = f"{m['auprc']:.2f} [{m['auprc_lo']:.2f}, {m['auprc_hi']:.2f}]" if ci else "-"
+            cells += [ood, auprc]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _alarm_section(det: list[dict[str, str]], tasks: list[str]) -> list[str]:
     """False alarms on successful ID rollouts at each threshold, and delays after a stage-triggered shift."""
     rows = [r for r in det if r["kind"] in ("monitor", "gate") and r.get("threshold", "") != ""]
@@ -378,8 +402,14 @@ def _alarm_section(det: list[dict[str, str]], tasks: list[str]) -> list[str]:
     lines = ["", "### Alarms at the calibrated threshold (mean over seeds)", ""]
     lines += [
         "`gate_bridge_pca` is the campaign's gate at γ_B, calibrated on seeds held out from these rollouts: its ID "
-        "false-alarm rate is out of sample (compare α). The monitors' thresholds are calibrated on these ID "
-        "rollouts (in sample). Delay: env steps from a stage-triggered shift to the first alarm.",
+        "false-alarm rate is out of sample (compare α). "
+        + (
+            "The monitors' thresholds are calibrated on the held-out half of the ID successes, on their queries "
+            "before success (the kind of rollout γ_B is calibrated on), so their rates are out of sample too. "
+            if any(r.get("n_calibration", "") != "" for r in rows)
+            else "The monitors' thresholds are calibrated on these ID rollouts (in sample). "
+        )
+        + "Delay: env steps from a stage-triggered shift to the first alarm.",
         "",
     ]
     lines += ["| task | monitor | ID false alarms | shifted rollouts | detected | mean delay | alarms before shift |",

@@ -5,10 +5,16 @@ rollouts run to the horizon). Every monitor is fitted on the same :class:`~tdagg
 (the policy at every ID-demo state of the store), calibrated on the set's successful ID rollouts, and scored on
 every rollout of the set. Choices this module makes (the paper leaves them open):
 
-- the window ``W`` defaults to :func:`~tdagger_dist.evaluation.detection.default_window` of the set's successful
-  ID rollouts: the queries strictly before the earliest of their first successes. Only ID outcomes choose it.
+- the set's successful ID rollouts are split in seed order: the first ``calibration_share`` of them (default half)
+  are **calibration** rollouts, never scored. They choose the window ``W``
+  (:func:`~tdagger_dist.evaluation.detection.default_window`: the queries strictly before the earliest of their
+  first successes) and every monitor's alarm threshold, on their queries before success: the stop-on-success
+  rollouts a gate's gamma_B is calibrated on. Everything else is **scored**, so the ID false-alarm rates are out
+  of sample and W is not fitted on the rollouts it ranks;
 - the per-rollout score is the maximum of the first ``W`` per-query scores; AUPRC/AUROC with failure as the
-  positive class, over ID and OOD rollouts together (both conditions hold successes and failures);
+  positive class, over the scored ID and OOD rollouts together (both conditions hold successes and failures), each
+  with a percentile-bootstrap 95 % interval over rollouts, and the AUROC among the OOD rollouts alone ("failure
+  within OOD": does the score rank OOD failures above OOD successes?);
 - the reference rows (length alone under stop-on-success, a perfect "is OOD" label, a seeded random score) are
   computed on the same rollouts, not assumed;
 - a monitor whose input the set lacks (STAC without stochastic samples) is skipped and named in ``skipped``.
@@ -26,6 +32,7 @@ from tdagger_dist.evaluation.detection import (
     default_window,
     detection_delay,
     detection_metrics,
+    metric_intervals,
     reference_scores,
     stored_query_record,
     window_scores,
@@ -39,13 +46,15 @@ from tdagger_dist.storage.rollout_set import RolloutSet
 
 #: Detection-table columns (``results/detection.csv``); ``kind`` is ``monitor``, ``reference``, ``gate`` (the
 #: campaign's own Bridge-PCA gate at its gamma_B) or ``skipped`` (then ``note`` says why and the numbers are empty).
-#: ``threshold`` is the calibrated one; ``id_false_alarms`` the share of successful ID rollouts with a query before
-#: their success above it; the onset columns cover OOD rollouts whose stage-triggered shift happened (delay in env
-#: steps from the shift to the first query at or after it above the threshold, over the rollouts detected).
+#: ``threshold`` is the calibrated one; ``id_false_alarms`` the share of scored successful ID rollouts with a query
+#: before their success above it; ``n_calibration`` the ID rollouts held out to calibrate (``n_id`` counts the scored
+#: ones); ``*_lo``/``*_hi`` the bootstrap interval, ``auroc_ood`` the AUROC among OOD rollouts; the onset columns
+#: cover OOD rollouts whose stage-triggered shift happened (delay in env steps from the shift to the first query at
+#: or after it above the threshold, over the rollouts detected).
 DETECTION_FIELDS = (
     "task", "seed", "monitor", "kind", "window", "auprc", "auroc", "chance", "n_id", "n_ood", "failures",
     "threshold", "id_false_alarms", "onset_rollouts", "detected_after_onset", "mean_delay",
-    "false_alarms_before_onset", "note",
+    "false_alarms_before_onset", "note", "n_calibration", "auprc_lo", "auprc_hi", "auroc_lo", "auroc_hi", "auroc_ood",
 )  # fmt: skip
 #: Per-rollout score columns (``results/scores.csv``).
 SCORE_FIELDS = ("task", "seed", "rollout", "condition", "success", "length", "monitor", "score")
@@ -56,6 +65,7 @@ class SetDetection:
     """What :func:`detect` finds on one rollout set."""
 
     window: int
+    calibration: list[str]  # keys of the ID rollouts that calibrated (not scored)
     rows: list[dict[str, Any]]  # DETECTION_FIELDS (task and seed left for the caller)
     scores: list[dict[str, Any]]  # SCORE_FIELDS
     curves: dict[str, list[tuple[int, float]]]  # monitor -> [(W, AUPRC)] for W = 1 .. max
@@ -91,28 +101,44 @@ def detect(
     params: Mapping[str, Mapping[str, Any]] | None = None,
     window: int | None = None,
     alpha: float = 0.05,
+    calibration_share: float = 0.5,
+    resamples: int = 1000,
 ) -> SetDetection:
-    """Fit, calibrate and score ``monitors`` (default: every registered one) on ``rollout_set``."""
+    """Fit, calibrate (on the held-out calibration rollouts) and score ``monitors`` (default: every registered one).
+
+    ``resamples``: bootstrap resamples of each interval.
+    """
+    if not 0.0 < calibration_share < 1.0:
+        raise ValueError(f"calibration_share={calibration_share!r} must lie in (0, 1): some ID rollouts calibrate")
     records = [stored_query_record(r, rollout_set.execute) for r in rollout_set.rollouts()]
-    calibration = [r for r in records if r.condition == "id" and r.success]
-    if not calibration:
+    successes = [r for r in records if r.condition == "id" and r.success]
+    if not successes:
         raise ValueError(f"{rollout_set.path}: no successful ID rollout to calibrate the monitors and the window on")
+    calibration = successes[: max(1, int(np.ceil(calibration_share * len(successes))))]
+    held = {r.key for r in calibration}
+    scored = [r for r in records if r.key not in held]
+    success_step = {r["key"]: int(r["success_step"]) for r in rollout_set.records}
     if window is None:
-        window = default_window([r.query_steps for r in calibration], _success_steps(rollout_set, calibration))
-    failed = np.asarray([not r.success for r in records])
-    conditions = [r.condition for r in records]
-    out = SetDetection(window=int(window), rows=[], scores=[], curves={})
+        window = default_window([r.query_steps for r in calibration], [success_step[r.key] for r in calibration])
+    failed = np.asarray([not r.success for r in scored])
+    conditions = [r.condition for r in scored]
+    out = SetDetection(window=int(window), calibration=sorted(held), rows=[], scores=[], curves={})
     if failed.all() or not failed.any():  # AUPRC needs both outcomes: nothing to rank
-        out.skipped["every monitor"] = f"{int(failed.sum())} of {len(records)} rollouts failed: AUPRC needs both"
+        out.skipped["every monitor"] = f"{int(failed.sum())} of {len(scored)} scored rollouts failed: AUPRC needs both"
         return out
-    q_min = min(r.query_steps.shape[0] for r in records)
-    # from the set's records (no array read): shift onsets of OOD rollouts, first successes of ID ones
+    q_min = min(r.query_steps.shape[0] for r in scored)
+    # from the set's records (no array read): shift onsets of OOD rollouts
     onsets = {
         r["key"]: int(r.get("shift_step", -1))
         for r in rollout_set.records
         if r["condition"] == "ood" and int(r.get("shift_step", -1)) >= 0
     }
-    id_success_steps = {r["key"]: int(r["success_step"]) for r in rollout_set.records if r["condition"] == "id"}
+
+    def row(name: str, kind: str, scores: np.ndarray) -> dict[str, Any]:
+        metrics = detection_metrics(failed, scores, conditions)
+        intervals = metric_intervals(failed, scores, conditions, resamples=resamples)
+        return {**_row(name, kind, out.window, metrics), "n_calibration": len(calibration), **intervals}
+
     for name in list(monitors) if monitors is not None else monitor_names():
         monitor = make_monitor(name, **dict((params or {}).get(name, {})))
         missing = _missing(monitor, records[0])
@@ -120,22 +146,21 @@ def detect(
             out.skipped[name] = f"the rollout set has no {missing} (record them: tdagger rollouts --samples M >= 2)"
             continue
         monitor.fit(reference)
-        per_query = [monitor.score(r) for r in records]
-        out.per_query[name] = {r.key: s for r, s in zip(records, per_query, strict=True)}
-        own = [out.per_query[name][r.key] for r in calibration]
+        out.per_query[name] = {r.key: monitor.score(r) for r in records}
+        own = [out.per_query[name][r.key][r.query_steps < success_step[r.key]] for r in calibration]
         out.thresholds[name] = threshold = monitor.calibrate(calibration, alpha=alpha, scores=own)
+        per_query = [out.per_query[name][r.key] for r in scored]
         scores = window_scores(per_query, out.window)
-        row = _row(name, "monitor", out.window, detection_metrics(failed, scores, conditions))
-        row |= alarm_summary(records, per_query, threshold, onsets, id_success_steps)
-        out.rows.append(row)
-        out.scores += _score_rows(records, name, scores)
+        alarms = alarm_summary(scored, per_query, threshold, onsets, success_step)
+        out.rows.append(row(name, "monitor", scores) | alarms)
+        out.scores += _score_rows(scored, name, scores)
         out.curves[name] = [
             (w, detection_metrics(failed, window_scores(per_query, w), conditions).auprc) for w in range(1, q_min + 1)
         ]
-    stop = np.asarray([_stop_length(rollout_set, r) for r in records], dtype=np.float64)
+    stop = np.asarray([_stop_length(rollout_set, r) for r in scored], dtype=np.float64)
     for name, scores in reference_scores(stop, conditions).items():
-        out.rows.append(_row(name, "reference", out.window, detection_metrics(failed, scores, conditions)))
-        out.scores += _score_rows(records, name, scores)
+        out.rows.append(row(name, "reference", scores))
+        out.scores += _score_rows(scored, name, scores)
     return out
 
 
@@ -174,11 +199,6 @@ def alarm_summary(
 
 def _missing(monitor: Monitor, record: QueryRecord) -> str:
     return ", ".join(sorted(n for n in monitor.needs if getattr(record, n, None) is None))
-
-
-def _success_steps(rollout_set: RolloutSet, records: Sequence[QueryRecord]) -> list[int]:
-    steps = {r["key"]: int(r["success_step"]) for r in rollout_set.records}
-    return [steps[r.key] for r in records]
 
 
 def _stop_length(rollout_set: RolloutSet, record: QueryRecord) -> int:

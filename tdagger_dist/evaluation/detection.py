@@ -16,11 +16,13 @@ AUPRC is scikit-learn's ``average_precision_score`` (the step-wise precision-rec
 
 Beyond the paper, for stage-triggered variants whose shift onset step is known: :func:`detection_delay` (queries
 from onset to the first alarm) and the false alarms before onset; and :func:`false_alarm_rate`, the empirical
-share of successful ID rollouts that a threshold gamma_B flags, to set against its alpha.
+share of successful ID rollouts that a threshold gamma_B flags, to set against its alpha; and
+:func:`metric_intervals`, bootstrap intervals of AUPRC and AUROC and the AUROC among OOD rollouts alone.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -188,6 +190,49 @@ def detection_delay(
     after = np.flatnonzero(above & (q >= onset_step))
     delay = int(q[after[0]] - onset_step) if after.size else None
     return delay, int(np.sum(above & (q < onset_step)))
+
+
+def metric_intervals(
+    failed: np.ndarray,
+    scores: np.ndarray,
+    conditions: Sequence[str],
+    *,
+    resamples: int = 1000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, float | str]:
+    """Percentile-bootstrap intervals of AUPRC and AUROC, and the AUROC among the OOD rollouts alone.
+
+    ``scipy.stats.bootstrap`` resamples the rollouts (failure flag and score paired) ``resamples`` times; a resample
+    with one outcome only has no AUPRC and is left out of the percentiles. ``auroc_ood``: does the score rank the OOD
+    failures above the OOD successes (not only OOD above ID)? "" where a quantity is undefined (one outcome only).
+    """
+    from scipy.stats import DegenerateDataWarning, bootstrap
+
+    y = np.asarray(failed, dtype=bool)
+    s = np.asarray(scores, dtype=np.float64)
+    if y.shape != s.shape or y.ndim != 1 or len(conditions) != y.shape[0]:
+        raise ValueError(f"failed {y.shape}, scores {s.shape} and {len(conditions)} conditions must be one per rollout")
+    out: dict[str, float | str] = {}
+    for name, metric in (("auprc", average_precision_score), ("auroc", roc_auc_score)):
+
+        def statistic(f: np.ndarray, v: np.ndarray, metric=metric) -> float:
+            f = f.astype(bool)
+            return float(metric(f, v)) if f.any() and not f.all() else np.nan
+
+        with warnings.catch_warnings():  # a perfect ranking resamples to one value: scipy warns, nothing is wrong
+            warnings.simplefilter("ignore", DegenerateDataWarning)
+            dist = bootstrap((y, s), statistic, paired=True, vectorized=False, n_resamples=int(resamples),
+                             method="percentile", rng=np.random.default_rng(seed)).bootstrap_distribution  # fmt: skip
+        dist = dist[np.isfinite(dist)]
+        out[f"{name}_lo"], out[f"{name}_hi"] = "", ""
+        if dist.size:
+            lo, hi = np.percentile(dist, [50 * (1 - level), 50 * (1 + level)])
+            out[f"{name}_lo"], out[f"{name}_hi"] = round(float(lo), 4), round(float(hi), 4)
+    ood = np.asarray([c == "ood" for c in conditions])
+    yo = y[ood]
+    out["auroc_ood"] = float(roc_auc_score(yo, s[ood])) if yo.any() and not yo.all() else ""
+    return out
 
 
 def false_alarm_rate(id_window_scores: np.ndarray, threshold: float) -> float:

@@ -52,19 +52,44 @@ def _reference():
 def test_detect_scores_every_monitor_on_the_same_rollouts_with_the_default_window(rollout_set):
     params = {"bridge_pca": {"rank": 3}, "pca_input": {"rank": 3}, "pca_action": {"rank": 3}, "crsail": {"k": 2},
               "fidel": {"n_ref": 8}}  # fmt: skip
-    result = detect(rollout_set, _reference(), params=params)
+    result = detect(rollout_set, _reference(), params=params, resamples=50)
     assert result.window == W  # queries at steps 0, 2, ..., 10 precede the earliest ID success (step 12)
+    # the first half of the 6 ID successes calibrate and are not scored: 3 ID successes, 2 ID failures, 8 OOD
+    assert result.calibration == ["T/id/0", "T/id/1", "T/id/2"]
     rows = {r["monitor"]: r for r in result.rows}
+    assert (rows["bridge_pca"]["n_id"], rows["bridge_pca"]["n_ood"], rows["bridge_pca"]["n_calibration"]) == (5, 8, 3)
     assert rows["bridge_pca"]["auprc"] == pytest.approx(1.0)  # the failures' bridge leaves the ID subspace
+    assert rows["bridge_pca"]["auprc_lo"] == rows["bridge_pca"]["auprc_hi"] == 1.0  # every resample ranks perfectly
+    assert rows["bridge_pca"]["auroc_ood"] == pytest.approx(1.0)  # OOD failures above OOD successes too
     assert rows["is_ood"]["kind"] == "reference" and rows["is_ood"]["auprc"] < 1.0  # 2 ID failures, 2 OOD successes
-    assert {"length_only", "random"} <= set(rows) and rows["bridge_pca"]["chance"] == pytest.approx(0.5)
+    assert rows["is_ood"]["auroc_ood"] == pytest.approx(0.5)  # within OOD the label is a constant
+    assert rows["random"]["auroc_lo"] < rows["random"]["auroc"] < rows["random"]["auroc_hi"]
+    assert {"length_only", "random"} <= set(rows) and rows["bridge_pca"]["chance"] == pytest.approx(8 / 13)
     # length alone under stop-on-success: every failure ran to the horizon, every success stopped earlier
     assert rows["length_only"]["auprc"] == pytest.approx(1.0)
     assert result.skipped.keys() == {"stac"} and "samples" in result.skipped["stac"]
-    assert len(result.scores) == 16 * (len(rows)) and result.curves["bridge_pca"][0][0] == 1
+    assert len(result.scores) == 13 * (len(rows)) and result.curves["bridge_pca"][0][0] == 1
+    assert not {r["rollout"] for r in result.scores} & set(result.calibration)
     assert len(result.curves["bridge_pca"]) == Q
     for name, per_rollout in result.per_query.items():
         assert all(s.shape == (Q,) for s in per_rollout.values()), name
+
+
+def test_the_window_and_the_thresholds_come_from_the_calibration_rollouts_only(tmp_path):
+    """A scored ID success at step 4 would shrink W to 2 queries were W chosen on the scored rollouts; and a
+    calibration rollout's score after its success (a post-success state) does not raise the threshold."""
+    rng = np.random.default_rng(0)
+    calibration = [_rollout(s, "id", True, 12, 0.0, rng) for s in range(4)]
+    calibration[0].bridge[7, -1] = 50.0  # query 7 (step 14) comes after this rollout's success at step 12
+    rollouts = [*calibration, *(_rollout(s, "id", True, 4, 0.0, rng) for s in (4, 5, 6, 7))]
+    rollouts += [_rollout(s, "ood", False, -1, 5.0 + s, rng) for s in range(4)]
+    kw = dict(task="T", family="pick_cube", checkpoint="c", policy_version=0, execute=EXECUTE, samples=0)
+    s = write_rollout_set(tmp_path / "set", rollouts, **kw)
+    result = detect(s, _reference(), monitors=["bridge_pca"], params={"bridge_pca": {"rank": 3}}, resamples=20)
+    assert result.window == W and result.calibration == [f"T/id/{i}" for i in range(4)]
+    assert result.thresholds["bridge_pca"] < 10.0  # the post-success spike (score ~50) calibrated nothing
+    (row,) = [r for r in result.rows if r["monitor"] == "bridge_pca"]
+    assert row["id_false_alarms"] == 0.0 and row["n_id"] == 4  # the scored ID successes, out of sample
 
 
 def test_detect_refuses_a_set_without_a_successful_id_rollout(tmp_path):

@@ -36,6 +36,7 @@ SMOKE = [
     "quality.samples=2",
     "quality.references=2",
     "quality.monitors=[bridge_pca,diff_dagger,stac,acc]",
+    "quality.resamples=20",
 ]
 RULES = {
     "offline_bc": {"acquisition": {"rule": "offline_bc"}, "fta": {"enabled": False}},
@@ -145,12 +146,15 @@ def test_detection_runs_once_per_setting_and_every_cell_has_its_tasr(smoke_bench
         assert (
             float(gates["gate_bridge_pca_t"]["threshold"]) > 0 and "time-indexed" in gates["gate_bridge_pca_t"]["note"]
         )
+        # one of the (2) successful ID rollouts calibrates, the other 3 rollouts are scored, by every row alike
+        assert {int(r["n_calibration"]) for r in mine} == {1}
         failed = {r["rollout"]: r["success"] == "False" for r in scores if r["task"] == task}
-        assert len(failed) == 4 and all(int(r["failures"]) == sum(failed.values()) for r in mine)
-        assert all(float(r["chance"]) == sum(failed.values()) / 4 for r in mine)  # chance AUPRC: the failure rate
+        assert len(failed) == 3 and all(int(r["failures"]) == sum(failed.values()) for r in mine)
+        assert all(float(r["chance"]) == sum(failed.values()) / 3 for r in mine)  # chance AUPRC: the failure rate
         auprc = {r["monitor"]: float(r["auprc"]) for r in mine}
-        assert auprc["bridge_pca"] > auprc["random"], auprc  # measured: 1.0 against 0.42 and 0.25
-        assert len([r for r in scores if r["task"] == task]) == 4 * len(mine)  # every rollout, every row
+        assert auprc["bridge_pca"] > auprc["random"], auprc
+        assert all(0 <= float(r["auprc_lo"]) <= float(r["auprc_hi"]) <= 1 for r in mine), mine  # 20 resamples
+        assert len([r for r in scores if r["task"] == task]) == 3 * len(mine)  # every scored rollout, every row
     for row in read_rows(root / "results" / "acquisition.csv"):
         assert 0 <= float(row["tasr"]) <= 1 and float(row["tasr_tolerance"]) > 0, row
     for r in detection:
