@@ -92,6 +92,7 @@ def main() -> None:
     p.add_argument("--n", nargs="+", type=int, default=[30, 60, 120])
     p.add_argument("--held-out", type=int, default=100)
     p.add_argument("--alpha", type=float, default=0.05)
+    p.add_argument("--rollouts", type=int, help="ID rollouts per setting (default: 1.15 x (max n + held out))")
     p.add_argument("--out", required=True)
     p.add_argument("--cache", help="where rollout scores are cached (default: OUT/cache; share it between the scripts)")
     args = p.parse_args()
@@ -103,7 +104,7 @@ def main() -> None:
         for seed in args.seeds:
             start = time.monotonic()
             # successes are fewer than rollouts: 15 % spare so that max(n) + held_out successful ones remain
-            count = int(1.15 * (max(args.n) + args.held_out))
+            count = args.rollouts or int(1.15 * (max(args.n) + args.held_out))
             raw, norm = rollout_scores(bench, task, seed, count, cache)
             for kind, scores in (("global", raw), ("time_indexed", norm)):
                 if len(scores) > args.held_out:

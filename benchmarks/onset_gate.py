@@ -24,8 +24,8 @@ fingerprints, the same gate) can borrow that one's preparation: ``--setting Stac
         --seeds 0 1 2 3 4 --out benchmarks/results/onset_gate
 
 Writes ``rows.csv`` (one row per task, seed, kind and point), ``delays.csv`` (one row per OOD rollout and kind) and
-``summary.md`` (means over seeds, and a paired Wilcoxon test over seeds of caught share, time-indexed vs global, at
-the matched point). Rollout scores are cached under ``--cache`` (default ``--out/cache``; rerunning resumes).
+``summary.md`` (means over seeds, and paired tests over seeds of caught share, time-indexed vs global, at the
+matched point). Rollout scores are cached under ``--cache`` (default ``--out/cache``; rerunning resumes).
 """
 
 from __future__ import annotations
@@ -58,16 +58,18 @@ def scored_rollouts(bench: BenchDir, prep_task: str, task: str, condition: str, 
     """``count`` rollouts of the preparation's pi_0 on ``task``'s ``condition``: per-query scores, steps, outcome.
 
     Cached as ``cache/<task>-s<seed>-<condition>.npz`` (scores and query steps concatenated, ``lengths`` splits
-    them); a cache of at least ``count`` rollouts answers with its first ``count``, a shorter one is run again.
+    them); a cache of at least ``count`` rollouts answers with its first ``count``, a shorter one is extended.
     """
     path = cache / f"{task}-s{seed}-{condition}.npz"
+    have: dict[str, np.ndarray] = {}
     if path.is_file():
         with np.load(path) as z:
-            data = dict(z)
-        if data["lengths"].size >= count:  # the first ``count`` of a longer run are the same rollouts
-            rows = int(data["lengths"][:count].sum())
-            return {"scores": data["scores"][:rows], "steps": data["steps"][:rows],
-                    **{k: data[k][:count] for k in ("lengths", "success", "onset")}}  # fmt: skip
+            have = dict(z)
+        if have["lengths"].size >= count:  # the first ``count`` of a longer run are the same rollouts
+            rows = int(have["lengths"][:count].sum())
+            return {"scores": have["scores"][:rows], "steps": have["steps"][:rows],
+                    **{k: have[k][:count] for k in ("lengths", "success", "onset")}}  # fmt: skip
+    done = int(have["lengths"].size) if have else 0  # a shorter cache is extended with the next seeds
     prep = bench.prep(bench.setting(prep_task, seed))
     with EpisodeStore.open(prep.store) as store:
         dims = store.dims
@@ -78,7 +80,7 @@ def scored_rollouts(bench: BenchDir, prep_task: str, task: str, condition: str, 
     base = ID_BASE if condition == "id" else OOD_BASE
     scores, steps, lengths, success, onset = [], [], [], [], []
     try:
-        for i in range(count):
+        for i in range(done, count):
             r = run_rollout(env, runner, seed_block(base, seed) + i, execute=runner.config.execute)
             s = gate.score_batch(r.bridge)
             scores.append(s)
@@ -88,8 +90,9 @@ def scored_rollouts(bench: BenchDir, prep_task: str, task: str, condition: str, 
             onset.append(int(getattr(env.raw, "shift_step", -1)))
     finally:
         env.close()
-    out = {"scores": np.concatenate(scores), "steps": np.concatenate(steps), "lengths": np.array(lengths),
+    new = {"scores": np.concatenate(scores), "steps": np.concatenate(steps), "lengths": np.array(lengths),
            "success": np.array(success), "onset": np.array(onset)}  # fmt: skip
+    out = {k: np.concatenate([have[k], v]) for k, v in new.items()} if have else new
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(path, **out)
     return out
@@ -148,7 +151,7 @@ def setting_rows(task: str, prep_task: str, seed: int, ids: dict, oods: dict, sa
 
 
 def summary(rows: list[dict]) -> list[str]:
-    from scipy.stats import wilcoxon
+    from scipy.stats import ttest_rel, wilcoxon
 
     lines = ["# When the gate fires after a stage-triggered shift: global gamma_B vs the time-indexed threshold", "",
              "Means over seeds (per seed in rows.csv). ID false alarms: share of held-out successful ID rollouts",
@@ -167,19 +170,24 @@ def summary(rows: list[dict]) -> list[str]:
         lines.append(f"| {task} | {kind} | {point} | {len(sel)} | {mean(sel, 'id_false_alarms')} | "
                      f"{mean(sel, 'caught')} | {mean(sel, 'early')} | {mean(sel, 'missed')} | "
                      f"{mean(sel, 'mean_delay')} |")  # fmt: skip
-    lines += ["", "Paired over seeds, matched point: caught share, time-indexed minus global (Wilcoxon signed-rank,",
-              "two-sided: a few seeds, no normality assumed).", ""]  # fmt: skip
+    lines += ["", "Paired over seeds, matched point: caught share, time-indexed minus global. Paired t-test",
+              "(scipy.stats.ttest_rel; a seed's share is a mean over 50 rollouts, close to normal) with the",
+              "Wilcoxon signed-rank p beside it (no normality assumed, but it cannot reach p < 0.05 below 6 seeds).",
+              ""]  # fmt: skip
     for task in dict.fromkeys(r["task"] for r in rows):
         by = {(r["seed"], r["kind"]): r for r in rows if r["task"] == task and r["point"] == "matched"}
         seeds = sorted({s for s, k in by if (s, "global") in by and (s, "time_indexed") in by
                         and by[(s, "global")]["caught"] != "" and by[(s, "time_indexed")]["caught"] != ""})  # fmt: skip
         if not seeds:
             continue
-        d = np.array([float(by[(s, "time_indexed")]["caught"]) - float(by[(s, "global")]["caught"]) for s in seeds])
-        p = wilcoxon(d).pvalue if np.any(d != 0) and d.size >= 2 else float("nan")
+        t = np.array([float(by[(s, "time_indexed")]["caught"]) for s in seeds])
+        g = np.array([float(by[(s, "global")]["caught"]) for s in seeds])
+        d = t - g
+        p_t = ttest_rel(t, g).pvalue if d.size >= 2 and np.std(d) > 0 else float("nan")
+        p_w = wilcoxon(d).pvalue if np.any(d != 0) and d.size >= 2 else float("nan")
         per_seed = ", ".join(f"{x:+.2f}" for x in d)
         lines.append(f"- {task}: {len(seeds)} seeds, mean difference {d.mean():+.3f} (per seed {per_seed}), "
-                     f"p = {p:.3g}")  # fmt: skip
+                     f"paired t p = {p_t:.3g}, Wilcoxon p = {p_w:.3g}")  # fmt: skip
     return lines
 
 

@@ -64,13 +64,26 @@ class TrainingConfig(_Frozen):
     ratio: tuple[int, int] = (1, 1)
 
 
+class BaseConfig(TrainingConfig):
+    """pi_0: behaviour cloning on D_ID, or a trained policy adopted instead (``checkpoint``)."""
+
+    #: A checkpoint directory (``checkpoints/vN`` of any run, or one archived under ``benchmarks/results/``) to
+    #: adopt as pi_0 instead of training one: copied in as version 0, fingerprinted by its tensors in the base
+    #: phase's record. D_ID is still collected (the gate is fitted on it, fine-tunes mix it in); the training
+    #: fields above are then unused. Checked when the base phase runs: its policy, widths and camera must be the
+    #: campaign's.
+    checkpoint: str | None = None
+
+
 class GateConfig(_Frozen):
     """Bridge-PCA gate construction and calibration (docs/design.md §3)."""
 
     rank: int = Field(default=16, ge=1)
     #: gamma_B is the (1 - alpha) quantile of the per-rollout max score over successful ID rollouts.
     alpha: float = Field(default=0.05, gt=0, lt=1)
-    calibration_rollouts: int = Field(default=30, ge=1)
+    #: 60 (measured, docs/bench.md "A stable threshold"): against 30 it halves gamma_B's spread over calibration
+    #: samples of one pi_0 and brings the out-of-sample ID false-alarm rate closer to alpha; 120 adds little.
+    calibration_rollouts: int = Field(default=60, ge=1)
     #: How that quantile is taken (``core.bridge_pca.upper_quantile``): ``reference`` (the reference's
     #: ``method="higher"``) or ``conformal`` (the ceil((n+1)(1-alpha))-th smallest; needs n >= 1/alpha - 1).
     quantile: Literal["reference", "conformal"] = "reference"
@@ -385,7 +398,7 @@ class CampaignConfig(_Frozen):
     demos: DemoConfig = DemoConfig()
     policy: PolicySection = PolicySection()
     faults: FaultsConfig = FaultsConfig()
-    base: TrainingConfig = TrainingConfig()
+    base: BaseConfig = BaseConfig()
     finetune: TrainingConfig = TrainingConfig()
     gate: GateConfig = GateConfig()
     fta: FTAConfig = FTAConfig()

@@ -14,13 +14,16 @@ prints: progress goes to a :class:`Progress` the caller passes.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
+import shutil
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,6 +43,7 @@ from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.core.seeds import seed_block
 from tdagger_dist.core.time_threshold import TimeIndexedThreshold
 from tdagger_dist.experts import ExpertPool
+from tdagger_dist.policy.checkpoint import WEIGHTS_FILE
 from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
@@ -152,6 +156,7 @@ class Campaign:
             save_config(self.config, self.run_dir.root, check_only=True)
             register_variants(self.config.variants)
             self._check_store()
+            self._check_base_checkpoint()
         check_render_device()  # every phase simulates: no Vulkan device, no campaign (the message says what to do)
 
     def _with_actors(self, body: Callable[[], None]) -> list[dict[str, Any]]:
@@ -163,6 +168,7 @@ class Campaign:
         register_variants(self.config.variants)
         self.run_dir.reload()  # after save_config accepted the run dir
         self._check_store()
+        self._check_base_checkpoint()
         owns_backend = self.backend is None
         if self.backend is None:
             self.backend = make_backend(self.config.resources.backend)
@@ -249,11 +255,50 @@ class Campaign:
         """pi_0: behaviour cloning on D_ID, then (``evaluate``) its autonomous ID/OOD success."""
 
         def train() -> dict[str, Any]:
-            return self._train("base", None, 0, self.config.base.model_dump(mode="json"), seed=self.config.seed)
+            if self.config.base.checkpoint is not None:
+                return self._adopt_base(Path(self.config.base.checkpoint))
+            spec = self.config.base.model_dump(mode="json", exclude={"checkpoint"})
+            return self._train("base", None, 0, spec, seed=self.config.seed)
 
         self._once(Phase.BASE, None, train)
         if evaluate:
             self.evaluate(None, version=0)
+
+    def _check_base_checkpoint(self) -> None:
+        """A ``base.checkpoint`` still to adopt must be a checkpoint directory (before any demo is collected)."""
+        src = self.config.base.checkpoint
+        if src is None or self.run_dir.done(Phase.BASE, None) is not None:
+            return
+        if not (Path(src) / "meta.json").is_file() or not (Path(src) / WEIGHTS_FILE).is_file():
+            raise ValueError(f"base.checkpoint={src!r} is not a checkpoint directory: it needs meta.json and "
+                             f"{WEIGHTS_FILE}")  # fmt: skip
+
+    def _adopt_base(self, src: Path) -> dict[str, Any]:
+        """``base.checkpoint`` as pi_0: checked against the campaign, copied in as version 0 (atomically)."""
+        from tdagger_dist.campaign.archive import weights_hash
+
+        self._check_base_checkpoint()
+        where = f"base.checkpoint={str(src)!r}"
+        meta = json.loads((src / "meta.json").read_text())
+        shape = meta.get("config", {})
+        with EpisodeStore.open(self.run_dir.store, mode="r") as store:
+            dims = store.dims
+        camera = self.config.camera_size if self.config.obs_mode == "rgb" else 0
+        wanted = {"policy": self.config.policy.name, "obs_dim": dims["obs_dim"], "act_dim": dims["act_dim"],
+                  "image_size": camera}  # fmt: skip
+        found = {"policy": meta.get("policy"), **{k: shape.get(k) for k in ("obs_dim", "act_dim", "image_size")}}
+        wrong = [f"{k} {found[k]!r} (the campaign's: {wanted[k]!r})" for k in wanted if found[k] != wanted[k]]
+        if wrong:
+            raise ValueError(f"{where} does not fit this campaign: {', '.join(wrong)}")
+        dst = self.run_dir.checkpoint(0)
+        tmp = dst.with_name(dst.name + ".adopting")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(src, tmp)
+        (tmp / "meta.json").write_text(json.dumps({**meta, "version": 0}, indent=2))
+        shutil.rmtree(dst, ignore_errors=True)
+        tmp.replace(dst)
+        return {"policy_version": 0, "train_steps": 0, "adopted_checkpoint": str(src.resolve()),
+                "adopted_version": meta.get("version"), "base_weights": weights_hash(dst / WEIGHTS_FILE)}  # fmt: skip
 
     def construct_gate(self, r: int) -> float:
         """Fit Bridge-PCA on pi_r's bridge features of D_ID, calibrate gamma_B (and what else calibrates), install it.

@@ -270,6 +270,8 @@ def _phase_details(e: dict[str, Any]) -> str:
     kind = e["phase"]
     if kind == "demos":
         return f"{_fmt(e.get('episodes'), 'episodes')} episodes, {_fmt(e.get('steps'), 'steps')} steps"
+    if kind == "base" and e.get("adopted_checkpoint"):
+        return f"v0: adopted from {e['adopted_checkpoint']} (tensors {e.get('base_weights', MISSING)})"
     if kind in ("base", "finetune"):
         version, steps = _fmt(e.get("policy_version"), "policy_version"), _fmt(e.get("train_steps"), "train_steps")
         return f"v{version}: {steps} train steps, final loss {_fmt(e.get('final_loss'), 'final_loss')}"
