@@ -12,13 +12,13 @@ from tdagger_dist.evaluation.report import write_report
 from tdagger_dist.storage.run_dir import Phase, RunDir
 
 TINY = Path(__file__).resolve().parents[2] / "configs" / "tiny.yaml"
-BASE_OVERRIDES = ["demos.episodes=20", "evaluation.episodes=2"]  # conftest.tiny_base's
+FEW = ["demos.episodes=3", "evaluation.episodes=2", "resources.backend=local"]  # D_ID only gives the store its widths
 pytestmark = pytest.mark.slow  # a tiny campaign's demos and evaluation
 
 
 def test_an_adopted_base_is_the_given_tensors_as_version_0_and_is_evaluated(tmp_path, tiny_base):
     source = tiny_base.checkpoint(0)
-    settings = [*BASE_OVERRIDES, "resources.backend=local", f"base.checkpoint={source}", "base.steps=99999"]
+    settings = [*FEW, f"base.checkpoint={source}", "base.steps=99999"]
     Campaign(load_config(TINY, settings), tmp_path / "run").prepare(gate=False)
     run = RunDir(tmp_path / "run")
     base = run.done(Phase.BASE, None)
@@ -31,10 +31,10 @@ def test_an_adopted_base_is_the_given_tensors_as_version_0_and_is_evaluated(tmp_
 
 
 def test_a_checkpoint_of_another_task_or_none_at_all_is_refused_naming_it(tmp_path, tiny_base):
-    missing = load_config(TINY, ["resources.backend=local", "base.checkpoint=/nonexistent/v0"])
+    missing = load_config(TINY, [*FEW, "base.checkpoint=/nonexistent/v0"])
     with pytest.raises(ValueError, match=r"base.checkpoint='/nonexistent/v0' is not a checkpoint directory"):
         Campaign(missing, tmp_path / "a").run()
     assert not (tmp_path / "a" / "store").exists()  # refused before any demo was collected
-    other = ["task=StackCube-Green", "demos.episodes=2", "resources.backend=local", "resources.collectors=1"]
+    other = [*FEW, "task=StackCube-Green", "resources.collectors=1"]
     with pytest.raises(ValueError, match=r"does not fit this campaign: obs_dim \d+ \(the campaign's: \d+\)"):
         Campaign(load_config(TINY, [*other, f"base.checkpoint={tiny_base.checkpoint(0)}"]), tmp_path / "b").prepare()
