@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import os
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -72,11 +73,13 @@ def detect_setting(
     config: QualityConfig,
     *,
     record: Callable[..., list[RecordedRollout]],
+    out: Path | None = None,
 ) -> dict[str, Any]:
     """Rollouts (once) and every monitor's tables for one (variant, seed); returns a summary for progress lines.
 
     ``record(version, episodes, samples=samples)`` runs pi_0's detection rollouts (``episodes`` per condition, ID
-    first, in seed order) when the setting has none yet.
+    first, in seed order) when the setting has none yet. ``out``: where the tables go (default: the setting's
+    ``detection/``; another folder recomputes them from the kept rollouts without touching the bench's).
     """
     spec = get_task(task)
     setting = bench.setting(task, seed)
@@ -103,7 +106,7 @@ def detect_setting(
                                  resamples=config.resamples)  # fmt: skip
         result.rows += rows
         result.scores += scores
-    out = bench.detection(setting)
+    out = bench.detection(setting) if out is None else out
     out.mkdir(parents=True, exist_ok=True)
     curves = [{"monitor": m, "window": w, "auprc": a} for m, c in result.curves.items() for w, a in c]
     skipped = [
