@@ -43,7 +43,7 @@ from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.core.seeds import seed_block
 from tdagger_dist.core.time_threshold import TimeIndexedThreshold
 from tdagger_dist.experts import ExpertPool
-from tdagger_dist.policy.checkpoint import WEIGHTS_FILE
+from tdagger_dist.policy.checkpoint import META_FILE, WEIGHTS_FILE
 from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
@@ -269,8 +269,8 @@ class Campaign:
         src = self.config.base.checkpoint
         if src is None or self.run_dir.done(Phase.BASE, None) is not None:
             return
-        if not (Path(src) / "meta.json").is_file() or not (Path(src) / WEIGHTS_FILE).is_file():
-            raise ValueError(f"base.checkpoint={src!r} is not a checkpoint directory: it needs meta.json and "
+        if not (Path(src) / META_FILE).is_file() or not (Path(src) / WEIGHTS_FILE).is_file():
+            raise ValueError(f"base.checkpoint={src!r} is not a checkpoint directory: it needs {META_FILE} and "
                              f"{WEIGHTS_FILE}")  # fmt: skip
 
     def _adopt_base(self, src: Path) -> dict[str, Any]:
@@ -279,7 +279,7 @@ class Campaign:
 
         self._check_base_checkpoint()
         where = f"base.checkpoint={str(src)!r}"
-        meta = json.loads((src / "meta.json").read_text())
+        meta = json.loads((src / META_FILE).read_text())
         shape = meta.get("config", {})
         with EpisodeStore.open(self.run_dir.store, mode="r") as store:
             dims = store.dims
@@ -294,7 +294,7 @@ class Campaign:
         tmp = dst.with_name(dst.name + ".adopting")
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(src, tmp)
-        (tmp / "meta.json").write_text(json.dumps({**meta, "version": 0}, indent=2))
+        (tmp / META_FILE).write_text(json.dumps({**meta, "version": 0}, indent=2))
         shutil.rmtree(dst, ignore_errors=True)
         tmp.replace(dst)
         return {"policy_version": 0, "train_steps": 0, "adopted_checkpoint": str(src.resolve()),
