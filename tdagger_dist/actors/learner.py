@@ -131,6 +131,8 @@ class Learner:
             lr=train["lr"],
             ratio=tuple(train["ratio"]),
             seed=seed,
+            image_shift=train.get("image_shift", 0),
+            ema=train.get("ema", 0.0),
         )
         progress_path = self.run_dir.train_progress
         progress_path.write_text("")  # this training's reports only

@@ -62,6 +62,10 @@ class TrainingConfig(_Frozen):
     lr: float = Field(default=1e-3, gt=0)
     #: ID : correction samples per batch (fine-tuning only; base BC uses ID demos alone).
     ratio: tuple[int, int] = (1, 1)
+    #: Camera frames shifted by up to this many pixels in training (``learner.TrainConfig.image_shift``; 0: off).
+    image_shift: int = Field(default=0, ge=0)
+    #: EMA decay of the weights in training (``learner.TrainConfig.ema``; 0: off).
+    ema: float = Field(default=0.0, ge=0.0, lt=1.0)
 
 
 class BaseConfig(TrainingConfig):
@@ -435,7 +439,12 @@ class CampaignConfig(_Frozen):
         if self.policy.name != "vla_flow":
             raise ValueError(f"obs_mode='rgb' needs policy.name='vla_flow' (camera frames), not {self.policy.name!r}")
         patch = getattr(self.policy, "image_patch", 1)
-        if self.camera_size % patch:
+        if getattr(self.policy, "image_encoder", "patch") == "keypoints":
+            if self.camera_size % 4:
+                raise ValueError(
+                    f"camera_size={self.camera_size} must be a multiple of 4 for policy.image_encoder='keypoints'"
+                )
+        elif self.camera_size % patch:
             raise ValueError(f"camera_size={self.camera_size} must be a multiple of policy.image_patch={patch}")
         return self
 

@@ -40,6 +40,13 @@ class TrainConfig(BaseModel):
     seed: int = 0
     #: ID : correction samples per batch when fine-tuning (the paper: a fixed ratio; 1:1 is this default).
     ratio: tuple[int, int] = (1, 1)
+    #: Random-shift augmentation of camera frames: each training frame is padded by this many pixels (edge
+    #: pixels repeated) and cropped back at a random offset (DrQ, Yarats et al. 2021: 4 pixels at 84 x 84).
+    #: 0 (the default) leaves frames as rendered; state policies ignore it.
+    image_shift: int = Field(default=0, ge=0)
+    #: Exponential moving average of the weights (decay per step, e.g. 0.999; 0 = off): the trained policy is the
+    #: average (as diffusion policies evaluate; torch.optim.swa_utils).
+    ema: float = Field(default=0.0, ge=0.0, lt=1.0)
 
     @model_validator(mode="after")
     def _check(self) -> TrainConfig:
@@ -134,6 +141,11 @@ def train_policy(
     policy = make_policy(policy_name, policy_config)
     if init_weights is not None:
         policy.load_state_dict(dict(init_weights))
+    average = (
+        torch.optim.swa_utils.AveragedModel(policy, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(config.ema))
+        if config.ema > 0
+        else None
+    )
     sampler = MixedChunkSampler(
         store,
         config.batch_size,
@@ -158,8 +170,13 @@ def train_policy(
     reported = 0  # steps covered by the last progress report
     policy.train()
     for step in range(config.steps):
-        loss = _train_step(policy, sampler.sample(), normalizer, instr_of, optimiser, generator, config.grad_clip)
+        batch = sampler.sample()
+        if config.image_shift and "image" in batch:
+            batch["image"] = random_shift(batch["image"], config.image_shift, generator)
+        loss = _train_step(policy, batch, normalizer, instr_of, optimiser, generator, config.grad_clip)
         schedule.step()
+        if average is not None:
+            average.update_parameters(policy)
         result.losses.append(loss)
         if on_step is not None:
             on_step(step, loss)
@@ -170,6 +187,8 @@ def train_policy(
             sps = len(window) * config.batch_size / (now - last) if now > last else float("nan")
             on_progress(TrainProgress(done, config.steps, float(np.mean(window)), sps))
             reported, last = done, now
+    if average is not None:  # the averaged weights are the result (the module has no buffers that need a pass)
+        policy.load_state_dict(average.module.state_dict())
     policy.eval()
     result.seconds = time.perf_counter() - start
     result.samples = config.steps * config.batch_size
@@ -198,6 +217,19 @@ def _train_step(
     nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
     optimiser.step()
     return float(loss.detach())
+
+
+def random_shift(image: np.ndarray, pad: int, generator: torch.Generator) -> np.ndarray:
+    """Frames (B, S, S, 3), each shifted by up to ``pad`` pixels in x and y (edges repeated).
+
+    The frames are numpy, as the sampler gives them; the offsets come from ``generator``, so one seed fixes a run.
+    """
+    b, h, w, _ = image.shape
+    padded = np.pad(image, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")  # (B, S+2p, S+2p, 3)
+    dy, dx = (torch.randint(0, 2 * pad + 1, (2, b), generator=generator)).numpy()  # (B,) each
+    rows = dy[:, None] + np.arange(h)[None, :]  # (B, S)
+    cols = dx[:, None] + np.arange(w)[None, :]  # (B, S)
+    return padded[np.arange(b)[:, None, None], rows[:, :, None], cols[:, None, :]]  # (B, S, S, 3)
 
 
 def _cosine_with_warmup(warmup: int, total: int) -> Callable[[int], float]:

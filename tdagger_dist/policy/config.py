@@ -6,7 +6,7 @@ The registry imports the policy modules (and so torch) only when a policy is loo
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -33,6 +33,12 @@ class PolicyConfig(BaseModel):
     the stem's first convolution has stride 4). The camera defaults are this project's choices: 16-pixel patches
     give a 64-pixel frame 16 tokens, which trains at about 430 samples/s on one CPU thread where 8-pixel patches (64
     tokens) train at about 150 (``benchmarks/bench_policy.py``).
+
+    ``image_encoder`` picks the image stem: ``patch`` (the default above: one token per patch) or ``keypoints``
+    (:class:`~tdagger_dist.policy.model.KeypointStem`: a small convolutional trunk at half and quarter resolution,
+    then a spatial softmax giving ``image_keypoints`` expected (x, y) image coordinates, projected into
+    ``image_tokens`` tokens; the image BC design of robomimic, Mandlekar et al. 2021, scaled down). With
+    ``keypoints``, ``image_size`` must be a multiple of 4 and ``image_patch`` is unused.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -50,6 +56,9 @@ class PolicyConfig(BaseModel):
     dropout: float = Field(default=0.0, ge=0.0, lt=1.0)
     image_size: int = Field(default=0, ge=0)
     image_patch: int = Field(default=16, ge=4, multiple_of=4)
+    image_encoder: Literal["patch", "keypoints"] = "patch"
+    image_keypoints: int = Field(default=32, ge=1)
+    image_tokens: int = Field(default=4, ge=1)
 
     @model_validator(mode="after")
     def _check_consistency(self) -> PolicyConfig:
@@ -60,7 +69,13 @@ class PolicyConfig(BaseModel):
                 f"d_model={self.d_model} must be divisible by n_heads={self.n_heads} (d_model % n_heads = "
                 f"{self.d_model % self.n_heads})"
             )
-        if self.image_size > 0 and (self.image_size < self.image_patch or self.image_size % self.image_patch != 0):
+        if self.image_encoder == "keypoints":
+            if self.image_size % 4 != 0:
+                raise ValueError(
+                    f"image_size={self.image_size} must be a multiple of 4 for image_encoder='keypoints' (two "
+                    f"stride-2 convolutions; image_size % 4 = {self.image_size % 4})"
+                )
+        elif self.image_size > 0 and (self.image_size < self.image_patch or self.image_size % self.image_patch != 0):
             raise ValueError(
                 f"image_size={self.image_size} must be 0 (no camera) or a multiple of image_patch={self.image_patch} "
                 f"that is >= image_patch (image_size % image_patch = {self.image_size % self.image_patch})"
@@ -69,7 +84,14 @@ class PolicyConfig(BaseModel):
 
     @property
     def n_image_tokens(self) -> int:
-        """Image patch tokens per frame, ``(image_size // image_patch) ** 2`` (0 for a state policy)."""
+        """Image tokens per frame: ``(image_size // image_patch) ** 2`` patches, or ``image_tokens`` keypoint tokens.
+
+        0 for a state policy.
+        """
+        if self.image_size == 0:
+            return 0
+        if self.image_encoder == "keypoints":
+            return self.image_tokens
         return (self.image_size // self.image_patch) ** 2
 
     @property

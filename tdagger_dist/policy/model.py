@@ -4,13 +4,14 @@ Shaped like π0.5 / SmolVLA, scaled down to state observations and, optionally, 
 
     obs_n (B, D) ──Linear──► n_obs_tokens tokens ──┐
     instr (B, I) ──Linear──► 1 instruction token ──┤  (concatenated in this order: token indices
-    image (B, S, S, 3) ──ImageStem──► P patch tokens ┘   0 .. n_obs_tokens, then config.image_token_slice)
+    image (B, S, S, 3) ──image stem──► P image tokens ┘  0 .. n_obs_tokens, then config.image_token_slice)
         ─► + learned positions ─► TransformerEncoder trunk (B, T, d)      ◄── the trunk tokens (FIDeL's patches)
         ─► mean over tokens ─► self.bridge (LayerNorm) ─► z (B, d)          ◄── the bridge feature (docs/design.md §3)
     z, t, x_t (B, H·A) ─► action expert (FiLM residual MLP) ─► velocity (B, H·A)  ◄── "action expert"
 
-The image branch exists only when ``config.image_size`` S > 0 (P = (S / image_patch)² tokens, T = n_tokens); with
-S = 0 the policy is the state policy, parameter for parameter.
+The image branch exists only when ``config.image_size`` S > 0; with S = 0 the policy is the state policy, parameter
+for parameter. Its stem is :class:`ImageStem` (``image_encoder: patch``, P = (S / image_patch)² patch tokens) or
+:class:`KeypointStem` (``keypoints``, P = ``image_tokens`` tokens of spatial-softmax keypoints); T = n_tokens.
 
 Flow matching (rectified-flow convention): ``x_t = (1 - t)·x0 + t·x1`` with noise ``x0 ~ N(0, I)`` and the
 normalised action chunk ``x1``; the target velocity is ``x1 - x0``; sampling integrates ``dx/dt = v`` from t = 0
@@ -38,6 +39,8 @@ TIME_EMBED_DIM = 64
 EXPERT_BLOCKS = 2
 # Channels of the image stem's first (4x4, stride-4) convolution (this project's choice).
 IMAGE_STEM_CHANNELS = 32
+# Channels of the keypoint stem's convolutions (half resolution, then quarter resolution; this project's choice).
+KEYPOINT_CHANNELS = (32, 64)
 
 
 class Bridge(nn.Module):
@@ -82,6 +85,63 @@ class ImageStem(nn.Module):
         x = (x - 0.5).permute(0, 3, 1, 2).contiguous()
         x = self.patchify(self.act(self.conv(x)))  # (B, d, S/patch, S/patch)
         return x.flatten(2).transpose(1, 2)  # (B, P, d)
+
+
+class KeypointStem(nn.Module):
+    """Camera frames -> keypoint tokens: convolutions, a spatial softmax, the expected coordinates, a projection.
+
+    Frames (B, S, S, 3) as :class:`ImageStem` takes them go through ``Conv2d(3, 32, 3, stride=2)`` + GELU,
+    ``Conv2d(32, 64, 3, stride=2)`` + GELU, ``Conv2d(64, 64, 3)`` + GELU (all padded: S/4 x S/4 maps) and a 1x1
+    convolution to K = ``keypoints`` maps. Each map's softmax over its S/4 x S/4 positions (with a learned
+    temperature) gives a keypoint, the expected (x, y) in [-1, 1]; the 2K coordinates are projected into
+    ``tokens`` tokens of width d: (B, tokens, d). This is the spatial-softmax design of robomimic's image policies
+    (Mandlekar et al. 2021, after Levine et al. 2016), with a small trunk instead of a ResNet-18 so that it trains
+    on one CPU core. Coordinates, not pooled features, reach the trunk: where a cube is, not what the frame looks
+    like on average.
+    """
+
+    def __init__(self, d_model: int, keypoints: int, tokens: int) -> None:
+        super().__init__()
+        c1, c2 = KEYPOINT_CHANNELS
+        self.convs = nn.Sequential(
+            nn.Conv2d(3, c1, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(c1, c2, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(c2, c2, 3, padding=1),
+            nn.GELU(),
+            nn.Conv2d(c2, keypoints, 1),
+        )
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.keypoints, self.tokens, self.d_model = keypoints, tokens, d_model
+        self.project = nn.Linear(2 * keypoints, tokens * d_model)
+
+    def keypoints_of(self, image: Tensor) -> Tensor:
+        """(B, S, S, 3) frames -> (B, K, 2) expected (x, y) image coordinates in [-1, 1] (x right, y down)."""
+        x = image.float() / 255.0 if image.dtype == torch.uint8 else image
+        x = (x - 0.5).permute(0, 3, 1, 2).contiguous()  # (B, 3, S, S): contiguous, as in ImageStem
+        maps = self.convs(x)  # (B, K, h, w)
+        b, k, h, w = maps.shape
+        attention = torch.softmax(maps.flatten(2) / self.log_temperature.exp(), dim=2).view(b, k, h, w)
+        ys = torch.linspace(-1.0, 1.0, h, dtype=maps.dtype, device=maps.device)  # (h,)
+        xs = torch.linspace(-1.0, 1.0, w, dtype=maps.dtype, device=maps.device)  # (w,)
+        ex = (attention.sum(dim=2) * xs).sum(dim=2)  # (B, K): expected x over the columns
+        ey = (attention.sum(dim=3) * ys).sum(dim=2)  # (B, K): expected y over the rows
+        return torch.stack([ex, ey], dim=2)  # (B, K, 2)
+
+    def forward(self, image: Tensor) -> Tensor:
+        """(B, S, S, 3) uint8 or [0, 1] float32 frames -> (B, tokens, d) keypoint tokens."""
+        points = self.keypoints_of(image)  # (B, K, 2)
+        return self.project(points.flatten(1)).view(-1, self.tokens, self.d_model)
+
+
+def make_image_stem(config: PolicyConfig) -> nn.Module | None:
+    """The image stem ``config.image_encoder`` names, or None for a state policy (``image_size`` 0)."""
+    if config.image_size == 0:
+        return None
+    if config.image_encoder == "keypoints":
+        return KeypointStem(config.d_model, config.image_keypoints, config.image_tokens)
+    return ImageStem(config.d_model, config.image_patch)
 
 
 def flow_time_embedding(t: Tensor, dim: int = TIME_EMBED_DIM) -> Tensor:
@@ -150,7 +210,7 @@ class VLAFlowPolicy(nn.Module):
         self.obs_encoder = nn.Linear(c.obs_dim, c.n_obs_tokens * c.d_model)
         self.instruction_proj = nn.Linear(c.instruction_dim, c.d_model)
         # Built only for a camera policy, so a state policy has exactly the parameters (and RNG draws) it had before.
-        self.image_stem = ImageStem(c.d_model, c.image_patch) if c.image_size > 0 else None
+        self.image_stem = make_image_stem(c)
         self.pos_embed = nn.Parameter(0.02 * torch.randn(1, c.n_tokens, c.d_model))  # (1, T, d)
         layer = nn.TransformerEncoderLayer(
             c.d_model, c.n_heads, c.ff_dim, c.dropout, activation="gelu", batch_first=True, norm_first=True

@@ -56,3 +56,19 @@ def test_a_camera_campaign_needs_vla_flow_and_a_camera_size_of_whole_patches():
         load_config(TINY, ["obs_mode=rgb", "camera_size=40"])
     with pytest.raises(ValueError, match="image_size"):
         load_config(TINY, ["policy.image_size=64"])  # the store decides; not a policy key
+    keypoints = ["obs_mode=rgb", "policy.image_encoder=keypoints"]
+    assert load_config(TINY, [*keypoints, "camera_size=40"]).policy.image_encoder == "keypoints"  # no patches
+    with pytest.raises(ValueError, match="camera_size=42 must be a multiple of 4 for policy.image_encoder='keypoints'"):
+        load_config(TINY, [*keypoints, "camera_size=42"])
+
+
+def test_the_training_levers_are_campaign_keys():
+    config = load_config(TINY, ["base.image_shift=4", "base.ema=0.999", "finetune.image_shift=2"])
+    assert (config.base.image_shift, config.base.ema, config.finetune.image_shift, config.finetune.ema) == (
+        4,
+        0.999,
+        2,
+        0,
+    )
+    with pytest.raises(ValueError, match="ema"):
+        load_config(TINY, ["base.ema=1.5"])

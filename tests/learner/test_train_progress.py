@@ -73,3 +73,20 @@ def test_the_learner_writes_each_trainings_reports_to_the_run_dir(store, tmp_pat
     assert all(math.isfinite(r["loss"]) and r["samples_per_s"] > 0 for r in reports)
     assert out["train_steps"] == 60 and (tmp_path / "checkpoints" / "v0").is_dir()
     assert read_train_progress(tmp_path, 1) == []
+
+
+def test_the_learner_trains_with_the_sections_image_shift_and_ema(store, tmp_path, monkeypatch):
+    import tdagger_dist.actors.learner as learner_module
+
+    seen = []
+    real = learner_module.train_policy
+
+    def spy(store, config, cfg, **kw):
+        seen.append(cfg)
+        return real(store, config, cfg, **kw)
+
+    monkeypatch.setattr(learner_module, "train_policy", spy)
+    learner = Learner(tmp_path, "StackCube-Green", policy={"name": "vla_flow", **SHAPE}, threads=1)
+    learner.train(0, {"steps": 2, "batch_size": 4, "lr": 1e-3, "ratio": [1, 0], "image_shift": 3, "ema": 0.9}, seed=0)
+    learner.train(1, {"steps": 2, "batch_size": 4, "lr": 1e-3, "ratio": [1, 0]}, seed=0)  # a record without them
+    assert [(c.image_shift, c.ema) for c in seen] == [(3, 0.9), (0, 0.0)]
