@@ -318,7 +318,8 @@ def _detection_section(out: Path) -> list[str]:
               for t in tasks if any(r["task"] == t and r["chance"] != "" for r in det)]  # fmt: skip
     if chance:
         lines += ["", "Chance (share of failed rollouts): " + ", ".join(chance) + "."]
-    lines += ["", *_detection_claims(det, tasks), *_within_ood_section(det, tasks, names), *_alarm_section(det, tasks)]
+    lines += ["", *_detection_claims(det, tasks), *_within_ood_section(det, tasks, names), *_onset_section(det, tasks)]
+    lines += _alarm_section(det, tasks)
     windows = sorted({(r["task"], r["seed"], r["window"]) for r in det})
     lines += ["", "Windows W (task, seed, W): " + ", ".join(f"{t} s{s} {w}" for t, s, w in windows) + "."]
     skipped = sorted({(r["task"], r["seed"], r["monitor"], r["note"]) for r in det if r["kind"] == "skipped"})
@@ -385,6 +386,32 @@ def _within_ood_section(det: list[dict[str, str]], tasks: list[str], names: list
             m = {k: np.mean([float(r[k]) for r in ci]) for k in ("auprc", "auprc_lo", "auprc_hi")} if ci else {}
             auprc = f"{m['auprc']:.2f} [{m['auprc_lo']:.2f}, {m['auprc_hi']:.2f}]" if ci else "-"
             cells += [ood, auprc]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _onset_section(det: list[dict[str, str]], tasks: list[str]) -> list[str]:
+    """AUPRC / AUROC of the window anchored at the trigger stage (stage-triggered variants, tables with the columns)."""
+    rows = [r for r in det if r.get("auprc_onset", "") != ""]
+    late = [t for t in tasks if any(r["task"] == t for r in rows)]
+    if not late:
+        return []
+    lines = ["", "### Stage-triggered variants: the window anchored at the trigger stage (mean over seeds)", ""]
+    lines += ["A window of W queries from the episode's start ends before the earliest ID success and sees few "
+              "queries after a stage-triggered shift; here it starts where the trigger's stage (e.g. the grasp) is "
+              "first reached, in ID and OOD rollouts alike (in OOD the shift follows within its delay). Rollouts "
+              "that never reach the stage are left out (n).", ""]  # fmt: skip
+    lines += ["| monitor | " + " | ".join(f"{t}: AUPRC from start | AUPRC anchored | AUROC anchored | n" for t in late)
+              + " |", "|---|" + "---|---|---|---|" * len(late)]  # fmt: skip
+    for name in dict.fromkeys(r["monitor"] for r in rows):
+        cells = []
+        for t in late:
+            sel = [r for r in rows if r["task"] == t and r["monitor"] == name]
+            if not sel:
+                cells += ["-"] * 4
+                continue
+            cells += [f"{np.mean([float(r[k]) for r in sel]):.2f}" for k in ("auprc", "auprc_onset", "auroc_onset")]
+            cells.append(f"{np.mean([float(r['n_onset']) for r in sel]):.0f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines
 

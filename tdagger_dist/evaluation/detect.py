@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from tdagger_dist.evaluation.detection import (
+    anchored_window_scores,
     default_window,
     detection_delay,
     detection_metrics,
@@ -50,11 +51,14 @@ from tdagger_dist.storage.rollout_set import RolloutSet
 #: before their success above it; ``n_calibration`` the ID rollouts held out to calibrate (``n_id`` counts the scored
 #: ones); ``*_lo``/``*_hi`` the bootstrap interval, ``auroc_ood`` the AUROC among OOD rollouts; the onset columns
 #: cover OOD rollouts whose stage-triggered shift happened (delay in env steps from the shift to the first query at
-#: or after it above the threshold, over the rollouts detected).
+#: or after it above the threshold, over the rollouts detected); ``*_onset`` the AUPRC / AUROC of the window anchored
+#: where a stage-triggered variant's trigger stage is first reached (``detection.anchored_window_scores``), over the
+#: ``n_onset`` scored rollouts that reached it (blank on static variants and on rollouts recorded without the step).
 DETECTION_FIELDS = (
     "task", "seed", "monitor", "kind", "window", "auprc", "auroc", "chance", "n_id", "n_ood", "failures",
     "threshold", "id_false_alarms", "onset_rollouts", "detected_after_onset", "mean_delay",
     "false_alarms_before_onset", "note", "n_calibration", "auprc_lo", "auprc_hi", "auroc_lo", "auroc_hi", "auroc_ood",
+    "auprc_onset", "auroc_onset", "n_onset",
 )  # fmt: skip
 #: Per-rollout score columns (``results/scores.csv``).
 SCORE_FIELDS = ("task", "seed", "rollout", "condition", "success", "length", "monitor", "score")
@@ -134,6 +138,22 @@ def detect(
         if r["condition"] == "ood" and int(r.get("shift_step", -1)) >= 0
     }
 
+    # where the trigger's stage was first reached, in both conditions (stage-triggered variants, recorded since then)
+    stage_step = {x["key"]: int(x.get("stage_step", -1)) for x in rollout_set.records}
+    anchors = [stage_step[r.key] for r in scored]
+    anchored = bool(onsets) and any(a >= 0 for a in anchors)
+
+    def onset_columns(per_query: list[np.ndarray]) -> dict[str, Any]:
+        if not anchored:
+            return {}
+        s = anchored_window_scores(per_query, [r.query_steps for r in scored], anchors, out.window)
+        keep = np.isfinite(s)
+        f = failed[keep]
+        if f.all() or not f.any():
+            return {"n_onset": int(keep.sum())}
+        d = detection_metrics(f, s[keep], [c for c, k in zip(conditions, keep, strict=True) if k])
+        return {"auprc_onset": d.auprc, "auroc_onset": d.auroc, "n_onset": int(keep.sum())}
+
     def row(name: str, kind: str, scores: np.ndarray) -> dict[str, Any]:
         metrics = detection_metrics(failed, scores, conditions)
         intervals = metric_intervals(failed, scores, conditions, resamples=resamples)
@@ -152,7 +172,7 @@ def detect(
         per_query = [out.per_query[name][r.key] for r in scored]
         scores = window_scores(per_query, out.window)
         alarms = alarm_summary(scored, per_query, threshold, onsets, success_step)
-        out.rows.append(row(name, "monitor", scores) | alarms)
+        out.rows.append(row(name, "monitor", scores) | alarms | onset_columns(per_query))
         out.scores += _score_rows(scored, name, scores)
         out.curves[name] = [
             (w, detection_metrics(failed, window_scores(per_query, w), conditions).auprc) for w in range(1, q_min + 1)

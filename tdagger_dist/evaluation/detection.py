@@ -235,6 +235,28 @@ def metric_intervals(
     return out
 
 
+def anchored_window_scores(
+    per_query: Sequence[np.ndarray], query_steps: Sequence[np.ndarray], anchors: Sequence[int], window: int
+) -> np.ndarray:
+    """(n,) the maximum of each rollout's first ``window`` per-query scores at or after its anchor step.
+
+    The window of a stage-triggered variant anchored where the trigger's stage is first reached (in OOD the shift
+    follows within its delay), instead of at the episode's start. NaN for a rollout without an anchor (< 0) or with
+    no query at or after it. Queries after a success count as any other (the rollouts run to the horizon), so a
+    success does not shorten its window.
+    """
+    if window < 1:
+        raise ValueError(f"window={window} must be >= 1")
+    if not len(per_query) == len(query_steps) == len(anchors):
+        raise ValueError(f"{len(per_query)} score rows, {len(query_steps)} query-step rows, {len(anchors)} anchors")
+    out = np.full(len(per_query), np.nan)
+    for i, (s, q, a) in enumerate(zip(per_query, query_steps, anchors, strict=True)):
+        after = np.asarray(s)[np.asarray(q) >= a][:window] if a >= 0 else np.empty(0)
+        if after.size:
+            out[i] = float(np.max(after))
+    return out
+
+
 def false_alarm_rate(id_window_scores: np.ndarray, threshold: float) -> float:
     """Share of (successful, held-out) ID rollouts whose window score is above ``threshold`` (strict)."""
     s = np.asarray(id_window_scores, dtype=np.float64)

@@ -50,6 +50,7 @@ class RecordedRollout:
     tokens: np.ndarray  # (Q, n_tokens, d_model) the trunk's output tokens
     phase: tuple[str, ...]  # (Q,) the shadow oracle's phase at each query
     shift_step: int = -1  # step at which a stage-triggered shift happened (-1: none, or a static variant)
+    stage_step: int = -1  # step at which a stage-triggered variant's trigger stage was first reached (either condition)
 
     @property
     def stop_length(self) -> int:
@@ -115,6 +116,7 @@ def record_rollout(
         tokens=np.asarray(rec["tokens"], dtype=np.float32),
         phase=tuple(rec["phase"]),
         shift_step=int(getattr(env.raw, "shift_step", -1)),
+        stage_step=int(getattr(env.raw, "stage_step", -1)),
     )
 
 

@@ -147,6 +147,11 @@ class SuiteEnvMixin:
         return int(self._shift_step[0])
 
     @property
+    def stage_step(self) -> int:
+        """Step at which a stage-triggered variant's trigger stage was first reached (either condition), -1 if not."""
+        return int(self._stage_step[0])
+
+    @property
     def shift_offset(self) -> tuple[float, float, float]:
         """The episode's drawn offset (metres, world frame) of the stage-triggered change."""
         return tuple(float(v) for v in self._shift_offset)  # type: ignore[return-value]
@@ -200,6 +205,7 @@ class SuiteEnvMixin:
         for i, stage in enumerate(self._stages):
             if not self._reached[i] and self._stage_reached(stage, info):
                 self._reached[i] = True
+        self._latch_trigger_stage()
         if self.stage_triggered and not self.shift_fired and self._trigger_due():
             actor = getattr(self, self.shift_object)  # type: ignore[arg-type]
             pose = actor.pose
@@ -214,10 +220,14 @@ class SuiteEnvMixin:
             terminated = info["success"].clone()
         return obs, reward, terminated, truncated, info
 
-    def _trigger_due(self) -> bool:
-        stage = self.task_spec.trigger.stage  # type: ignore[union-attr]
-        if self._stage_step[0] < 0 and self._reached[self._stages.index(stage)]:
+    def _latch_trigger_stage(self) -> None:
+        # The step the trigger's stage is first reached, in both conditions of a stage-triggered variant: in OOD the
+        # change comes its delay later; in ID nothing moves, but a detection window can be anchored there too.
+        trigger = self.task_spec.trigger
+        if trigger is not None and self._stage_step[0] < 0 and self._reached[self._stages.index(trigger.stage)]:
             self._stage_step[:] = int(self.elapsed_steps[0])
+
+    def _trigger_due(self) -> bool:
         return bool(self._stage_step[0] >= 0 and self.elapsed_steps[0] - self._stage_step[0] >= self._shift_delay[0])
 
     def shift_is_kinematic(self, name: str) -> bool:

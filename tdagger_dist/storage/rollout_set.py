@@ -8,8 +8,9 @@ complete; a killed writer leaves only the ``.partial`` directory, which the next
       zarr.json                 root attributes: format, schema_version, task, family, checkpoint, policy_version,
                                 execute, samples, phase_names
       meta/rollouts.jsonl       one line per rollout: key, seed, condition, success, success_step, length,
-                                shift_step (a stage-triggered shift's step, -1: none) and its query rows
-                                [q_start, q_end)
+                                shift_step (a stage-triggered shift's step, -1: none), stage_step (the
+                                step its trigger stage was first reached, either condition; -1: none) and its
+                                query rows [q_start, q_end)
       queries/query_steps (Q,) int64      } every rollout's queries concatenated in line order
               obs         (Q, obs_dim)    }
               bridge      (Q, d)          }
@@ -56,6 +57,7 @@ class StoredRollout:
     arrays: dict[str, np.ndarray]
     phase: tuple[str, ...]
     shift_step: int = -1
+    stage_step: int = -1
 
     @property
     def n_queries(self) -> int:
@@ -118,6 +120,7 @@ class RolloutSet:
                     arrays=arrays,
                     phase=tuple(names[int(i)] for i in data["phase"][lo:hi]),
                     shift_step=int(r.get("shift_step", -1)),
+                    stage_step=int(r.get("stage_step", -1)),
                 )
             )
         return out
@@ -163,7 +166,8 @@ def write_rollout_set(
         records.append(
             {"key": key, "seed": int(r.seed), "condition": r.condition, "success": bool(r.success),
              "success_step": int(r.success_step), "length": int(r.length),
-             "shift_step": int(getattr(r, "shift_step", -1)), "q_start": q, "q_end": q + n}
+             "shift_step": int(getattr(r, "shift_step", -1)), "stage_step": int(getattr(r, "stage_step", -1)),
+             "q_start": q, "q_end": q + n}
         )  # fmt: skip
         q += n
     if len({rec["key"] for rec in records}) != len(records):

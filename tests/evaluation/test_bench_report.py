@@ -157,6 +157,15 @@ def test_detection_and_tasr_sections_from_hand_made_tables(tmp_path):
     assert (tmp_path / "results" / "pr_curves.png").stat().st_size > 1000
     assert "| timely | 1 | 0.600 |" in text
     assert "| T | 0 | 100 | 3 | 1.00 |" in text and "positively rank-correlated with success in 1 of 1" in text
+    assert "anchored at the trigger stage" not in text  # no onset columns: no section
+    for s in (0, 1):  # the anchored window's columns on bridge_pca: the section appears, with the seeds' means
+        det[s * 4].update(auprc_onset=0.8 + 0.1 * s, auroc_onset=0.9, n_onset=20 + s)
+    with (tmp_path / "results" / "detection.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, DETECTION_FIELDS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(det)
+    text = write_bench_report(tmp_path).read_text()
+    assert "the window anchored at the trigger stage" in text and "| bridge_pca | 0.91 | 0.85 | 0.90 | 20 |" in text
 
 
 def _cell_store(path, gamma, takeovers):

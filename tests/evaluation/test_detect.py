@@ -119,3 +119,32 @@ def test_alarm_summary_counts_false_alarms_before_success_and_delays_after_the_s
     # c: shift at step 3, first alarm at or after it at step 6 (delay 3), one alarm before it; d never alarms
     assert (out["onset_rollouts"], out["detected_after_onset"], out["mean_delay"]) == (2, 1, 3.0)
     assert out["false_alarms_before_onset"] == 0.5 and out["threshold"] == 1.0
+
+
+def test_on_a_stage_triggered_variant_the_window_anchored_at_the_stage_sees_the_shift(tmp_path):
+    """The shift moves the bridge from step 8 on; the ID successes at step 8 make W = 4 queries (steps 0-6), which
+    end before it. Anchored at the trigger stage (step 6, both conditions), the window covers steps 6-12."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(0)
+
+    def late(seed, condition, success, shift):
+        r = _rollout(seed, condition, success, 8 if success else -1, 0.0, rng)
+        r.bridge[4:, -1] += shift  # queries 4.. (steps 8..)
+        return replace(r, stage_step=6, shift_step=8 if condition == "ood" else -1)
+
+    rollouts = [late(s, "id", True, 0.0) for s in range(8)]
+    rollouts += [late(s, "ood", False, 6.0 + s) for s in range(6)] + [late(s, "ood", True, 0.0) for s in (6, 7)]
+    rollouts[7] = replace(rollouts[7], stage_step=-1)  # never reached the stage: no anchored window
+    kw = dict(task="T", family="pick_cube", checkpoint="c", policy_version=0, execute=EXECUTE, samples=0)
+    s = write_rollout_set(tmp_path / "set", rollouts, **kw)
+    result = detect(s, _reference(), monitors=["bridge_pca"], params={"bridge_pca": {"rank": 3}}, resamples=20)
+    (row,) = [r for r in result.rows if r["monitor"] == "bridge_pca"]
+    assert result.window == 4 and row["auprc"] < 0.9  # from the start, the window ends before the shift
+    assert row["auprc_onset"] == pytest.approx(1.0) and row["auroc_onset"] == pytest.approx(1.0)
+    assert row["n_onset"] == 4 - 1 + 8  # the scored rollouts (4 ID, 8 OOD) but the one without a stage step
+    static = detect(
+        write_rollout_set(tmp_path / "static", [replace(r, stage_step=-1, shift_step=-1) for r in rollouts], **kw),
+        _reference(), monitors=["bridge_pca"], params={"bridge_pca": {"rank": 3}}, resamples=20,
+    )  # fmt: skip
+    assert "auprc_onset" not in static.rows[0] and "n_onset" not in static.rows[0]  # blank in the table

@@ -85,3 +85,16 @@ def test_false_alarm_rate_is_the_share_of_id_rollouts_above_gamma():
     assert false_alarm_rate(np.array([0.1, 0.5, 0.9, 1.0]), 0.5) == 0.5
     with pytest.raises(ValueError, match="non-empty"):
         false_alarm_rate(np.array([]), 0.5)
+
+
+def test_anchored_window_scores_start_at_the_anchor_and_keep_post_success_queries():
+    from tdagger_dist.evaluation.detection import anchored_window_scores
+
+    scores = [np.array([9.0, 1.0, 2.0, 3.0, 4.0]), np.array([1.0, 5.0]), np.array([7.0, 8.0])]
+    steps = [np.arange(5) * 5, np.array([0, 5]), np.array([0, 5])]
+    out = anchored_window_scores(scores, steps, [5, 6, -1], window=2)
+    assert out[0] == 2.0  # queries at steps 5 and 10 (the 9 at step 0 is before the anchor)
+    assert np.isnan(out[1]) and np.isnan(out[2])  # no query at or after step 6; no anchor
+    assert anchored_window_scores(scores[:1], steps[:1], [0], window=10)[0] == 9.0  # fewer queries than W: all
+    with pytest.raises(ValueError, match="window=0 must be >= 1"):
+        anchored_window_scores(scores, steps, [0, 0, 0], window=0)

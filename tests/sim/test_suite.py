@@ -129,6 +129,7 @@ def test_stage_triggered_change_happens_its_drawn_delay_after_the_stage_begins(t
                 fired_at = raw.shift_step
                 jump = (moved.pose.p - before).numpy().reshape(3)
         assert first_active is not None, "the oracle never reached the affected stage"
+        assert raw.stage_step == first_active  # latched in both conditions: an ID window can be anchored there too
         if condition == "id":
             assert fired_at is None and raw.shift_step == -1
         else:
