@@ -465,7 +465,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     archive = Path(args.archive).resolve() if args.archive else None
     Bench(config, run_dir, archive=archive).preflight()  # run dir, saved benches: refused before Ray starts
     backend = make_backend(kind, address=args.address, runtime_env=runtime_env, dashboard_host=args.dashboard_host)
-    bench = Bench(config, run_dir, backend=backend, progress=_QuietProgress(console), archive=archive)
+    bench = Bench(
+        config, run_dir, backend=backend, progress=_QuietProgress(console), archive=archive,
+        replace_tasr_references=args.replace_tasr_references,
+    )  # fmt: skip
     sweep = bench.sweep_cells()
     if config.detection_only:
         console.print(
@@ -700,6 +703,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--archive",
         help="also keep the results here (e.g. under benchmarks/results/, committed as cells finish); a new run dir "
         "with the same archive skips its cells",
+    )
+    p.add_argument(
+        "--replace-tasr-references",
+        action="store_true",
+        help="when a task's TASR reference demos differ from the archive's (another machine), set the archived TASR "
+        "values aside (superseded/tasr.csv) instead of stopping",
     )
     p.add_argument("--address", help="Ray cluster address (campaign.resources.backend ray)")
     p.add_argument("--dashboard-host", default="127.0.0.1", help=DASHBOARD_HELP)

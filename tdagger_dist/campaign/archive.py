@@ -15,8 +15,14 @@ archived one. Training is deterministic on one machine and
 install (a cell rerun gives the same row), but a fresh install may resolve other package versions. On a
 difference, the setting's archived rows and detection tables are *superseded*: moved to ``superseded/`` with the
 fingerprint they ran on, and rerun, so no setting mixes two base policies. Cells run setting by setting, so at
-most one setting is rerun per interruption. A difference in a task's TASR references (scripted oracle demos) is
-refused, since archived TASR values could not be recomputed.
+most one setting is rerun per interruption. The TASR references (``prep/<task>-tasr.npz``, scripted oracle demos) are
+archived too and restored before any cell, so another machine scores TASR against the same demos. A difference in
+them (an archive written before they were kept, and another machine or install whose oracle demos came out
+different) is refused, since
+the archived TASR values could not be recomputed, unless the bench is told to replace them
+(``tdagger bench --replace-tasr-references``): the task's archived TASR values then move to
+``superseded/tasr.csv`` with the references they were measured against, and are blank in the rows, so every TASR
+left in a table was measured against one set of demos.
 """
 
 from __future__ import annotations
@@ -36,6 +42,9 @@ from tdagger_dist.evaluation.bench_report import TRACE_FIELDS, TRACES_CSV, cell_
 from tdagger_dist.policy.checkpoint import WEIGHTS_FILE
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import BenchDir, RunDir
+
+#: The file name ending of a task's TASR references under ``prep/`` (``BenchDir.tasr_references``).
+TASR_SUFFIX = "-tasr.npz"
 
 
 def prep_fingerprint(prep: RunDir) -> dict[str, str]:
@@ -110,12 +119,14 @@ class Archive:
         task: str | None = None,
         seed: int | None = None,
         run: BenchDir | None = None,
+        replace_tasr: bool = False,
     ) -> int:
         """Record ``name``'s fingerprint; returns how many archived rows a different one superseded.
 
         With ``task``/``seed``/``run`` (a setting and the bench's run dir), a different archived fingerprint
-        supersedes the setting's rows and detection tables (module docstring); without them (TASR references) a
-        difference raises.
+        supersedes the setting's rows and detection tables (module docstring); without a seed (TASR references) a
+        difference raises, unless ``replace_tasr`` (with ``task`` and ``run``): then the task's archived TASR values
+        are superseded.
         """
         prints = self.fingerprints()
         held = prints.get(name)
@@ -133,12 +144,16 @@ class Archive:
         moved = 0
         if differ:
             detail = ", ".join(f"{k}: archived {held.get(k)!r}, now {fingerprint.get(k)!r}" for k in differ)
-            if task is None or seed is None or run is None:
+            if seed is None and replace_tasr and task is not None and run is not None:
+                moved = self._supersede_tasr(task, held or {}, run)
+            elif task is None or seed is None or run is None:
                 raise ValueError(
                     f"the preparation of {name} differs from the one archived in {self.root} ({detail}); the "
-                    "archived rows' values depend on it and cannot be recomputed: start a new archive"
+                    "archived rows' values depend on it and cannot be recomputed: start a new archive, or (TASR "
+                    "references) rerun with --replace-tasr-references to set the archived TASR values aside"
                 )
-            moved = self._supersede(name, task, seed, held or {}, run)
+            else:
+                moved = self._supersede(name, task, seed, held or {}, run)
         prints[name] = fingerprint
         self.root.mkdir(parents=True, exist_ok=True)
         _write_text(self.dir.fingerprints, json.dumps(prints, indent=2, sort_keys=True) + "\n")
@@ -179,6 +194,31 @@ class Archive:
         (run.detection(name) / BenchDir.DETECTION_DONE).unlink(missing_ok=True)
         return len(moved)
 
+    def _supersede_tasr(self, task: str, held: dict[str, str], run: BenchDir) -> int:
+        """Move ``task``'s archived TASR values to ``superseded/tasr.csv`` and blank them; returns the rows changed."""
+
+        def mine(r: dict[str, Any]) -> bool:
+            return r["task"] == task and r.get("tasr", "") != ""
+
+        moved = [r for r in self.rows() if mine(r)]
+        if moved:
+            out = self.dir.superseded_tasr
+            out.parent.mkdir(parents=True, exist_ok=True)
+            new = not out.exists()
+            keys = ["task", "seed", "rule", "budget", "tasr", "tasr_tolerance"]
+            with out.open("a", newline="") as f:
+                w = csv.DictWriter(f, [*keys, "superseded_references"], extrasaction="ignore")
+                if new:
+                    w.writeheader()
+                w.writerows({**r, "superseded_references": held.get("references", "")} for r in moved)
+        for path in (self.dir.acquisition, run.acquisition):
+            rows = _rows(path)
+            if rows and any(mine(r) for r in rows):
+                write_rows(
+                    path, list(rows[0]), [{**r, "tasr": "", "tasr_tolerance": ""} if mine(r) else r for r in rows]
+                )
+        return len(moved)
+
     def rows(self) -> list[dict[str, Any]]:
         """The archived result rows."""
         return _rows(self.dir.acquisition)
@@ -204,6 +244,10 @@ class Archive:
             new = [r for r in _rows(src) if cell_key(r) not in cells]
             if new:
                 write_rows(dst, TRACE_FIELDS, [*have, *new])
+        for src_npz in sorted((self.root / BenchDir.PREP).glob(f"*{TASR_SUFFIX}")):  # before any cell scores TASR
+            dst_npz = run.root / BenchDir.PREP / src_npz.name
+            if not dst_npz.exists():
+                _copy(src_npz, dst_npz)
         for setting in self.dir.detected():
             if run.detection_done(setting):
                 continue
@@ -224,6 +268,10 @@ class Archive:
             for f in sorted(run.results.iterdir()):
                 if f.is_file() and f.suffix in (".csv", ".md", ".png", ".json"):
                     _copy(f, self.dir.result(f.name))
+        for npz in sorted(
+            (run.root / BenchDir.PREP).glob(f"*{TASR_SUFFIX}")
+        ):  # TASR references (states only)
+            _copy(npz, self.root / BenchDir.PREP / npz.name)
         for setting in run.detected():
             for f in sorted(run.detection(setting).iterdir()):
                 if f.is_file() and f.suffix in (".csv", ".json", ".md"):

@@ -251,8 +251,10 @@ class Bench:
         progress: Progress | None = None,
         on_cell: Callable[[Cell, dict[str, Any]], None] | None = None,
         archive: str | os.PathLike[str] | None = None,
+        replace_tasr_references: bool = False,
     ) -> None:
         self.config, self.dir = config, BenchDir(run_dir)
+        self.replace_tasr_references = replace_tasr_references
         self.backend, self.progress, self.on_cell = backend, progress or Progress(), on_cell
         self.results_path = self.dir.acquisition
         self.archive = Archive(archive) if archive is not None else None
@@ -521,7 +523,12 @@ class Bench:
         references = tasr_references(self.dir, cell.task, self.config.quality.references)
         if self.archive is not None:
             path = self.dir.tasr_references(cell.task)
-            self.archive.check(f"{cell.task}-tasr", {"references": npz_hash(path)})
+            moved = self.archive.check(
+                f"{cell.task}-tasr", {"references": npz_hash(path)}, task=cell.task, run=self.dir,
+                replace_tasr=self.replace_tasr_references,
+            )  # fmt: skip
+            if moved:
+                self.progress.note(f"{cell.task}: new TASR references; {moved} archived TASR values set aside")
         value, tolerance = tasr_of_cell(run_dir, references)
         return {"tasr": round(value, 4), "tasr_tolerance": round(tolerance, 4)}
 

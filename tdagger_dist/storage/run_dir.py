@@ -514,6 +514,11 @@ class BenchDir:
         """The superseded rows."""
         return self.root / self.SUPERSEDED / self.ACQUISITION
 
+    @property
+    def superseded_tasr(self) -> Path:
+        """The TASR values set aside when a task's references were replaced (``campaign.archive``)."""
+        return self.root / self.SUPERSEDED / "tasr.csv"
+
     def superseded_detection(self, setting: str) -> Path:
         """The superseded detection tables of ``setting``."""
         return self.root / self.SUPERSEDED / self.PREP / setting / self.DETECTION

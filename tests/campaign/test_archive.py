@@ -53,3 +53,38 @@ def test_restore_adds_the_archived_score_traces_of_the_cells_the_run_dir_lacks(t
     with (run / "results" / TRACES_CSV).open() as f:
         got = [(r["seed"], r["score"]) for r in csv.DictReader(f)]
     assert got == [("1", "9.0"), ("1", "9.0"), ("0", "1.0"), ("0", "1.0")]  # the run dir's own rows win
+
+
+def test_the_tasr_references_are_archived_and_restored_before_any_cell(tmp_path):
+    run, fresh = BenchDir(tmp_path / "run"), BenchDir(tmp_path / "fresh")
+    path = run.tasr_references("T")
+    path.parent.mkdir(parents=True)
+    np.savez(path, states_0=np.arange(6.0))
+    archive = Archive(tmp_path / "archive")
+    archive.save(run)
+    assert (archive.root / "prep" / "T-tasr.npz").read_bytes() == path.read_bytes()
+    archive.restore(fresh, fields=["task", "seed", "rule", "budget"])  # a new machine's run dir
+    assert fresh.tasr_references("T").read_bytes() == path.read_bytes()  # the same demos: nothing is collected again
+
+
+def test_new_tasr_references_set_the_archived_values_aside_only_when_asked(tmp_path):
+    from tdagger_dist.core.csv_file import write_rows
+
+    fields = ["task", "seed", "rule", "budget", "success_ood", "tasr", "tasr_tolerance"]
+    rows = [{"task": t, "seed": 0, "rule": "timely", "budget": 100, "success_ood": 0.5, "tasr": 0.4,
+             "tasr_tolerance": 1.0} for t in ("T", "U")]  # fmt: skip
+    archive, run = Archive(tmp_path / "archive"), BenchDir(tmp_path / "run")
+    for path in (archive.dir.acquisition, run.acquisition):
+        write_rows(path, fields, rows)
+    archive.check("T-tasr", {"references": "old"})
+    with pytest.raises(ValueError, match="--replace-tasr-references"):
+        archive.check("T-tasr", {"references": "new"}, task="T", run=run)
+    moved = archive.check("T-tasr", {"references": "new"}, task="T", run=run, replace_tasr=True)
+    assert moved == 1 and archive.fingerprints()["T-tasr"] == {"references": "new"}
+    for path in (archive.dir.acquisition, run.acquisition):
+        with path.open() as f:
+            got = {r["task"]: (r["success_ood"], r["tasr"], r["tasr_tolerance"]) for r in csv.DictReader(f)}
+        assert got == {"T": ("0.5", "", ""), "U": ("0.5", "0.4", "1.0")}  # the row stays; only T's TASR goes
+    with archive.dir.superseded_tasr.open() as f:
+        (kept,) = list(csv.DictReader(f))
+    assert (kept["task"], kept["tasr"], kept["superseded_references"]) == ("T", "0.4", "old")
