@@ -37,17 +37,20 @@ from tdagger_dist.sim.registry import get_task
 from tdagger_dist.storage import EpisodeStore
 
 FIELDS = [
-    "name", "task", "size", "stride", "demos", "demo_steps", "encoder", "patch", "keypoints", "image_tokens",
-    "chunk", "execute", "steps", "batch_size", "lr", "shift", "ema", "seed", "train_s", "samples_per_s",
+    "name", "task", "size", "stride", "demos", "demo_noise", "demo_steps", "encoder", "patch", "keypoints",
+    "image_tokens", "chunk", "execute", "steps", "batch_size", "lr", "shift", "ema", "seed", "train_s", "samples_per_s",
     "final_loss", "id_episodes", "id_successes", "id_success", "ood_episodes", "ood_successes", "ood_success",
     "eval_s",
 ]  # fmt: skip
 
 
-def demo_store(cache: Path, task: str, size: int, stride: int, n: int) -> Path:
-    """A store of exactly ``n`` ID oracle demos of ``task``'s family at ``size`` pixels (cached, extended on demand)."""
+def demo_store(cache: Path, task: str, size: int, stride: int, n: int, noise: float = 0.0) -> Path:
+    """A store of exactly ``n`` ID oracle demos of ``task``'s family at ``size`` pixels (cached, extended on demand).
+
+    ``noise`` > 0: the demos execute noisy actions and record the oracle's clean ones (``run_oracle_episode``).
+    """
     spec = get_task(task)
-    full = cache / f"{spec.family}-{size}px-stride{stride}"
+    full = cache / (f"{spec.family}-{size}px-stride{stride}" + (f"-noise{noise:g}" if noise else ""))
     have = 0
     if full.exists():
         with EpisodeStore.open(full) as store:
@@ -76,6 +79,7 @@ def demo_store(cache: Path, task: str, size: int, stride: int, n: int) -> Path:
                     seed=first,
                     camera_size=size,
                     image_stride=stride,
+                    action_noise=noise,
                 ),  # fmt: skip
                 1,
             ):
@@ -114,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--stride", type=int, default=1, help="render every STRIDE-th demo step")
     p.add_argument("--demos", type=int, default=150)
+    p.add_argument("--demo-noise", type=float, default=0.0, help="sd of the noise on the demos' executed actions")
     p.add_argument("--encoder", choices=["patch", "keypoints"], default="keypoints")
     p.add_argument("--patch", type=int, default=16)
     p.add_argument("--keypoints", type=int, default=32)
@@ -132,13 +137,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache", default="runs/camera_recipe_cache")
     p.add_argument("--out", default="benchmarks/results/camera_recipe")
     p.add_argument("--keep", action="store_true", help="save the checkpoint under OUT/checkpoints/NAME")
+    p.add_argument("--checkpoint", help="evaluate this checkpoint instead of training (diagnostics)")
+    p.add_argument("--eval-seed", type=int, default=EVAL_SEED_BASE, help="first evaluation seed (demo seeds: 1000000)")
+    p.add_argument("--blank-frames", action="store_true", help="show the policy a grey frame (does it use the camera?)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     out, cache = Path(args.out), Path(args.cache)
     out.mkdir(parents=True, exist_ok=True)
     cache.mkdir(parents=True, exist_ok=True)
 
-    store_path = demo_store(cache, args.task, args.size, args.stride, args.demos)
+    if args.checkpoint:
+        return _diagnose(args)
+    store_path = demo_store(cache, args.task, args.size, args.stride, args.demos, args.demo_noise)
     with EpisodeStore.open(store_path) as store:
         dims = store.dims
         demo_steps = store.n_steps
@@ -183,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     ood_n, ood_k = counts.get("ood", (0, 0))
     row = {
         "name": args.name, "task": args.task, "size": args.size, "stride": args.stride, "demos": args.demos,
+        "demo_noise": args.demo_noise,
         "demo_steps": demo_steps, "encoder": args.encoder, "patch": args.patch if args.encoder == "patch" else "",
         "keypoints": args.keypoints if args.encoder == "keypoints" else "",
         "image_tokens": config.n_image_tokens, "chunk": args.chunk, "execute": args.execute, "steps": args.steps,
@@ -194,18 +205,46 @@ def main(argv: list[str] | None = None) -> int:
         "eval_s": round(eval_s, 1),
     }  # fmt: skip
     table = out / "levers.csv"
-    new = not table.exists()
-    with table.open("a", newline="") as f:
-        w = csv.DictWriter(f, FIELDS)
-        if new:
-            w.writeheader()
-        w.writerow(row)
+    rows = []
+    if table.exists():  # rewritten whole: a row of an older run lacks a column added since (left blank)
+        with table.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    tmp = table.with_name(table.name + ".partial")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, FIELDS, restval="")
+        w.writeheader()
+        w.writerows([*rows, row])
+    os.replace(tmp, table)
     if args.keep:
         save_checkpoint(
             out / "checkpoints" / args.name, result.policy, config, result.normalizer, version=0,
             extra={"task": args.task, "train_steps": args.steps, "recipe": row, "command": " ".join(sys.argv)},
         )  # fmt: skip
     print(json.dumps(row))
+    return 0
+
+
+class _GreyFrames:
+    """A runner whose camera shows a uniform grey frame: what the policy does without the picture."""
+
+    def __init__(self, runner: PolicyRunner) -> None:
+        self.runner, self.config = runner, runner.config
+
+    def act_chunk(self, obs, deterministic=True, rng_seed=None, *, image=None):  # noqa: ANN001, ANN201
+        grey = None if image is None else np.full_like(np.asarray(image), 128)
+        return self.runner.act_chunk(obs, deterministic, rng_seed, image=grey)
+
+
+def _diagnose(args: argparse.Namespace) -> int:
+    """ID success of a saved checkpoint on ``--eval`` episodes from ``--eval-seed``, optionally with grey frames."""
+    from tdagger_dist.policy import load_runner
+
+    spec = get_task(args.task)
+    runner, meta = load_runner(args.checkpoint, spec.instruction)
+    policy = _GreyFrames(runner) if args.blank_frames else runner
+    s = evaluate_success(policy, args.task, "id", args.eval, execute=runner.config.execute, seed=args.eval_seed)
+    print(json.dumps({"checkpoint": args.checkpoint, "eval_seed": args.eval_seed, "blank_frames": args.blank_frames,
+                      "episodes": s.episodes, "successes": s.successes, "seconds": round(s.seconds, 1)}))  # fmt: skip
     return 0
 
 

@@ -60,12 +60,14 @@ def collect_oracle_demos(
     on_attempt: Callable[[bool], None] | None = None,
     camera_size: int = 0,
     image_stride: int = 5,
+    action_noise: float = 0.0,
 ) -> Iterator[Episode]:
     """Yield ``episodes`` oracle demonstrations, seeds ``seed, seed+1, ...`` (failed runs skipped by default).
 
     Episode ids are ``(campaign_id, round 0, actor 0, incarnation 0, episode_seq = seed offset)``, so a rerun with
     the same arguments yields the same ids (the store then reports duplicates instead of storing twice).
     ``camera_size`` > 0 records camera frames of that size every ``image_stride`` steps (a camera store's demos).
+    ``action_noise`` > 0 executes noisy actions and records the oracle's clean ones (``run_oracle_episode``).
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
@@ -76,7 +78,9 @@ def collect_oracle_demos(
         while kept < episodes:
             if offset >= 2 * episodes + 10:
                 raise RuntimeError(f"oracle failed too often on {task}/{condition}: {kept} of {offset} succeeded")
-            run = run_oracle_episode(env, seed + offset, record_state=True, image_stride=stride)
+            run = run_oracle_episode(
+                env, seed + offset, record_state=True, image_stride=stride, action_noise=action_noise
+            )
             if on_attempt is not None:
                 on_attempt(run.success)
             if run.success or not successful_only:

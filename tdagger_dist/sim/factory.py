@@ -340,16 +340,22 @@ def run_oracle_episode(
     rng_seed: int | None = None,
     record_state: bool = False,
     image_stride: int = 0,
+    action_noise: float = 0.0,
 ) -> OracleEpisode:
     """Reset with ``seed``, optionally take ``random_prefix`` uniform random actions, then let a fresh oracle finish.
 
     The random prefix is not part of the returned arrays; the oracle stops at success or the episode limit.
+    ``action_noise`` σ > 0 executes each oracle action plus N(0, σ²) on its arm dimensions (clipped to [-1, 1]; the
+    gripper as commanded) while the clean action is recorded: the oracle, closed-loop, corrects the drift, so the
+    demos show recoveries from states a noiseless oracle never visits (DART, Laskey et al. 2017).
     ``record_state`` also records the flat simulator state before each action (for the store); ``image_stride``
     > 0 renders the camera (``obs_mode="rgb"``) before every ``image_stride``-th action (the policy's query
     steps), the frames a camera policy trains on.
     """
     if image_stride and env.obs_mode != "rgb":
         raise ValueError(f"image_stride={image_stride} needs a camera env (obs_mode='rgb'), not {env.obs_mode!r}")
+    if not action_noise >= 0.0:
+        raise ValueError(f"action_noise={action_noise!r} must be >= 0 (the sd of the executed actions' noise)")
     from tdagger_dist.sim.oracle import make_oracle
 
     obs = env.reset(seed)
@@ -368,7 +374,12 @@ def run_oracle_episode(
         observations.append(obs)
         actions.append(action)
         phases.append(oracle.phase)
-        obs, success = env.step(action)
+        if action_noise:
+            executed = np.asarray(action, dtype=np.float32).copy()
+            executed[:-1] = np.clip(executed[:-1] + rng.normal(0.0, action_noise, executed.shape[0] - 1), -1, 1)
+            obs, success = env.step(executed)
+        else:
+            obs, success = env.step(action)
     return OracleEpisode(
         obs=np.asarray(observations, dtype=np.float32).reshape(-1, env.obs_dim),
         action=np.asarray(actions, dtype=np.float32).reshape(-1, env.act_dim),

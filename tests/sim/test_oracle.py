@@ -1,6 +1,7 @@
 """Oracle success per variant and condition, and fresh takeover after random actions (few seeds; the 50-seed
 table comes from `tdagger oracle --all --episodes 50`)."""
 
+import numpy as np
 import pytest
 
 from tdagger_dist.sim import task_names
@@ -33,3 +34,26 @@ def test_fresh_oracle_takes_over_after_ten_random_actions(task, env_cache):
         env = env_cache(task, condition)
         outcomes += [run_oracle_episode(env, seed, random_prefix=10).success for seed in range(2000, 2003)]
     assert sum(outcomes) >= 5, f"{task}: {sum(outcomes)}/6 after 10 random actions"
+
+
+def test_noisy_demos_execute_perturbed_actions_and_record_the_oracles_clean_ones(env_cache):
+    from tdagger_dist.sim.factory import run_oracle_episode
+    from tdagger_dist.sim.oracle import make_oracle
+
+    env = env_cache("PickCube-Goal", "id")
+    clean = run_oracle_episode(env, 3)
+    noisy = run_oracle_episode(env, 3, action_noise=0.2)
+    assert clean.success and noisy.success  # the closed-loop oracle corrects the drift
+    assert not np.allclose(noisy.obs[1], clean.obs[1])  # the executed action was not the recorded one
+    # each recorded action is what a fresh oracle asks for in the recorded state's episode, replayed noisily
+    env.reset(3)
+    oracle = make_oracle(env.spec.family, env.raw)
+    rng = np.random.default_rng(3)
+    for t in range(5):
+        action = oracle.act()
+        np.testing.assert_allclose(action, noisy.action[t], atol=1e-6)
+        executed = action.copy()
+        executed[:-1] = np.clip(executed[:-1] + rng.normal(0.0, 0.2, executed.shape[0] - 1), -1, 1)
+        env.step(executed)
+    with pytest.raises(ValueError, match=r"action_noise=-0.1 must be >= 0"):
+        run_oracle_episode(env, 3, action_noise=-0.1)
