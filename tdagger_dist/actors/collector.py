@@ -118,6 +118,8 @@ class CollectorSpec:
     faults: dict[str, Any] = field(default_factory=dict)
     camera_size: int = 0
     image_stride: int = 5
+    #: sd of the noise on the executed actions of D_ID's demos (``demos.action_noise``; the clean ones are recorded).
+    demo_noise: float = 0.0
     #: The robot-side settings of an expert pool (``TakeoverSettings`` fields); None: the scripted oracle at once.
     takeover: dict[str, Any] | None = None
 
@@ -157,6 +159,7 @@ class Collector:
         register_variants(spec.variants)  # a user's variants (the campaign config's), in this worker too
         self._camera = camera_kwargs(spec.camera_size)  # {} for state observations
         self.image_stride, self.sim_retries = spec.image_stride, spec.sim_retries
+        self.demo_noise = spec.demo_noise
         self.faults = dict(spec.faults)
         self.spec = get_task(spec.task)
         self.acquisition, self.acquisition_params = spec.acquisition, dict(spec.acquisition_params)
@@ -413,7 +416,9 @@ class Collector:
     def demo(self, seed: int, episode_id: EpisodeId) -> Episode | None:
         """One ID oracle demonstration with ``seed`` as a store episode (None if the oracle failed)."""
         stride = self.image_stride if self._camera else 0  # a camera store's demos: frames at the query steps
-        run = run_oracle_episode(self._fresh_env("id"), seed, record_state=True, image_stride=stride)
+        run = run_oracle_episode(
+            self._fresh_env("id"), seed, record_state=True, image_stride=stride, action_noise=self.demo_noise
+        )
         if not run.success:
             return None
         return oracle_to_episode(

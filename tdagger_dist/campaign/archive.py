@@ -268,9 +268,7 @@ class Archive:
             for f in sorted(run.results.iterdir()):
                 if f.is_file() and f.suffix in (".csv", ".md", ".png", ".json"):
                     _copy(f, self.dir.result(f.name))
-        for npz in sorted(
-            (run.root / BenchDir.PREP).glob(f"*{TASR_SUFFIX}")
-        ):  # TASR references (states only)
+        for npz in sorted((run.root / BenchDir.PREP).glob(f"*{TASR_SUFFIX}")):  # TASR references (states only)
             _copy(npz, self.root / BenchDir.PREP / npz.name)
         for setting in run.detected():
             for f in sorted(run.detection(setting).iterdir()):

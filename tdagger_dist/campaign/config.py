@@ -52,6 +52,9 @@ class DemoConfig(_Frozen):
     """The ID demonstrations D_ID (oracle, successful only), collected once before round 0."""
 
     episodes: int = Field(default=150, ge=1)
+    #: sd of the noise added to the arm part of each executed demo action (the oracle's clean action is recorded:
+    #: demos that show recoveries, DART; ``sim.factory.run_oracle_episode``). 0 (the default): plain oracle demos.
+    action_noise: float = Field(default=0.0, ge=0.0, le=1.0)
 
 
 class TrainingConfig(_Frozen):

@@ -725,6 +725,7 @@ def collector_spec(cfg: CampaignConfig) -> CollectorSpec:
         faults=cfg.faults.model_dump(),
         camera_size=cfg.camera_size if cfg.obs_mode == "rgb" else 0,
         image_stride=cfg.camera_stride or cfg.policy.execute,
+        demo_noise=cfg.demos.action_noise,
         takeover=cfg.experts.takeover_settings() if cfg.experts.pooled else None,
     )
 

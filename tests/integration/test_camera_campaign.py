@@ -72,3 +72,9 @@ def test_the_training_levers_are_campaign_keys():
     )
     with pytest.raises(ValueError, match="ema"):
         load_config(TINY, ["base.ema=1.5"])
+    from tdagger_dist.campaign.driver import collector_spec
+
+    assert collector_spec(load_config(TINY, ["demos.action_noise=0.2"])).demo_noise == 0.2  # the collectors' demos
+    assert collector_spec(load_config(TINY)).demo_noise == 0.0
+    with pytest.raises(ValueError, match="action_noise"):
+        load_config(TINY, ["demos.action_noise=-0.1"])
