@@ -215,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         w.writeheader()
         w.writerows([*rows, row])
     os.replace(tmp, table)
+    write_table(out)
     if args.keep:
         save_checkpoint(
             out / "checkpoints" / args.name, result.policy, config, result.normalizer, version=0,
@@ -222,6 +223,30 @@ def main(argv: list[str] | None = None) -> int:
         )  # fmt: skip
     print(json.dumps(row))
     return 0
+
+
+def write_table(out: Path) -> Path:
+    """``levers.md``: every row of ``levers.csv`` as a table (what was set, training cost, ID success)."""
+    with (out / "levers.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    lines = ["# Camera pi_0: one lever per row (benchmarks/camera_recipe.py)", "",
+             "ID success on held-out evaluation seeds (never demo seeds); training time on one CPU thread. "
+             "Every number is a column of `levers.csv`.", "",
+             "| name | task | px | demos (noise) | encoder | chunk/exec | steps x batch | shift | EMA | train | "
+             "samples/s | final loss | ID success | OOD success |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        encoder = r["encoder"] + (f" {r['patch']}" if r["encoder"] == "patch" else f" K={r['keypoints']}")
+        noise = f" ({r['demo_noise']})" if r.get("demo_noise") not in ("", "0.0", None) else ""
+        ood = f"{r['ood_successes']}/{r['ood_episodes']}" if r["ood_episodes"] not in ("", "0") else "-"
+        lines.append(
+            f"| {r['name']} | {r['task']} | {r['size']} | {r['demos']}{noise} | {encoder} "
+            f"| {r['chunk']}/{r['execute']} | {r['steps']} x {r['batch_size']} | {r['shift']} | {r['ema']} | {float(r['train_s']) / 60:.0f} min "
+            f"| {float(r['samples_per_s']):.0f} | {r['final_loss']} | {r['id_successes']}/{r['id_episodes']} | {ood} |"
+        )  # fmt: skip
+    path = out / "levers.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 class _GreyFrames:
