@@ -239,11 +239,12 @@ def write_table(out: Path) -> Path:
         encoder = r["encoder"] + (f" {r['patch']}" if r["encoder"] == "patch" else f" K={r['keypoints']}")
         noise = f" ({r['demo_noise']})" if r.get("demo_noise") not in ("", "0.0", None) else ""
         ood = f"{r['ood_successes']}/{r['ood_episodes']}" if r["ood_episodes"] not in ("", "0") else "-"
-        lines.append(
-            f"| {r['name']} | {r['task']} | {r['size']} | {r['demos']}{noise} | {encoder} "
-            f"| {r['chunk']}/{r['execute']} | {r['steps']} x {r['batch_size']} | {r['shift']} | {r['ema']} | {float(r['train_s']) / 60:.0f} min "
-            f"| {float(r['samples_per_s']):.0f} | {r['final_loss']} | {r['id_successes']}/{r['id_episodes']} | {ood} |"
-        )  # fmt: skip
+        cells = [
+            r["name"], r["task"], r["size"], f"{r['demos']}{noise}", encoder, f"{r['chunk']}/{r['execute']}",
+            f"{r['steps']} x {r['batch_size']}", r["shift"], r["ema"], f"{float(r['train_s']) / 60:.0f} min",
+            f"{float(r['samples_per_s']):.0f}", r["final_loss"], f"{r['id_successes']}/{r['id_episodes']}", ood,
+        ]  # fmt: skip
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     path = out / "levers.md"
     path.write_text("\n".join(lines) + "\n")
     return path
