@@ -64,7 +64,7 @@ def demo_store(cache: Path, task: str, size: int, stride: int, n: int, noise: fl
                 env.close()
             EpisodeStore.create(
                 full, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"], state_dim=dims["state_dim"],
-                task=spec.name, family=spec.family, image_size=dims["image_size"],
+                task=spec.name, family=spec.family, image_size=dims.get("image_size"),
             ).close()  # fmt: skip
         start = time.perf_counter()
         # Demo seeds continue after the ones already used (a failed oracle run skips a seed).
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--name", required=True, help="the row's name (and the checkpoint's, with --keep)")
     p.add_argument("--task", default="PickCube-Goal", help="a suite variant; demos and ID episodes use its family")
-    p.add_argument("--size", type=int, default=64)
+    p.add_argument("--size", type=int, default=64, help="camera pixels; 0: the state policy on the same demos")
     p.add_argument("--stride", type=int, default=1, help="render every STRIDE-th demo step")
     p.add_argument("--demos", type=int, default=150)
     p.add_argument("--demo-noise", type=float, default=0.0, help="sd of the noise on the demos' executed actions")
@@ -193,8 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     ood_n, ood_k = counts.get("ood", (0, 0))
     row = {
         "name": args.name, "task": args.task, "size": args.size, "stride": args.stride, "demos": args.demos,
-        "demo_noise": args.demo_noise,
-        "demo_steps": demo_steps, "encoder": args.encoder, "patch": args.patch if args.encoder == "patch" else "",
+        "demo_noise": args.demo_noise, "demo_steps": demo_steps, "encoder": args.encoder if args.size else "state",
+        "patch": args.patch if args.encoder == "patch" else "",
         "keypoints": args.keypoints if args.encoder == "keypoints" else "",
         "image_tokens": config.n_image_tokens, "chunk": args.chunk, "execute": args.execute, "steps": args.steps,
         "batch_size": args.batch_size, "lr": args.lr, "shift": args.shift, "ema": args.ema, "seed": args.seed,
@@ -236,7 +236,7 @@ def write_table(out: Path) -> Path:
              "samples/s | final loss | ID success | OOD success |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
-        encoder = r["encoder"] + (f" {r['patch']}" if r["encoder"] == "patch" else f" K={r['keypoints']}")
+        encoder = r["encoder"] + {"patch": f" {r['patch']}", "keypoints": f" K={r['keypoints']}"}.get(r["encoder"], "")
         noise = f" ({r['demo_noise']})" if r.get("demo_noise") not in ("", "0.0", None) else ""
         ood = f"{r['ood_successes']}/{r['ood_episodes']}" if r["ood_episodes"] not in ("", "0") else "-"
         cells = [
