@@ -32,13 +32,14 @@ from tdagger_dist.policy import PolicyConfig, PolicyRunner
 from tdagger_dist.policy.checkpoint import save_checkpoint
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE, evaluate_success
 from tdagger_dist.sim.demos import DEMO_SEED_BASE, collect_oracle_demos
-from tdagger_dist.sim.factory import camera_kwargs, env_dims, make_env
+from tdagger_dist.sim.factory import camera_kwargs, env_dims, make_env, object_position_columns
 from tdagger_dist.sim.registry import get_task
 from tdagger_dist.storage import EpisodeStore
 
 FIELDS = [
     "name", "task", "size", "stride", "demos", "demo_noise", "demo_steps", "encoder", "patch", "keypoints",
-    "image_tokens", "chunk", "execute", "steps", "batch_size", "lr", "shift", "ema", "seed", "train_s", "samples_per_s",
+    "image_tokens", "chunk", "execute", "steps", "batch_size", "lr", "shift", "ema", "aux_weight", "seed", "train_s",
+    "samples_per_s",
     "final_loss", "id_episodes", "id_successes", "id_success", "ood_episodes", "ood_successes", "ood_success",
     "eval_s",
 ]  # fmt: skip
@@ -130,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--shift", type=int, default=0, help="random-shift augmentation, pixels")
     p.add_argument("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
+    p.add_argument("--aux-weight", type=float, default=0.0, help="keypoints regress the objects' positions (0: off)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval", type=int, default=100, help="held-out ID episodes")
     p.add_argument("--ood", type=int, default=0, help="OOD episodes of --task")
@@ -149,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.checkpoint:
         return _diagnose(args)
     store_path = demo_store(cache, args.task, args.size, args.stride, args.demos, args.demo_noise)
+    aux_columns = object_position_columns(args.task) if args.aux_weight > 0 else None
     with EpisodeStore.open(store_path) as store:
         dims = store.dims
         demo_steps = store.n_steps
@@ -156,10 +159,11 @@ def main(argv: list[str] | None = None) -> int:
             obs_dim=dims["obs_dim"], act_dim=dims["act_dim"], chunk=args.chunk, execute=args.execute,
             image_size=args.size, image_patch=args.patch, image_encoder=args.encoder,
             image_keypoints=args.keypoints, image_tokens=args.image_tokens,
+            aux_dim=len(aux_columns) if aux_columns else 0,
         )  # fmt: skip
         train = TrainConfig(
             steps=args.steps, batch_size=args.batch_size, lr=args.lr, image_shift=args.shift, ema=args.ema,
-            seed=args.seed,
+            aux_weight=args.aux_weight, seed=args.seed,
         )  # fmt: skip
 
         def progress(pr: TrainProgress) -> None:
@@ -167,7 +171,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"\rtrain {pr.step}/{pr.total} loss {pr.loss:.4f} {pr.samples_per_s:.0f} samples/s", end="", flush=True
             )
 
-        result = train_policy(store, config, train, ratio=(1, 0), on_progress=progress, progress_every=100)
+        result = train_policy(
+            store, config, train, ratio=(1, 0), on_progress=progress, progress_every=100, aux_columns=aux_columns
+        )
         print()
     spec = get_task(args.task)
     runner = PolicyRunner(result.policy, result.normalizer, spec.instruction)
@@ -197,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         "patch": args.patch if args.encoder == "patch" else "",
         "keypoints": args.keypoints if args.encoder == "keypoints" else "",
         "image_tokens": config.n_image_tokens, "chunk": args.chunk, "execute": args.execute, "steps": args.steps,
-        "batch_size": args.batch_size, "lr": args.lr, "shift": args.shift, "ema": args.ema, "seed": args.seed,
+        "batch_size": args.batch_size, "lr": args.lr, "shift": args.shift, "ema": args.ema,
+        "aux_weight": args.aux_weight, "seed": args.seed,
         "train_s": round(result.seconds, 1), "samples_per_s": round(result.samples_per_s, 1),
         "final_loss": round(float(np.mean(result.losses[-100:])), 5),
         "id_episodes": id_n, "id_successes": id_k, "id_success": round(id_k / id_n, 4) if id_n else "",

@@ -35,6 +35,7 @@ from tdagger_dist.policy import (
 )
 from tdagger_dist.rollouts.gate import agreement_distances, calibrate_agreement_tolerance, demo_query_scores, fit_gate
 from tdagger_dist.sim import get_task, register_variants
+from tdagger_dist.sim.factory import object_position_columns
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
 
@@ -133,6 +134,7 @@ class Learner:
             seed=seed,
             image_shift=train.get("image_shift", 0),
             ema=train.get("ema", 0.0),
+            aux_weight=train.get("aux_weight", 0.0),
         )
         progress_path = self.run_dir.train_progress
         progress_path.write_text("")  # this training's reports only
@@ -145,10 +147,14 @@ class Learner:
                 dims = {"obs_dim": store.dims["obs_dim"], "act_dim": store.dims["act_dim"]}
                 if store.image_size is not None:  # a camera store: the policy takes its frames
                     dims["image_size"] = store.image_size[0]
+                aux_columns = object_position_columns(self.spec.name) if cfg.aux_weight > 0 else None
+                if aux_columns:  # the keypoints' auxiliary head: one output per object coordinate
+                    dims["aux_dim"] = len(aux_columns)
                 config = PolicyConfig(**dims, **self.policy_shape)
                 result = train_policy(
-                    store, config, cfg, ratio=(1, 0), policy_name=self.policy_name, on_progress=report
-                )
+                    store, config, cfg, ratio=(1, 0), policy_name=self.policy_name, on_progress=report,
+                    aux_columns=aux_columns,
+                )  # fmt: skip
             else:
                 self.load(version - 1)
                 if self.config is None:

@@ -69,6 +69,9 @@ class TrainingConfig(_Frozen):
     image_shift: int = Field(default=0, ge=0)
     #: EMA decay of the weights in training (``learner.TrainConfig.ema``; 0: off).
     ema: float = Field(default=0.0, ge=0.0, lt=1.0)
+    #: Weight of the keypoints' auxiliary loss on the objects' positions (base training of a keypoint camera policy;
+    #: ``learner.TrainConfig.aux_weight``; 0: off).
+    aux_weight: float = Field(default=0.0, ge=0.0)
 
 
 class BaseConfig(TrainingConfig):
@@ -103,7 +106,8 @@ _PolicyShape = create_model(  # type: ignore[call-overload]
     **{
         k: (f.annotation, f)
         for k, f in PolicyConfig.model_fields.items()
-        if k not in ("obs_dim", "act_dim", "image_size")  # from the store: its widths and its camera frames
+        # from the store: its widths and its camera frames; aux_dim from the task (base.aux_weight's targets)
+        if k not in ("obs_dim", "act_dim", "image_size", "aux_dim")
     },
 )
 
@@ -442,6 +446,8 @@ class CampaignConfig(_Frozen):
         if self.policy.name != "vla_flow":
             raise ValueError(f"obs_mode='rgb' needs policy.name='vla_flow' (camera frames), not {self.policy.name!r}")
         patch = getattr(self.policy, "image_patch", 1)
+        if self.base.aux_weight > 0 and getattr(self.policy, "image_encoder", "patch") != "keypoints":
+            raise ValueError(f"base.aux_weight={self.base.aux_weight} needs policy.image_encoder='keypoints'")
         if getattr(self.policy, "image_encoder", "patch") == "keypoints":
             if self.camera_size % 4:
                 raise ValueError(

@@ -47,6 +47,10 @@ class TrainConfig(BaseModel):
     #: Exponential moving average of the weights (decay per step, e.g. 0.999; 0 = off): the trained policy is the
     #: average (as diffusion policies evaluate; torch.optim.swa_utils).
     ema: float = Field(default=0.0, ge=0.0, lt=1.0)
+    #: Weight of an auxiliary loss (0 = off): a keypoint camera policy's ``aux_head`` regresses privileged
+    #: training targets (``train_policy``'s ``aux_columns`` of the stored env_state, standardised), so the keypoints
+    #: learn where the objects are; the policy still acts from the camera alone.
+    aux_weight: float = Field(default=0.0, ge=0.0)
 
     @model_validator(mode="after")
     def _check(self) -> TrainConfig:
@@ -125,17 +129,25 @@ def train_policy(
     on_progress: Callable[[TrainProgress], None] | None = None,
     progress_every: int = DEFAULT_PROGRESS_EVERY,
     policy_name: str = "vla_flow",
+    aux_columns: list[int] | None = None,
 ) -> TrainResult:
     """Train from ``init_weights`` (a torch state dict; None: from scratch) with a fresh AdamW optimiser.
 
     ``ratio`` overrides ``config.ratio`` ((1, 0) is behaviour cloning on ID demos alone). ``on_step(step, loss)``
     is called after every optimiser step (``step`` from 0), ``on_progress`` with a :class:`TrainProgress` every
     ``progress_every`` steps and after the last (progress bars, logging). ``policy_name`` is a registered
-    architecture.
+    architecture. ``aux_columns`` (with ``config.aux_weight`` > 0 and ``policy_config.aux_dim`` = their number):
+    the env_state columns the auxiliary head regresses (e.g. ``sim.factory.object_position_columns``).
     """
     if isinstance(progress_every, bool) or not isinstance(progress_every, int) or progress_every < 1:
         raise ValueError(f"progress_every={progress_every!r} must be an integer >= 1")
     ratio = config.ratio if ratio is None else ratio
+    aux = config.aux_weight > 0
+    if aux and (not aux_columns or len(aux_columns) != policy_config.aux_dim):
+        raise ValueError(
+            f"aux_weight={config.aux_weight} needs aux_columns with policy_config.aux_dim={policy_config.aux_dim} "
+            f"entries, got {aux_columns!r}"
+        )
     torch.manual_seed(config.seed)
     normalizer = normalizer if normalizer is not None else fit_normalizer(store)
     policy = make_policy(policy_name, policy_config)
@@ -155,6 +167,7 @@ def train_policy(
         correction_sources=correction_sources,
         seed=config.seed,
         images=policy_config.image_size > 0,
+        state_columns=aux_columns if aux else None,
     )
     if sampler.images and store.image_size != (policy_config.image_size, policy_config.image_size):
         raise ValueError(
@@ -162,6 +175,10 @@ def train_policy(
             f"{store.image_size}: set policy.image_size to the camera size"
         )
     instr_of = _instruction_table(store, policy_config.instruction_dim)
+    aux_scale = None
+    if aux:  # targets standardised over the stored rows (x, y, z in metres differ in spread)
+        targets = store.load_data(("env_state",))["env_state"][:, list(aux_columns or [])]
+        aux_scale = (targets.mean(axis=0), targets.std(axis=0) + 1e-6)
     optimiser = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, _cosine_with_warmup(config.warmup_steps, config.steps))
     generator = torch.Generator().manual_seed(config.seed)
@@ -173,7 +190,10 @@ def train_policy(
         batch = sampler.sample()
         if config.image_shift and "image" in batch:
             batch["image"] = random_shift(batch["image"], config.image_shift, generator)
-        loss = _train_step(policy, batch, normalizer, instr_of, optimiser, generator, config.grad_clip)
+        loss = _train_step(
+            policy, batch, normalizer, instr_of, optimiser, generator, config.grad_clip,
+            aux=(config.aux_weight, *aux_scale) if aux_scale is not None else None,
+        )  # fmt: skip
         schedule.step()
         if average is not None:
             average.update_parameters(policy)
@@ -204,6 +224,7 @@ def _train_step(
     optimiser: torch.optim.Optimizer,
     generator: torch.Generator,
     grad_clip: float,
+    aux: tuple[float, np.ndarray, np.ndarray] | None = None,
 ) -> float:
     b, h, a = batch["action"].shape
     obs_n = torch.from_numpy(normalizer.normalize_obs(batch["obs"]))  # (B, D)
@@ -212,8 +233,13 @@ def _train_step(
     instr = torch.from_numpy(np.stack([instr_of[int(i)] for i in batch["episode_index"]]))  # (B, I)
     extra = {"image": torch.from_numpy(batch["image"])} if "image" in batch else {}  # (B, H, W, 3) uint8
     loss = policy.flow_loss(obs_n, instr, chunk_n, mask, generator=generator, **extra).mean()
+    total = loss
+    if aux is not None:  # the keypoints of this forward pass regress the standardised targets
+        weight, mean, std = aux
+        target = torch.from_numpy(((batch["state"] - mean) / std).astype(np.float32))
+        total = loss + weight * (policy.aux_prediction() - target).square().mean()
     optimiser.zero_grad(set_to_none=True)
-    loss.backward()
+    total.backward()
     nn.utils.clip_grad_norm_(policy.parameters(), grad_clip)
     optimiser.step()
     return float(loss.detach())

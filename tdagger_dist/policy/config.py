@@ -38,7 +38,9 @@ class PolicyConfig(BaseModel):
     (:class:`~tdagger_dist.policy.model.KeypointStem`: a small convolutional trunk at half and quarter resolution,
     then a spatial softmax giving ``image_keypoints`` expected (x, y) image coordinates, projected into
     ``image_tokens`` tokens; the image BC design of robomimic, Mandlekar et al. 2021, scaled down). With
-    ``keypoints``, ``image_size`` must be a multiple of 4 and ``image_patch`` is unused.
+    ``keypoints``, ``image_size`` must be a multiple of 4 and ``image_patch`` is unused. ``aux_dim`` > 0 (keypoints
+    only) adds a linear head from the keypoints to that many training targets (``aux_prediction``; the learner's
+    auxiliary loss, ``TrainConfig.aux_weight``); it never reaches the bridge or the actions.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -59,6 +61,7 @@ class PolicyConfig(BaseModel):
     image_encoder: Literal["patch", "keypoints"] = "patch"
     image_keypoints: int = Field(default=32, ge=1)
     image_tokens: int = Field(default=4, ge=1)
+    aux_dim: int = Field(default=0, ge=0)
 
     @model_validator(mode="after")
     def _check_consistency(self) -> PolicyConfig:
@@ -69,6 +72,8 @@ class PolicyConfig(BaseModel):
                 f"d_model={self.d_model} must be divisible by n_heads={self.n_heads} (d_model % n_heads = "
                 f"{self.d_model % self.n_heads})"
             )
+        if self.aux_dim and not (self.image_encoder == "keypoints" and self.image_size > 0):
+            raise ValueError(f"aux_dim={self.aux_dim} needs a camera policy with image_encoder='keypoints'")
         if self.image_encoder == "keypoints":
             if self.image_size % 4 != 0:
                 raise ValueError(

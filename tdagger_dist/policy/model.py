@@ -132,6 +132,7 @@ class KeypointStem(nn.Module):
     def forward(self, image: Tensor) -> Tensor:
         """(B, S, S, 3) uint8 or [0, 1] float32 frames -> (B, tokens, d) keypoint tokens."""
         points = self.keypoints_of(image)  # (B, K, 2)
+        self.last_points = points  # for an auxiliary head (VLAFlowPolicy.aux_prediction)
         return self.project(points.flatten(1)).view(-1, self.tokens, self.d_model)
 
 
@@ -218,6 +219,8 @@ class VLAFlowPolicy(nn.Module):
         # enable_nested_tensor is moot with norm_first (torch warns and disables it); say so explicitly.
         self.trunk = nn.TransformerEncoder(layer, c.n_layers, enable_nested_tensor=False)
         self.bridge = Bridge(c.d_model)
+        # Training-time auxiliary head (config.aux_dim > 0): keypoints -> targets such as object positions.
+        self.aux_head = nn.Linear(2 * c.image_keypoints, c.aux_dim) if c.aux_dim else None
         self.action_expert = FlowActionExpert(c.d_model, c.flat_chunk_dim, c.expert_hidden)
 
     # -- perception ("VLM") side -----------------------------------------------------------------------
@@ -253,6 +256,12 @@ class VLAFlowPolicy(nn.Module):
         """
         hidden = self.trunk(self._input_tokens(obs_n, instr, image))  # (B, T, d)
         return self.bridge(hidden.mean(dim=1))  # (B, d)
+
+    def aux_prediction(self) -> Tensor:
+        """(B, aux_dim) the auxiliary head on the keypoints of the last forward pass (``config.aux_dim`` > 0)."""
+        if self.aux_head is None or self.image_stem is None:
+            raise ValueError("aux_prediction needs a keypoint camera policy with config.aux_dim > 0")
+        return self.aux_head(self.image_stem.last_points.flatten(1))
 
     # -- action expert ---------------------------------------------------------------------------------
     def integrate(self, z: Tensor, x0: Tensor) -> Tensor:

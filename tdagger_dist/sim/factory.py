@@ -260,6 +260,29 @@ def env_dims(env: TaskEnv) -> dict[str, Any]:
     return dims
 
 
+def object_position_columns(task: str) -> list[int]:
+    """The flat-state columns (``TaskEnv.flat_state``) of the x, y, z of the task's camera-visible objects.
+
+    The family's objects but the goal marker, which the camera does not show, in the family's order; read off an
+    env's state layout (actors first, 13 numbers each: position, quaternion, velocities). Training-time targets of a
+    camera policy's auxiliary loss (``learner.TrainConfig.aux_weight``), never a policy input.
+    """
+    from tdagger_dist.sim.variants import FAMILIES
+
+    env = make_env(task, "id")
+    try:
+        env.reset(0)
+        offsets, at = {}, 0
+        for name, value in env.raw.get_state_dict()["actors"].items():
+            offsets[name] = at
+            at += int(value.reshape(-1).shape[0])
+        family = FAMILIES[env.spec.family]
+    finally:
+        env.close()
+    names = [n for n in family.objects if n != "goal_site"]
+    return [offsets[n] + k for n in names for k in range(3)]
+
+
 def camera_kwargs(camera_size: int) -> dict[str, Any]:
     """:func:`make_env` keyword arguments of a camera size: ``rgb`` at that size, or the state env for 0."""
     if isinstance(camera_size, bool) or not isinstance(camera_size, int) or camera_size < 0:

@@ -46,6 +46,8 @@ class MixedChunkSampler:
             correction pool of the Offline BC baseline).
         seed: seed of the numpy ``Generator``.
         images: sample only rows with a camera frame and return it (the store must be a camera store).
+        state_columns: also return these columns of each sample's stored ``env_state`` as ``state`` (B, C)
+            float32 (privileged training targets, e.g. ``sim.factory.object_position_columns``).
 
     Each batch is a dict of arrays: ``obs`` (B, obs_dim) float32, ``action`` (B, H, act_dim) float32,
     ``action_mask`` (B, H) bool, ``is_correction`` (B,) bool, ``episode_index`` (B,) int64 (store episode
@@ -64,6 +66,7 @@ class MixedChunkSampler:
         correction_sources: Sequence[str] = DEFAULT_CORRECTION_SOURCES,
         seed: int = 0,
         images: bool = False,
+        state_columns: Sequence[int] | None = None,
     ) -> None:
         for name, value in (("batch_size", batch_size), ("chunk", chunk)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -87,6 +90,16 @@ class MixedChunkSampler:
         self._obs: NDArray[np.float32] = data["obs"]  # (N, obs_dim)
         self._action: NDArray[np.float32] = data["action"]  # (N, act_dim)
         self.images = bool(images)
+        self._state: NDArray[np.float32] | None = None
+        if state_columns is not None:
+            env_state = store.load_data(("env_state",))["env_state"]  # (N, state_dim)
+            cols = np.asarray(list(state_columns), dtype=np.int64)
+            if cols.size == 0 or cols.min() < 0 or cols.max() >= env_state.shape[1]:
+                raise ValueError(
+                    f"state_columns={list(state_columns)!r} must be non-empty column indices of env_state "
+                    f"(width {env_state.shape[1]})"
+                )
+            self._state = env_state[:, cols].astype(np.float32)
         framed: NDArray[np.bool_] | None = None
         if self.images:
             if store.image_size is None:
@@ -150,6 +163,8 @@ class MixedChunkSampler:
         }
         if self.images:
             batch["image"] = self._frames[self._frame_of[rows]]
+        if self._state is not None:
+            batch["state"] = self._state[rows]
         return batch
 
     def __iter__(self) -> Iterator[dict[str, NDArray[Any]]]:

@@ -65,3 +65,107 @@ def test_ema_weights_are_the_running_average_not_the_last_step(store):
     mid = weights(steps=6, ema=0.5)
     assert any(not torch.allclose(mid[k], last[k], atol=1e-6) for k in first)
     assert any(not torch.allclose(mid[k], first[k], atol=1e-6) for k in first)
+
+
+S = 16  # frame side of the synthetic camera store below
+
+
+def _camera_demo(k: int) -> "object":
+    """An episode whose frames show a white 3 x 3 square at the (x, y) that env_state columns 0, 1 hold."""
+    from tdagger_dist.core.episode import Episode, EpisodeId
+
+    rng = np.random.default_rng(k)
+    n = 20
+    xy = rng.integers(2, S - 2, size=(n, 2))
+    image = np.zeros((n, S, S, 3), dtype=np.uint8)
+    for t, (x, y) in enumerate(xy):
+        image[t, y - 1 : y + 2, x - 1 : x + 2] = 255
+    env_state = np.zeros((n, 3), dtype=np.float32)
+    env_state[:, :2] = xy
+    return Episode.from_arrays(
+        episode_id=EpisodeId("demos", 0, 0, 0, k), source="id_demo", task="StackCube-Green", condition="id", seed=k,
+        obs=rng.standard_normal((n, OBS_DIM)), action=rng.uniform(-0.5, 0.5, (n, ACT_DIM)),
+        expert=np.ones(n, dtype=bool), gate_score=np.full(n, np.nan), phase=np.zeros(n), env_state=env_state,
+        takeover_step=0, policy_version=0, success=True, instruction="stack", image=image,
+        image_mask=np.ones(n, dtype=bool),
+    )  # fmt: skip
+
+
+@pytest.fixture
+def camera_store(tmp_path):
+    path = tmp_path / "camera"
+    with EpisodeStore.create(path, obs_dim=OBS_DIM, act_dim=ACT_DIM, state_dim=3, image_size=(S, S)) as s:
+        s.commit_many([_camera_demo(k) for k in range(6)])
+    with EpisodeStore.open(path) as s:
+        yield s
+
+
+def test_the_sampler_returns_the_asked_env_state_columns(camera_store):
+    from tdagger_dist.storage.sampler import MixedChunkSampler
+
+    sampler = MixedChunkSampler(camera_store, 16, chunk=4, ratio=(1, 0), images=True, state_columns=[1, 0])
+    batch = sampler.sample()
+    state = camera_store.load_data(("env_state",))["env_state"]
+    assert batch["state"].shape == (16, 2) and batch["state"].dtype == np.float32
+    for b in range(16):  # the sample's own row: the square drawn in its frame is at (x, y) = (state[1], state[0])
+        x, y = int(batch["state"][b, 1]), int(batch["state"][b, 0])
+        assert batch["image"][b, y, x].min() == 255
+    assert set(map(tuple, batch["state"].tolist())) <= set(map(tuple, state[:, [1, 0]].tolist()))
+    with pytest.raises(ValueError, match=r"state_columns=\[3\] must be non-empty column indices of env_state"):
+        MixedChunkSampler(camera_store, 4, chunk=4, ratio=(1, 0), state_columns=[3])
+
+
+def test_the_auxiliary_loss_teaches_the_keypoints_where_the_square_is(camera_store):
+    shape = {**SHAPE, "image_size": S, "image_encoder": "keypoints", "image_keypoints": 4, "aux_dim": 2}
+    policy_config = PolicyConfig(obs_dim=OBS_DIM, act_dim=ACT_DIM, **shape)
+    cfg = TrainConfig(steps=300, batch_size=32, lr=3e-3, warmup_steps=10, aux_weight=1.0)
+    policy = train_policy(camera_store, policy_config, cfg, ratio=(1, 0), aux_columns=[0, 1]).policy
+    state = camera_store.load_data(("env_state",))["env_state"][:, :2]
+    frames = torch.from_numpy(camera_store.load_data(("image",))["image"])
+    mean, std = state.mean(axis=0), state.std(axis=0) + 1e-6
+    with torch.no_grad():
+        policy.image_stem(frames)
+        predicted = policy.aux_prediction().numpy() * std + mean
+    # the square's position from the frame alone, to within a pixel or so (predicting the mean: ~3.7 px)
+    assert np.sqrt(np.mean((predicted - state) ** 2)) < 1.5
+    with pytest.raises(ValueError, match=r"aux_weight=1.0 needs aux_columns with policy_config.aux_dim=2"):
+        train_policy(camera_store, policy_config, cfg, ratio=(1, 0))
+
+
+def test_an_auxiliary_head_needs_a_keypoint_camera_policy():
+    with pytest.raises(ValueError, match=r"aux_dim=3 needs a camera policy with image_encoder='keypoints'"):
+        PolicyConfig(obs_dim=3, image_size=16, aux_dim=3)
+    assert PolicyConfig(obs_dim=3, image_size=16, image_encoder="keypoints", aux_dim=3).aux_dim == 3
+
+
+def test_the_learner_gives_a_keypoint_base_its_auxiliary_head(camera_store, tmp_path, monkeypatch):
+    import shutil
+
+    import tdagger_dist.actors.learner as learner_module
+    from tdagger_dist.actors.learner import Learner
+
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copytree(camera_store.path, run / "store")
+    monkeypatch.setattr(learner_module, "object_position_columns", lambda task: [0, 1])  # the square's x, y
+    shape = {**SHAPE, "image_encoder": "keypoints", "image_keypoints": 4}
+    learner = Learner(run, "StackCube-Green", policy={"name": "vla_flow", **shape}, threads=1)
+    train = {"steps": 3, "batch_size": 8, "lr": 1e-3, "ratio": [1, 0], "aux_weight": 0.5}
+    learner.train(0, train, seed=0)
+    assert learner.config.aux_dim == 2 and learner.policy.aux_head is not None
+    learner.train(1, {**train, "aux_weight": 0.0}, seed=0)  # a fine-tune keeps the head, without the loss
+    assert learner.config.aux_dim == 2
+
+
+def test_a_campaigns_auxiliary_loss_needs_the_keypoint_encoder():
+    from pathlib import Path
+
+    from tdagger_dist.campaign.config import load_config
+
+    tiny = Path(__file__).resolve().parents[2] / "configs" / "tiny.yaml"
+    with pytest.raises(ValueError, match=r"base.aux_weight=1.0 needs policy.image_encoder='keypoints'"):
+        load_config(tiny, ["obs_mode=rgb", "base.aux_weight=1.0"])
+    ok = load_config(tiny, ["obs_mode=rgb", "camera_size=32", "policy.image_encoder=keypoints", "base.aux_weight=1"])
+    assert ok.base.aux_weight == 1.0
+    with pytest.raises(ValueError, match="aux_dim"):
+        load_config(tiny, ["policy.aux_dim=3"])  # from the task, not a key

@@ -57,3 +57,15 @@ def test_noisy_demos_execute_perturbed_actions_and_record_the_oracles_clean_ones
         env.step(executed)
     with pytest.raises(ValueError, match=r"action_noise=-0.1 must be >= 0"):
         run_oracle_episode(env, 3, action_noise=-0.1)
+
+
+@pytest.mark.parametrize(("task", "objects"), [("PickCube-Goal", ["cube"]), ("StackCube-Green", ["cubeA", "cubeB"])])
+def test_object_position_columns_are_where_the_flat_state_holds_the_objects_positions(task, objects, env_cache):
+    from tdagger_dist.sim.factory import object_position_columns
+
+    cols = object_position_columns(task)
+    env = env_cache(task, "id")
+    env.reset(11)
+    state = env.flat_state()
+    expected = np.concatenate([getattr(env.raw, o).pose.p.numpy().reshape(3) for o in objects])
+    np.testing.assert_allclose(state[cols], expected, atol=1e-6)  # the goal marker (PickCube) is not among them
