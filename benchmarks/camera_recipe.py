@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         "name": args.name, "task": args.task, "size": args.size, "stride": args.stride, "demos": args.demos,
         "demo_noise": args.demo_noise, "demo_steps": demo_steps, "encoder": args.encoder if args.size else "state",
         "patch": args.patch if args.encoder == "patch" else "",
-        "keypoints": args.keypoints if args.encoder == "keypoints" else "",
+        "keypoints": args.keypoints if args.encoder == "keypoints" and args.size else "",
         "image_tokens": config.n_image_tokens, "chunk": args.chunk, "execute": args.execute, "steps": args.steps,
         "batch_size": args.batch_size, "lr": args.lr, "shift": args.shift, "ema": args.ema,
         "aux_weight": args.aux_weight, "seed": args.seed,
