@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 import torch
+from learner_helpers import ACT_DIM, OBS_DIM, SHAPE, _demo
 
 from tdagger_dist.learner import TrainConfig, train_policy
 from tdagger_dist.learner.train import random_shift
 from tdagger_dist.policy import PolicyConfig
 from tdagger_dist.storage import EpisodeStore
-from tests.learner.test_train_progress import ACT_DIM, OBS_DIM, SHAPE, _demo
 
 
 def test_a_shifted_frame_is_a_crop_of_the_edge_padded_frame():
