@@ -142,6 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", help="evaluate this checkpoint instead of training (diagnostics)")
     p.add_argument("--eval-seed", type=int, default=EVAL_SEED_BASE, help="first evaluation seed (demo seeds: 1000000)")
     p.add_argument("--blank-frames", action="store_true", help="show the policy a grey frame (does it use the camera?)")
+    p.add_argument(
+        "--condition", choices=["id", "ood"], default="id", help="with --checkpoint: the episodes' condition"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     out, cache = Path(args.out), Path(args.cache)
@@ -275,8 +278,11 @@ def _diagnose(args: argparse.Namespace) -> int:
     spec = get_task(args.task)
     runner, meta = load_runner(args.checkpoint, spec.instruction)
     policy = _GreyFrames(runner) if args.blank_frames else runner
-    s = evaluate_success(policy, args.task, "id", args.eval, execute=runner.config.execute, seed=args.eval_seed)
-    print(json.dumps({"checkpoint": args.checkpoint, "eval_seed": args.eval_seed, "blank_frames": args.blank_frames,
+    s = evaluate_success(
+        policy, args.task, args.condition, args.eval, execute=runner.config.execute, seed=args.eval_seed
+    )
+    print(json.dumps({"checkpoint": args.checkpoint, "task": args.task, "condition": args.condition,
+                      "eval_seed": args.eval_seed, "blank_frames": args.blank_frames,
                       "episodes": s.episodes, "successes": s.successes, "seconds": round(s.seconds, 1)}))  # fmt: skip
     return 0
 

@@ -81,6 +81,7 @@ quality:
   detection: true
   rollouts: 30
   samples: 4
+  resamples: 1000
   monitors: null
   params: {}
   tasr: true
