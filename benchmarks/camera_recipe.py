@@ -242,16 +242,17 @@ def write_table(out: Path) -> Path:
     lines = ["# Camera pi_0: one lever per row (benchmarks/camera_recipe.py)", "",
              "ID success on held-out evaluation seeds (never demo seeds); training time on one CPU thread. "
              "Every number is a column of `levers.csv`.", "",
-             "| name | task | px | demos (noise) | encoder | chunk/exec | steps x batch | shift | EMA | train | "
+             "| name | task | px | demos (noise) | encoder | chunk/exec | steps x batch | shift | EMA | aux | train | "
              "samples/s | final loss | ID success | OOD success |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         encoder = r["encoder"] + {"patch": f" {r['patch']}", "keypoints": f" K={r['keypoints']}"}.get(r["encoder"], "")
         noise = f" ({r['demo_noise']})" if r.get("demo_noise") not in ("", "0.0", None) else ""
         ood = f"{r['ood_successes']}/{r['ood_episodes']}" if r["ood_episodes"] not in ("", "0") else "-"
         cells = [
             r["name"], r["task"], r["size"], f"{r['demos']}{noise}", encoder, f"{r['chunk']}/{r['execute']}",
-            f"{r['steps']} x {r['batch_size']}", r["shift"], r["ema"], f"{float(r['train_s']) / 60:.0f} min",
+            f"{r['steps']} x {r['batch_size']}", r["shift"], r["ema"], r.get("aux_weight") or "0",
+            f"{float(r['train_s']) / 60:.0f} min",
             f"{float(r['samples_per_s']):.0f}", r["final_loss"], f"{r['id_successes']}/{r['id_episodes']}", ood,
         ]  # fmt: skip
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
