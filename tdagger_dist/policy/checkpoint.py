@@ -166,7 +166,8 @@ def policy_message(policy: nn.Module, name: str, config: Any, normalizer: Any, v
 def load_weights_numpy(policy: nn.Module, weights: Mapping[str, ArrayLike], *, source: str = "weights") -> None:
     """Load a dict name -> array into ``policy`` after checking names, shapes and finiteness (raises ValueError)."""
     arrays = {k: np.asarray(v) for k, v in weights.items()}
-    tensors = {k: torch.from_numpy(np.ascontiguousarray(a)) for k, a in arrays.items()}
+    # np.ascontiguousarray would turn a 0-d array (a scalar parameter) into shape (1,): only copy what needs it
+    tensors = {k: torch.from_numpy(a if a.flags.c_contiguous else np.ascontiguousarray(a)) for k, a in arrays.items()}
     _load_checked(policy, tensors, source)
 
 

@@ -90,3 +90,16 @@ def test_a_keypoint_policy_trains_reads_its_frame_and_survives_a_checkpoint(kp_c
     a0, z0 = before.act_chunk(obs.numpy() * 0.1, image=frames)
     a1, z1 = loaded.act_chunk(obs.numpy() * 0.1, image=frames)
     assert np.array_equal(a0, a1) and np.array_equal(z0, z1)
+
+
+def test_a_keypoint_policys_scalar_temperature_survives_the_collectors_plain_array_message(kp_config):
+    from tdagger_dist.policy.checkpoint import load_weights_numpy, weights_to_numpy
+
+    torch.manual_seed(0)
+    sender, receiver = VLAFlowPolicy(kp_config), VLAFlowPolicy(kp_config)
+    with torch.no_grad():
+        sender.image_stem.log_temperature.fill_(0.25)
+    arrays = weights_to_numpy(sender)
+    assert arrays["image_stem.log_temperature"].shape == ()  # a 0-d parameter
+    load_weights_numpy(receiver, arrays)  # as a collector installs the policy it is sent
+    assert float(receiver.image_stem.log_temperature) == 0.25
