@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from learner_helpers import ACT_DIM, OBS_DIM, SHAPE, _demo
+from learner_helpers import ACT_DIM, OBS_DIM, SHAPE
 
 from tdagger_dist.learner import TrainConfig, train_policy
 from tdagger_dist.learner.train import random_shift
@@ -38,14 +38,6 @@ def test_config_refuses_a_negative_shift_and_an_ema_decay_of_one():
         TrainConfig(image_shift=-1)
     with pytest.raises(ValueError, match="ema"):
         TrainConfig(ema=1.0)
-
-
-@pytest.fixture
-def store(tmp_path):
-    with EpisodeStore.create(tmp_path / "store", obs_dim=OBS_DIM, act_dim=ACT_DIM, state_dim=3) as s:
-        s.commit_many([_demo(k) for k in range(4)])
-    with EpisodeStore.open(tmp_path / "store") as s:
-        yield s
 
 
 def test_ema_weights_are_the_running_average_not_the_last_step(store):

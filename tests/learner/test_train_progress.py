@@ -8,21 +8,12 @@ import math
 
 import numpy as np
 import pytest
-from learner_helpers import ACT_DIM, OBS_DIM, SHAPE, _demo
+from learner_helpers import ACT_DIM, OBS_DIM, SHAPE
 
 from tdagger_dist.actors.learner import Learner, read_train_progress
 from tdagger_dist.learner import TrainConfig, train_policy
 from tdagger_dist.policy import PolicyConfig
-from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import RunDir
-
-
-@pytest.fixture
-def store(tmp_path):
-    with EpisodeStore.create(tmp_path / "store", obs_dim=OBS_DIM, act_dim=ACT_DIM, state_dim=3) as s:
-        s.commit_many([_demo(k) for k in range(4)])
-    with EpisodeStore.open(tmp_path / "store") as s:
-        yield s
 
 
 def test_progress_reports_come_every_n_steps_and_after_the_last(store):
