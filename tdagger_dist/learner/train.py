@@ -177,7 +177,8 @@ def train_policy(
     instr_of = _instruction_table(store, policy_config.instruction_dim)
     aux_scale = None
     if aux:  # targets standardised over the stored rows (x, y, z in metres differ in spread)
-        targets = store.load_data(("env_state",))["env_state"][:, list(aux_columns or [])]
+        targets = sampler.state  # the sampler already read these columns of every row
+        assert targets is not None
         aux_scale = (targets.mean(axis=0), targets.std(axis=0) + 1e-6)
     optimiser = torch.optim.AdamW(policy.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, _cosine_with_warmup(config.warmup_steps, config.steps))

@@ -137,6 +137,11 @@ class MixedChunkSampler:
         )
 
     @property
+    def state(self) -> NDArray[np.float32] | None:
+        """The ``state_columns`` of every stored row (N, C), or None without them."""
+        return self._state
+
+    @property
     def n_starts(self) -> dict[str, int]:
         """Number of valid window starts in each pool."""
         return {"id": int(self._id_pool[0].size), "correction": int(self._corr_pool[0].size)}
