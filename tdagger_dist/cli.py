@@ -405,7 +405,12 @@ class _RichProgress:
         )
         tol = s.get("fta_tolerance")
         tol_text = f", FTA tolerance {tol:.3g}" if isinstance(tol, float) else ""
-        short = "" if s.get("filled", True) else f", ended short at max_episodes={s.get('max_episodes')}"
+        if s.get("filled", True):
+            short = ""
+        elif s.get("stopped_by_expert_time"):
+            short = ", ended short: the expert-time budget was spent"
+        else:
+            short = f", ended short at max_episodes={s.get('max_episodes')}"
         self.console.print(
             f"[bold]round {s['round']}[/bold]: gamma_B {s['gamma_B']:.3g} -> {s['gamma_final']:.3g}{tol_text}, "
             f"{s['takeovers']} takeovers in {s['episodes']} episodes, retained {s['retained']}/{s['budget']}{short} "

@@ -61,7 +61,9 @@ class CollectedEpisode:
     ``seconds`` is the collector's own time on it: simulation, policy, oracle and the threshold-server calls.
     """
 
-    episode: Episode | None  # None: not run, the round was closed (budget full) when it was to start
+    # None: not run (the round was closed when it was to start), or given up before its first step (``gave_up``:
+    # the gate fired at step 0 and no pool expert came; an episode of no step has nothing to store)
+    episode: Episode | None
     feedback: TimingFeedback | None
     env_steps: int
     seconds: float = 0.0
@@ -312,6 +314,9 @@ class Collector:
                     return CollectedEpisode(None, None, 0, time.perf_counter() - start, errors=tuple(errors),
                                             skipped_seed=seed)  # fmt: skip
         self._steps_per_s.set(ep.length / max(time.perf_counter() - start, 1e-9), {"actor_id": str(self.actor_id)})
+        if ep.gave_up and ep.length == 0:
+            return CollectedEpisode(None, None, 0, time.perf_counter() - start, errors=tuple(errors),
+                                    wait_s=ep.wait_s, gave_up=True)  # fmt: skip
         eid = EpisodeId(self.campaign_id, round, self.actor_id, self.incarnation, episode_seq)
         feedback = None
         # a takeover forced by a non-finite policy output (or an episode cut by one) teaches FTA nothing about timing

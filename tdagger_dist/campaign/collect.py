@@ -8,6 +8,9 @@ their FTA feedback was applied by the server (they were real interventions), so 
 the committed suffixes explain. An episode lost with a crashed collector is counted in ``lost``; nothing of it was
 committed.
 
+A round also ends when ``stop()`` says so (checked after every finished episode: an expert pool's time budget is
+spent); it is closed as at a full budget, and ends *short* unless B happens to be full.
+
 A round also ends after ``max_episodes`` episodes (counted over the whole round, a resumed one included: the
 episode sequence numbers handed out), full or not: a policy that no longer needs help may not ask for B expert
 actions in any reasonable number of episodes (FTA postpones raise gamma while the policy agrees with the expert).
@@ -42,7 +45,8 @@ class CollectionStats:
     nonfinite: dict[str, int] = field(default_factory=dict)  # episodes with a non-finite value, by what it was
     sim_errors: int = 0  # simulator exceptions (each one cost an attempt; the seed ran again)
     skipped_seeds: list[dict[str, Any]] = field(default_factory=list)  # seeds given up, with the reason
-    filled: bool = False  # False: the round ended at max_episodes, short of its budget
+    filled: bool = False  # False: the round ended at max_episodes (or at stop()), short of its budget
+    stopped: bool = False  # the round ended because stop() said so
     successes: int = 0  # episodes that ended in success (autonomous or with the expert)
     gave_up: int = 0  # episodes whose gate fired but no pool expert came (experts.wait)
     wait_s: float = 0.0  # summed seconds robots held still waiting for a pool expert
@@ -58,11 +62,13 @@ def collect_round(
     on_result: Callable[[CollectedEpisode, dict[str, Any]], None] | None = None,
     on_full: Callable[[], None] | None = None,
     group_commit: bool = False,
+    stop: Callable[[], bool] | None = None,
 ) -> CollectionStats:
     """Run gated episodes on every collector until the writer reports the round's budget full.
 
     ``on_result(result, ledger)`` sees every finished episode with the ledger after its commit; ``on_full()`` is
-    called once when the budget fills. After ``max_episodes`` episodes of the round the round ends unfilled.
+    called once when the budget fills (or when ``stop()`` first returns True: it is asked after every finished
+    episode). After ``max_episodes`` episodes of the round the round ends unfilled.
 
     ``group_commit``: the takeover episodes that have finished by the time one is waited for are committed in one
     writer call (completion order, each budget decision as if alone), before any new episode is requested. With
@@ -86,16 +92,31 @@ def collect_round(
     pending: list[CollectedEpisode] = []  # finished takeover episodes not committed yet (group commit)
 
     def next_request(i: int) -> Request | None:
-        if state["full"] or state["submitted"] >= max_episodes:
+        if state["full"] or stats.stopped or state["submitted"] >= max_episodes:
             return None
         state["submitted"] += 1
         next_seq[i] += 1
         return Request("run_episode", (round, next_seq[i] - 1))
 
     def handle(i: int, request: Request, result: CollectedEpisode) -> None:
+        try:
+            record(i, result)
+        finally:
+            if stop is not None and not stats.stopped and not state["full"] and stop():
+                stats.stopped = True
+                if on_full is not None:
+                    on_full()
+
+    def record(i: int, result: CollectedEpisode) -> None:
         stats.sim_errors += len(result.errors)
         if result.skipped_seed is not None:  # the simulator raised on every attempt
             stats.skipped_seeds.append({"seed": result.skipped_seed, "actor": i, "reason": result.errors[-1]})
+            return
+        if result.episode is None and result.gave_up:  # given up before its first step: nothing to store
+            stats.episodes += 1
+            stats.gave_up += 1
+            stats.wait_s += result.wait_s
+            stats.collector_seconds += result.seconds
             return
         if result.episode is None:  # queued when the round closed: never ran
             stats.skipped += 1
@@ -139,7 +160,14 @@ def collect_round(
     scheduler.run(next_request, handle, lost, on_batch=commit if group_commit else None)
     commit()  # nothing is left pending (a group is committed before new requests go out)
     stats.filled = bool(state["full"])
-    if not stats.filled:
+    if stats.stopped:
+        logger.info(
+            "round %d stopped (expert time spent) with %d of %d expert actions retained",
+            round,
+            state["ledger"]["retained"],
+            state["ledger"].get("budget", -1),
+        )
+    elif not stats.filled:
         logger.warning(
             "round %d ended after max_episodes=%d episodes with %d of %d expert actions retained",
             round,

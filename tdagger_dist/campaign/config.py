@@ -344,6 +344,9 @@ class ExpertsConfig(_Frozen):
     finishes, or the robot holds and asks again (``hold``). ``deadman_s``: a person's input older than this holds
     the arm. ``teleop_host`` / ``teleop_port``: where the page is served (127.0.0.1: this machine only; port 0
     picks a free one); its URL, with a fresh token, is logged and written to ``<run_dir>/teleop.json``.
+    ``time_budget_s``: seconds of expert time per round (the pool's summed busy seconds); once spent the pool grants
+    nothing more, waiting robots give their episodes up and the round ends, whether or not B is retained (None:
+    only B ends a round). It compares fleets at a matched budget of people's time.
     """
 
     kind: Literal["none", "oracle", "human", "mixed"] = "none"
@@ -360,6 +363,7 @@ class ExpertsConfig(_Frozen):
     hint: bool = False
     teleop_host: str = "127.0.0.1"
     teleop_port: int = Field(default=0, ge=0, le=65535)
+    time_budget_s: float | None = Field(default=None, gt=0)
 
     @property
     def pooled(self) -> bool:
@@ -488,6 +492,11 @@ class CampaignConfig(_Frozen):
             raise ValueError(
                 f"experts.count={self.experts.count} must be < resources.collectors={self.resources.collectors}: an "
                 "expert pool is for fewer experts than robots (with as many, use experts.kind=none, the oracle at once)"
+            )
+        if self.experts.time_budget_s is not None and not self.experts.pooled:
+            raise ValueError(
+                f"experts.time_budget_s={self.experts.time_budget_s} needs an expert pool (experts.kind oracle, human "
+                "or mixed): the instant oracle (experts.kind=none) spends no expert time"
             )
         if self.finetune.ratio[1] == 0:
             raise ValueError(f"finetune.ratio={self.finetune.ratio} must give corrections a share (second entry > 0)")

@@ -382,8 +382,10 @@ class Campaign:
         self.writer.call("set_round_budget", r, cfg.budget, cfg.budget_policy)
         start_seq = self._next_seqs(r, log)
         ledger0 = self.writer.call("ledger", r)
+        time_budget = self.config.experts.time_budget_s
         if self.pool is not None:
             self.pool.call("stats", reset=True)  # the round's accounting period starts now
+            self.pool.call("set_time_budget", time_budget)
             self.pool.call("set_info", budget_left=ledger0["budget"] - ledger0["retained"], round=r)
         start = time.perf_counter()
         with self.progress.phase("collect", r, cfg.budget) as advance:
@@ -407,6 +409,7 @@ class Campaign:
                 on_result=on_result,
                 on_full=lambda: self.server.call("close_round", task, r),
                 group_commit=cfg.group_commit,
+                stop=(lambda: bool(self.pool.call("exhausted"))) if self.pool is not None and time_budget else None,
             )
         # A resumed round counts what ran before the restart too: every episode seq already used (each collector's
         # episodes up to its last one on record; later ones without a takeover left no trace) and every takeover
@@ -416,6 +419,7 @@ class Campaign:
         return {
             "ledger": self.writer.call("ledger", r),
             "filled": stats.filled,
+            "stopped_by_expert_time": stats.stopped,
             "max_episodes": cfg.max_episodes,
             "episodes": stats.episodes + before,
             "takeovers": stats.takeovers + takeovers_before,
@@ -550,6 +554,7 @@ class Campaign:
             "wasted": coll["ledger"]["wasted"] if coll else None,
             "filled": coll.get("filled", True) if coll else None,
             "max_episodes": coll.get("max_episodes") if coll else None,
+            "stopped_by_expert_time": coll.get("stopped_by_expert_time", False) if coll else None,
             "success": ev["success"] if ev else None,
             "base_success": base["success"] if base else None,
         }

@@ -179,7 +179,9 @@ def _round_row(rnd: int, kinds: dict[str, dict[str, Any]]) -> str:
     cut = ledger.get("retained_truncated")
     if cut is None or _number(cut, "ledger.retained_truncated"):
         retained += f" (truncated {_fmt(cut, 'ledger.retained_truncated')})"
-    if collect.get("filled") is False:  # the round ended at max_episodes
+    if collect.get("stopped_by_expert_time") and collect.get("filled") is False:
+        retained += " (short: the expert-time budget was spent)"
+    elif collect.get("filled") is False:  # the round ended at max_episodes
         retained += f" (short: ended at {_fmt(collect.get('max_episodes'), 'max_episodes')} episodes)"
     cells = [
         str(rnd),

@@ -15,6 +15,12 @@ person's latest :meth:`command`; the page reads :meth:`view` and :meth:`send` in
 mid-takeover ends that grant: the robot's next :meth:`command` says ``connected: False`` and it decides (hold and
 ask again, or finish with the scripted oracle: ``experts.on_disconnect``). Nothing the robot executed is lost.
 
+An expert-time budget (:meth:`set_time_budget`, ``experts.time_budget_s``: seconds of expert time per accounting
+period, i.e. per round) closes the pool once its experts' summed busy seconds reach it: grants in progress run to
+their end (the overshoot is at most one suffix per expert), nothing more is granted, and a waiting robot's
+:meth:`poll` answers ``{"closed": ...}`` (it gives its episode up). A fleet is then compared at a matched budget of
+its scarce resource, the people's time, rather than of retained actions.
+
 Plain Python, one lock: the same object serves a Ray actor's sequential calls, or the collectors and the
 teleoperation server's threads of one process. Times are ``clock()`` seconds (monotonic by default).
 """
@@ -92,6 +98,7 @@ class ExpertPool:
         self._info: dict[str, Any] = {}  # shown on every page (set_info: the campaign's budget left, round)
         self._requests: dict[str, _Request] = {}
         self._queue: list[str] = []  # waiting tickets, in arrival order
+        self._time_budget_s: float | None = None  # expert seconds per accounting period (None: unlimited)
         self._reset_period()
 
     # -- accounting --------------------------------------------------------------------------------------------
@@ -110,6 +117,27 @@ class ExpertPool:
             if e.busy_since is not None:
                 e.busy_since = now
 
+    def _busy(self, now: float) -> float:
+        """The experts' summed busy seconds this period, grants in progress up to ``now``."""
+        return sum(e.busy_s + (now - e.busy_since if e.busy_since is not None else 0.0) for e in self._experts.values())
+
+    def _exhausted(self, now: float) -> bool:
+        return self._time_budget_s is not None and self._busy(now) >= self._time_budget_s
+
+    def set_time_budget(self, seconds: float | None) -> None:
+        """Close the pool once its experts have been busy ``seconds`` this period (None: no limit)."""
+        if seconds is not None:
+            if isinstance(seconds, bool) or not isinstance(seconds, int | float) or not seconds > 0:
+                raise ValueError(f"experts.time_budget_s={seconds!r} must be a number > 0 (or None: no limit)")
+            seconds = float(seconds)
+        with self._lock:
+            self._time_budget_s = seconds
+
+    def exhausted(self) -> bool:
+        """True once this period's expert-time budget is spent (never without one)."""
+        with self._lock:
+            return self._exhausted(self._clock())
+
     def _queue_changed(self, now: float) -> None:
         self._queue_area += len(self._queue) * (now - self._queue_t)
         self._queue_t = now
@@ -121,15 +149,13 @@ class ExpertPool:
         cancel); ``utilization``: experts' busy time / (experts x period), the experts present at the call (a
         person who left is in neither); ``queue_mean`` (time-averaged) and ``queue_max``: waiting robots;
         ``interventions``: grants; ``expert_busy_s``: summed busy seconds; ``cancelled``, ``disconnects``;
-        ``period_s``.
+        ``period_s``; ``time_budget_s`` (NaN: none) and ``closed`` (1.0 once that budget is spent).
         """
         with self._lock:
             now = self._clock()
             self._queue_changed(now)
             period = max(now - self._period_start, 1e-9)
-            busy = sum(
-                e.busy_s + (now - e.busy_since if e.busy_since is not None else 0.0) for e in self._experts.values()
-            )
+            busy = self._busy(now)
             waiting = [now - self._requests[t].t_request for t in self._queue]
             waits = self._waits + waiting
             out = {
@@ -144,6 +170,8 @@ class ExpertPool:
                 "disconnects": float(self._disconnects),
                 "period_s": period,
                 "experts": float(len(self._experts)),
+                "time_budget_s": float("nan") if self._time_budget_s is None else self._time_budget_s,
+                "closed": float(self._exhausted(now)),
             }
             if reset:
                 self._reset_period()
@@ -166,13 +194,21 @@ class ExpertPool:
             return ticket
 
     def poll(self, ticket: str) -> dict[str, str] | None:
-        """``{"expert", "kind"}`` once ``ticket`` is granted; None while it waits. Raises for an ended ticket."""
+        """``{"expert", "kind"}`` once ``ticket`` is granted; None while it waits. Raises for an ended ticket.
+
+        ``{"closed": reason}`` when the pool's expert-time budget is spent before the ticket was granted: the
+        ticket is cancelled (the robot gives its episode up).
+        """
         with self._lock:
             req = self._get(ticket)
             if req.ended:
                 raise ValueError(f"ticket {ticket!r} has ended (released, cancelled or its person left)")
-            self._allocate(self._clock())
+            now = self._clock()
+            self._allocate(now)
             if req.expert is None:
+                if self._exhausted(now):
+                    self._cancel_waiting(req, now)
+                    return {"closed": f"the expert-time budget of {self._time_budget_s:g} s is spent"}
                 return None
             e = self._experts[req.expert]
             return {"expert": e.id, "kind": e.kind, "person": e.person}
@@ -187,11 +223,7 @@ class ExpertPool:
             if req.expert is not None:
                 self._end_grant(req, now)
                 return
-            self._queue_changed(now)
-            self._queue.remove(ticket)
-            self._waits.append(now - req.t_request)
-            self._cancelled += 1
-            req.ended = True
+            self._cancel_waiting(req, now)
 
     def release(self, ticket: str) -> None:
         """The takeover ended: the expert is free again (idempotent; a ticket its person left is already free)."""
@@ -316,6 +348,13 @@ class ExpertPool:
         req = self._get(ticket)
         return None if req.expert is None or req.ended else self._experts.get(req.expert)
 
+    def _cancel_waiting(self, req: _Request, now: float) -> None:
+        self._queue_changed(now)
+        self._queue.remove(req.ticket)
+        self._waits.append(now - req.t_request)
+        self._cancelled += 1
+        req.ended = True
+
     def _end_grant(self, req: _Request, now: float) -> None:
         e = self._experts[req.expert] if req.expert is not None else None
         req.ended = True
@@ -328,6 +367,8 @@ class ExpertPool:
 
     def _allocate(self, now: float) -> None:
         """Grant waiting tickets to free experts, by the allocation rule; a free person before a free oracle."""
+        if self._exhausted(now):
+            return
         while self._queue:
             free = [e for e in self._experts.values() if e.ticket is None]
             if not free:

@@ -111,7 +111,7 @@ class PoolClient(Protocol):
         ...
 
     def poll(self, ticket: str) -> dict[str, str] | None:
-        """The grant, None while waiting."""
+        """The grant, None while waiting, ``{"closed": reason}`` when the pool will grant nothing more."""
         ...
 
     def cancel(self, ticket: str) -> None:
@@ -164,6 +164,9 @@ class PooledTakeover:
             self._sleep(s.poll_s)
             grant = self.pool.poll(ticket)
         self.wait_s += time.monotonic() - t0
+        if grant is not None and "closed" in grant:  # the pool cancelled the ticket
+            logger.info("%s: %s: episode given up", self.robot, grant["closed"])
+            return False
         if grant is None:
             self.pool.cancel(ticket)
             logger.info("%s: no expert within %.1f s (wait=%s): episode given up", self.robot, self.wait_s, s.wait)

@@ -61,6 +61,8 @@ def test_overrides_are_parsed_as_yaml_scalars_and_applied_in_order():
         ("collection.aggregate=some", "aggregate"),
         ("resources.central=head", r"central='head' must be 'driver', 'any' or 'resource:NAME'"),
         ("resources.central='resource: '", "resource:NAME"),
+        ("experts.time_budget_s=30", r"experts\.time_budget_s=30\.0 needs an expert pool"),
+        ("experts.time_budget_s=0", r"experts\.time_budget_s: .*greater than 0"),
     ],
 )
 def test_bad_values_raise_naming_the_value(override, message):

@@ -280,6 +280,45 @@ def test_a_round_ends_short_at_max_episodes_counted_over_the_whole_round():
         collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=0)
 
 
+def test_a_round_stops_when_stop_says_so_closes_once_and_ends_short():
+    """stop() (an expert pool's time budget spent) is asked after every finished episode; the round closes once."""
+    backend = LocalBackend()
+    server = {"closed": False}
+    collectors = [Handle(backend, FakeCollector(server), "c0")]
+    writer = Handle(backend, FakeWriter(budget=1000), "writer")
+    closes, asked = [], []
+
+    def close():
+        closes.append(1)
+        server["closed"] = True
+
+    def stop():
+        asked.append(writer.target.retained)
+        return writer.target.retained >= 12  # after the third episode
+
+    stats = collect_round(Scheduler(backend, collectors), writer, round=0, on_full=close, stop=stop)
+    assert stats.stopped and not stats.filled and closes == [1]
+    # local calls run at submission: two in flight, so episode 3 had started when the third answer said stop; it
+    # finished (and was committed: the writer's budget is not full), and nothing more ran
+    assert collectors[0].target.seqs == [0, 1, 2, 3] and writer.target.retained == 16
+    assert asked == [4, 8, 12]  # asked after each finished episode until it said stop, never after
+
+
+def test_an_episode_given_up_before_its_first_step_counts_as_an_episode_not_as_skipped():
+    class GivesUp(FakeCollector):
+        def run_episode(self, round, seq):
+            if seq % 2:  # the gate fired at step 0 and no pool expert came
+                return CollectedEpisode(episode=None, feedback=None, env_steps=0, wait_s=0.5, gave_up=True)
+            return super().run_episode(round, seq)
+
+    backend = LocalBackend()
+    collectors = [Handle(backend, GivesUp({"closed": False}), "c0")]
+    writer = Handle(backend, FakeWriter(budget=1000), "writer")
+    stats = collect_round(Scheduler(backend, collectors), writer, round=0, max_episodes=4)
+    assert stats.episodes == 4 and stats.gave_up == 2 and stats.skipped == 0 and stats.takeovers == 2
+    assert stats.wait_s == pytest.approx(1.0) and writer.target.commits == [0, 2]
+
+
 def test_episodes_with_a_non_finite_value_are_counted_by_what_it_was():
     class Flaky(FakeCollector):
         def run_episode(self, round, seq):

@@ -103,3 +103,32 @@ def test_bad_settings_and_inputs_are_refused_with_the_value():
     assert mixed.poll(mixed.request("r0", 0.0))["expert"] == ana  # a free person before a free oracle
     with pytest.raises(ValueError, match="done='maybe'"):
         mixed.send(ana, done="maybe")
+
+
+def test_an_expert_time_budget_closes_the_pool_once_spent_and_cancels_the_waiting():
+    clock = Clock()
+    pool = ExpertPool("oracle", 1, "fifo", clock=clock)
+    pool.set_time_budget(3.0)
+    a, b = pool.request("r0", 0.0), pool.request("r1", 0.0)
+    assert pool.poll(a) is not None and pool.poll(b) is None and not pool.exhausted()
+    clock.t = 2.0
+    pool.release(a)
+    assert pool.poll(b) is not None  # 2 s of 3 spent: still open
+    clock.t = 3.5  # the grant in progress runs past the budget: it is not cut
+    assert pool.exhausted()
+    c = pool.request("r2", 0.0)
+    pool.release(b)  # the expert is free, but the pool grants nothing more
+    closed = pool.poll(c)
+    assert "closed" in closed and "3 s" in closed["closed"]
+    with pytest.raises(ValueError, match="has ended"):
+        pool.poll(c)  # the pool cancelled it
+    s = pool.stats(reset=True)
+    assert s["expert_busy_s"] == pytest.approx(3.5) and s["closed"] == 1.0 and s["time_budget_s"] == 3.0
+    assert s["cancelled"] == 1 and s["interventions"] == 2
+    d = pool.request("r3", 0.0)  # a new period (round): the budget applies afresh
+    assert pool.poll(d) is not None and not pool.exhausted()
+    pool.set_time_budget(None)
+    assert pool.stats()["time_budget_s"] != pool.stats()["time_budget_s"]  # NaN: no budget
+    for bad in (0, -1.0, True, "3"):
+        with pytest.raises(ValueError, match="time_budget_s"):
+            pool.set_time_budget(bad)

@@ -57,6 +57,19 @@ def test_give_up_when_no_expert_is_free_and_hold_until_one_is():
     assert pool.stats()["interventions"] == 2
 
 
+def test_a_robot_gives_up_at_once_when_the_pool_s_expert_time_is_spent():
+    pool = ExpertPool("oracle", 1)
+    pool.set_time_budget(1e-9)
+    busy = pool.request("other", 0.0)
+    assert pool.poll(busy) is not None  # granted before anything was spent
+    time.sleep(0.01)
+    t = PooledTakeover(pool, "r0", settings(max_wait_s=30.0))
+    start = time.monotonic()
+    assert t.start(Env(), margin=1.0, status={}) is False and t.segments == []
+    assert time.monotonic() - start < 5.0  # it did not hold for max_wait_s
+    assert pool.stats()["cancelled"] == 1
+
+
 def test_a_person_drives_holds_past_the_deadman_and_ends_the_takeover():
     pool = ExpertPool("human", 1)
     ana = pool.join("ana")

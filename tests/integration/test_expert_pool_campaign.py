@@ -55,3 +55,28 @@ def test_on_ray_two_robots_share_one_paced_oracle_and_wait_for_it(tmp_path, adop
     assert figures["wait_s_max"] > 0 and figures["queue_max"] >= 1 and figures["robot_wait_s"] > 0
     assert 0.3 < figures["utilization"] <= 1
     assert collect["lost"] == 0 and verify_run_dir(run_dir).ok
+
+
+def test_an_expert_time_budget_ends_the_round_short_with_the_ledger_exact(tmp_path, adopt_tiny_base):
+    """experts.time_budget_s: the round ends once the pool's experts were busy that long, B not reached."""
+    run_dir = tmp_path / "run"
+    adopt_tiny_base(run_dir)
+    over = [o for o in POOL if not o.startswith("collection.budget")]
+    over += ["collection.budget=100000", "experts.time_budget_s=0.5"]
+    done = run_campaign(run_dir, list(over), tmp_path, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "the expert-time budget was spent" in " ".join(done.stdout.split())  # the console wraps lines
+    run = RunDir(run_dir)
+    collect = run.done("collect", 0)
+    assert collect["stopped_by_expert_time"] and not collect["filled"]
+    with EpisodeStore.open(run.store) as store:
+        corrections = [store.episode(int(i)) for i in store.episode_indices(source=["correction"], round=0)]
+        ledger = store.ledger(0)
+    assert corrections and ledger.retained == sum(e.n_expert_actions for e in corrections) < 100000
+    figures = collect["experts"]
+    # spent, and overshot by at most the suffix in progress (one expert; a suffix is <= the horizon at 100 Hz)
+    horizon = load_config(TINY, over).task_spec.horizon
+    assert 0.5 <= figures["expert_busy_s"] <= 0.5 + horizon / 100 + 0.5
+    assert figures["closed"] == 1.0 and figures["time_budget_s"] == 0.5
+    assert collect["episodes"] >= collect["takeovers"] + figures["gave_up"]  # robots that asked too late gave up
+    assert run.done("evaluate", 0) is not None and verify_run_dir(run_dir).ok
