@@ -160,10 +160,19 @@ class Learner:
                 if self.config is None:
                     raise RuntimeError(f"version {version - 1} loaded without a config")
                 config = self.config
+                aux_columns = None
+                if cfg.aux_weight > 0:  # the base's auxiliary head goes on learning on the fine-tune's batches
+                    if not config.aux_dim:
+                        raise ValueError(
+                            f"finetune.aux_weight={cfg.aux_weight} needs a policy with an auxiliary head (a keypoint "
+                            "camera pi_0 trained with base.aux_weight > 0); this one has none"
+                        )
+                    aux_columns = object_position_columns(self.spec.name)
                 result = train_policy(
                     store,
                     config,
                     cfg,
+                    aux_columns=aux_columns,
                     init_weights=self.policy.state_dict(),
                     normalizer=self.normalizer,
                     rounds=rounds,

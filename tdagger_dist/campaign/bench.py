@@ -119,6 +119,9 @@ class BenchConfig(_Frozen):
     switch_cost: float = Field(default=10.0, ge=0)
     #: Only each setting's preparation and failure-detection tables (``quality``): no cell runs.
     detection_only: bool = False
+    #: A trained pi_0 to adopt per family (family -> checkpoint directory, e.g. an archived camera policy), instead
+    #: of behaviour cloning on each seed's D_ID; ``campaign.base.checkpoint`` adopts one for every family.
+    base_checkpoints: dict[str, str] = Field(default_factory=dict)
 
     @field_validator("rules", mode="before")
     @classmethod
@@ -145,6 +148,8 @@ class BenchConfig(_Frozen):
             raise ValueError("rule names 'fixed_k*' are the timing study's: rename the rule")
         if not self.sweep_tasks:
             raise ValueError("sweep_tasks must name at least one task")
+        if self.base_checkpoints and (self.campaign.get("base") or {}).get("checkpoint") is not None:
+            raise ValueError("base_checkpoints and campaign.base.checkpoint both name pi_0: keep one")
         return self
 
     @property
@@ -177,8 +182,14 @@ def load_bench_config(path: str | Path | None, overrides: list[str] | tuple[str,
     except ValidationError as err:
         raise ValueError(f"invalid bench config ({path or 'defaults'}):\n  {describe_errors(err)}") from None
     register_variants(config.variants)
-    for task in [*config.sweep_tasks, *config.table_tasks]:
-        get_task(task)  # unknown names raise with the choices
+    families = {get_task(task).family for task in [*config.sweep_tasks, *config.table_tasks]}  # unknown names raise
+    for family, path in config.base_checkpoints.items():
+        if family not in families:
+            raise ValueError(
+                f"base_checkpoints names family {family!r}, which no task of this bench has: {sorted(families)}"
+            )
+        if not (Path(path) / "meta.json").is_file():
+            raise ValueError(f"base_checkpoints.{family}={path!r} is not a checkpoint directory (no meta.json)")
     for rule in [*config.rules, *(f"fixed_k{k}" for k in config.timing_steps)]:  # every rule's campaign, now
         cell_config(config, Cell(config.sweep_tasks[0], config.seeds[0], rule, min(config.budgets), "sweep"))
     return config
@@ -210,9 +221,11 @@ def cell_config(config: BenchConfig, cell: Cell) -> CampaignConfig:
 
 def _prep_config(config: BenchConfig, task: str, seed: int) -> CampaignConfig:
     """The preparation campaign of a variant: every rule's gate inputs in one gate phase (Diff-DAgger's scorer)."""
+    adopted = config.base_checkpoints.get(get_task(task).family)
     tree = _merge(
         copy.deepcopy(config.campaign),
         {
+            **({"base": {"checkpoint": adopted}} if adopted is not None else {}),
             "name": f"{config.name}-prep-{task}-s{seed}",
             "task": task,
             "seed": seed,

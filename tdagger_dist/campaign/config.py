@@ -445,13 +445,19 @@ class CampaignConfig(_Frozen):
 
     @model_validator(mode="after")
     def _camera_policy(self) -> CampaignConfig:
+        keypoints = self.obs_mode == "rgb" and getattr(self.policy, "image_encoder", "patch") == "keypoints"
+        for section in ("base", "finetune"):
+            weight = getattr(self, section).aux_weight
+            if weight > 0 and not keypoints:
+                raise ValueError(
+                    f"{section}.aux_weight={weight} needs obs_mode='rgb' and policy.image_encoder='keypoints' (the "
+                    "auxiliary loss teaches a camera policy's keypoints where the objects are)"
+                )
         if self.obs_mode != "rgb":
             return self
         if self.policy.name != "vla_flow":
             raise ValueError(f"obs_mode='rgb' needs policy.name='vla_flow' (camera frames), not {self.policy.name!r}")
         patch = getattr(self.policy, "image_patch", 1)
-        if self.base.aux_weight > 0 and getattr(self.policy, "image_encoder", "patch") != "keypoints":
-            raise ValueError(f"base.aux_weight={self.base.aux_weight} needs policy.image_encoder='keypoints'")
         if getattr(self.policy, "image_encoder", "patch") == "keypoints":
             if self.camera_size % 4:
                 raise ValueError(

@@ -100,3 +100,21 @@ def test_the_v3_grid_names_its_rules_and_has_240_cells_on_independent_seeds():
     assert seeds == set(range(8))
     with pytest.raises(ValueError, match=r"rules \['timely_x'\] are not known; name them from \["):
         load_bench_config(None, ["rules=[offline_bc,timely_x]"])
+
+
+def test_base_checkpoints_adopt_a_trained_pi0_per_family_in_its_preparations(tmp_path):
+    from tdagger_dist.campaign.bench import _prep_config
+
+    ckpt = tmp_path / "stack_pi0"
+    ckpt.mkdir()
+    (ckpt / "meta.json").write_text("{}")
+    tasks = "sweep_tasks=[StackCube-Green, PickCube-Yaw]"
+    config = load_bench_config(None, [tasks, f"base_checkpoints={{stack_cube: {ckpt}}}"])
+    assert _prep_config(config, "StackCube-Green", 0).base.checkpoint == str(ckpt)
+    assert _prep_config(config, "PickCube-Yaw", 0).base.checkpoint is None  # trained on its D_ID as before
+    with pytest.raises(ValueError, match="family 'push_cube', which no task of this bench has"):
+        load_bench_config(None, [tasks, f"base_checkpoints={{push_cube: {ckpt}}}"])
+    with pytest.raises(ValueError, match=r"base_checkpoints.stack_cube=.* is not a checkpoint directory"):
+        load_bench_config(None, [tasks, f"base_checkpoints={{stack_cube: {tmp_path / 'none'}}}"])
+    with pytest.raises(ValueError, match="keep one"):
+        load_bench_config(None, [tasks, f"base_checkpoints={{stack_cube: {ckpt}}}", f"campaign.base.checkpoint={ckpt}"])

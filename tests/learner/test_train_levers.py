@@ -147,6 +147,13 @@ def test_the_learner_gives_a_keypoint_base_its_auxiliary_head(camera_store, tmp_
     assert learner.config.aux_dim == 2 and learner.policy.aux_head is not None
     learner.train(1, {**train, "aux_weight": 0.0}, seed=0)  # a fine-tune keeps the head, without the loss
     assert learner.config.aux_dim == 2
+    head = {k: v.clone() for k, v in learner.policy.aux_head.state_dict().items()}
+    learner.train(2, train, seed=0)  # or with it: the head goes on learning
+    assert any(not v.equal(head[k]) for k, v in learner.policy.aux_head.state_dict().items())
+    plain = Learner(tmp_path / "run", "StackCube-Green", policy={"name": "vla_flow", **shape}, threads=1)
+    plain.train(0, {**train, "aux_weight": 0.0}, seed=0)
+    with pytest.raises(ValueError, match=r"finetune.aux_weight=0.5 needs a policy with an auxiliary head"):
+        plain.train(1, train, seed=0)
 
 
 def test_a_campaigns_auxiliary_loss_needs_the_keypoint_encoder():
@@ -155,8 +162,10 @@ def test_a_campaigns_auxiliary_loss_needs_the_keypoint_encoder():
     from tdagger_dist.campaign.config import load_config
 
     tiny = Path(__file__).resolve().parents[2] / "configs" / "tiny.yaml"
-    with pytest.raises(ValueError, match=r"base.aux_weight=1.0 needs policy.image_encoder='keypoints'"):
+    with pytest.raises(ValueError, match=r"base.aux_weight=1.0 needs obs_mode='rgb' and policy.image_encoder="):
         load_config(tiny, ["obs_mode=rgb", "base.aux_weight=1.0"])
+    with pytest.raises(ValueError, match=r"finetune.aux_weight=0.5 needs obs_mode='rgb'"):
+        load_config(tiny, ["finetune.aux_weight=0.5", "policy.image_encoder=keypoints"])  # state observations
     ok = load_config(tiny, ["obs_mode=rgb", "camera_size=32", "policy.image_encoder=keypoints", "base.aux_weight=1"])
     assert ok.base.aux_weight == 1.0
     with pytest.raises(ValueError, match="aux_dim"):
