@@ -16,7 +16,7 @@ switch_cost: 10
 quality: {rollouts: 30, samples: 4, tasr: true}
 base_checkpoints:
   pick_cube: benchmarks/results/camera_recipe/checkpoints/pc_kp300_shift4_aux1
-  stack_cube: benchmarks/results/camera_recipe/checkpoints/STACK_CUBE_CHECKPOINT
+  stack_cube: benchmarks/results/camera_recipe/checkpoints/sc_kp400_shift4_aux1_6k
 campaign:
   obs_mode: rgb
   camera_size: 64

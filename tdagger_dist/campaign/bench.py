@@ -475,9 +475,13 @@ class Bench:
         fam_dir = self.dir.prep(self.dir.setting(family, seed))
         config = _prep_config(self.config, task, seed)
         if fam_dir.done(Phase.BASE, None) is None:
+            how = (
+                f"adopted from {config.base.checkpoint}"
+                if config.base.checkpoint is not None
+                else f"({config.base.steps} behaviour-cloning steps of batch {config.base.batch_size})"
+            )
             self.progress.note(
-                f"prepare {family} s{seed}: D_ID ({config.demos.episodes} oracle demos), then pi_0 "
-                f"({config.base.steps} behaviour-cloning steps of batch {config.base.batch_size})"
+                f"prepare {family} s{seed}: D_ID ({config.demos.episodes} oracle demos), then pi_0 {how}"
             )
             Campaign(config, fam_dir.root, progress=self.progress, backend=self.backend).prepare(
                 evaluate=False, gate=False

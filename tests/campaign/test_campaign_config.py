@@ -224,3 +224,15 @@ def test_the_milestone_rule_on_a_task_without_one_needs_both_overrides(tmp_path)
     both = [*overrides, "acquisition.milestone_stage=grasp", "acquisition.milestone_step=40"]
     config = load_config(CONFIGS / "tiny.yaml", both, [str(variant)])
     assert config.acquisition.milestone_step == 40 and config.variants[0].name == "No-Milestone"
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_config_loads(path):
+    """Every campaign and bench config in configs/ is valid (a bench's every rule builds its campaign)."""
+    from tdagger_dist.campaign.bench import load_bench_config
+
+    tree = yaml.safe_load(path.read_text())
+    if "campaign" in tree or "sweep_tasks" in tree:
+        assert load_bench_config(path).sweep_tasks  # (bench_full grows bench's run dir: it keeps its name)
+    else:
+        assert load_config(path).name == path.stem
