@@ -3,6 +3,9 @@
     python benchmarks/detection_compare.py benchmarks/results/bench_detection benchmarks/results/bench_detection_rgb \
         --names state rgb --out benchmarks/results/detection_state_vs_rgb.md
 
+``--intervals`` adds, per variant, a table of every monitor with the AUPRC and AUROC 95 % bootstrap intervals and
+the AUROC within OOD (the held-out protocol's columns; ``-`` where a bench's table predates them).
+
 Each argument is a bench run dir or archive holding ``results/detection.csv`` (``tdagger bench``, e.g. with
 ``detection_only: true``). Values are means over the seeds each bench has; the reference rows (``length_only``,
 ``is_ood``, ``random``) and the chance level (share of failed rollouts) come with them, since a weak policy that
@@ -34,11 +37,48 @@ def mean_by(rows: list[dict[str, str]], key: str) -> dict[tuple[str, str], float
     return {k: float(np.mean(v)) for k, v in values.items()}
 
 
+def _mean_or_none(rows: list[dict[str, str]], task: str, monitor: str, key: str) -> float | None:
+    values = [float(r[key]) for r in rows if r["task"] == task and r["monitor"] == monitor and r.get(key, "") != ""]
+    return float(np.mean(values)) if values else None
+
+
+def _fmt(value: float | None, lo: float | None = None, hi: float | None = None) -> str:
+    if value is None:
+        return "-"
+    return f"{value:.2f}" + (f" [{lo:.2f}, {hi:.2f}]" if lo is not None and hi is not None else "")
+
+
+def interval_tables(
+    tables: list[list[dict[str, str]]], names: list[str], tasks: list[str], monitors: list[str]
+) -> list[str]:
+    """Per variant: each monitor's AUPRC [95 % CI], AUROC [95 % CI] and AUROC within OOD, bench by bench."""
+    lines = []
+    for t in tasks:
+        head = [f"{n}: {c}" for n in names for c in ("AUPRC [CI]", "AUROC [CI]", "AUROC in OOD")]
+        lines += ["", f"### {t}", "", "| monitor | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+        for m in monitors:
+            cells = []
+            for rows in tables:
+                get = [_mean_or_none(rows, t, m, k) for k in ("auprc", "auprc_lo", "auprc_hi", "auroc", "auroc_lo",
+                                                               "auroc_hi", "auroc_ood")]  # fmt: skip
+                cells += [_fmt(*get[0:3]), _fmt(*get[3:6]), _fmt(get[6])]
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        counts = []
+        for n, rows in zip(names, tables, strict=True):
+            r = next((r for r in rows if r["task"] == t), None)
+            if r is not None:
+                counts.append(f"{n}: {r['failures']} failed of {int(r['n_id']) + int(r['n_ood'])} rollouts "
+                              f"({r['n_id']} ID, {r['n_ood']} OOD)")  # fmt: skip
+        lines += ["", "Rollouts (each bench's first seed): " + "; ".join(counts) + "."]
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("benches", nargs="+", type=Path, help="bench run dirs or archives")
     parser.add_argument("--names", nargs="+", help="a column label per bench (default: the directory names)")
     parser.add_argument("--out", type=Path, help="also write the Markdown here")
+    parser.add_argument("--intervals", action="store_true", help="add the per-variant tables with intervals")
     args = parser.parse_args()
     names = args.names or [b.name for b in args.benches]
     if len(names) != len(args.benches):
@@ -60,6 +100,8 @@ def main() -> None:
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     cells = [f"{c[(t, 'chance')]:.2f}" if (t, "chance") in c else "-" for t in tasks for c in chance]
     lines.append("| chance (share failed) | " + " | ".join(cells) + " |")
+    if args.intervals:
+        lines += interval_tables(tables, names, tasks, monitors)
     text = "\n".join(lines) + "\n"
     print(text, end="")
     if args.out:

@@ -248,7 +248,7 @@ def main() -> None:
         raise SystemExit(f"error: --expert-seconds {args.expert_seconds} must be > 0")
     budget = args.budget if args.expert_seconds is None else 1_000_000  # the expert time binds, not B
     root = Path(args.run_dir)
-    command = " ".join(["python benchmarks/fleet.py", *sys.argv[1:]])
+    command = " ".join(["python benchmarks/fleet.py", *(a for a in sys.argv[1:] if a != "--report-only")])
     if args.report_only:
         write_results(finished_rows(root), Path(args.out), command)
         return
