@@ -3,6 +3,9 @@
 # (StackCube-Green-Late)? The archived camera pi_0 of each family (benchmarks/results/camera_recipe/checkpoints/,
 # 64 px, keypoint stem, auxiliary object-position loss) is adopted by every seed's preparation: the seeds share pi_0
 # (training one costs 25-60 min of a core) and draw their own D_ID, calibration, collection and evaluation states.
+# Cost, estimated from the camera quickstart (docs/camera.md; one core: collection of 500 actions 35 s, a fine-tune
+# of 600 steps 3 min, 60 evaluation episodes 70 s) and the camera detection benches (a variant's preparation about
+# 5 min): 80 cells x ~5 min + 10 preparations, about 7-8 hours of one core. Not run yet.
 # `tdagger bench --config configs/bench_cam.yaml --run-dir runs/bench_cam --archive benchmarks/results/bench_cam`
 name: bench_cam
 sweep_tasks: [PickCube-Yaw, StackCube-Green-Late]
