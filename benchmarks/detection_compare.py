@@ -76,14 +76,19 @@ def interval_tables(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("benches", nargs="+", type=Path, help="bench run dirs or archives")
-    parser.add_argument("--names", nargs="+", help="a column label per bench (default: the directory names)")
+    parser.add_argument(
+        "--names", nargs="+", help="a column label per bench (default: the directory names; a repeated label merges)"
+    )
     parser.add_argument("--out", type=Path, help="also write the Markdown here")
     parser.add_argument("--intervals", action="store_true", help="add the per-variant tables with intervals")
     args = parser.parse_args()
     names = args.names or [b.name for b in args.benches]
     if len(names) != len(args.benches):
         raise SystemExit(f"error: --names has {len(names)} labels for {len(args.benches)} benches")
-    tables = [read_detection(b) for b in args.benches]
+    merged: dict[str, list[dict[str, str]]] = {}  # benches with one label are one column (e.g. one per family)
+    for name, bench in zip(names, args.benches, strict=True):
+        merged.setdefault(name, []).extend(read_detection(bench))
+    names, tables = list(merged), list(merged.values())
     auprc = [mean_by(t, "auprc") for t in tables]
     auroc = [mean_by(t, "auroc") for t in tables]
     chance = [mean_by([{**r, "monitor": "chance"} for r in t], "chance") for t in tables]
