@@ -48,6 +48,7 @@ from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.quality import QualityConfig, detect_setting, gather_detection, tasr_of_cell, tasr_references
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.yaml_file import load_yaml
+from tdagger_dist.policy.checkpoint import META_FILE
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
@@ -188,8 +189,8 @@ def load_bench_config(path: str | Path | None, overrides: list[str] | tuple[str,
             raise ValueError(
                 f"base_checkpoints names family {family!r}, which no task of this bench has: {sorted(families)}"
             )
-        if not (Path(path) / "meta.json").is_file():
-            raise ValueError(f"base_checkpoints.{family}={path!r} is not a checkpoint directory (no meta.json)")
+        if not (Path(path) / META_FILE).is_file():
+            raise ValueError(f"base_checkpoints.{family}={path!r} is not a checkpoint directory (no {META_FILE})")
     for rule in [*config.rules, *(f"fixed_k{k}" for k in config.timing_steps)]:  # every rule's campaign, now
         cell_config(config, Cell(config.sweep_tasks[0], config.seeds[0], rule, min(config.budgets), "sweep"))
     return config

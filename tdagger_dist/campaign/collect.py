@@ -99,13 +99,11 @@ def collect_round(
         return Request("run_episode", (round, next_seq[i] - 1))
 
     def handle(i: int, request: Request, result: CollectedEpisode) -> None:
-        try:
-            record(i, result)
-        finally:
-            if stop is not None and not stats.stopped and not state["full"] and stop():
-                stats.stopped = True
-                if on_full is not None:
-                    on_full()
+        record(i, result)
+        if stop is not None and not stats.stopped and not state["full"] and stop():
+            stats.stopped = True
+            if on_full is not None:
+                on_full()
 
     def record(i: int, result: CollectedEpisode) -> None:
         stats.sim_errors += len(result.errors)
