@@ -451,6 +451,17 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shard(text: str) -> tuple[int, int]:
+    """``--shard K/N`` as ``(K, N)``; the range is the bench's to check (``Bench``)."""
+    k, sep, n = text.partition("/")
+    try:
+        if not sep:
+            raise ValueError
+        return int(k), int(n)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not K/N (two integers, e.g. 0/2)") from None
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     """Run (or resume) the acquisition benchmark grid and write results/results.md."""
     from tdagger_dist.actors.backend import make_backend
@@ -468,11 +479,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     in_job = "RAY_JOB_CONFIG_JSON_ENV_VAR" in os.environ
     runtime_env = None if in_job else {"env_vars": {k: os.environ[k] for k in _FORWARDED_ENV if k in os.environ}}
     archive = Path(args.archive).resolve() if args.archive else None
-    Bench(config, run_dir, archive=archive).preflight()  # run dir, saved benches: refused before Ray starts
+    Bench(config, run_dir, archive=archive, shard=args.shard).preflight()  # refused before Ray starts
     backend = make_backend(kind, address=args.address, runtime_env=runtime_env, dashboard_host=args.dashboard_host)
     bench = Bench(
         config, run_dir, backend=backend, progress=_QuietProgress(console), archive=archive,
-        replace_tasr_references=args.replace_tasr_references,
+        replace_tasr_references=args.replace_tasr_references, shard=args.shard,
     )  # fmt: skip
     sweep = bench.sweep_cells()
     if config.detection_only:
@@ -489,6 +500,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if backend.dashboard_url:
         console.print(f"Ray dashboard: http://{backend.dashboard_url}")
     planned, done, spent = bench.planned(), [bench.finished()], []
+    if args.shard is not None:
+        mine = [f"{t} s{s}" for t, s in bench.settings() if bench.mine(t, s)]
+        console.print(f"shard {args.shard[0]}/{args.shard[1]}: {len(mine)} settings ({', '.join(mine)})")
     if not config.detection_only:
         console.print(f"{planned} cells, {done[0]} already finished" + (f"; archive {archive}" if archive else ""))
     elif archive:
@@ -714,6 +728,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="when a task's TASR reference demos differ from the archive's (another machine), set the archived TASR "
         "values aside (superseded/tasr.csv) instead of stopping",
+    )
+    p.add_argument(
+        "--shard",
+        type=_shard,
+        metavar="K/N",
+        help="run only every N-th setting (task x seed) from the K-th, e.g. 0/2 and 1/2 in two processes or on two "
+        "machines, each with its own --run-dir and the same --archive (the shards' results meet there)",
     )
     p.add_argument("--address", help="Ray cluster address (campaign.resources.backend ray)")
     p.add_argument("--dashboard-host", default="127.0.0.1", help=DASHBOARD_HELP)

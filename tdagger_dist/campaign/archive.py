@@ -23,15 +23,24 @@ the archived TASR values could not be recomputed, unless the bench is told to re
 (``tdagger bench --replace-tasr-references``): the task's archived TASR values then move to
 ``superseded/tasr.csv`` with the references they were measured against, and are blank in the rows, so every TASR
 left in a table was measured against one set of demos.
+
+Several benches may share one archive at once (``tdagger bench --shard K/N``: each shard its own run directory, a
+disjoint set of settings): every read-modify-write of the archive holds its ``archive.lock`` (an ``flock``, which
+the OS releases when the holder dies), and a bench pulls the other shards' rows and tables into its run directory
+(:meth:`Archive.restore`) before it writes its report and saves, so a save never drops what another shard saved.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import hashlib
 import json
 import os
 import shutil
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -90,12 +99,50 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+class _Held:
+    """A process's hold on one archive's lock: a thread lock and how deeply ``Archive.locked`` nests."""
+
+    def __init__(self) -> None:
+        self.lock = threading.RLock()
+        self.depth = 0  # the flock is taken by the outermost block
+
+
+_PROCESS_LOCKS: dict[str, _Held] = {}
+_PROCESS_LOCKS_GUARD = threading.Lock()
+
+
 class Archive:
     """The archive directory of one bench (see the module docstring)."""
+
+    #: The lock file every writer of the archive holds (see the module docstring); not part of the results.
+    LOCK = "archive.lock"
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.dir = BenchDir(path)
         self.root = self.dir.root
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[None]:
+        """Hold the archive's lock for the block; waits for another process's save.
+
+        Re-entrant within a process, whichever :class:`Archive` of the directory takes it (an ``flock`` taken
+        twice by one process on two descriptors would wait for itself).
+        """
+        with _PROCESS_LOCKS_GUARD:
+            held = _PROCESS_LOCKS.setdefault(str(self.root.resolve()), _Held())
+        with held.lock:
+            fd = None
+            if held.depth == 0:
+                self.root.mkdir(parents=True, exist_ok=True)
+                fd = os.open(self.root / self.LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            held.depth += 1
+            try:
+                yield
+            finally:
+                held.depth -= 1
+                if fd is not None:
+                    os.close(fd)  # releases the flock
 
     # -- fingerprints ------------------------------------------------------------------------------------
     def fingerprints(self) -> dict[str, dict[str, str]]:
@@ -128,36 +175,37 @@ class Archive:
         difference raises, unless ``replace_tasr`` (with ``task`` and ``run``): then the task's archived TASR values
         are superseded.
         """
-        prints = self.fingerprints()
-        held = prints.get(name)
-        # Only the entries both hold are compared: an archive written before an entry existed (or with one since
-        # retired, like the weights file's SHA-256) is checked on the rest, unless nothing is left to compare.
-        common = sorted(set(held or {}) & set(fingerprint))
-        if held is None:
-            differ = []
-        elif common:
-            differ = [k for k in common if held[k] != fingerprint[k]]
-        else:
-            differ = sorted(set(held) | set(fingerprint))
-        if held == fingerprint:
-            return 0
-        moved = 0
-        if differ:
-            detail = ", ".join(f"{k}: archived {held.get(k)!r}, now {fingerprint.get(k)!r}" for k in differ)
-            if seed is None and replace_tasr and task is not None and run is not None:
-                moved = self._supersede_tasr(task, held or {}, run)
-            elif task is None or seed is None or run is None:
-                raise ValueError(
-                    f"the preparation of {name} differs from the one archived in {self.root} ({detail}); the "
-                    "archived rows' values depend on it and cannot be recomputed: start a new archive, or (TASR "
-                    "references) rerun with --replace-tasr-references to set the archived TASR values aside"
-                )
+        with self.locked():
+            prints = self.fingerprints()
+            held = prints.get(name)
+            # Only the entries both hold are compared: an archive written before an entry existed (or with one since
+            # retired, like the weights file's SHA-256) is checked on the rest, unless nothing is left to compare.
+            common = sorted(set(held or {}) & set(fingerprint))
+            if held is None:
+                differ = []
+            elif common:
+                differ = [k for k in common if held[k] != fingerprint[k]]
             else:
-                moved = self._supersede(name, task, seed, held or {}, run)
-        prints[name] = fingerprint
-        self.root.mkdir(parents=True, exist_ok=True)
-        _write_text(self.dir.fingerprints, json.dumps(prints, indent=2, sort_keys=True) + "\n")
-        return moved
+                differ = sorted(set(held) | set(fingerprint))
+            if held == fingerprint:
+                return 0
+            moved = 0
+            if differ:
+                detail = ", ".join(f"{k}: archived {held.get(k)!r}, now {fingerprint.get(k)!r}" for k in differ)
+                if seed is None and replace_tasr and task is not None and run is not None:
+                    moved = self._supersede_tasr(task, held or {}, run)
+                elif task is None or seed is None or run is None:
+                    raise ValueError(
+                        f"the preparation of {name} differs from the one archived in {self.root} ({detail}); the "
+                        "archived rows' values depend on it and cannot be recomputed: start a new archive, or (TASR "
+                        "references) rerun with --replace-tasr-references to set the archived TASR values aside"
+                    )
+                else:
+                    moved = self._supersede(name, task, seed, held or {}, run)
+            prints[name] = fingerprint
+            self.root.mkdir(parents=True, exist_ok=True)
+            _write_text(self.dir.fingerprints, json.dumps(prints, indent=2, sort_keys=True) + "\n")
+            return moved
 
     def _supersede(self, name: str, task: str, seed: int, held: dict[str, str], run: BenchDir) -> int:
         """Move the setting's archived rows and detection tables to ``superseded/``; returns the rows moved.
@@ -226,54 +274,56 @@ class Archive:
     # -- restore and save --------------------------------------------------------------------------------
     def restore(self, run: BenchDir, fields: list[str]) -> int:
         """Copy into the bench's run dir the archived rows and detection tables it lacks; returns the rows added."""
-        added = 0
-        src = self.dir.acquisition
-        if src.is_file():
-            dst = run.acquisition
-            have = _rows(dst)
-            keys = {cell_key(r) for r in have}
-            new = [r for r in _rows(src) if cell_key(r) not in keys]
-            if new:
-                write_rows(dst, fields, [*have, *new])
-                added = len(new)
-        src = self.dir.result(TRACES_CSV)  # the report's score traces: the archived cells have no store
-        if src.is_file():
-            dst = run.result(TRACES_CSV)
-            have = _rows(dst)
-            cells = {cell_key(r) for r in have}
-            new = [r for r in _rows(src) if cell_key(r) not in cells]
-            if new:
-                write_rows(dst, TRACE_FIELDS, [*have, *new])
-        for src_npz in sorted((self.root / BenchDir.PREP).glob(f"*{TASR_SUFFIX}")):  # before any cell scores TASR
-            dst_npz = run.root / BenchDir.PREP / src_npz.name
-            if not dst_npz.exists():
-                _copy(src_npz, dst_npz)
-        for setting in self.dir.detected():
-            if run.detection_done(setting):
-                continue
-            det, dst_dir = self.dir.detection(setting), run.detection(setting)
-            dst_dir.mkdir(parents=True, exist_ok=True)
-            for f in sorted(det.iterdir()):
-                if f.name != BenchDir.DETECTION_DONE and f.is_file():
-                    shutil.copy2(f, dst_dir / f.name)
-            shutil.copy2(det / BenchDir.DETECTION_DONE, dst_dir / BenchDir.DETECTION_DONE)  # last: the setting done
-        return added
+        with self.locked():
+            added = 0
+            src = self.dir.acquisition
+            if src.is_file():
+                dst = run.acquisition
+                have = _rows(dst)
+                keys = {cell_key(r) for r in have}
+                new = [r for r in _rows(src) if cell_key(r) not in keys]
+                if new:
+                    write_rows(dst, fields, [*have, *new])
+                    added = len(new)
+            src = self.dir.result(TRACES_CSV)  # the report's score traces: the archived cells have no store
+            if src.is_file():
+                dst = run.result(TRACES_CSV)
+                have = _rows(dst)
+                cells = {cell_key(r) for r in have}
+                new = [r for r in _rows(src) if cell_key(r) not in cells]
+                if new:
+                    write_rows(dst, TRACE_FIELDS, [*have, *new])
+            for src_npz in sorted((self.root / BenchDir.PREP).glob(f"*{TASR_SUFFIX}")):  # before any cell scores TASR
+                dst_npz = run.root / BenchDir.PREP / src_npz.name
+                if not dst_npz.exists():
+                    _copy(src_npz, dst_npz)
+            for setting in self.dir.detected():
+                if run.detection_done(setting):
+                    continue
+                det, dst_dir = self.dir.detection(setting), run.detection(setting)
+                dst_dir.mkdir(parents=True, exist_ok=True)
+                for f in sorted(det.iterdir()):
+                    if f.name != BenchDir.DETECTION_DONE and f.is_file():
+                        shutil.copy2(f, dst_dir / f.name)
+                shutil.copy2(det / BenchDir.DETECTION_DONE, dst_dir / BenchDir.DETECTION_DONE)  # last: the setting done
+            return added
 
     def save(self, run: BenchDir) -> None:
         """Copy the bench run dir's config, results and detection tables into the archive."""
-        self.root.mkdir(parents=True, exist_ok=True)
-        if run.config.is_file():
-            _copy(run.config, self.dir.config)
-        if run.results.is_dir():
-            for f in sorted(run.results.iterdir()):
-                if f.is_file() and f.suffix in (".csv", ".md", ".png", ".json"):
-                    _copy(f, self.dir.result(f.name))
-        for npz in sorted((run.root / BenchDir.PREP).glob(f"*{TASR_SUFFIX}")):  # TASR references (states only)
-            _copy(npz, self.root / BenchDir.PREP / npz.name)
-        for setting in run.detected():
-            for f in sorted(run.detection(setting).iterdir()):
-                if f.is_file() and f.suffix in (".csv", ".json", ".md"):
-                    _copy(f, self.dir.detection(setting) / f.name)
+        with self.locked():
+            self.root.mkdir(parents=True, exist_ok=True)
+            if run.config.is_file():
+                _copy(run.config, self.dir.config)
+            if run.results.is_dir():
+                for f in sorted(run.results.iterdir()):
+                    if f.is_file() and f.suffix in (".csv", ".md", ".png", ".json"):
+                        _copy(f, self.dir.result(f.name))
+            for npz in sorted((run.root / BenchDir.PREP).glob(f"*{TASR_SUFFIX}")):  # TASR references (states only)
+                _copy(npz, self.root / BenchDir.PREP / npz.name)
+            for setting in run.detected():
+                for f in sorted(run.detection(setting).iterdir()):
+                    if f.is_file() and f.suffix in (".csv", ".json", ".md"):
+                        _copy(f, self.dir.detection(setting) / f.name)
 
 
 def _rows(path: Path) -> list[dict[str, Any]]:

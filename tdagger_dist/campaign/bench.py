@@ -23,6 +23,7 @@ longer than a machine's session resumes in a fresh run directory.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
 import json
@@ -46,8 +47,10 @@ from tdagger_dist.campaign.archive import Archive, npz_hash, prep_fingerprint
 from tdagger_dist.campaign.config import CampaignConfig, describe_errors, read_config_tree
 from tdagger_dist.campaign.driver import Campaign, Progress
 from tdagger_dist.campaign.quality import QualityConfig, detect_setting, gather_detection, tasr_of_cell, tasr_references
+from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.yaml_file import load_yaml
+from tdagger_dist.evaluation.bench_report import cell_key
 from tdagger_dist.policy.checkpoint import META_FILE
 from tdagger_dist.sim import get_task, register_variants
 from tdagger_dist.storage import EpisodeStore
@@ -266,8 +269,10 @@ class Bench:
         on_cell: Callable[[Cell, dict[str, Any]], None] | None = None,
         archive: str | os.PathLike[str] | None = None,
         replace_tasr_references: bool = False,
+        shard: tuple[int, int] | None = None,
     ) -> None:
         self.config, self.dir = config, BenchDir(run_dir)
+        self.shard = _check_shard(config, shard, archive)
         self.replace_tasr_references = replace_tasr_references
         self.backend, self.progress, self.on_cell = backend, progress or Progress(), on_cell
         self.results_path = self.dir.acquisition
@@ -293,11 +298,22 @@ class Bench:
         return [Cell(t, s, r, budget, "table") for t in tasks for s in c.seeds for r in c.rules]
 
     def planned(self) -> int:
-        """How many distinct cells the grid has (the Table I point counted at the budget it will most likely be)."""
+        """How many distinct cells the grid (or this shard) has; the Table I point at its most likely budget."""
         if self.config.detection_only:
             return 0
         budget = self.config.table_budget or max(self.config.budgets)
-        return len({c.key for c in [*self.sweep_cells(), *self.table_cells(budget)]})
+        return len({c.key for c in [*self.sweep_cells(), *self.table_cells(budget)] if self.mine(c.task, c.seed)})
+
+    def mine(self, task: str, seed: int) -> bool:
+        """Whether this bench runs the setting (always, unless it is one shard of several).
+
+        With ``shard = (k, n)``: when the setting's index in :meth:`settings` is ``k`` modulo ``n``, fixed by the
+        config alone, so every shard and every resume agree.
+        """
+        if self.shard is None:
+            return True
+        k, n = self.shard
+        return self.settings().index((task, int(seed))) % n == k
 
     def table_budget(self, rows: list[dict[str, Any]]) -> int:
         """The largest sweep budget at which no rule's mean OOD success (over seeds) is above the threshold."""
@@ -340,7 +356,8 @@ class Bench:
             self.dir.table.write_text(json.dumps({"budget": budget, "tasks": tasks}))
             self._run_cells(self.table_cells(budget))
             for task, seed in dict.fromkeys((c.task, c.seed) for c in [*self.sweep_cells(), *self.table_cells(budget)]):
-                self._detect(task, seed)  # settings whose cells had all finished before detection existed
+                if self.mine(task, seed):
+                    self._detect(task, seed)  # settings whose cells had all finished before detection existed
             self._finish()
         finally:
             if owns:
@@ -355,17 +372,35 @@ class Bench:
     def _run_detection_only(self) -> None:
         """Each setting's preparation and detection tables (a restored setting is skipped whole), then the report."""
         for task, seed in self.settings():
-            if not self.dir.detection_done(self.dir.setting(task, seed)):
+            if self.mine(task, seed) and not self.dir.detection_done(self.dir.setting(task, seed)):
                 self._prepare(task, seed)
                 self._detect(task, seed)
         self._finish()
 
     def _finish(self) -> None:
         """Every setting's detection tables gathered, the report published, then the results archived."""
-        self._gather_detection()
-        self.publish()
-        if self.archive is not None:
-            self.archive.save(self.dir)  # publish just wrote the report
+        with self.archive.locked() if self.archive is not None else contextlib.nullcontext():
+            self._pull_shards()
+            self._gather_detection()
+            self.publish()
+            if self.archive is not None:
+                self.archive.save(self.dir)  # publish just wrote the report
+
+    def _pull_shards(self) -> None:
+        """With ``shard``: the other shards' settings, as the archive holds them now, into the run dir.
+
+        Rows, traces and detection tables: so the report is the whole grid's and the save drops nothing another
+        shard saved. The archive is the authority on the settings this bench does not run (a row it restored
+        earlier that the owning shard has since superseded goes); the run dir on its own. Call with the archive
+        locked.
+        """
+        if self.shard is None or self.archive is None:
+            return
+        ours = [r for r in self.rows() if self.mine(r["task"], int(r["seed"]))]
+        theirs = [r for r in self.archive.rows() if not self.mine(r["task"], int(r["seed"]))]
+        if ours or theirs:
+            write_rows(self.results_path, FIELDS, [*ours, *theirs])
+        self.archive.restore(self.dir, FIELDS)
 
     def publish(self) -> Path:
         """``results/results.md`` and its figures from the CSV, and the same to the bench's W&B run."""
@@ -447,15 +482,16 @@ class Bench:
             return list(csv.DictReader(f))
 
     def finished(self) -> int:
-        """How many distinct cells are finished, in the run dir or (restored on :meth:`run`) in the archive."""
+        """How many distinct cells (of this shard) are finished, in the run dir or (restored) in the archive."""
         rows = [*self.rows(), *(self.archive.rows() if self.archive is not None else [])]
-        return len({(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in rows})
+        return len({cell_key(r) for r in rows if self.mine(r["task"], int(r["seed"]))})
 
     def _run_cells(self, cells: list[Cell]) -> None:
         def todo(subset: list[Cell]) -> list[Cell]:
             done = {(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in self.rows()}
             return [c for c in subset if c.key not in done]
 
+        cells = [c for c in cells if self.mine(c.task, c.seed)]
         settings = list(dict.fromkeys((c.task, c.seed) for c in todo(cells)))
         if self.config.concurrent_cells == 1:
             for task, seed in settings:  # setting by setting, each prepared when its first cell comes
@@ -579,9 +615,12 @@ class Bench:
             return
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
-        if self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
-            write_bench_report(self.dir.root, switch_cost=self.config.switch_cost)
-        self.archive.save(self.dir)
+        with self.archive.locked():  # another shard's save waits; ours waits for it
+            self._pull_shards()
+            self._gather_detection()
+            if self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
+                write_bench_report(self.dir.root, switch_cost=self.config.switch_cost)
+            self.archive.save(self.dir)
 
     def _append(self, row: dict[str, Any]) -> None:
         self.results_path.parent.mkdir(parents=True, exist_ok=True)
@@ -682,3 +721,22 @@ def takeover_steps(run_dir: RunDir) -> list[int]:
     """Takeover steps of round 0's retained corrections."""
     with EpisodeStore.open(run_dir.store) as store:
         return [int(m["takeover_step"]) for m in store.metadata(source="correction", round=0)]
+
+
+def _check_shard(
+    config: BenchConfig, shard: tuple[int, int] | None, archive: str | os.PathLike[str] | None
+) -> tuple[int, int] | None:
+    """``shard = (k, n)``: every n-th setting from the k-th (``Bench.mine``); refused where shards would clash."""
+    if shard is None:
+        return None
+    k, n = (int(v) for v in shard)
+    if not 0 <= k < n:
+        raise ValueError(f"shard {k}/{n}: want K/N with N >= 1 and 0 <= K < N (shard 0/2 and 1/2 split a grid in two)")
+    if n > 1 and archive is None:
+        raise ValueError(f"shard {k}/{n}: shards meet in one archive (--archive DIR), the same for every shard")
+    if n > 1 and config.table_tasks and config.table_budget is None:
+        raise ValueError(
+            f"shard {k}/{n}: table_tasks {config.table_tasks} with table_budget unset: each shard would choose the "
+            "Table I budget from the rows it has seen; set table_budget so every shard runs the same point"
+        )
+    return (k, n)

@@ -288,3 +288,27 @@ def test_a_detection_only_bench_runs_no_cell_and_reports_detection_alone(smoke_b
     assert report.startswith("# Failure detection (no acquisition cells)") and "| bridge_pca |" in report
     with pytest.raises(ValueError, match="detection_only=true needs quality.detection=true"):
         load_bench_config(None, [*SMOKE, "detection_only=true", "quality.detection=false"])
+
+
+def test_a_shard_runs_only_its_settings_and_leaves_the_others_to_the_archive(smoke_bench, archive_dir, tmp_path):
+    import shutil
+
+    from tdagger_dist.core.csv_file import write_rows
+
+    config, root, rows = smoke_bench
+    shared = tmp_path / "shared"
+    shutil.copytree(archive_dir, shared)
+    kept = [r for r in read_rows(shared / "results" / "acquisition.csv") if r["task"] == "PickCube-Goal"]
+    write_rows(shared / "results" / "acquisition.csv", list(rows[0]), kept)  # PickCube-Yaw's cells not yet run
+    sharded = config.model_copy(update={"table_budget": 30})  # every shard runs the same Table I point
+    bench = Bench(sharded, tmp_path / "s0", archive=shared, shard=(0, 2))
+    assert [s for s in bench.settings() if bench.mine(*s)] == [("PickCube-Goal", 0)]
+    assert bench.planned() == len({(r["rule"], r["budget"]) for r in kept}) == bench.finished()
+    got = bench.run()
+    assert not (tmp_path / "s0" / "cells").exists()  # its own cells all archived; PickCube-Yaw's are not its to run
+    assert (
+        {r["task"] for r in got}
+        == {"PickCube-Goal"}
+        == {r["task"] for r in read_rows(shared / "results" / "acquisition.csv")}
+    )
+    assert "PickCube-Goal" in (shared / "results" / "results.md").read_text()
