@@ -89,3 +89,4 @@ quality:
 concurrent_cells: 1
 switch_cost: 10.0
 detection_only: false
+base_checkpoints: {}
