@@ -51,8 +51,8 @@ from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.core.fta import DEFAULT_AGREEMENT_TOLERANCE
 from tdagger_dist.core.yaml_file import load_yaml
 from tdagger_dist.evaluation.bench_report import cell_key
-from tdagger_dist.policy.checkpoint import META_FILE
-from tdagger_dist.sim import get_task, register_variants
+from tdagger_dist.policy.checkpoint import META_FILE, WEIGHTS_FILE
+from tdagger_dist.sim import get_task, register_variants, task_names
 from tdagger_dist.storage import EpisodeStore
 from tdagger_dist.storage.run_dir import BenchDir, Phase, RunDir
 
@@ -186,14 +186,19 @@ def load_bench_config(path: str | Path | None, overrides: list[str] | tuple[str,
     except ValidationError as err:
         raise ValueError(f"invalid bench config ({path or 'defaults'}):\n  {describe_errors(err)}") from None
     register_variants(config.variants)
-    families = {get_task(task).family for task in [*config.sweep_tasks, *config.table_tasks]}  # unknown names raise
+    for task in [*config.sweep_tasks, *config.table_tasks]:
+        get_task(task)  # unknown names raise
+    # a family no task of this grid has is kept (a grid narrowed with --set keeps its config), a name no task has is not
+    known = {get_task(task).family for task in task_names()}
     for family, path in config.base_checkpoints.items():
-        if family not in families:
+        if family not in known:
+            raise ValueError(f"base_checkpoints names family {family!r}, which no task has: {sorted(known)}")
+        missing = [name for name in (META_FILE, WEIGHTS_FILE) if not (Path(path) / name).is_file()]
+        if missing:  # what the campaign's adoption needs (Campaign._check_base_checkpoint), refused before any cell
             raise ValueError(
-                f"base_checkpoints names family {family!r}, which no task of this bench has: {sorted(families)}"
+                f"base_checkpoints.{family}={path!r} is not a checkpoint directory: it needs {META_FILE} and "
+                f"{WEIGHTS_FILE} (missing: {', '.join(missing)})"
             )
-        if not (Path(path) / META_FILE).is_file():
-            raise ValueError(f"base_checkpoints.{family}={path!r} is not a checkpoint directory (no {META_FILE})")
     for rule in [*config.rules, *(f"fixed_k{k}" for k in config.timing_steps)]:  # every rule's campaign, now
         cell_config(config, Cell(config.sweep_tasks[0], config.seeds[0], rule, min(config.budgets), "sweep"))
     return config

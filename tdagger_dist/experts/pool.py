@@ -112,14 +112,19 @@ class ExpertPool:
         self._grants = 0
         self._cancelled = 0
         self._disconnects = 0
+        self._left_busy_s = 0.0  # busy seconds of the people who left this period (still spent expert time)
         for e in self._experts.values():
             e.busy_s = 0.0
             if e.busy_since is not None:
                 e.busy_since = now
 
-    def _busy(self, now: float) -> float:
-        """The experts' summed busy seconds this period, grants in progress up to ``now``."""
-        return sum(e.busy_s + (now - e.busy_since if e.busy_since is not None else 0.0) for e in self._experts.values())
+    def _busy(self, now: float, *, present: bool = False) -> float:
+        """The experts' summed busy seconds this period, grants in progress up to ``now``.
+
+        Those of the people who left count too (their time was spent), unless ``present``: only who is here now.
+        """
+        here = sum(e.busy_s + (now - e.busy_since if e.busy_since is not None else 0.0) for e in self._experts.values())
+        return here if present else here + self._left_busy_s
 
     def _exhausted(self, now: float) -> bool:
         return self._time_budget_s is not None and self._busy(now) >= self._time_budget_s
@@ -148,7 +153,8 @@ class ExpertPool:
         ``wait_s_mean`` / ``wait_s_max``: robot waits, request to grant (cancelled requests included, to their
         cancel); ``utilization``: experts' busy time / (experts x period), the experts present at the call (a
         person who left is in neither); ``queue_mean`` (time-averaged) and ``queue_max``: waiting robots;
-        ``interventions``: grants; ``expert_busy_s``: summed busy seconds; ``cancelled``, ``disconnects``;
+        ``interventions``: grants; ``expert_busy_s``: summed busy seconds, of the people who left this period too
+        (what the time budget is charged); ``cancelled``, ``disconnects``;
         ``period_s``; ``time_budget_s`` (NaN: none) and ``closed`` (1.0 once that budget is spent).
         """
         with self._lock:
@@ -161,7 +167,7 @@ class ExpertPool:
             out = {
                 "wait_s_mean": sum(waits) / len(waits) if waits else 0.0,
                 "wait_s_max": max(waits, default=0.0),
-                "utilization": busy / (max(len(self._experts), 1) * period),
+                "utilization": self._busy(now, present=True) / (max(len(self._experts), 1) * period),
                 "queue_mean": self._queue_area / period,
                 "queue_max": float(self._queue_max),
                 "interventions": float(self._grants),
@@ -290,6 +296,7 @@ class ExpertPool:
             if e.ticket is not None:
                 self._disconnects += 1
                 self._end_grant(self._requests[e.ticket], now)
+            self._left_busy_s += e.busy_s
             del self._experts[expert]
             self._allocate(now)
 

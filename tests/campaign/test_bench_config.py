@@ -109,11 +109,16 @@ def test_base_checkpoints_adopt_a_trained_pi0_per_family_in_its_preparations(tmp
     ckpt.mkdir()
     (ckpt / "meta.json").write_text("{}")
     tasks = "sweep_tasks=[StackCube-Green, PickCube-Yaw]"
+    with pytest.raises(ValueError, match=r"needs meta.json and weights.safetensors \(missing: weights.safetensors\)"):
+        load_bench_config(None, [tasks, f"base_checkpoints={{stack_cube: {ckpt}}}"])  # the adoption would fail
+    (ckpt / "weights.safetensors").write_bytes(b"")
     config = load_bench_config(None, [tasks, f"base_checkpoints={{stack_cube: {ckpt}}}"])
     assert _prep_config(config, "StackCube-Green", 0).base.checkpoint == str(ckpt)
     assert _prep_config(config, "PickCube-Yaw", 0).base.checkpoint is None  # trained on its D_ID as before
-    with pytest.raises(ValueError, match="family 'push_cube', which no task of this bench has"):
-        load_bench_config(None, [tasks, f"base_checkpoints={{push_cube: {ckpt}}}"])
+    with pytest.raises(ValueError, match="family 'stackcube', which no task has"):  # a typo
+        load_bench_config(None, [tasks, f"base_checkpoints={{stackcube: {ckpt}}}"])
+    narrowed = load_bench_config(None, ["sweep_tasks=[PickCube-Yaw]", f"base_checkpoints={{stack_cube: {ckpt}}}"])
+    assert _prep_config(narrowed, "PickCube-Yaw", 0).base.checkpoint is None  # a grid narrowed by --set still loads
     with pytest.raises(ValueError, match=r"base_checkpoints.stack_cube=.* is not a checkpoint directory"):
         load_bench_config(None, [tasks, f"base_checkpoints={{stack_cube: {tmp_path / 'none'}}}"])
     with pytest.raises(ValueError, match="keep one"):

@@ -132,3 +132,24 @@ def test_an_expert_time_budget_closes_the_pool_once_spent_and_cancels_the_waitin
     for bad in (0, -1.0, True, "3"):
         with pytest.raises(ValueError, match="time_budget_s"):
             pool.set_time_budget(bad)
+
+
+def test_a_person_who_leaves_still_spent_their_time_against_the_budget():
+    clock = Clock()
+    pool = ExpertPool("human", 2, "fifo", clock=clock)
+    pool.set_time_budget(5.0)
+    ana = pool.join("ana")
+    a = pool.request("r0", 0.0)
+    assert pool.poll(a)["expert"] == ana
+    clock.t = 4.0
+    pool.leave(ana)  # mid-grant: 4 s of ana's time spent
+    bo = pool.join("bo")
+    b = pool.request("r1", 0.0)
+    assert pool.poll(b)["expert"] == bo and not pool.exhausted()
+    clock.t = 5.0  # bo's first second: 5 s spent in all, though only bo is here
+    assert pool.exhausted()
+    s = pool.stats()
+    assert s["expert_busy_s"] == pytest.approx(5.0) and s["closed"] == 1.0
+    assert s["utilization"] == pytest.approx(1.0 / 5.0)  # the people present: bo, busy 1 s of the 5 s period
+    assert pool.stats(reset=True)["expert_busy_s"] == pytest.approx(5.0)
+    assert pool.stats()["expert_busy_s"] == pytest.approx(0.0)  # a new period forgets who left
