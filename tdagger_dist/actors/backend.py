@@ -56,6 +56,16 @@ class ActorLost(RuntimeError):
     """The actor behind a reference died (a collector crash); its request did not complete."""
 
 
+class NotInstalled(RuntimeError):
+    """A restarted actor was called before its state was installed again; the call did nothing.
+
+    Raised by the actor (a collector's ``run_episode`` before ``set_state``). A backend whose actors restart (Ray)
+    reports it as :class:`ActorLost`: under load a collector can restart and take a request submitted to its old
+    incarnation before the scheduler has seen that incarnation fail and installed the policy and gate again, and
+    that request must run again after the reinstall, like one lost with the old incarnation.
+    """
+
+
 class WaitTimeout(RuntimeError):
     """A call did not finish within its timeout; the message names the actor and the method waited for."""
 
@@ -152,7 +162,8 @@ class Backend(abc.ABC):
     def get(self, ref: Any, *, timeout_s: float | None = None, what: str = "a call") -> Any:
         """The value of a call.
 
-        Raises :class:`ActorLost` if its actor died, :class:`WaitTimeout` (naming ``what``) if it did not finish
+        Raises :class:`ActorLost` if its actor died (or, restarted by the backend, was called before its state
+        was installed again: :class:`NotInstalled`), :class:`WaitTimeout` (naming ``what``) if it did not finish
         within ``timeout_s``, or the call's own error.
         """
 

@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from tdagger_dist.actors.backend import ActorOptions
+from tdagger_dist.actors.backend import ActorOptions, NotInstalled
 from tdagger_dist.actors.metrics import gauge
 from tdagger_dist.core import BridgePCA, TimingFeedback, TimingFeedbackRule
 from tdagger_dist.core.episode import Episode, EpisodeId
@@ -286,8 +286,8 @@ class Collector:
 
     def run_episode(self, round: int, episode_seq: int) -> CollectedEpisode:
         """One gated episode with seed ``(campaign_seed, round, actor_id, episode_seq)``."""
-        if self.runner is None or self.gate is None:
-            raise RuntimeError(f"collector {self.actor_id}: set_state with a policy and a gate before run_episode")
+        if self.runner is None or self.gate is None:  # before anything runs: the request can run again (ActorLost)
+            raise NotInstalled(f"collector {self.actor_id}: set_state with a policy and a gate before run_episode")
         gamma, version, is_open = self.server.start_episode(self.spec.name, round)
         if not is_open:
             return CollectedEpisode(None, None, 0)

@@ -24,7 +24,16 @@ from typing import Any
 import ray
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-from tdagger_dist.actors.backend import ActorLost, ActorOptions, Backend, Handle, WaitTimeout, check_address, options_of
+from tdagger_dist.actors.backend import (
+    ActorLost,
+    ActorOptions,
+    Backend,
+    Handle,
+    NotInstalled,
+    WaitTimeout,
+    check_address,
+    options_of,
+)
 from tdagger_dist.core.fta import TimingFeedback
 
 logger = logging.getLogger(__name__)
@@ -267,6 +276,10 @@ class RayBackend(Backend):
             raise WaitTimeout(f"{what} did not answer within {timeout_s:.0f} s") from None
         except ray.exceptions.RayActorError as err:
             raise ActorLost(f"{type(err).__name__}: {err}") from err
+        except ray.exceptions.RayTaskError as err:
+            if isinstance(getattr(err, "cause", None), NotInstalled):  # a restarted actor, not yet reinstalled
+                raise ActorLost(f"NotInstalled: {err.cause}") from err
+            raise
 
     def restart(self, handle: Handle) -> None:
         """``ray.kill`` with a restart (counts against the actor's ``max_restarts``)."""
