@@ -23,7 +23,6 @@ longer than a machine's session resumes in a fresh run directory.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import csv
 import json
@@ -278,6 +277,9 @@ class Bench:
     ) -> None:
         self.config, self.dir = config, BenchDir(run_dir)
         self.shard = _check_shard(config, shard, archive)
+        if self.shard is not None:  # this shard's settings, fixed by the config alone (see mine)
+            k, n = self.shard
+            self._own = {st for i, st in enumerate(self.settings()) if i % n == k}
         self.replace_tasr_references = replace_tasr_references
         self.backend, self.progress, self.on_cell = backend, progress or Progress(), on_cell
         self.results_path = self.dir.acquisition
@@ -313,12 +315,10 @@ class Bench:
         """Whether this bench runs the setting (always, unless it is one shard of several).
 
         With ``shard = (k, n)``: when the setting's index in :meth:`settings` is ``k`` modulo ``n``, fixed by the
-        config alone, so every shard and every resume agree.
+        config alone, so every shard and every resume agree. A setting no longer in the grid (its lists shrank) is
+        no shard's: its archived rows stay as the archive holds them.
         """
-        if self.shard is None:
-            return True
-        k, n = self.shard
-        return self.settings().index((task, int(seed))) % n == k
+        return self.shard is None or (task, int(seed)) in self._own
 
     def table_budget(self, rows: list[dict[str, Any]]) -> int:
         """The largest sweep budget at which no rule's mean OOD success (over seeds) is above the threshold."""
@@ -384,12 +384,8 @@ class Bench:
 
     def _finish(self) -> None:
         """Every setting's detection tables gathered, the report published, then the results archived."""
-        with self.archive.locked() if self.archive is not None else contextlib.nullcontext():
-            self._pull_shards()
-            self._gather_detection()
-            self.publish()
-            if self.archive is not None:
-                self.archive.save(self.dir)  # publish just wrote the report
+        self._gather_detection()
+        self._save_archive(publish=True)
 
     def _pull_shards(self) -> None:
         """With ``shard``: the other shards' settings, as the archive holds them now, into the run dir.
@@ -406,6 +402,7 @@ class Bench:
         if ours or theirs:
             write_rows(self.results_path, FIELDS, [*ours, *theirs])
         self.archive.restore(self.dir, FIELDS)
+        self._gather_detection()  # with the tables just restored
 
     def publish(self) -> Path:
         """``results/results.md`` and its figures from the CSV, and the same to the bench's W&B run."""
@@ -493,7 +490,7 @@ class Bench:
 
     def _run_cells(self, cells: list[Cell]) -> None:
         def todo(subset: list[Cell]) -> list[Cell]:
-            done = {(r["task"], int(r["seed"]), r["rule"], int(r["budget"])) for r in self.rows()}
+            done = {cell_key(r) for r in self.rows()}
             return [c for c in subset if c.key not in done]
 
         cells = [c for c in cells if self.mine(c.task, c.seed)]
@@ -614,16 +611,22 @@ class Bench:
             self.on_cell(cell, row)
         return row
 
-    def _save_archive(self) -> None:
-        """The report so far, then results and detection tables into the archive (no-op without one)."""
+    def _save_archive(self, *, publish: bool = False) -> None:
+        """The report so far, then results and detection tables into the archive (no-op without one).
+
+        ``publish``: the report through :meth:`publish` (to W&B too), with or without an archive.
+        """
         if self.archive is None:
+            if publish:
+                self.publish()
             return
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
         with self.archive.locked():  # another shard's save waits; ours waits for it
             self._pull_shards()
-            self._gather_detection()
-            if self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
+            if publish:
+                self.publish()
+            elif self.results_path.exists() or self.config.detection_only:  # detection may come before any cell
                 write_bench_report(self.dir.root, switch_cost=self.config.switch_cost)
             self.archive.save(self.dir)
 

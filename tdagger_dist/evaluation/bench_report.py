@@ -26,6 +26,7 @@ from scipy.stats import binomtest
 
 from tdagger_dist.core.csv_file import write_rows
 from tdagger_dist.evaluation.seed_report import DEFAULT_SWITCH_COST, seed_sections
+from tdagger_dist.evaluation.takeover_timing import takeover_steps
 from tdagger_dist.storage.run_dir import BenchDir
 
 PARTS = ("sweep", "timing", "table")
@@ -269,7 +270,7 @@ def _fta_section(rows: list[dict[str, Any]], points: dict) -> list[str]:
 def _takeover_section(rows: list[dict[str, Any]], out: Path) -> list[str]:
     by_rule: dict[str, list[float]] = defaultdict(list)
     for r in rows:
-        by_rule[r["rule"]].extend(int(s) for s in str(r.get("takeover_steps") or "").split())
+        by_rule[r["rule"]].extend(takeover_steps(r))
     by_rule = {k: v for k, v in by_rule.items() if v}
     if not by_rule:
         return []

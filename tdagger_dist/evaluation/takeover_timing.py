@@ -45,7 +45,7 @@ def takeover_steps(row: dict[str, Any]) -> list[int]:
     """A result row's takeover steps (space-separated in ``acquisition.csv``; empty when none was retained)."""
     text = str(row.get("takeover_steps", "") or "").strip()
     try:
-        return [int(float(s)) for s in text.split()]
+        return [int(s) for s in text.split()]
     except ValueError:
         raise ValueError(f"takeover_steps={text!r} must be space-separated integers") from None
 

@@ -118,13 +118,13 @@ class ExpertPool:
             if e.busy_since is not None:
                 e.busy_since = now
 
-    def _busy(self, now: float, *, present: bool = False) -> float:
+    def _busy(self, now: float) -> float:
         """The experts' summed busy seconds this period, grants in progress up to ``now``.
 
-        Those of the people who left count too (their time was spent), unless ``present``: only who is here now.
+        Those of the people who left count too: their time was spent.
         """
         here = sum(e.busy_s + (now - e.busy_since if e.busy_since is not None else 0.0) for e in self._experts.values())
-        return here if present else here + self._left_busy_s
+        return here + self._left_busy_s
 
     def _exhausted(self, now: float) -> bool:
         return self._time_budget_s is not None and self._busy(now) >= self._time_budget_s
@@ -167,7 +167,7 @@ class ExpertPool:
             out = {
                 "wait_s_mean": sum(waits) / len(waits) if waits else 0.0,
                 "wait_s_max": max(waits, default=0.0),
-                "utilization": self._busy(now, present=True) / (max(len(self._experts), 1) * period),
+                "utilization": (busy - self._left_busy_s) / (max(len(self._experts), 1) * period),
                 "queue_mean": self._queue_area / period,
                 "queue_max": float(self._queue_max),
                 "interventions": float(self._grants),

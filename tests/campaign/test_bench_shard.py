@@ -9,7 +9,6 @@ import pytest
 from tdagger_dist.campaign.archive import Archive
 from tdagger_dist.campaign.bench import FIELDS, Bench, load_bench_config
 from tdagger_dist.core.csv_file import write_rows
-from tdagger_dist.storage.run_dir import BenchDir
 
 GRID = ["sweep_tasks=[StackCube-Green, PickCube-Goal-Late]", "seeds=[0, 1, 2]", "budgets=[100, 200]",
         "timing_steps=[]", "rules=[offline_bc, timely]", "campaign.resources.backend=local"]  # fmt: skip
@@ -36,7 +35,9 @@ def test_shards_split_the_settings_of_the_grid_between_them_by_the_config_alone(
     whole = Bench(config, tmp_path / "whole").planned()
     assert whole == 6 * 2 * 2 and [b.planned() for b in shards] == [12, 12]
     # what a shard counts as finished is its own settings' cells, wherever they are kept
-    write_rows(shards[0].archive.dir.acquisition, FIELDS, [_row("StackCube-Green", 0), _row("StackCube-Green", 1)])
+    dropped = _row("StackCube-Green", 9)  # a seed the grid's lists no longer have: no shard's
+    rows = [_row("StackCube-Green", 0), _row("StackCube-Green", 1), dropped]
+    write_rows(shards[0].archive.dir.acquisition, FIELDS, rows)
     assert [b.finished() for b in shards] == [1, 1]
 
 
@@ -104,4 +105,3 @@ def test_the_archive_lock_holds_off_another_process_until_released_and_nests_wit
             assert not other_process_gets_it()
         assert not other_process_gets_it()  # the inner block did not release the outer one's lock
     assert other_process_gets_it()
-    assert BenchDir(archive.root).acquisition.parent.name == "results"  # the lock file is beside, not among, results

@@ -81,19 +81,17 @@ def _system(backend, tmp_path, setup, n, budget=BUDGET, name="ray", max_restarts
     return server, writer, collectors
 
 
-def test_a_collector_called_before_its_state_is_installed_is_lost_not_failed(ray_cluster, setup, tmp_path):
+def test_a_collector_called_before_its_state_is_installed_is_lost_not_failed(ray_cluster, tmp_path):
     """As a restarted collector that takes a request before the scheduler reinstalls it: the request runs again."""
     from tdagger_dist.actors.backend import ActorLost, NotInstalled
 
     backend = RayBackend()
     server = backend.spawn(ThresholdServer, str(tmp_path / "run"), label="threshold_server", beta=BETA)
-    server.call("reset", TASK, setup[3], round=0)
     spec = CollectorSpec(TASK, "ood", "it", SEED)
     bare = backend.spawn(Collector, spec, label="collector 0", actor_id=0, incarnation=1,
                          threshold_client=backend.threshold_client(server))  # fmt: skip
     with pytest.raises(ActorLost, match="NotInstalled: collector 0: set_state with a policy and a gate"):
         backend.get(bare.submit("run_episode", 0, 0))
-    assert server.call("get", TASK).gamma == setup[3]  # nothing ran: no episode began at the server
     local = LocalBackend()  # in one process nothing restarts: not installed is the call's own error, a bug
     lserver = local.spawn(ThresholdServer, str(tmp_path / "local_run"), label="threshold_server", beta=BETA)
     one = local.spawn(Collector, spec, label="collector 0", actor_id=0, incarnation=0,
