@@ -562,6 +562,37 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """Rebuild a report from what a directory holds: a bench (run dir or archive) or a campaign run dir."""
+    import yaml
+
+    from tdagger_dist.campaign.archive import Archive
+    from tdagger_dist.evaluation.bench_report import write_bench_report
+    from tdagger_dist.evaluation.report import write_report
+    from tdagger_dist.evaluation.seed_report import DEFAULT_SWITCH_COST
+
+    root = Path(args.dir)
+    if not root.is_dir():
+        raise ValueError(f"report: {str(root)!r} is not a directory")
+    results = root / "results"
+    if (results / "acquisition.csv").exists() or (results / "detection.csv").exists():
+        cost = args.switch_cost
+        if cost is None:  # the bench's own cost per intervention, as its report was written
+            saved = root / "bench.yaml"
+            tree = yaml.safe_load(saved.read_text()) if saved.is_file() else None
+            cost = float((tree or {}).get("switch_cost", DEFAULT_SWITCH_COST))
+        if cost < 0:
+            raise ValueError(f"report: --switch-cost={cost} must be >= 0")
+        with Archive(root).locked():  # a bench saving into it waits (and is waited for)
+            path = write_bench_report(root, switch_cost=cost)
+    elif args.switch_cost is not None:
+        raise ValueError(f"report: --switch-cost is a bench report's, and {root} holds no bench results")
+    else:
+        path = write_report(root)
+    _console().print(f"report: {path}")
+    return 0
+
+
 def cmd_teleop(args: argparse.Namespace) -> int:
     """Join a running campaign's expert pool as a person: serve the teleoperation page, print its URL."""
     import json
@@ -743,6 +774,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", nargs="+", help="campaign run dir, or a bench run dir (every cell under it)")
     p.add_argument("--all", action="store_true", help="print every check, not only violations and notes")
     p.set_defaults(func=cmd_verify)
+    p = sub.add_parser("report", help="rebuild the report of a bench (run dir or archive) or a campaign run dir")
+    p.add_argument("dir", help="a bench run dir or --archive directory (results/*.csv), or a campaign run dir")
+    p.add_argument(
+        "--switch-cost",
+        type=float,
+        help="a bench's effort per intervention, in expert actions (default: the bench's switch_cost)",
+    )
+    p.set_defaults(func=cmd_report)
     p = sub.add_parser("teleop", help="join a running campaign's expert pool as a person (a browser page)")
     p.add_argument("--run-dir", required=True, help="the run dir of a campaign with experts.kind human or mixed")
     p.add_argument("--address", help="the campaign's Ray cluster (default: the one in <run-dir>/teleop.json)")

@@ -43,7 +43,7 @@ from tdagger_dist.core.episode import EpisodeId
 from tdagger_dist.core.seeds import seed_block
 from tdagger_dist.core.time_threshold import TimeIndexedThreshold
 from tdagger_dist.experts import ExpertPool
-from tdagger_dist.policy.checkpoint import META_FILE, WEIGHTS_FILE
+from tdagger_dist.policy.checkpoint import META_FILE, WEIGHTS_FILE, load_checkpoint
 from tdagger_dist.rollouts.acquisition import get_acquisition
 from tdagger_dist.rollouts.autonomous import EVAL_SEED_BASE
 from tdagger_dist.rollouts.gate import calibration_seeds
@@ -279,8 +279,11 @@ class Campaign:
 
         self._check_base_checkpoint()
         where = f"base.checkpoint={str(src)!r}"
-        meta = json.loads((src / META_FILE).read_text())
-        shape = meta.get("config", {})
+        try:  # the format, the recorded SHA-256 of the weights and their fit to the stored config, before any copy
+            _, _, _, meta = load_checkpoint(src)
+        except ValueError as err:
+            raise ValueError(f"{where} is not a usable checkpoint: {err}") from err
+        shape = meta["config"]
         with EpisodeStore.open(self.run_dir.store, mode="r") as store:
             dims = store.dims
         camera = self.config.camera_size if self.config.obs_mode == "rgb" else 0

@@ -16,14 +16,15 @@ in actions, so the report shows success against effort beside success against th
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.stats import binomtest
+from scipy.stats import binomtest, false_discovery_control
 
-from tdagger_dist.evaluation.stats import PairedResult, paired_test, seed_mean_ci
+from tdagger_dist.evaluation.stats import ALPHA, PairedResult, paired_test, seed_mean_ci
 
 #: Context-switch cost per intervention, in expert actions (a choice, see the module docstring).
 DEFAULT_SWITCH_COST = 10.0
@@ -84,9 +85,9 @@ def _p(x: float) -> str:
     return "–" if not np.isfinite(x) else (f"{x:.3f}" if x >= 0.001 else "< 0.001")
 
 
-def _p_is(x: float) -> str:
-    """``p = 0.012`` or ``p < 0.001``."""
-    return "p < 0.001" if np.isfinite(x) and x < 0.001 else f"p = {_p(x)}"
+def _p_is(x: float, name: str = "p") -> str:
+    """``p = 0.012`` or ``p < 0.001`` (``name`` instead of p, e.g. q)."""
+    return f"{name} < 0.001" if np.isfinite(x) and x < 0.001 else f"{name} = {_p(x)}"
 
 
 def seed_sections(rows: list[dict[str, Any]], out: Path, *, switch_cost: float = DEFAULT_SWITCH_COST) -> list[str]:
@@ -136,41 +137,65 @@ def _identical_on_every_seed(cells: Cells, same: dict, t: str, b: int, a: str, o
     return bool(seeds) and all(same.get((t, s, a, b)) == o or same.get((t, s, o, b)) == a for s in seeds)
 
 
-def _verdict(res: PairedResult, a: str, o: str) -> str:
+def _verdict(res: PairedResult, a: str, o: str, q: float = math.nan) -> str:
     if res.n < 2:
         return "one seed: no test"
     if not res.decides:
         return f"{res.n} seeds: too few to decide"
-    if res.win:
-        return f"{a} wins"
-    if res.loss:
-        return f"{o} wins"
-    return f"no difference detectable (MDD {_pct(res.mdd)})"
+    winner = a if res.win else o if res.loss else None
+    if winner is None:
+        return f"no difference detectable (MDD {_pct(res.mdd)})"
+    if math.isfinite(q) and q >= ALPHA:
+        return f"{winner} wins at p < 0.05, not after BH (q = {_p(q)})"
+    return f"{winner} wins"
+
+
+def adjusted_p(cells: Cells, same: dict) -> dict[tuple[str, int, str, str], float]:
+    """Benjamini-Hochberg q of every tested comparison, over the comparisons of its task (``scipy.stats``).
+
+    A variant's comparisons are one family: with 14 of them about 0.7 come out p < 0.05 when no rule differs.
+    Identical-cell comparisons and those without a p-value are not tested, so not in the family.
+    """
+    tested: dict[str, list[tuple[tuple[str, int, str, str], float]]] = defaultdict(list)
+    for t, b, a, o in _comparisons(cells):
+        if _identical_on_every_seed(cells, same, t, b, a, o):
+            continue
+        res = paired_test(_success(cells, (t, a, b)), _success(cells, (t, o, b)))
+        if res.decides and math.isfinite(res.p_t):
+            tested[t].append(((t, b, a, o), res.p_t))
+    q: dict[tuple[str, int, str, str], float] = {}
+    for family in tested.values():
+        adjusted = false_discovery_control([p for _, p in family], method="bh")
+        q.update({key: float(v) for (key, _), v in zip(family, adjusted, strict=True)})
+    return q
 
 
 def _paired_section(cells: Cells, same: dict) -> list[str]:
     comps = _comparisons(cells)
     if not comps:
         return []
+    q = adjusted_p(cells, same)
     lines = ["", "### Paired tests over seeds (a against b)", ""]
     lines += [
         "Primary: paired t-test over the seeds both rules have (two-sided); Wilcoxon signed-rank beside it (exact; it "
         "cannot reach p < 0.05 below 6 seeds). MDD = the smallest true difference in points the design detects with "
-        "power 0.8 at α = 0.05, from the observed spread of the paired differences. A win needs p < 0.05.",
+        "power 0.8 at α = 0.05, from the observed spread of the paired differences. A win needs p < 0.05. "
+        "q = the paired t's p adjusted by Benjamini-Hochberg over the variant's tested comparisons (one family: at "
+        "α = 0.05 one in twenty comparisons of equal rules comes out p < 0.05); a win with q ≥ 0.05 says so.",
         "",
-        "| task | B | a | b | seeds | a − b (points) | p (paired t) | p (Wilcoxon) | MDD (points) | verdict |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| task | B | a | b | seeds | a − b (points) | p (paired t) | q (BH) | p (Wilcoxon) | MDD (points) | verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for t, b, a, o in comps:
         if _identical_on_every_seed(cells, same, t, b, a, o):
             n = len(set(cells[(t, a, b)]) & set(cells[(t, o, b)]))
-            lines.append(f"| {t} | {b} | {a} | {o} | {n} | 0 | – | – | – | identical cells |")
+            lines.append(f"| {t} | {b} | {a} | {o} | {n} | 0 | – | – | – | – | identical cells |")
             continue
         res = paired_test(_success(cells, (t, a, b)), _success(cells, (t, o, b)))
-        mdd = _pct(res.mdd)
+        qv = q.get((t, b, a, o), math.nan)
         lines.append(
-            f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f} | {_p(res.p_t)} | {_p(res.p_wilcoxon)} | "
-            f"{mdd} | {_verdict(res, a, o)} |"
+            f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f} | {_p(res.p_t)} | {_p(qv)} | "
+            f"{_p(res.p_wilcoxon)} | {_pct(res.mdd)} | {_verdict(res, a, o, qv)} |"
         )
     return lines
 
@@ -178,6 +203,7 @@ def _paired_section(cells: Cells, same: dict) -> list[str]:
 def _verdicts(cells: Cells, same: dict) -> list[str]:
     """One sentence per task: the gate rules against Offline BC at the largest budget both have."""
     lines = ["", "### Verdicts (the gate rules against Offline BC at the largest budget)", ""]
+    adjusted = adjusted_p(cells, same)
     for t in dict.fromkeys(t for t, _, _ in cells):
         for a in ("timely", "timely_t"):
             budgets = [b for (tt, r, b) in cells if tt == t and r == a and (t, "offline_bc", b) in cells]
@@ -191,12 +217,13 @@ def _verdicts(cells: Cells, same: dict) -> list[str]:
             if not res.decides:
                 lines.append(f"- {t}: {res.n} seed(s) at B = {b}, too few to decide ({a} − offline_bc = "
                              f"{100 * res.diff:+.1f} points so far).")  # fmt: skip
-            elif res.win:
-                lines.append(f"- {t}: {a} beats offline_bc at B = {b} by {100 * res.diff:.1f} points, "
-                             f"{_p_is(res.p_t)} (paired t, {res.n} seeds).")  # fmt: skip
-            elif res.loss:
-                lines.append(f"- {t}: offline_bc beats {a} at B = {b} by {-100 * res.diff:.1f} points, "
-                             f"{_p_is(res.p_t)} (paired t, {res.n} seeds).")  # fmt: skip
+            elif res.win or res.loss:
+                winner, loser = (a, "offline_bc") if res.win else ("offline_bc", a)
+                q = adjusted.get((t, b, a, "offline_bc"), math.nan)
+                after = ("" if not math.isfinite(q) else f"; BH {_p_is(q, 'q')}" if q < ALPHA else
+                         f"; not after BH over the variant's comparisons, {_p_is(q, 'q')}")  # fmt: skip
+                lines.append(f"- {t}: {winner} beats {loser} at B = {b} by {100 * abs(res.diff):.1f} points, "
+                             f"{_p_is(res.p_t)} (paired t, {res.n} seeds{after}).")  # fmt: skip
             else:
                 mdd = _pct(res.mdd)
                 lines.append(

@@ -232,3 +232,21 @@ def test_a_trace_without_gamma_round_trips_through_the_csv(tmp_path):
     assert (back.key, back.round, back.threshold, back.takeover_step) == ("k/e0", 2, None, 5)
     np.testing.assert_array_equal(back.steps, trace.steps)
     np.testing.assert_array_equal(back.scores, trace.scores)
+
+
+def test_the_report_command_rebuilds_a_bench_report_with_the_benchs_switch_cost(tmp_path, capsys):
+    from tdagger_dist.cli import main
+
+    rows = [_row("T", r, 100, "sweep", k, seed=s) for s in range(3) for r, k in (("offline_bc", 2 + s), ("timely", 5))]
+    _write(tmp_path, rows)
+    (tmp_path / "bench.yaml").write_text("name: b\nswitch_cost: 0.0\n")
+    assert main(["report", str(tmp_path)]) == 0
+    text = (tmp_path / "results" / "results.md").read_text()
+    assert "c = 0 actions per intervention" in text  # the bench's cost, not the default 10
+    assert "| T | 100 | timely | offline_bc | 3 |" in text and "q (BH)" in text
+    assert main(["report", str(tmp_path), "--switch-cost", "5"]) == 0
+    assert "c = 5 actions per intervention" in (tmp_path / "results" / "results.md").read_text()
+    assert main(["report", str(tmp_path), "--switch-cost", "-1"]) == 2
+    assert "--switch-cost=-1.0 must be >= 0" in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "none")]) == 2
+    assert "is not a directory" in capsys.readouterr().err

@@ -1,3 +1,5 @@
+from scipy import stats
+
 from tdagger_dist.evaluation.seed_report import cells_by_point, effort, identical_cells, seed_sections
 
 
@@ -37,7 +39,9 @@ def test_the_report_decides_with_a_paired_test_over_seeds(tmp_path):
     rows += [_row("Tie", s, "timely", 400, g) for s, g in enumerate(gate)]
     rows += [_row("Tie", s, "offline_bc", 400, g + (0.1 if s % 2 else -0.1)) for s, g in enumerate(gate)]
     text = "\n".join(seed_sections(rows, tmp_path))
-    assert "- Win: timely beats offline_bc at B = 400 by 16.6 points, p < 0.001 (paired t, 8 seeds)." in text
+    assert (
+        "- Win: timely beats offline_bc at B = 400 by 16.6 points, p < 0.001 (paired t, 8 seeds; BH q < 0.001)." in text
+    )
     assert "- Tie: no difference between timely and offline_bc detectable at B = 400 with 8 seeds" in text
     assert "| Win | timely | 400 | s0 80 / s1 72 / s2 90 / s3 65 / s4 84 / s5 70 / s6 77 / s7 88 |" in text
     assert (tmp_path / "success_vs_effort.png").stat().st_size > 0
@@ -46,6 +50,28 @@ def test_the_report_decides_with_a_paired_test_over_seeds(tmp_path):
 def test_rules_identical_on_every_seed_are_not_tested(tmp_path):
     rows = [_row("PickCube-Yaw", s, rule, 100, 0.3 + 0.1 * s) for s in range(3) for rule in ("offline_bc", "timely")]
     text = "\n".join(seed_sections(rows, tmp_path))
-    assert "| PickCube-Yaw | 100 | timely | offline_bc | 3 | 0 | – | – | – | identical cells |" in text
+    assert "| PickCube-Yaw | 100 | timely | offline_bc | 3 | 0 | – | – | – | – | identical cells |" in text
     assert "- PickCube-Yaw: timely and offline_bc are the same cells at B = 100 (the gate fires at step 0)." in text
     assert "Identical cells: 3" in text
+
+
+def test_a_win_among_a_variants_comparisons_is_adjusted_by_benjamini_hochberg(tmp_path):
+    gate = [0.50, 0.42, 0.60, 0.35, 0.54, 0.40, 0.47, 0.58]
+    lead = [0.10, 0.01, 0.08, 0.00, 0.06, -0.02, 0.09, 0.03]  # timely ahead of offline_bc: p = 0.029 alone
+    swing = [0.05, -0.04, 0.10, -0.10, 0.02, -0.02, 0.03, -0.03]  # timely against hg_dagger: no difference
+    rows = [_row("Weak", s, "timely", 100, g) for s, g in enumerate(gate)]
+    rows += [_row("Weak", s, "offline_bc", 100, g - d) for s, (g, d) in enumerate(zip(gate, lead, strict=True))]
+    rows += [_row("Weak", s, "hg_dagger", 100, g + w) for s, (g, w) in enumerate(zip(gate, swing, strict=True))]
+    text = "\n".join(seed_sections(rows, tmp_path))
+    bc = [round(100 * (g - d)) / 100 for g, d in zip(gate, lead, strict=True)]
+    hg = [round(100 * (g + w)) / 100 for g, w in zip(gate, swing, strict=True)]
+    p_bc, p_hg = stats.ttest_rel(gate, bc).pvalue, stats.ttest_rel(gate, hg).pvalue
+    assert p_bc < 0.05 < 2 * p_bc < p_hg  # by hand, m = 2: q of the smaller p is min(2 p_bc, p_hg) = 2 p_bc
+    q = f"{2 * p_bc:.3f}"
+    assert f"| Weak | 100 | timely | offline_bc | 8 | +4.4 | {p_bc:.3f} | {q} |" in text
+    assert f"| {p_hg:.3f} | {p_hg:.3f} |" in text  # the largest p is its own q
+    assert f"timely wins at p < 0.05, not after BH (q = {q}) |" in text
+    assert (
+        f"- Weak: timely beats offline_bc at B = 100 by 4.4 points, p = {p_bc:.3f} (paired t, 8 seeds; not after BH "
+        f"over the variant's comparisons, q = {q})." in text
+    )

@@ -1,6 +1,7 @@
 """A campaign adopts a trained pi_0 by path (``base.checkpoint``) instead of training one, on the local backend."""
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -38,3 +39,16 @@ def test_a_checkpoint_of_another_task_or_none_at_all_is_refused_naming_it(tmp_pa
     other = [*FEW, "task=StackCube-Green", "resources.collectors=1"]
     with pytest.raises(ValueError, match=r"does not fit this campaign: obs_dim \d+ \(the campaign's: \d+\)"):
         Campaign(load_config(TINY, [*other, f"base.checkpoint={tiny_base.checkpoint(0)}"]), tmp_path / "b").prepare()
+
+
+def test_a_checkpoint_whose_weights_changed_after_saving_is_refused_before_it_is_copied(tmp_path, tiny_base):
+    tampered = tmp_path / "tampered"
+    shutil.copytree(tiny_base.checkpoint(0), tampered)
+    weights = tampered / "weights.safetensors"
+    blob = bytearray(weights.read_bytes())
+    blob[-1] ^= 0xFF  # a tensor byte: the file still parses, its SHA-256 no longer matches meta.json's
+    weights.write_bytes(bytes(blob))
+    config = load_config(TINY, [*FEW, f"base.checkpoint={tampered}"])
+    with pytest.raises(ValueError, match=r"base.checkpoint=.*tampered' is not a usable checkpoint: .*SHA-256"):
+        Campaign(config, tmp_path / "run").prepare(gate=False)
+    assert not RunDir(tmp_path / "run").checkpoint(0).exists()  # nothing adopted
