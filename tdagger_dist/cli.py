@@ -511,12 +511,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
     def on_cell(cell, row) -> None:
         done[0] += 1
         spent.append(float(row["seconds"]))
-        eta = max(planned - done[0], 0) * sum(spent) / len(spent) / 3600
+        left = _time_left(max(planned - done[0], 0), spent, bench.settings_to_prepare(), bench.prep_seconds)
         console.print(
             f"[{done[0]}/{planned}] {cell.task} s{cell.seed} {cell.rule} B={cell.budget} ({cell.part}): OOD "
             f"{row['ood_successes']}/{row['ood_episodes']} (base {row['base_success_ood']}), "
             f"{row['takeovers']} takeovers in {row['episodes']} episodes, retained {row['retained']}, "
-            f"{row['seconds']:.0f} s; about {eta:.1f} h of cells left"
+            f"{row['seconds']:.0f} s; {left}"
         )
 
     bench.on_cell = on_cell
@@ -527,6 +527,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
     table = "detection.csv" if config.detection_only else "acquisition.csv"
     console.print(f"results: {run_dir / 'results' / table}, {run_dir / 'results' / 'results.md'}")
     return 0
+
+
+def _time_left(cells: int, cell_seconds: list[float], settings: int, prep_seconds: list[float]) -> str:
+    """``about 2.9 h left (41 cells, 3 settings to prepare)``: the cells and the preparations still to come.
+
+    Each at the mean of those this process ran; a preparation not yet timed here is counted, not estimated.
+    """
+
+    def mean(xs: list[float]) -> float:
+        return sum(xs) / len(xs) if xs else 0.0
+
+    def count(n: int, what: str) -> str:
+        return f"{n} {what}" if n == 1 else f"{n} {what}s"
+
+    hours = (cells * mean(cell_seconds) + settings * mean(prep_seconds)) / 3600
+    what = count(cells, "cell") + (f", {count(settings, 'setting')} to prepare" if settings else "")
+    untimed = ", preparation not yet timed" if settings and not prep_seconds else ""
+    return f"about {hours:.1f} h left ({what}{untimed})"
 
 
 class _QuietProgress(_RichProgress):

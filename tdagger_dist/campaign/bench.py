@@ -285,6 +285,8 @@ class Bench:
         self.results_path = self.dir.acquisition
         self.archive = Archive(archive) if archive is not None else None
         self._results_lock = threading.Lock()  # concurrent cells append rows and save the archive
+        #: Seconds each setting's preparation and detection took in this process (the progress line's estimate).
+        self.prep_seconds: list[float] = []
 
     # -- the grid --------------------------------------------------------------------------------------
     def sweep_cells(self) -> list[Cell]:
@@ -310,6 +312,22 @@ class Bench:
             return 0
         budget = self.config.table_budget or max(self.config.budgets)
         return len({c.key for c in [*self.sweep_cells(), *self.table_cells(budget)] if self.mine(c.task, c.seed)})
+
+    def prepared(self, task: str, seed: int) -> bool:
+        """The setting's preparation (its gate) and, when the bench has them, its detection tables are written."""
+        name = self.dir.setting(task, seed)
+        detected = not self.config.quality.detection or self.dir.detection_done(name)
+        return detected and self.dir.prep(name).done(Phase.GATE, 0) is not None
+
+    def settings_to_prepare(self) -> int:
+        """How many of the settings with a cell to run have no preparation yet (Table I at its likeliest budget)."""
+        if self.config.detection_only:
+            return 0
+        budget = self.config.table_budget or max(self.config.budgets)
+        done = {cell_key(r) for r in self.rows()}
+        waiting = {(c.task, c.seed) for c in [*self.sweep_cells(), *self.table_cells(budget)]
+                   if c.key not in done and self.mine(c.task, c.seed)}  # fmt: skip
+        return sum(not self.prepared(t, s) for t, s in waiting)
 
     def mine(self, task: str, seed: int) -> bool:
         """Whether this bench runs the setting (always, unless it is one shard of several).
@@ -497,16 +515,22 @@ class Bench:
         settings = list(dict.fromkeys((c.task, c.seed) for c in todo(cells)))
         if self.config.concurrent_cells == 1:
             for task, seed in settings:  # setting by setting, each prepared when its first cell comes
-                self._prepare(task, seed)  # may supersede the setting's archived rows: todo is computed after it
-                self._detect(task, seed)
+                self._prepare_and_detect(task, seed)  # may supersede the setting's archived rows: todo comes after
                 for cell in todo([c for c in cells if (c.task, c.seed) == (task, seed)]):
                     self._run_cell(cell)
         else:
             for task, seed in settings:  # before the threads share them
-                self._prepare(task, seed)
-                self._detect(task, seed)
+                self._prepare_and_detect(task, seed)
             with ThreadPoolExecutor(self.config.concurrent_cells) as pool:
                 list(pool.map(self._run_cell, todo(cells)))
+
+    def _prepare_and_detect(self, task: str, seed: int) -> None:
+        """:meth:`_prepare` then :meth:`_detect`, timed into :attr:`prep_seconds` when there was anything to do."""
+        start, fresh = time.perf_counter(), not self.prepared(task, seed)
+        self._prepare(task, seed)
+        self._detect(task, seed)
+        if fresh:
+            self.prep_seconds.append(time.perf_counter() - start)
 
     def _prepare(self, task: str, seed: int) -> RunDir:
         """prep/<family>-s<seed> (D_ID, pi_0) and prep/<task>-s<seed> (+ evaluation, gate), each once."""
