@@ -91,7 +91,7 @@ def _p_is(x: float, name: str = "p") -> str:
 
 
 def seed_sections(rows: list[dict[str, Any]], out: Path, *, switch_cost: float = DEFAULT_SWITCH_COST) -> list[str]:
-    """The report's seed-level statistics, paired tests, verdicts and effort sections (with success_vs_effort.png)."""
+    """Seed-level statistics, paired tests, verdicts, effort (and paired_differences.png, success_vs_effort.png)."""
     cells = cells_by_point(rows)
     if not cells:
         return []
@@ -120,7 +120,7 @@ def seed_sections(rows: list[dict[str, Any]], out: Path, *, switch_cost: float =
             f"{_pct(k / n)} [{_pct(ci.low)}, {_pct(ci.high)}] |"
         )
     lines += ["", f"Identical cells: {len(same)} (each counted once above and in the tests below)."]
-    lines += _paired_section(cells, same)
+    lines += _paired_section(cells, same, out)
     lines += _verdicts(cells, same)
     lines += _effort_section(cells, out, switch_cost)
     return lines
@@ -170,7 +170,7 @@ def adjusted_p(cells: Cells, same: dict) -> dict[tuple[str, int, str, str], floa
     return q
 
 
-def _paired_section(cells: Cells, same: dict) -> list[str]:
+def _paired_section(cells: Cells, same: dict, out: Path) -> list[str]:
     comps = _comparisons(cells)
     if not comps:
         return []
@@ -178,26 +178,63 @@ def _paired_section(cells: Cells, same: dict) -> list[str]:
     lines = ["", "### Paired tests over seeds (a against b)", ""]
     lines += [
         "Primary: paired t-test over the seeds both rules have (two-sided); Wilcoxon signed-rank beside it (exact; it "
-        "cannot reach p < 0.05 below 6 seeds). MDD = the smallest true difference in points the design detects with "
-        "power 0.8 at α = 0.05, from the observed spread of the paired differences. A win needs p < 0.05. "
-        "q = the paired t's p adjusted by Benjamini-Hochberg over the variant's tested comparisons (one family: at "
-        "α = 0.05 one in twenty comparisons of equal rules comes out p < 0.05); a win with q ≥ 0.05 says so.",
+        "cannot reach p < 0.05 below 6 seeds). a − b is the mean paired difference with the paired t's 95 % interval "
+        "(it excludes 0 exactly when p < 0.05). MDD = the smallest true difference in points the design detects with "
+        "power 0.8 at α = 0.05, from the observed spread of the paired differences. A win needs p < 0.05. q = the "
+        "paired t's p adjusted by "
+        "Benjamini-Hochberg over the variant's tested comparisons (one family: at α = 0.05 one in twenty comparisons "
+        "of equal rules comes out p < 0.05); a win with q ≥ 0.05 says so.",
         "",
-        "| task | B | a | b | seeds | a − b (points) | p (paired t) | q (BH) | p (Wilcoxon) | MDD (points) | verdict |",
+        "| task | B | a | b | seeds | a − b (points) [95 %] | p (paired t) | q (BH) | p (Wilcoxon) | "
+        "MDD (points) | verdict |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    forest: list[tuple[str, str, float, float, float, bool]] = []
     for t, b, a, o in comps:
         if _identical_on_every_seed(cells, same, t, b, a, o):
             n = len(set(cells[(t, a, b)]) & set(cells[(t, o, b)]))
             lines.append(f"| {t} | {b} | {a} | {o} | {n} | 0 | – | – | – | – | identical cells |")
             continue
         res = paired_test(_success(cells, (t, a, b)), _success(cells, (t, o, b)))
+        lo, hi = res.low, res.high
         qv = q.get((t, b, a, o), math.nan)
         lines.append(
-            f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f} | {_p(res.p_t)} | {_p(qv)} | "
-            f"{_p(res.p_wilcoxon)} | {_pct(res.mdd)} | {_verdict(res, a, o, qv)} |"
+            f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f} [{100 * lo:+.0f}, {100 * hi:+.0f}] | "
+            f"{_p(res.p_t)} | {_p(qv)} | {_p(res.p_wilcoxon)} | {_pct(res.mdd)} | {_verdict(res, a, o, qv)} |"
         )
+        if res.decides:
+            forest.append((t, f"{a} − {o}, B = {b}", res.diff, lo, hi, qv < ALPHA))
+    if forest:
+        _plot_differences(out / "paired_differences.png", forest)
+        lines += ["", "![paired differences over seeds](paired_differences.png)"]
     return lines
+
+
+def _plot_differences(path: Path, rows: list[tuple[str, str, float, float, float, bool]]) -> None:
+    """Per task, each comparison's mean paired difference and its 95 % interval; filled where BH q < 0.05."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r[0] for r in rows))
+    most = max(sum(r[0] == t for r in rows) for t in tasks)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.6 * len(tasks), 0.9 + 0.28 * most), squeeze=False)
+    for ax, t in zip(axes[0], tasks, strict=True):
+        sel = [r for r in rows if r[0] == t]
+        for i, (_, _, diff, lo, hi, decided) in enumerate(sel):
+            y = most - 1 - i  # from the top, every panel on one scale
+            ax.plot([100 * lo, 100 * hi], [y, y], color="C0", lw=1.2)
+            ax.plot(100 * diff, y, "o", color="C0", mfc="C0" if decided else "white", ms=5)
+        ax.axvline(0, color="0.5", lw=0.8, ls="--")
+        ax.set_yticks([most - 1 - i for i in range(len(sel))], [r[1] for r in sel], fontsize=6)
+        ax.set_ylim(-0.5, most - 0.5)
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel("a − b, OOD success points (paired t, 95 %)", fontsize=7)
+    fig.suptitle("filled: BH q < 0.05 over the variant's comparisons", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _verdicts(cells: Cells, same: dict) -> list[str]:

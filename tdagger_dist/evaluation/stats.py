@@ -39,6 +39,10 @@ class SeedSummary(NamedTuple):
     n: int
 
 
+#: A spread of paired differences below this is none: successes are k / n floats, so one gap on every seed can
+#: differ in its last bits (0.4 - 0.3 != 0.3 - 0.2), and the t-test on such noise is meaningless.
+_NO_SPREAD = 1e-12
+
 #: Seeds a paired comparison needs before it may call a winner (two give the t-test one degree of freedom).
 MIN_SEEDS = 3
 
@@ -48,7 +52,8 @@ class PairedResult(NamedTuple):
 
     ``diff`` = mean(a - b); ``p_t`` the paired t-test's two-sided p, ``p_wilcoxon`` the signed-rank test's (NaN when
     every difference is 0); ``mdd`` the smallest true mean difference the design detects with power 0.8 at
-    alpha = 0.05 given the observed spread of the differences (NaN below 3 seeds or with no spread).
+    alpha = 0.05 given the observed spread of the differences (NaN below 3 seeds or with no spread); ``low`` and
+    ``high`` the paired t's 95 % interval of the mean difference (it excludes 0 exactly when ``p_t`` < 0.05).
     """
 
     diff: float
@@ -56,6 +61,8 @@ class PairedResult(NamedTuple):
     p_wilcoxon: float
     mdd: float
     n: int
+    low: float = math.nan
+    high: float = math.nan
 
     @property
     def decides(self) -> bool:
@@ -131,7 +138,13 @@ def paired_test(a: dict[int, float], b: dict[int, float]) -> PairedResult:
     if n < 2:
         return PairedResult(float(d.mean()), math.nan, math.nan, math.nan, n)
     sd = float(np.std(d, ddof=1))
-    # a constant nonzero gap is certain (p = 0); no gap at all is p = 1 (ttest_rel gives NaN on zero spread)
-    p_t = (1.0 if d[0] == 0 else 0.0) if sd == 0 else float(stats.ttest_rel(x, y).pvalue)
+    # a constant nonzero gap is certain (p = 0); no gap at all is p = 1
+    if sd <= _NO_SPREAD:  # ttest_rel gives NaN (or noise) on zero spread: the gap is certain
+        sd, gap = 0.0, float(d.mean())
+        p_t, low, high = (1.0 if abs(gap) <= _NO_SPREAD else 0.0), gap, gap
+    else:
+        res = stats.ttest_rel(x, y)
+        ci = res.confidence_interval(1 - ALPHA)
+        p_t, low, high = float(res.pvalue), float(ci.low), float(ci.high)
     p_w = math.nan if np.all(d == 0) else float(stats.wilcoxon(x, y, zero_method="wilcox").pvalue)
-    return PairedResult(float(d.mean()), p_t, p_w, min_detectable_difference(sd, n), n)
+    return PairedResult(float(d.mean()), p_t, p_w, min_detectable_difference(sd, n), n, low, high)

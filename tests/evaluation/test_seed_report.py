@@ -45,6 +45,7 @@ def test_the_report_decides_with_a_paired_test_over_seeds(tmp_path):
     assert "- Tie: no difference between timely and offline_bc detectable at B = 400 with 8 seeds" in text
     assert "| Win | timely | 400 | s0 80 / s1 72 / s2 90 / s3 65 / s4 84 / s5 70 / s6 77 / s7 88 |" in text
     assert (tmp_path / "success_vs_effort.png").stat().st_size > 0
+    assert (tmp_path / "paired_differences.png").stat().st_size > 0
 
 
 def test_rules_identical_on_every_seed_are_not_tested(tmp_path):
@@ -68,7 +69,10 @@ def test_a_win_among_a_variants_comparisons_is_adjusted_by_benjamini_hochberg(tm
     p_bc, p_hg = stats.ttest_rel(gate, bc).pvalue, stats.ttest_rel(gate, hg).pvalue
     assert p_bc < 0.05 < 2 * p_bc < p_hg  # by hand, m = 2: q of the smaller p is min(2 p_bc, p_hg) = 2 p_bc
     q = f"{2 * p_bc:.3f}"
-    assert f"| Weak | 100 | timely | offline_bc | 8 | +4.4 | {p_bc:.3f} | {q} |" in text
+    row = next(line for line in text.splitlines() if line.startswith("| Weak | 100 | timely | offline_bc | 8 | +4.4 ["))
+    lo, hi = (float(x) for x in row.split("[")[1].split("]")[0].split(","))
+    assert lo > 0 and round(lo + hi) == round(2 * 4.375)  # p < 0.05: the interval excludes 0, centred on the mean
+    assert f"] | {p_bc:.3f} | {q} |" in row
     assert f"| {p_hg:.3f} | {p_hg:.3f} |" in text  # the largest p is its own q
     assert f"timely wins at p < 0.05, not after BH (q = {q}) |" in text
     assert (

@@ -77,3 +77,15 @@ def test_two_seeds_never_call_a_winner_however_small_p():
     assert two.p_t < 0.05 and not two.decides and not two.win and not two.loss
     three = paired_test({0: 0.65, 1: 0.66, 2: 0.64}, {0: 0.50, 1: 0.50, 2: 0.50})
     assert three.decides and three.win and not three.loss
+
+
+def test_the_paired_interval_is_the_t_interval_of_the_differences_and_excludes_0_exactly_when_p_is_below_alpha():
+    a = {0: 0.62, 1: 0.48, 2: 0.55, 3: 0.70, 4: 0.51}
+    b = {0: 0.50, 1: 0.47, 2: 0.41, 3: 0.66, 4: 0.52}
+    d = np.array([a[s] - b[s] for s in a])
+    half = 2.7764451051977987 * d.std(ddof=1) / math.sqrt(5)  # t_{0.975, 4} from a table, by hand
+    res = paired_test(a, b)
+    assert (res.low, res.high) == pytest.approx((d.mean() - half, d.mean() + half), abs=1e-9)
+    assert (res.low > 0) == (res.p_t < 0.05)
+    tie = paired_test({0: 0.3, 1: 0.4}, {0: 0.2, 1: 0.3})  # a constant gap: certain, the interval is the gap
+    assert (tie.low, tie.high) == pytest.approx((0.1, 0.1))
