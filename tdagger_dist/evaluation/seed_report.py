@@ -85,6 +85,11 @@ def _p(x: float) -> str:
     return "–" if not np.isfinite(x) else (f"{x:.3f}" if x >= 0.001 else "< 0.001")
 
 
+def _interval(lo: float, hi: float) -> str:
+    """`` [+3, +21]`` in points, or nothing when there is no interval (one seed)."""
+    return f" [{100 * lo:+.0f}, {100 * hi:+.0f}]" if np.isfinite(lo) and np.isfinite(hi) else ""
+
+
 def _p_is(x: float, name: str = "p") -> str:
     """``p = 0.012`` or ``p < 0.001`` (``name`` instead of p, e.g. q)."""
     return f"{name} < 0.001" if np.isfinite(x) and x < 0.001 else f"{name} = {_p(x)}"
@@ -199,7 +204,7 @@ def _paired_section(cells: Cells, same: dict, out: Path) -> list[str]:
         lo, hi = res.low, res.high
         qv = q.get((t, b, a, o), math.nan)
         lines.append(
-            f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f} [{100 * lo:+.0f}, {100 * hi:+.0f}] | "
+            f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f}{_interval(lo, hi)} | "
             f"{_p(res.p_t)} | {_p(qv)} | {_p(res.p_wilcoxon)} | {_pct(res.mdd)} | {_verdict(res, a, o, qv)} |"
         )
         if res.decides:

@@ -50,8 +50,10 @@ def test_the_report_decides_with_a_paired_test_over_seeds(tmp_path):
 
 def test_rules_identical_on_every_seed_are_not_tested(tmp_path):
     rows = [_row("PickCube-Yaw", s, rule, 100, 0.3 + 0.1 * s) for s in range(3) for rule in ("offline_bc", "timely")]
+    rows += [_row("PickCube-Yaw", 0, "timely_t", 100, 0.6)]  # one seed: no test, no interval
     text = "\n".join(seed_sections(rows, tmp_path))
     assert "| PickCube-Yaw | 100 | timely | offline_bc | 3 | 0 | – | – | – | – | identical cells |" in text
+    assert "| PickCube-Yaw | 100 | timely_t | offline_bc | 1 | +30.0 | – | – | – | – | one seed: no test |" in text
     assert "- PickCube-Yaw: timely and offline_bc are the same cells at B = 100 (the gate fires at step 0)." in text
     assert "Identical cells: 3" in text
 

@@ -89,3 +89,5 @@ def test_the_paired_interval_is_the_t_interval_of_the_differences_and_excludes_0
     assert (res.low > 0) == (res.p_t < 0.05)
     tie = paired_test({0: 0.3, 1: 0.4}, {0: 0.2, 1: 0.3})  # a constant gap: certain, the interval is the gap
     assert (tie.low, tie.high) == pytest.approx((0.1, 0.1))
+    one = paired_test({0: 0.3}, {0: 0.2})  # one seed: no interval
+    assert math.isnan(one.low) and math.isnan(one.high)
