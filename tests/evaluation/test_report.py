@@ -321,3 +321,13 @@ def test_a_round_that_ended_short_of_its_budget_says_so():
     row = _round_row(1, {"collect": {"ledger": ledger, "filled": False, "max_episodes": 400}})
     assert "| 250 / 1000 (short: ended at 400 episodes) |" in row
     assert "short" not in _round_row(1, {"collect": {"ledger": ledger, "filled": True}})
+
+
+def test_the_report_command_rebuilds_a_campaign_report_and_refuses_a_bench_flag_on_it(run_dir, report_text, capsys):
+    from tdagger_dist.cli import main
+
+    (run_dir / "report.md").unlink()
+    assert main(["report", str(run_dir)]) == 0
+    assert (run_dir / "report.md").read_text() == report_text
+    assert main(["report", str(run_dir), "--switch-cost", "5"]) == 2
+    assert "--switch-cost is a bench report's" in capsys.readouterr().err
