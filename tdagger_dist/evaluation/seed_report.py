@@ -38,6 +38,9 @@ PAIRS = (
     ("timely_t", "timely_no_fta"),
     ("timely_t", "timely"),
 )
+#: The rules the matched-effort table sets against Offline BC, and how close two mean efforts must be (relative).
+MATCHED_RULES = ("timely_no_fta", "timely", "timely_t")
+MATCH_TOLERANCE = 0.1
 #: The columns that make a cell's result; two cells equal in all of them are one result.
 OUTCOME = ("retained", "wasted", "episodes", "takeovers", "takeover_steps", "ood_successes", "ood_episodes",
            "success_id", "tasr")  # fmt: skip
@@ -297,7 +300,49 @@ def _effort_section(cells: Cells, out: Path, switch_cost: float) -> list[str]:
         )
         series[(task, rule)].append((e, s))
     _plot_effort(out / "success_vs_effort.png", series)
-    return [*lines, "", "![success vs effort](success_vs_effort.png)"]
+    return [*lines, "", "![success vs effort](success_vs_effort.png)", *_matched_effort(cells, switch_cost)]
+
+
+def _matched_effort(cells: Cells, switch_cost: float) -> list[str]:
+    """Each gate rule's cell against the Offline BC cell of the nearest mean effort, when within MATCH_TOLERANCE."""
+
+    def mean_effort(key: tuple[str, str, int]) -> float:
+        return float(np.mean([effort(r, switch_cost) for r in cells[key].values()]))
+
+    rows = []
+    for t, a, b in sorted(cells, key=lambda k: (list(dict.fromkeys(x for x, _, _ in cells)).index(k[0]), k[1], k[2])):
+        if a not in MATCHED_RULES:
+            continue
+        options = [k for k in cells if k[0] == t and k[1] == "offline_bc"]
+        if not options:
+            continue
+        ea = mean_effort((t, a, b))
+        o = min(options, key=lambda k: abs(mean_effort(k) - ea))
+        eo = mean_effort(o)
+        if abs(ea - eo) > MATCH_TOLERANCE * eo:
+            continue
+        res = paired_test(_success(cells, (t, a, b)), _success(cells, o))
+        if res.n < 2:
+            continue
+        rows.append(
+            f"| {t} | {a} | {b} | {ea:.0f} | {o[2]} | {eo:.0f} | {res.n} | {100 * res.diff:+.1f}"
+            f"{_interval(res.low, res.high)} | {_p(res.p_t)} |"
+        )
+    if not rows:
+        return []
+    return [
+        "",
+        "### At matched effort",
+        "",
+        f"Each gate rule's cell against the Offline BC cell whose mean effort is nearest, where the two are within "
+        f"{100 * MATCH_TOLERANCE:.0f} % (the budgets may differ): paired t over seeds with its 95 % interval. A check "
+        "beside the matched-budget tests, not one of their family.",
+        "",
+        "| task | rule | B | effort | Offline BC B | its effort | seeds | rule − offline_bc (points) [95 %] | "
+        "p (paired t) |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
 
 
 def _plot_effort(path: Path, series: dict[tuple[str, str], list[tuple[float, float]]]) -> None:

@@ -81,3 +81,16 @@ def test_a_win_among_a_variants_comparisons_is_adjusted_by_benjamini_hochberg(tm
         f"- Weak: timely beats offline_bc at B = 100 by 4.4 points, p = {p_bc:.3f} (paired t, 8 seeds; not after BH "
         f"over the variant's comparisons, q = {q})." in text
     )
+
+
+def test_a_gate_rule_meets_offline_bc_at_the_budget_of_equal_effort_and_not_where_none_is_near(tmp_path):
+    gate, bc100, bc200 = [0.60, 0.72, 0.55, 0.80], [0.30, 0.35, 0.28, 0.41], [0.50, 0.61, 0.52, 0.66]
+    rows = [_row("T", s, "timely", 100, g, wasted=90, takeovers=5) for s, g in enumerate(gate)]  # effort 240
+    rows += [_row("T", s, "offline_bc", 100, v, wasted=10, takeovers=3) for s, v in enumerate(bc100)]  # 140
+    rows += [_row("T", s, "offline_bc", 200, v, wasted=10, takeovers=3) for s, v in enumerate(bc200)]  # 240
+    rows += [_row("T", s, "timely_t", 200, g, wasted=300, takeovers=9) for s, g in enumerate(gate)]  # 590: none
+    text = "\n".join(seed_sections(rows, tmp_path))
+    matched = text.split("### At matched effort")[1]
+    p = stats.ttest_rel(gate, bc200).pvalue
+    assert f"| T | timely | 100 | 240 | 200 | 240 | 4 | +9.5 [" in matched and f"| {p:.3f} |" in matched
+    assert "| T | timely_t |" not in matched  # 590 against 240: more than 10 % apart
