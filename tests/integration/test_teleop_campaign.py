@@ -83,6 +83,13 @@ class Person:
             self.follow()
             time.sleep(0.05)
 
+    def drive_until(self, done, timeout_s: float) -> None:
+        """Follow the hint until ``done()`` (a loaded machine streams frames slower) or ``timeout_s``."""
+        end = time.monotonic() + timeout_s
+        while not done() and time.monotonic() < end:
+            self.follow()
+            time.sleep(0.05)
+
     def wait_for(self, state: str, timeout_s: float) -> None:
         end = time.monotonic() + timeout_s
         while self.state() != state:
@@ -122,6 +129,7 @@ def test_a_person_in_the_browser_drives_takeovers_and_a_closed_page_loses_nothin
             ana = Person(browser, url + "&person=ana")
             ana.wait_for("asked", timeout_s=300)  # the first takeover
             ana.drive(2.5)
+            ana.drive_until(lambda: len(ana.frames) >= 3, timeout_s=60)  # at least 3 frames, however slow
             shot = os.environ.get("TDAGGER_SCREENSHOT")
             ana.page.screenshot(path=shot or str(tmp_path / "teleop.png"))
             latency = ana.latency_ms()
