@@ -35,7 +35,12 @@ def _acks(path: Path) -> list[list[str]]:
     return [line.split(" ") for line in lines]
 
 
-def _run_writer(store_path: Path, ack: Path, incarnation: int, rng: np.random.Generator) -> None:
+def _run_writer(store_path: Path, ack: Path, incarnation: int, rng: np.random.Generator) -> bool:
+    """One writer, SIGKILLed at a random moment; True when it ran (killed after its first new acknowledgement).
+
+    A running writer is killed 0-0.25 s after an acknowledgement of its own, so each one makes progress however
+    loaded the machine is (a fixed delay from "ready" let a slow one write nothing); 1 in 10 dies in its start-up.
+    """
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(WRITER.parent)])}
     proc = subprocess.Popen(
         [sys.executable, str(WRITER), str(store_path), str(ack), str(incarnation)],
@@ -43,19 +48,25 @@ def _run_writer(store_path: Path, ack: Path, incarnation: int, rng: np.random.Ge
         stderr=subprocess.PIPE,
         env=env,
     )
+    acked = len(_acks(ack))
     try:
-        if rng.random() < 0.1:  # sometimes kill during startup / open / repair
-            time.sleep(rng.uniform(0.0, 0.6))
-        else:
+        if ran := rng.random() >= 0.1:
             ready, _, _ = select.select([proc.stdout], [], [], 30.0)
             assert ready and proc.stdout.readline().strip() == b"ready", proc.stderr.read().decode()
+            deadline = time.monotonic() + 30.0
+            while len(_acks(ack)) <= acked:
+                assert time.monotonic() < deadline, "the writer acknowledged nothing in 30 s"
+                time.sleep(0.005)
             time.sleep(rng.uniform(0.0, 0.25))
+        else:  # sometimes kill during startup / open / repair
+            time.sleep(rng.uniform(0.0, 0.6))
         assert proc.poll() is None, f"writer exited early: {proc.stderr.read().decode()}"
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
         proc.stdout.close()
         proc.stderr.close()
+    return ran
 
 
 def _verify(store_path: Path, ack: Path) -> tuple[int, int, bool]:
@@ -106,9 +117,9 @@ def test_sigkill_never_loses_an_acknowledged_episode(tmp_path):
     EpisodeStore.create(store_path, obs_dim=OBS_DIM, act_dim=ACT_DIM, state_dim=STATE_DIM).close()
     rng = np.random.default_rng(2024)
     t0 = time.perf_counter()
-    n_records, unacked, n_torn = 0, 0, 0
+    n_records, unacked, n_torn, ran = 0, 0, 0, 0
     for kill in range(KILLS):
-        _run_writer(store_path, ack, kill, rng)
+        ran += _run_writer(store_path, ack, kill, rng)
         n_records, now_unacked, torn = _verify(store_path, ack)
         # at most the one in-flight batch (<= 3 episodes) per kill is in the store without an acknowledgement
         assert 0 <= now_unacked - unacked <= 3
@@ -116,7 +127,7 @@ def test_sigkill_never_loses_an_acknowledged_episode(tmp_path):
     final = EpisodeStore.open(store_path, mode="a")  # repairs what the last kill tore
     final.close()
     assert EpisodeStore.open(store_path).repaired == {}
-    assert n_records > KILLS  # the writers made progress
+    assert n_records >= ran > 0  # every writer that got running stored an acknowledged episode
     print(
         f"\ncrash test: {KILLS} SIGKILLs, {n_records} records, {len(_acks(ack))} acks, "
         f"{n_torn} kills left a torn tail, {unacked} committed but unacknowledged, "
