@@ -588,6 +588,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from tdagger_dist.evaluation.bench_report import write_bench_report
     from tdagger_dist.evaluation.report import write_report
     from tdagger_dist.evaluation.seed_report import DEFAULT_SWITCH_COST
+    from tdagger_dist.storage.run_dir import RunDir
 
     root = Path(args.dir)
     if not root.is_dir():
@@ -605,6 +606,11 @@ def cmd_report(args: argparse.Namespace) -> int:
             path = write_bench_report(root, switch_cost=cost)
     elif args.switch_cost is not None:
         raise ValueError(f"report: --switch-cost is a bench report's, and {root} holds no bench results")
+    elif not RunDir(root).config.is_file():
+        raise ValueError(
+            f"report: {root} holds neither a bench's results (results/acquisition.csv or results/detection.csv) nor "
+            "a campaign (config.yaml)"
+        )
     else:
         path = write_report(root)
     _console().print(f"report: {path}")

@@ -250,3 +250,7 @@ def test_the_report_command_rebuilds_a_bench_report_with_the_benchs_switch_cost(
     assert "--switch-cost=-1.0 must be >= 0" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "none")]) == 2
     assert "is not a directory" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["report", str(tmp_path / "empty")]) == 2
+    assert "holds neither a bench's results" in capsys.readouterr().err
+    assert not (tmp_path / "empty" / "report.md").exists()

@@ -92,5 +92,5 @@ def test_a_gate_rule_meets_offline_bc_at_the_budget_of_equal_effort_and_not_wher
     text = "\n".join(seed_sections(rows, tmp_path))
     matched = text.split("### At matched effort")[1]
     p = stats.ttest_rel(gate, bc200).pvalue
-    assert f"| T | timely | 100 | 240 | 200 | 240 | 4 | +9.5 [" in matched and f"| {p:.3f} |" in matched
+    assert "| T | timely | 100 | 240 | 200 | 240 | 4 | +9.5 [" in matched and f"| {p:.3f} |" in matched
     assert "| T | timely_t |" not in matched  # 590 against 240: more than 10 % apart
