@@ -310,8 +310,12 @@ class Bench:
         """How many distinct cells the grid (or this shard) has; the Table I point at its most likely budget."""
         if self.config.detection_only:
             return 0
+        return len({c.key for c in self._planned_cells()})
+
+    def _planned_cells(self) -> list[Cell]:
+        """The cells of this bench (or shard), the Table I point at its most likely budget (the largest unless set)."""
         budget = self.config.table_budget or max(self.config.budgets)
-        return len({c.key for c in [*self.sweep_cells(), *self.table_cells(budget)] if self.mine(c.task, c.seed)})
+        return [c for c in [*self.sweep_cells(), *self.table_cells(budget)] if self.mine(c.task, c.seed)]
 
     def prepared(self, task: str, seed: int) -> bool:
         """The setting's preparation (its gate) and, when the bench has them, its detection tables are written."""
@@ -323,10 +327,8 @@ class Bench:
         """How many of the settings with a cell to run have no preparation yet (Table I at its likeliest budget)."""
         if self.config.detection_only:
             return 0
-        budget = self.config.table_budget or max(self.config.budgets)
         done = {cell_key(r) for r in self.rows()}
-        waiting = {(c.task, c.seed) for c in [*self.sweep_cells(), *self.table_cells(budget)]
-                   if c.key not in done and self.mine(c.task, c.seed)}  # fmt: skip
+        waiting = {(c.task, c.seed) for c in self._planned_cells() if c.key not in done}
         return sum(not self.prepared(t, s) for t, s in waiting)
 
     def mine(self, task: str, seed: int) -> bool:

@@ -128,8 +128,9 @@ def seed_sections(rows: list[dict[str, Any]], out: Path, *, switch_cost: float =
             f"{_pct(k / n)} [{_pct(ci.low)}, {_pct(ci.high)}] |"
         )
     lines += ["", f"Identical cells: {len(same)} (each counted once above and in the tests below)."]
-    lines += _paired_section(cells, same, out)
-    lines += _verdicts(cells, same)
+    q = adjusted_p(cells, same)
+    lines += _paired_section(cells, same, q, out)
+    lines += _verdicts(cells, same, q)
     lines += _effort_section(cells, out, switch_cost)
     return lines
 
@@ -178,11 +179,10 @@ def adjusted_p(cells: Cells, same: dict) -> dict[tuple[str, int, str, str], floa
     return q
 
 
-def _paired_section(cells: Cells, same: dict, out: Path) -> list[str]:
+def _paired_section(cells: Cells, same: dict, q: dict, out: Path) -> list[str]:
     comps = _comparisons(cells)
     if not comps:
         return []
-    q = adjusted_p(cells, same)
     lines = ["", "### Paired tests over seeds (a against b)", ""]
     lines += [
         "Primary: paired t-test over the seeds both rules have (two-sided); Wilcoxon signed-rank beside it (exact; it "
@@ -204,14 +204,13 @@ def _paired_section(cells: Cells, same: dict, out: Path) -> list[str]:
             lines.append(f"| {t} | {b} | {a} | {o} | {n} | 0 | – | – | – | – | identical cells |")
             continue
         res = paired_test(_success(cells, (t, a, b)), _success(cells, (t, o, b)))
-        lo, hi = res.low, res.high
         qv = q.get((t, b, a, o), math.nan)
         lines.append(
-            f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f}{_interval(lo, hi)} | "
+            f"| {t} | {b} | {a} | {o} | {res.n} | {100 * res.diff:+.1f}{_interval(res.low, res.high)} | "
             f"{_p(res.p_t)} | {_p(qv)} | {_p(res.p_wilcoxon)} | {_pct(res.mdd)} | {_verdict(res, a, o, qv)} |"
         )
         if res.decides:
-            forest.append((t, f"{a} − {o}, B = {b}", res.diff, lo, hi, qv < ALPHA))
+            forest.append((t, f"{a} − {o}, B = {b}", res.diff, res.low, res.high, qv < ALPHA))
     if forest:
         _plot_differences(out / "paired_differences.png", forest)
         lines += ["", "![paired differences over seeds](paired_differences.png)"]
@@ -245,10 +244,9 @@ def _plot_differences(path: Path, rows: list[tuple[str, str, float, float, float
     plt.close(fig)
 
 
-def _verdicts(cells: Cells, same: dict) -> list[str]:
-    """One sentence per task: the gate rules against Offline BC at the largest budget both have."""
+def _verdicts(cells: Cells, same: dict, adjusted: dict) -> list[str]:
+    """One sentence per task: the gate rules against Offline BC at the largest budget both have (``adjusted``: q)."""
     lines = ["", "### Verdicts (the gate rules against Offline BC at the largest budget)", ""]
-    adjusted = adjusted_p(cells, same)
     for t in dict.fromkeys(t for t, _, _ in cells):
         for a in ("timely", "timely_t"):
             budgets = [b for (tt, r, b) in cells if tt == t and r == a and (t, "offline_bc", b) in cells]
@@ -305,20 +303,18 @@ def _effort_section(cells: Cells, out: Path, switch_cost: float) -> list[str]:
 
 def _matched_effort(cells: Cells, switch_cost: float) -> list[str]:
     """Each gate rule's cell against the Offline BC cell of the nearest mean effort, when within MATCH_TOLERANCE."""
-
-    def mean_effort(key: tuple[str, str, int]) -> float:
-        return float(np.mean([effort(r, switch_cost) for r in cells[key].values()]))
-
+    mean_effort = {k: float(np.mean([effort(r, switch_cost) for r in v.values()])) for k, v in cells.items()}
+    order = list(dict.fromkeys(t for t, _, _ in cells))
     rows = []
-    for t, a, b in sorted(cells, key=lambda k: (list(dict.fromkeys(x for x, _, _ in cells)).index(k[0]), k[1], k[2])):
+    for t, a, b in sorted(cells, key=lambda k: (order.index(k[0]), k[1], k[2])):
         if a not in MATCHED_RULES:
             continue
         options = [k for k in cells if k[0] == t and k[1] == "offline_bc"]
         if not options:
             continue
-        ea = mean_effort((t, a, b))
-        o = min(options, key=lambda k: abs(mean_effort(k) - ea))
-        eo = mean_effort(o)
+        ea = mean_effort[(t, a, b)]
+        o = min(options, key=lambda k: abs(mean_effort[k] - ea))
+        eo = mean_effort[o]
         if abs(ea - eo) > MATCH_TOLERANCE * eo:
             continue
         res = paired_test(_success(cells, (t, a, b)), _success(cells, o))
