@@ -302,27 +302,34 @@ def _effort_section(cells: Cells, out: Path, switch_cost: float) -> list[str]:
 
 
 def _matched_effort(cells: Cells, switch_cost: float) -> list[str]:
-    """Each gate rule's cell against the Offline BC cell of the nearest mean effort, when within MATCH_TOLERANCE."""
+    """Each gate rule's cell against an Offline BC cell of no less effort.
+
+    The nearest within MATCH_TOLERANCE, else the cheapest that spent more: a rule ahead of that one is ahead at
+    matched effort too, as long as Offline BC does not do worse for more effort.
+    """
     mean_effort = {k: float(np.mean([effort(r, switch_cost) for r in v.values()])) for k, v in cells.items()}
     order = list(dict.fromkeys(t for t, _, _ in cells))
     rows = []
     for t, a, b in sorted(cells, key=lambda k: (order.index(k[0]), k[1], k[2])):
         if a not in MATCHED_RULES:
             continue
-        options = [k for k in cells if k[0] == t and k[1] == "offline_bc"]
-        if not options:
-            continue
         ea = mean_effort[(t, a, b)]
-        o = min(options, key=lambda k: abs(mean_effort[k] - ea))
-        eo = mean_effort[o]
-        if abs(ea - eo) > MATCH_TOLERANCE * eo:
+        options = [k for k in cells if k[0] == t and k[1] == "offline_bc"]
+        near = [k for k in options if abs(mean_effort[k] - ea) <= MATCH_TOLERANCE * mean_effort[k]]
+        more = [k for k in options if mean_effort[k] > ea]
+        if near:
+            o, match = min(near, key=lambda k: abs(mean_effort[k] - ea)), f"within {100 * MATCH_TOLERANCE:.0f} %"
+        elif more:
+            o = min(more, key=lambda k: mean_effort[k])
+            match = f"Offline BC {100 * (mean_effort[o] / ea - 1):.0f} % more"
+        else:
             continue
         res = paired_test(_success(cells, (t, a, b)), _success(cells, o))
         if res.n < 2:
             continue
         rows.append(
-            f"| {t} | {a} | {b} | {ea:.0f} | {o[2]} | {eo:.0f} | {res.n} | {100 * res.diff:+.1f}"
-            f"{_interval(res.low, res.high)} | {_p(res.p_t)} |"
+            f"| {t} | {a} | {b} | {ea:.0f} | {o[2]} | {mean_effort[o]:.0f} | {match} | {res.n} | "
+            f"{100 * res.diff:+.1f}{_interval(res.low, res.high)} | {_p(res.p_t)} |"
         )
     if not rows:
         return []
@@ -331,12 +338,14 @@ def _matched_effort(cells: Cells, switch_cost: float) -> list[str]:
         "### At matched effort",
         "",
         f"Each gate rule's cell against the Offline BC cell whose mean effort is nearest, where the two are within "
-        f"{100 * MATCH_TOLERANCE:.0f} % (the budgets may differ): paired t over seeds with its 95 % interval. A check "
-        "beside the matched-budget tests, not one of their family.",
+        f"{100 * MATCH_TOLERANCE:.0f} % (the budgets may differ); where none is, the cheapest Offline BC cell that "
+        "spent more than the rule (a rule ahead of it is ahead at matched effort too, provided Offline BC does not "
+        "get worse with more effort). Paired t over seeds with its 95 % interval; a check beside the matched-budget "
+        "tests, not one of their family.",
         "",
-        "| task | rule | B | effort | Offline BC B | its effort | seeds | rule − offline_bc (points) [95 %] | "
+        "| task | rule | B | effort | Offline BC B | its effort | match | seeds | rule − offline_bc (points) [95 %] | "
         "p (paired t) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
 

@@ -79,9 +79,13 @@ def takeover_timing(rows: Iterable[dict[str, Any]], task: str, rules: Iterable[s
 
 
 def compare_timing(a: Timing, b: Timing) -> float:
-    """Two-sided Mann-Whitney U p-value of ``a``'s per-seed mean takeover steps against ``b``'s (NaN: a side empty)."""
+    """Two-sided Mann-Whitney U p-value of ``a``'s per-seed mean takeover steps against ``b``'s.
+
+    NaN where a side has fewer than 2 seeds: one seed against n can give no p below 2 / (n + 1), and the permutation
+    test needs two observations per side.
+    """
     x, y = list(a.per_seed.values()), list(b.per_seed.values())
-    if not x or not y:
+    if len(x) < 2 or len(y) < 2:
         return float("nan")
     if len(set(x) | set(y)) == 1:
         return 1.0  # every value the same: no difference to rank (scipy would return NaN)
@@ -125,7 +129,8 @@ def timing_table(benches: dict[str, list[dict[str, Any]]], task: str, rules: Ite
                 p = compare_timing(t, base)
                 lines.append(
                     f"- {t.rule}, B = {t.budget}: {name} {t.step.mean:.1f} against {base.step.mean:.1f} steps "
-                    f"({t.step.mean - base.step.mean:+.1f}; {t.seeds} and {base.seeds} seeds), p = {p:.3g}"
+                    f"({t.step.mean - base.step.mean:+.1f}; {t.seeds} and {base.seeds} seeds), "
+                    + ("no test (a side has one seed)" if np.isnan(p) else f"p = {p:.3g}")
                 )
         if len(lines) == start:
             lines.append(f"- no (rule, budget) with takeovers in both `{names[0]}` and another bench")

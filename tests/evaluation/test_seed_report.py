@@ -83,14 +83,20 @@ def test_a_win_among_a_variants_comparisons_is_adjusted_by_benjamini_hochberg(tm
     )
 
 
-def test_a_gate_rule_meets_offline_bc_at_the_budget_of_equal_effort_and_not_where_none_is_near(tmp_path):
+def test_a_gate_rule_meets_offline_bc_at_equal_effort_or_at_more_and_not_where_bc_spent_less(tmp_path):
     gate, bc100, bc200 = [0.60, 0.72, 0.55, 0.80], [0.30, 0.35, 0.28, 0.41], [0.50, 0.61, 0.52, 0.66]
+    cheap = [0.45, 0.50, 0.40, 0.61]
     rows = [_row("T", s, "timely", 100, g, wasted=90, takeovers=5) for s, g in enumerate(gate)]  # effort 240
     rows += [_row("T", s, "offline_bc", 100, v, wasted=10, takeovers=3) for s, v in enumerate(bc100)]  # 140
     rows += [_row("T", s, "offline_bc", 200, v, wasted=10, takeovers=3) for s, v in enumerate(bc200)]  # 240
     rows += [_row("T", s, "timely_t", 200, g, wasted=300, takeovers=9) for s, g in enumerate(gate)]  # 590: none
+    rows += [_row("T", s, "timely_no_fta", 50, v, wasted=20, takeovers=1) for s, v in enumerate(cheap)]  # 80
     text = "\n".join(seed_sections(rows, tmp_path))
     matched = text.split("### At matched effort")[1]
     p = stats.ttest_rel(gate, bc200).pvalue
-    assert "| T | timely | 100 | 240 | 200 | 240 | 4 | +9.5 [" in matched and f"| {p:.3f} |" in matched
-    assert "| T | timely_t |" not in matched  # 590 against 240: more than 10 % apart
+    assert "| T | timely | 100 | 240 | 200 | 240 | within 10 % | 4 | +9.5 [" in matched and f"| {p:.3f} |" in matched
+    # 80 has no Offline BC cell within 10 %: the cheapest that spent more (140, 75 % more) is its comparator
+    p_cheap = stats.ttest_rel(cheap, bc100).pvalue
+    assert "| T | timely_no_fta | 50 | 80 | 100 | 140 | Offline BC 75 % more | 4 | +15.5 [" in matched
+    assert f"| {p_cheap:.3f} |" in matched
+    assert "| T | timely_t |" not in matched  # 590: every Offline BC cell spent less, none within 10 %

@@ -37,6 +37,11 @@ def test_a_camera_gate_that_lets_the_policy_act_differs_from_one_that_fires_at_o
     assert compare_timing(state, state) == 1.0  # nothing to rank
     empty = takeover_timing([_row(0, [])], "PickCube-Yaw")[0]
     assert math.isnan(compare_timing(empty, state))
+    one = takeover_timing([_row(0, [10, 20])], "PickCube-Yaw")[0]
+    assert math.isnan(compare_timing(one, state))  # one seed: no test
+    assert "(+15.0; 1 and 5 seeds), no test (a side has one seed)" in timing_table(
+        {"state": STATE, "camera": [_row(0, [10, 20])]}, "PickCube-Yaw", rules=["timely"]
+    )
     text = timing_table({"state": STATE, "camera": CAMERA}, "PickCube-Yaw", rules=["timely"])
     assert "| camera | timely | 100 | 4 | 9 / 50 | 8 | 12 % | 13.0 [" in text
     assert "- timely, B = 100: camera 13.0 against 0.0 steps (+13.0; 4 and 5 seeds), p = 0.0159" in text
