@@ -287,7 +287,7 @@ print("DEPLOY_CHECK cwd", os.getcwd(), sorted(os.listdir(".")))
 """
 
 
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(1500)
 def test_local_cluster_runs_a_submitted_job(local_cluster: LocalCluster):
     env, dashboard = local_cluster.env, local_cluster.dashboard
     ray_cli = str(VENV / "bin" / "ray")
@@ -362,7 +362,7 @@ def test_local_cluster_runs_a_submitted_job(local_cluster: LocalCluster):
         env=env,
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=900,  # 2-3 min alone on one core; over 600 s with a second test worker and a bench on the same core
     )
     assert campaign.returncode == 0, campaign.stdout[-4000:] + campaign.stderr[-4000:]
     assert "round 0:" in campaign.stdout and "report:" in campaign.stdout, campaign.stdout[-4000:]
