@@ -8,6 +8,11 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tdagger_dist.policy.model import PolicyRunner
+    from tdagger_dist.sim.registry import VariantSpec
 
 os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -215,16 +220,31 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _task_runner(ckpt: str, spec: VariantSpec) -> tuple[PolicyRunner, dict[str, object]]:
+    """The checkpoint's runner for ``spec``'s env, checked against that env's dimensions.
+
+    The env is the checkpoint's kind: a camera policy's renders frames of its size (and has a camera policy's
+    ``obs_dim``), a state policy's none.
+    """
+    from tdagger_dist.policy import load_runner
+    from tdagger_dist.policy.checkpoint import META_FILE
+    from tdagger_dist.sim.factory import camera_kwargs, task_dims
+
+    meta_path = Path(ckpt) / META_FILE
+    size = 0
+    if meta_path.is_file():  # else load_runner says what is missing
+        size = int(json.loads(meta_path.read_text(encoding="utf-8")).get("config", {}).get("image_size") or 0)
+    dims = task_dims(spec.name, **camera_kwargs(size))
+    return load_runner(ckpt, spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"])
+
+
 def cmd_rollout(args: argparse.Namespace) -> int:
     """Autonomous success of a checkpoint on held-out seeds."""
     from tdagger_dist.evaluation import evaluate_success
-    from tdagger_dist.policy import load_runner
     from tdagger_dist.sim import get_task
-    from tdagger_dist.sim.factory import task_dims
 
     spec = get_task(args.task)
-    dims = task_dims(spec.name)
-    runner, meta = load_runner(args.ckpt, spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"])
+    runner, meta = _task_runner(args.ckpt, spec)
     conditions = ["id", "ood"] if args.condition == "both" else [args.condition]
     results = []
     with _progress() as progress:
@@ -257,10 +277,8 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 
 def cmd_rollouts(args: argparse.Namespace) -> int:
     """Detection rollouts of a checkpoint: N ID and N OOD to the horizon, every query recorded -> a rollout set."""
-    from tdagger_dist.policy import load_runner
     from tdagger_dist.rollouts.recorded import record_rollouts
     from tdagger_dist.sim import get_task
-    from tdagger_dist.sim.factory import task_dims
     from tdagger_dist.storage.rollout_set import write_rollout_set
 
     spec = get_task(args.task)
@@ -271,8 +289,7 @@ def cmd_rollouts(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists():
         raise ValueError(f"--out={str(out)!r} already exists: a rollout set is written once (choose a new path)")
-    dims = task_dims(spec.name)
-    runner, meta = load_runner(args.ckpt, spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"])
+    runner, meta = _task_runner(args.ckpt, spec)
     conditions = ("id", "ood") if args.condition == "both" else (args.condition,)
     with _progress() as progress:
         bar = progress.add_task(f"{spec.name} rollouts", total=args.episodes * len(conditions), info="")

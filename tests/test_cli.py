@@ -129,6 +129,28 @@ def test_train_then_rollout_then_fine_tune_init(capsys, tmp_path):
     assert "obs_dim" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # two full-horizon episodes rendered at every step: 130 s on a loaded machine
+def test_rollout_and_rollouts_run_a_camera_checkpoint_on_a_camera_env(capsys, tmp_path):
+    import numpy as np
+
+    from tdagger_dist.policy.checkpoint import save_checkpoint
+    from tdagger_dist.policy.config import PolicyConfig, make_policy
+    from tdagger_dist.policy.normalize import Normalizer
+    from tdagger_dist.sim.factory import camera_kwargs, task_dims
+
+    dims = task_dims("PickCube-Goal", **camera_kwargs(16))  # a camera env's obs_dim, not the state env's
+    assert dims["obs_dim"] != task_dims("PickCube-Goal")["obs_dim"]
+    config = PolicyConfig(obs_dim=dims["obs_dim"], act_dim=dims["act_dim"], image_size=16, image_patch=8)
+    rng = np.random.default_rng(0)
+    normalizer = Normalizer().fit(rng.normal(size=(50, dims["obs_dim"])), rng.uniform(-0.5, 0.5, size=(50, 7)))
+    ckpt = save_checkpoint(tmp_path / "cam", make_policy("vla_flow", config), config, normalizer, version=0)
+    assert main(["rollout", "--ckpt", str(ckpt), "--task", "PickCube-Goal", "--episodes", "1"]) == 0
+    assert "PickCube-Goal (id): " in capsys.readouterr().out
+    rollouts = ["rollouts", "--ckpt", str(ckpt), "--task", "PickCube-Goal", "--episodes", "1", "--condition", "id"]
+    assert main([*rollouts, "--out", str(tmp_path / "set")]) == 0
+    assert "1 rollouts, " in capsys.readouterr().out
+
+
 def test_campaign_config_errors_exit_2_before_anything_runs(capsys, tmp_path):
     run = tmp_path / "run"
     assert main(["campaign", "--set", "resources.backend=local", "--address", "ray://x:1", "--run-dir", str(run)]) == 2

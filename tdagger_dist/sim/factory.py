@@ -290,9 +290,12 @@ def camera_kwargs(camera_size: int) -> dict[str, Any]:
     return {"obs_mode": "rgb", "camera_size": camera_size} if camera_size else {}
 
 
-def task_dims(task: str, condition: str = "id") -> dict[str, int]:
-    """:func:`env_dims` of a task on a throwaway env: the store's and policy's shapes."""
-    env = make_env(task, condition)
+def task_dims(task: str, condition: str = "id", **options: Any) -> dict[str, int]:
+    """:func:`env_dims` of a task on a throwaway env: the store's and policy's shapes.
+
+    ``options`` are :func:`make_env`'s, e.g. :func:`camera_kwargs` for a camera policy's env.
+    """
+    env = make_env(task, condition, **options)
     try:
         return env_dims(env)
     finally:
