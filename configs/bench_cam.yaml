@@ -5,7 +5,7 @@
 # (training one costs 25-60 min of a core) and draw their own D_ID, calibration, collection and evaluation states.
 # Cost, estimated from the camera quickstart (docs/camera.md; one core: collection of 500 actions 35 s, a fine-tune
 # of 600 steps 3 min, 60 evaluation episodes 70 s) and the camera detection benches (a variant's preparation about
-# 5 min): 80 cells x ~5 min + 10 preparations, about 7-8 hours of one core. Not run yet.
+# 5 min): 80 cells x ~5 min + 10 preparations, about 7-8 hours of one core. Running: docs/camera.md, "The camera grid".
 # `tdagger bench --config configs/bench_cam.yaml --run-dir runs/bench_cam --archive benchmarks/results/bench_cam`
 name: bench_cam
 sweep_tasks: [PickCube-Yaw, StackCube-Green-Late]
