@@ -227,14 +227,11 @@ def _task_runner(ckpt: str, spec: VariantSpec) -> tuple[PolicyRunner, dict[str, 
     ``obs_dim``), a state policy's none.
     """
     from tdagger_dist.policy import load_runner
-    from tdagger_dist.policy.checkpoint import META_FILE
+    from tdagger_dist.policy.checkpoint import checkpoint_config
     from tdagger_dist.sim.factory import camera_kwargs, task_dims
 
-    meta_path = Path(ckpt) / META_FILE
-    size = 0
-    if meta_path.is_file():  # else load_runner says what is missing
-        size = int(json.loads(meta_path.read_text(encoding="utf-8")).get("config", {}).get("image_size") or 0)
-    dims = task_dims(spec.name, **camera_kwargs(size))
+    config, _ = checkpoint_config(ckpt)
+    dims = task_dims(spec.name, **camera_kwargs(config.image_size))
     return load_runner(ckpt, spec.instruction, obs_dim=dims["obs_dim"], act_dim=dims["act_dim"])
 
 

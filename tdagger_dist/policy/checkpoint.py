@@ -89,6 +89,18 @@ def save_checkpoint(
     return out
 
 
+def checkpoint_config(path_dir: str | os.PathLike[str]) -> tuple[PolicyConfig, dict[str, Any]]:
+    """``(config, meta)`` of the checkpoint at ``path_dir`` without its weights (format checked)."""
+    src = Path(path_dir)
+    meta_path, weights_path = src / META_FILE, src / WEIGHTS_FILE
+    if not meta_path.is_file() or not weights_path.is_file():
+        raise FileNotFoundError(f"no checkpoint in {src}: need {META_FILE} and {WEIGHTS_FILE}")
+    meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{meta_path}: format_version={meta.get('format_version')!r}, expected {FORMAT_VERSION}")
+    return PolicyConfig.model_validate(meta["config"]), meta
+
+
 def load_checkpoint(
     path_dir: str | os.PathLike[str], *, obs_dim: int | None = None, act_dim: int | None = None
 ) -> tuple[nn.Module, PolicyConfig, Normalizer, dict[str, Any]]:
@@ -98,13 +110,7 @@ def load_checkpoint(
     checkpoint for other dimensions, or weights that do not fit the stored config, raise ``ValueError`` naming both.
     """
     src = Path(path_dir)
-    meta_path, weights_path = src / META_FILE, src / WEIGHTS_FILE
-    if not meta_path.is_file() or not weights_path.is_file():
-        raise FileNotFoundError(f"no checkpoint in {src}: need {META_FILE} and {WEIGHTS_FILE}")
-    meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{meta_path}: format_version={meta.get('format_version')!r}, expected {FORMAT_VERSION}")
-    config = PolicyConfig.model_validate(meta["config"])
+    config, meta = checkpoint_config(src)
     for label, expected, stored in (("obs_dim", obs_dim, config.obs_dim), ("act_dim", act_dim, config.act_dim)):
         if expected is not None and expected != stored:
             raise ValueError(f"checkpoint {src} has {label}={stored}, but the caller expects {label}={expected}")
@@ -114,6 +120,7 @@ def load_checkpoint(
             f"checkpoint {src}: normaliser has obs_dim={normalizer.obs_dim}, act_dim={normalizer.act_dim} but the "
             f"config has obs_dim={config.obs_dim}, act_dim={config.act_dim}"
         )
+    weights_path = src / WEIGHTS_FILE
     blob = weights_path.read_bytes()
     if hashlib.sha256(blob).hexdigest() != meta.get("weights_sha256"):
         raise ValueError(f"checkpoint {src}: {WEIGHTS_FILE} does not match the SHA-256 recorded in {META_FILE}")
