@@ -5,13 +5,17 @@
 # (training one costs 25-60 min of a core) and draw their own D_ID, calibration, collection and evaluation states.
 # Cost, estimated from the camera quickstart (docs/camera.md; one core: collection of 500 actions 35 s, a fine-tune
 # of 600 steps 3 min, 60 evaluation episodes 70 s) and the camera detection benches (a variant's preparation about
-# 5 min): 80 cells x ~5 min + 10 preparations, about 7-8 hours of one core. Running: docs/camera.md, "The camera grid".
+# 5 min): 80 cells x ~5 min + 10 preparations, about 7-8 hours of one core (StackCube-Green-Late's cells at B = 400
+# and 800 cost more: about 8-12 min each, estimated). Running: docs/camera.md, "The camera grid".
 # `tdagger bench --config configs/bench_cam.yaml --run-dir runs/bench_cam --archive benchmarks/results/bench_cam`
 name: bench_cam
 sweep_tasks: [PickCube-Yaw, StackCube-Green-Late]
 table_tasks: []
 seeds: [0, 1, 2, 3, 4]
 budgets: [100, 200]
+# StackCube-Green-Late's camera pi_0 fails every shifted episode (0 / 50 on seed 1) and 100-200 retained expert
+# actions leave Offline BC at 1 / 50 (docs/camera.md): its sweep runs at budgets where the rules can differ.
+task_budgets: {StackCube-Green-Late: [400, 800]}
 timing_steps: []
 rules: [offline_bc, timely_no_fta, timely, timely_t]
 finetune: {steps_per_action: 2.5, min_steps: 250, max_steps: 1000}

@@ -110,6 +110,9 @@ class BenchConfig(_Frozen):
     table_tasks: list[str] = Field(default_factory=list)
     seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
     budgets: list[int] = Field(default_factory=lambda: [50, 100, 200, 400], min_length=1)
+    #: Sweep budgets of named sweep tasks in place of ``budgets`` (a variant whose base needs more supervision to
+    #: move off the floor); such a task has no Table I cells (Table I's budget is one of ``budgets``).
+    task_budgets: dict[str, list[int]] = Field(default_factory=dict)
     table_budget: int | None = Field(default=None, ge=1)
     table_threshold: float = Field(default=0.9, gt=0, le=1)
     rules: dict[str, dict[str, Any]] = Field(default_factory=lambda: copy.deepcopy(DEFAULT_RULES), min_length=1)
@@ -144,6 +147,14 @@ class BenchConfig(_Frozen):
         for b in self.budgets:
             if b < 1:
                 raise ValueError(f"budgets={self.budgets} must be positive integers")
+        for task, budgets in self.task_budgets.items():
+            if task not in self.sweep_tasks or task in self.table_tasks:
+                raise ValueError(
+                    f"task_budgets names {task!r}: it must be one of sweep_tasks {self.sweep_tasks} and not of "
+                    f"table_tasks (a task with its own budgets has no Table I cells)"
+                )
+            if not budgets or any(b < 1 for b in budgets):
+                raise ValueError(f"task_budgets.{task}={budgets} must be a non-empty list of positive integers")
         for k in self.timing_steps:
             if k < 0:
                 raise ValueError(f"timing_steps={self.timing_steps} must be integers >= 0")
@@ -155,10 +166,13 @@ class BenchConfig(_Frozen):
             raise ValueError("base_checkpoints and campaign.base.checkpoint both name pi_0: keep one")
         return self
 
-    @property
-    def sweep_budget_for_timing(self) -> int:
-        """The budget of the timing study (default: the sweep's largest)."""
-        return self.timing_budget or max(self.budgets)
+    def budgets_of(self, task: str) -> list[int]:
+        """The sweep budgets of ``task``: its ``task_budgets`` entry, else ``budgets``."""
+        return self.task_budgets.get(task, self.budgets)
+
+    def timing_budget_of(self, task: str) -> int:
+        """The budget of ``task``'s timing study (default: its sweep's largest)."""
+        return self.timing_budget or max(self.budgets_of(task))
 
 
 @dataclass(frozen=True)
@@ -292,18 +306,18 @@ class Bench:
     def sweep_cells(self) -> list[Cell]:
         """Per sweep task and seed: every rule at every budget, then the timing study."""
         c = self.config
-        kb, ks = c.sweep_budget_for_timing, c.timing_steps
         cells = []
         for t in c.sweep_tasks:
+            kb = c.timing_budget_of(t)
             for s in c.seeds:
-                cells += [Cell(t, s, r, b, "sweep") for r in c.rules for b in c.budgets]
-                cells += [Cell(t, s, f"fixed_k{k}", kb, "timing") for k in ks]
+                cells += [Cell(t, s, r, b, "sweep") for r in c.rules for b in c.budgets_of(t)]
+                cells += [Cell(t, s, f"fixed_k{k}", kb, "timing") for k in c.timing_steps]
         return cells
 
     def table_cells(self, budget: int) -> list[Cell]:
-        """Every rule on every task at the Table I budget."""
+        """Every rule on every task at the Table I budget (but the tasks with their own sweep budgets)."""
         c = self.config
-        tasks = list(dict.fromkeys([*c.sweep_tasks, *c.table_tasks]))
+        tasks = [t for t in dict.fromkeys([*c.sweep_tasks, *c.table_tasks]) if t not in c.task_budgets]
         return [Cell(t, s, r, budget, "table") for t in tasks for s in c.seeds for r in c.rules]
 
     def planned(self) -> int:
@@ -348,7 +362,11 @@ class Bench:
         for b in sorted(self.config.budgets):
             means = []
             for rule in self.config.rules:
-                vals = [float(r["success_ood"]) for r in rows if r["rule"] == rule and int(r["budget"]) == b]
+                vals = [
+                    float(r["success_ood"])
+                    for r in rows
+                    if r["rule"] == rule and int(r["budget"]) == b and r.get("task") not in self.config.task_budgets
+                ]
                 means.append(np.mean(vals) if vals else np.nan)
             if all(np.isfinite(m) and m <= self.config.table_threshold for m in means):
                 ok = b
@@ -376,7 +394,7 @@ class Bench:
                 return self.rows()
             self._run_cells(self.sweep_cells())
             budget = self.table_budget(self.rows())
-            tasks = list(dict.fromkeys([*self.config.sweep_tasks, *self.config.table_tasks]))
+            tasks = list(dict.fromkeys(c.task for c in self.table_cells(budget)))
             self.dir.results.mkdir(parents=True, exist_ok=True)
             self.dir.table.write_text(json.dumps({"budget": budget, "tasks": tasks}))
             self._run_cells(self.table_cells(budget))
@@ -504,9 +522,20 @@ class Bench:
             return list(csv.DictReader(f))
 
     def finished(self) -> int:
-        """How many distinct cells (of this shard) are finished, in the run dir or (restored) in the archive."""
+        """How many of the planned cells (of this shard) are finished, in the run dir or (restored) in the archive.
+
+        A sweep row of a cell the grid no longer has (its lists shrank) is not counted: it is not one of
+        :meth:`planned`. Table I rows count (their budget is known only once the sweep is done).
+        """
         rows = [*self.rows(), *(self.archive.rows() if self.archive is not None else [])]
-        return len({cell_key(r) for r in rows if self.mine(r["task"], int(r["seed"]))})
+        planned = {c.key for c in self._planned_cells()}
+        return len(
+            {
+                cell_key(r)
+                for r in rows
+                if self.mine(r["task"], int(r["seed"])) and (cell_key(r) in planned or r.get("part") == "table")
+            }
+        )
 
     def _run_cells(self, cells: list[Cell]) -> None:
         def todo(subset: list[Cell]) -> list[Cell]:

@@ -123,3 +123,43 @@ def test_base_checkpoints_adopt_a_trained_pi0_per_family_in_its_preparations(tmp
         load_bench_config(None, [tasks, f"base_checkpoints={{stack_cube: {tmp_path / 'none'}}}"])
     with pytest.raises(ValueError, match="keep one"):
         load_bench_config(None, [tasks, f"base_checkpoints={{stack_cube: {ckpt}}}", f"campaign.base.checkpoint={ckpt}"])
+
+
+def test_a_task_with_its_own_budgets_sweeps_them_and_has_no_table_cells():
+    grid = ["sweep_tasks=[PickCube-Yaw, StackCube-Green-Late]", "budgets=[100, 200]", "timing_steps=[0]"]
+    config = load_bench_config(None, [*grid, "task_budgets={StackCube-Green-Late: [400, 800]}"])
+    bench = Bench(config, "/nonexistent")
+    sweep = {(c.task, c.budget, c.part) for c in bench.sweep_cells()}
+    assert {b for t, b, p in sweep if t == "PickCube-Yaw" and p == "sweep"} == {100, 200}
+    assert {b for t, b, p in sweep if t == "StackCube-Green-Late" and p == "sweep"} == {400, 800}
+    assert {(t, b) for t, b, p in sweep if p == "timing"} == {("PickCube-Yaw", 200), ("StackCube-Green-Late", 800)}
+    assert {c.task for c in bench.table_cells(200)} == {"PickCube-Yaw"}
+    # the Table I budget is read off the shared budgets' tasks alone
+    rows = [{"task": "StackCube-Green-Late", "rule": r, "budget": 200, "success_ood": 0.99} for r in config.rules]
+    rows += [{"task": "PickCube-Yaw", "rule": r, "budget": b, "success_ood": 0.5}
+             for r in config.rules for b in (100, 200)]  # fmt: skip
+    assert bench.table_budget(rows) == 200
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ("task_budgets={PickCube-Goal: [400]}", r"task_budgets names 'PickCube-Goal': it must be one of sweep_tasks"),
+        ("task_budgets={StackCube-Green: [0]}", r"task_budgets\.StackCube-Green=\[0\] must be a non-empty list"),
+        ("task_budgets={StackCube-Green: []}", r"task_budgets\.StackCube-Green=\[\] must be a non-empty list"),
+    ],
+)
+def test_bad_task_budgets_are_refused_with_the_value(override, match):
+    with pytest.raises(ValueError, match=match):
+        load_bench_config(None, ["sweep_tasks=[StackCube-Green]", override])
+
+
+def test_the_camera_grid_sweeps_stackcube_late_at_its_own_budgets(tmp_path):
+    config = load_bench_config("configs/bench_cam.yaml")
+    bench = Bench(config, tmp_path)
+    cells = {c.key for c in bench.sweep_cells()}
+    assert len(cells) == 2 * 5 * 4 * 2
+    late = set(config.task_budgets["StackCube-Green-Late"])
+    assert {b for t, _, _, b in cells if t == "StackCube-Green-Late"} == late == {400, 800}
+    assert {b for t, _, _, b in cells if t == "PickCube-Yaw"} == {100, 200}
+    assert bench.planned() == len(cells)  # no Table I cell beyond the sweep's

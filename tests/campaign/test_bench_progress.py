@@ -39,3 +39,11 @@ def test_the_time_left_adds_the_preparations_at_their_mean_and_says_when_none_wa
     assert (
         _time_left(1, [3600.0], 1, []) == "about 1.0 h left (1 cell, 1 setting to prepare, preparation not yet timed)"
     )
+
+
+def test_finished_counts_the_planned_cells_and_not_a_cell_the_grid_dropped(tmp_path):
+    bench = Bench(load_bench_config(None, GRID), tmp_path / "run")
+    rows = [_row("StackCube-Green", 0, r, b) for r in ("offline_bc", "timely") for b in (100, 200)]
+    rows.append(_row("StackCube-Green", 0, "offline_bc", 50))  # a budget the grid no longer has
+    write_rows(bench.dir.acquisition, FIELDS, rows)
+    assert bench.planned() == 2 * 3 * 2 * 2 and bench.finished() == 4
