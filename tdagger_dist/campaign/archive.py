@@ -11,18 +11,21 @@ A bench started in a fresh run directory with the same archive first *restores* 
 detection tables the run directory lacks), so archived cells are skipped and the report draws what it drew
 before. A setting whose cells are all archived needs no preparation. A setting left half done is prepared again
 when its next cell comes, and before any cell uses the new preparation its fingerprint is compared with the
-archived one. Training is deterministic on one machine and
-install (a cell rerun gives the same row), but a fresh install may resolve other package versions. On a
-difference, the setting's archived rows and detection tables are *superseded*: moved to ``superseded/`` with the
-fingerprint they ran on, and rerun, so no setting mixes two base policies. Cells run setting by setting, so at
-most one setting is rerun per interruption. The TASR references (``prep/<task>-tasr.npz``, scripted oracle demos) are
-archived too and restored before any cell, so another machine scores TASR against the same demos. A difference in
-them (an archive written before they were kept, and another machine or install whose oracle demos came out
-different) is refused, since
-the archived TASR values could not be recomputed, unless the bench is told to replace them
-(``tdagger bench --replace-tasr-references``): the task's archived TASR values then move to
-``superseded/tasr.csv`` with the references they were measured against, and are blank in the rows, so every TASR
-left in a table was measured against one set of demos.
+archived one. Training is deterministic on one machine and install (a cell rerun gives the same row), but a fresh
+install may resolve other package versions, and another machine's CPU rounds differently: two machines' camera
+preparations of one setting had the same pi_0 tensors, the same D_ID and detection scores equal to 15 significant
+digits, but gate files whose hashes differed. So the archive also keeps each setting's gate
+(``prep/<setting>/gate.npz``, 20 kB), and a gate whose hash differs from the archived one is the same gate when
+every array agrees with it to ``GATE_RTOL`` (PCA components compared as the subspace they span); the archived
+fingerprint is then kept. On a difference, the setting's archived rows and detection tables are *superseded*: moved
+to ``superseded/`` with the fingerprint they ran on, and rerun, so no setting mixes two base policies. Cells run
+setting by setting, so at most one setting is rerun per interruption. The TASR references (``prep/<task>-tasr.npz``,
+scripted oracle demos) are archived too and restored before any cell, so another machine scores TASR against the
+same demos. A difference in them (an archive written before they were kept, and another machine or install whose
+oracle demos came out different) is refused, since the archived TASR values could not be recomputed, unless the
+bench is told to replace them (``tdagger bench --replace-tasr-references``): the task's archived TASR values then
+move to ``superseded/tasr.csv`` with the references they were measured against, and are blank in the rows, so every
+TASR left in a table was measured against one set of demos.
 
 Several benches may share one archive at once (``tdagger bench --shard K/N``: each shard its own run directory, a
 disjoint set of settings): every read-modify-write of the archive holds its ``archive.lock`` (an ``flock``, which
@@ -55,6 +58,11 @@ from tdagger_dist.storage.run_dir import BenchDir, RunDir
 #: The file name ending of a task's TASR references under ``prep/`` (``BenchDir.tasr_references``).
 TASR_SUFFIX = "-tasr.npz"
 
+#: Relative agreement at which a setting's new gate is its archived one: far above a CPU's rounding (two machines'
+#: gamma_B agreed to 1e-15) and far below what another calibration outcome changes (one rollout more or less
+#: moves gamma_B, a quantile of its scores, by more than 1e-3).
+GATE_RTOL = 1e-9
+
 
 def prep_fingerprint(prep: RunDir) -> dict[str, str]:
     """What every cell of a setting adopts, as hashes: pi_0's weights, D_ID's episodes, round 0's gate state."""
@@ -66,6 +74,36 @@ def prep_fingerprint(prep: RunDir) -> dict[str, str]:
         "demo_episodes": str(len(episodes)),
         "gate": npz_hash(prep.gate(0)),
     }
+
+
+def gates_agree(archived: Path, new: Path, *, rtol: float = GATE_RTOL) -> bool:
+    """Whether two gate files hold the same gate up to rounding.
+
+    The same keys, shapes and integers, every float array within ``rtol`` of the archived one (relative to the
+    array's largest magnitude), NaN where it has NaN, ``components`` as its projector (a basis of the same subspace
+    with flipped signs is the same gate).
+    """
+    with np.load(archived) as a, np.load(new) as b:
+        if sorted(a.files) != sorted(b.files):
+            return False
+        for key in a.files:
+            x, y = np.asarray(a[key]), np.asarray(b[key])
+            if x.shape != y.shape or x.dtype.kind != y.dtype.kind:
+                return False
+            if x.dtype.kind not in "fc":
+                if not np.array_equal(x, y):
+                    return False
+                continue
+            if key == "components" and x.ndim == 2:
+                x, y = x @ x.T, y @ y.T
+            if not np.array_equal(np.isnan(x), np.isnan(y)):
+                return False
+            finite = ~np.isnan(x)
+            x, y = x[finite], y[finite]
+            scale = max(float(np.max(np.abs(x), initial=0.0)), float(np.max(np.abs(y), initial=0.0)))
+            if not np.all(np.abs(x - y) <= rtol * scale):
+                return False
+    return True
 
 
 def weights_hash(path: Path) -> str:
@@ -167,13 +205,16 @@ class Archive:
         seed: int | None = None,
         run: BenchDir | None = None,
         replace_tasr: bool = False,
+        gate: Path | None = None,
     ) -> int:
         """Record ``name``'s fingerprint; returns how many archived rows a different one superseded.
 
         With ``task``/``seed``/``run`` (a setting and the bench's run dir), a different archived fingerprint
         supersedes the setting's rows and detection tables (module docstring); without a seed (TASR references) a
         difference raises, unless ``replace_tasr`` (with ``task`` and ``run``): then the task's archived TASR values
-        are superseded.
+        are superseded. ``gate`` (the setting's gate file) is archived with the fingerprint it belongs to, and a
+        ``gate`` hash that differs alone is no difference when the file agrees with the archived one
+        (:func:`gates_agree`).
         """
         with self.locked():
             prints = self.fingerprints()
@@ -187,7 +228,13 @@ class Archive:
                 differ = [k for k in common if held[k] != fingerprint[k]]
             else:
                 differ = sorted(set(held) | set(fingerprint))
+            kept = self.dir.archived_gate(name)
+            if differ == ["gate"] and gate is not None and kept.is_file() and gates_agree(kept, gate):
+                differ = []  # the archived cells' gate, rounded otherwise: the archived fingerprint stays
+                fingerprint = held or fingerprint
             if held == fingerprint:
+                if gate is not None and not kept.is_file():  # an entry archived before gates were kept
+                    _copy(gate, kept)
                 return 0
             moved = 0
             if differ:
@@ -204,6 +251,8 @@ class Archive:
                     moved = self._supersede(name, task, seed, held or {}, run)
             prints[name] = fingerprint
             self.root.mkdir(parents=True, exist_ok=True)
+            if gate is not None:
+                _copy(gate, kept)
             _write_text(self.dir.fingerprints, json.dumps(prints, indent=2, sort_keys=True) + "\n")
             return moved
 
@@ -232,6 +281,11 @@ class Archive:
             rows = _rows(path)
             if rows and any(mine(r) for r in rows):
                 write_rows(path, list(rows[0]), [r for r in rows if not mine(r)])
+        kept = self.dir.archived_gate(name)
+        if kept.is_file():  # the gate the moved rows ran with goes with them
+            dst = self.dir.superseded_detection(name).parent / kept.name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(kept, dst)
         det = self.dir.detection(name)
         if det.is_dir():
             dst = self.dir.superseded_detection(name)

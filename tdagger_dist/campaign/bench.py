@@ -593,7 +593,9 @@ class Bench:
             Campaign(config, task_dir.root, progress=self.progress, backend=self.backend).prepare(gate=True)
             task_dir.reload()
         if self.archive is not None:  # before any cell adopts it: the archived cells' setting, or superseded
-            moved = self.archive.check(name, prep_fingerprint(task_dir), task=task, seed=seed, run=self.dir)
+            moved = self.archive.check(
+                name, prep_fingerprint(task_dir), task=task, seed=seed, run=self.dir, gate=task_dir.gate(0)
+            )
             if moved:
                 logger.warning("bench %s: the archived preparation differs; %d archived cells superseded", name, moved)
                 self.progress.note(f"{name}: preparation differs from the archive's, {moved} archived cells rerun")

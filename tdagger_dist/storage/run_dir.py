@@ -400,7 +400,8 @@ class BenchDir:
 
           fingerprints.json           per setting, what its cells adopted; per task, its TASR references
           superseded/acquisition.csv  archived rows whose preparation changed, with the fingerprint they ran on
-          superseded/prep/<setting>/detection/   their detection tables
+          superseded/prep/<setting>/detection/, gate.npz   their detection tables and gate
+          prep/<setting>/gate.npz     round 0's gate the setting's archived cells ran with (compared to rounding)
 
     A *setting* is a (variant or family, seed), named ``<task>-s<seed>`` (:meth:`setting`).
     """
@@ -518,6 +519,10 @@ class BenchDir:
     def superseded_tasr(self) -> Path:
         """The TASR values set aside when a task's references were replaced (``campaign.archive``)."""
         return self.root / self.SUPERSEDED / "tasr.csv"
+
+    def archived_gate(self, setting: str) -> Path:
+        """The gate an archive keeps for ``setting`` (``campaign.archive``)."""
+        return self.root / self.PREP / setting / "gate.npz"
 
     def superseded_detection(self, setting: str) -> Path:
         """The superseded detection tables of ``setting``."""

@@ -88,3 +88,68 @@ def test_new_tasr_references_set_the_archived_values_aside_only_when_asked(tmp_p
     with archive.dir.superseded_tasr.open() as f:
         (kept,) = list(csv.DictReader(f))
     assert (kept["task"], kept["tasr"], kept["superseded_references"]) == ("T", "0.4", "old")
+
+
+def _gate_file(path, *, noise=0.0, flip=False, gamma=5.14):
+    rng = np.random.default_rng(0)
+    components = np.linalg.qr(rng.normal(size=(12, 4)))[0]
+    if flip:
+        components[:, 1] *= -1  # another basis of the same subspace
+    mean = rng.normal(size=12)
+    np.savez(
+        path, rank=np.int64(4), mean=mean * (1 + noise), components=components * (1 + noise),
+        threshold=np.float64(gamma), profile=np.array([2.3, 2.1, np.nan]),
+    )  # fmt: skip
+    return path
+
+
+def test_gates_agree_to_rounding_and_not_beyond(tmp_path):
+    from tdagger_dist.campaign.archive import gates_agree
+
+    archived = _gate_file(tmp_path / "a.npz")
+
+    def agree(**kw):
+        return gates_agree(archived, _gate_file(tmp_path / "b.npz", **kw))
+
+    assert agree() and agree(noise=1e-15) and agree(flip=True)  # NaN where NaN, a basis of the same subspace
+    assert not agree(noise=1e-6)
+    assert not agree(gamma=5.14 * (1 + 1e-3))  # another calibration outcome
+    np.savez(tmp_path / "c.npz", rank=np.int64(4))
+    assert not gates_agree(archived, tmp_path / "c.npz")  # other keys
+
+
+def test_a_setting_whose_gate_differs_only_by_rounding_keeps_its_archived_cells(tmp_path):
+    archive, run = Archive(tmp_path / "archive"), BenchDir(tmp_path / "run")
+    row = {"task": "T", "seed": "0", "rule": "timely", "budget": "100", "success_ood": "0.5"}
+    archived_rows = archive.dir.acquisition
+    archived_rows.parent.mkdir(parents=True)
+    with archived_rows.open("w", newline="") as f:
+        w = csv.DictWriter(f, list(row))
+        w.writeheader()
+        w.writerow(row)
+    first = _gate_file(tmp_path / "g1.npz")
+    prints = {"base_weights": "w", "demos": "d", "gate": "h1"}
+    assert archive.check("T-s0", prints, task="T", seed=0, run=run, gate=first) == 0
+    assert archive.dir.archived_gate("T-s0").read_bytes() == first.read_bytes()  # kept beside its fingerprint
+    rounded = _gate_file(tmp_path / "g2.npz", noise=1e-15)
+    assert archive.check("T-s0", {**prints, "gate": "h2"}, task="T", seed=0, run=run, gate=rounded) == 0
+    assert archive.fingerprints()["T-s0"]["gate"] == "h1" and len(archive.rows()) == 1  # nothing superseded
+    other = _gate_file(tmp_path / "g3.npz", gamma=6.0)
+    assert archive.check("T-s0", {**prints, "gate": "h3"}, task="T", seed=0, run=run, gate=other) == 1
+    assert archive.rows() == [] and archive.fingerprints()["T-s0"]["gate"] == "h3"
+    assert archive.dir.archived_gate("T-s0").read_bytes() == other.read_bytes()
+    moved = archive.dir.superseded_detection("T-s0").parent / "gate.npz"
+    assert moved.read_bytes() == first.read_bytes()  # the superseded rows' gate goes with them
+
+
+def test_an_entry_archived_before_gates_were_kept_gets_its_gate_and_a_rounded_one_still_supersedes(tmp_path):
+    archive, run = Archive(tmp_path / "archive"), BenchDir(tmp_path / "run")
+    prints = {"base_weights": "w", "demos": "d", "gate": "h1"}
+    archive.check("T-s0", prints)  # an older bench: no gate file
+    assert not archive.dir.archived_gate("T-s0").exists()
+    gate = _gate_file(tmp_path / "g.npz")
+    assert archive.check("T-s0", prints, task="T", seed=0, run=run, gate=gate) == 0
+    assert archive.dir.archived_gate("T-s0").is_file()
+    archive.dir.archived_gate("T-s0").unlink()  # no archived gate to compare with: the hash decides
+    assert archive.check("T-s0", {**prints, "gate": "h2"}, task="T", seed=0, run=run, gate=gate) == 0
+    assert archive.fingerprints()["T-s0"]["gate"] == "h2"
