@@ -42,6 +42,10 @@ seeds:
 budgets:
 - 100
 - 200
+task_budgets:
+  StackCube-Green-Late:
+  - 400
+  - 800
 table_budget: null
 table_threshold: 0.9
 rules:
