@@ -59,8 +59,7 @@ from tdagger_dist.storage.run_dir import BenchDir, RunDir
 TASR_SUFFIX = "-tasr.npz"
 
 #: Relative agreement at which a setting's new gate is its archived one: far above a CPU's rounding (two machines'
-#: gamma_B agreed to 1e-15) and far below what another calibration outcome changes (one rollout more or less
-#: moves gamma_B, a quantile of its scores, by more than 1e-3).
+#: detection scores on one gate agreed to 1e-15) and far below any change a different calibration outcome makes.
 GATE_RTOL = 1e-9
 
 
@@ -231,7 +230,7 @@ class Archive:
             kept = self.dir.archived_gate(name)
             if differ == ["gate"] and gate is not None and kept.is_file() and gates_agree(kept, gate):
                 differ = []  # the archived cells' gate, rounded otherwise: the archived fingerprint stays
-                fingerprint = held or fingerprint
+                fingerprint = held
             if held == fingerprint:
                 if gate is not None and not kept.is_file():  # an entry archived before gates were kept
                     _copy(gate, kept)

@@ -142,7 +142,7 @@ def test_a_setting_whose_gate_differs_only_by_rounding_keeps_its_archived_cells(
     assert moved.read_bytes() == first.read_bytes()  # the superseded rows' gate goes with them
 
 
-def test_an_entry_archived_before_gates_were_kept_gets_its_gate_and_a_rounded_one_still_supersedes(tmp_path):
+def test_an_entry_archived_before_gates_were_kept_gets_its_gate_and_without_one_the_hash_decides(tmp_path):
     archive, run = Archive(tmp_path / "archive"), BenchDir(tmp_path / "run")
     prints = {"base_weights": "w", "demos": "d", "gate": "h1"}
     archive.check("T-s0", prints)  # an older bench: no gate file
