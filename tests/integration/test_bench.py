@@ -2,6 +2,7 @@
 
 import hashlib
 
+import numpy as np
 import pytest
 
 from tdagger_dist.campaign.bench import Bench, adopt, load_bench_config
@@ -240,8 +241,13 @@ def test_a_recomputed_preparation_is_checked_against_the_archive(smoke_bench, ar
     other = tmp_path / "other_archive"
     shutil.copytree(archive_dir, other)
     prints = json.loads((other / "fingerprints.json").read_text())
-    prints["PickCube-Goal-s0"]["gate"] = "0" * 16  # as if another install had prepared the archived cells
+    prints["PickCube-Goal-s0"]["gate"] = "0" * 16  # as if another install had prepared the archived cells ...
     (other / "fingerprints.json").write_text(json.dumps(prints))
+    gate_file = other / "prep" / "PickCube-Goal-s0" / "gate.npz"
+    with np.load(gate_file) as held:  # ... with another calibration outcome, not the same gate rounded otherwise
+        arrays = {k: held[k] for k in held.files}
+    arrays = {k: v * (1 + 1e-3) if v.dtype.kind == "f" else v for k, v in arrays.items()}
+    np.savez(gate_file, **arrays)
     second = tmp_path / "second"
     shutil.copytree(fresh, second)
     bench = Bench(config, second, archive=other, backend=LocalBackend())
