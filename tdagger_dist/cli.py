@@ -506,10 +506,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"no cells; backend {kind}, run dir {run_dir}"
         )
     else:
+        table = len(bench.table_tasks())
         console.print(
             f"bench {config.name!r}: {len(sweep)} sweep/timing cells on {len(config.sweep_tasks)} tasks x "
-            f"{len(config.seeds)} seeds, then the Table I point on {len(set(config.sweep_tasks + config.table_tasks))} "
-            f"tasks; backend {kind}, run dir {run_dir}"
+            f"{len(config.seeds)} seeds, then "
+            + (f"the Table I point on {table} tasks" if table else "no Table I point")
+            + f"; backend {kind}, run dir {run_dir}"
         )
     if backend.dashboard_url:
         console.print(f"Ray dashboard: http://{backend.dashboard_url}")

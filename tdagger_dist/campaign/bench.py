@@ -314,11 +314,15 @@ class Bench:
                 cells += [Cell(t, s, f"fixed_k{k}", kb, "timing") for k in c.timing_steps]
         return cells
 
-    def table_cells(self, budget: int) -> list[Cell]:
-        """Every rule on every task at the Table I budget (but the tasks with their own sweep budgets)."""
+    def table_tasks(self) -> list[str]:
+        """The tasks of the Table I point: the sweep's and the table's, but those with their own sweep budgets."""
         c = self.config
-        tasks = [t for t in dict.fromkeys([*c.sweep_tasks, *c.table_tasks]) if t not in c.task_budgets]
-        return [Cell(t, s, r, budget, "table") for t in tasks for s in c.seeds for r in c.rules]
+        return [t for t in dict.fromkeys([*c.sweep_tasks, *c.table_tasks]) if t not in c.task_budgets]
+
+    def table_cells(self, budget: int) -> list[Cell]:
+        """Every rule on every task of :meth:`table_tasks` at the Table I budget."""
+        c = self.config
+        return [Cell(t, s, r, budget, "table") for t in self.table_tasks() for s in c.seeds for r in c.rules]
 
     def planned(self) -> int:
         """How many distinct cells the grid (or this shard) has; the Table I point at its most likely budget."""

@@ -163,3 +163,4 @@ def test_the_camera_grid_sweeps_stackcube_late_at_its_own_budgets(tmp_path):
     assert {b for t, _, _, b in cells if t == "StackCube-Green-Late"} == late == {400, 800}
     assert {b for t, _, _, b in cells if t == "PickCube-Yaw"} == {100, 200}
     assert bench.planned() == len(cells)  # no Table I cell beyond the sweep's
+    assert bench.table_tasks() == ["PickCube-Yaw"]  # StackCube-Green-Late sweeps its own budgets
