@@ -429,18 +429,30 @@ class Bench:
         self._gather_detection()
         self._save_archive(publish=True)
 
-    def _pull_shards(self) -> None:
-        """With ``shard``: the other shards' settings, as the archive holds them now, into the run dir.
+    def runs(self, row: dict[str, Any]) -> bool:
+        """Whether a result row is one of this bench's cells: a setting it runs, a rule and budget of its grid."""
+        key = cell_key(row)
+        if not self.mine(key[0], key[1]):
+            return False
+        if key in {c.key for c in self.sweep_cells()}:
+            return True
+        table = [self.config.table_budget] if self.config.table_budget is not None else self.config.budgets
+        return key[3] in table and key in {c.key for c in self.table_cells(key[3])}  # the Table I point's budget
 
-        Rows, traces and detection tables: so the report is the whole grid's and the save drops nothing another
-        shard saved. The archive is the authority on the settings this bench does not run (a row it restored
-        earlier that the owning shard has since superseded goes); the run dir on its own. Call with the archive
-        locked.
+    def _pull_archive(self) -> None:
+        """The archive's rows of the cells this bench does not hold, as the archive holds them now, into the run dir.
+
+        Rows, traces and detection tables: so the report is the whole archive's and the save drops nothing another
+        bench saved. Any number of benches may share an archive at once: shards of one grid, and run dirs whose grids
+        differ in their lists (other seeds, rules, budgets). A row of a cell this bench runs is the run dir's; every
+        other cell's is the archive's (a row it restored earlier that another bench has since superseded goes). Call
+        with the archive locked.
         """
-        if self.shard is None or self.archive is None:
+        if self.archive is None:
             return
-        ours = [r for r in self.rows() if self.mine(r["task"], int(r["seed"]))]
-        theirs = [r for r in self.archive.rows() if not self.mine(r["task"], int(r["seed"]))]
+        ours = [r for r in self.rows() if self.runs(r)]
+        held = {cell_key(r) for r in ours}
+        theirs = [r for r in self.archive.rows() if cell_key(r) not in held]
         if ours or theirs:
             write_rows(self.results_path, FIELDS, [*ours, *theirs])
         self.archive.restore(self.dir, FIELDS)
@@ -684,7 +696,7 @@ class Bench:
         from tdagger_dist.evaluation.bench_report import write_bench_report
 
         with self.archive.locked():  # another shard's save waits; ours waits for it
-            self._pull_shards()
+            self._pull_archive()
             if publish:
                 self.publish()
             elif self.results_path.exists() or self.config.detection_only:  # detection may come before any cell

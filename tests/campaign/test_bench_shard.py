@@ -69,22 +69,53 @@ def test_a_shards_save_keeps_what_the_other_shard_saved_and_drops_what_it_supers
     # shard 1 finishes a cell, saves; then supersedes its s1 (another preparation) and reruns it at 0.9
     write_rows(two.dir.acquisition, FIELDS, [*start, _row("StackCube-Green", 1, budget=200)])
     with archive.locked():
-        two._pull_shards()
+        two._pull_archive()
         archive.save(two.dir)
     rows = [_row("StackCube-Green", 0), _row("StackCube-Green", 1, success=0.9)]
     write_rows(archive.dir.acquisition, FIELDS, rows)
     # shard 0 finishes one of its own cells and saves: shard 1's rows as the archive holds them, its own as it has
     write_rows(one.dir.acquisition, FIELDS, [*start, _row("StackCube-Green", 2)])
     with archive.locked():
-        one._pull_shards()
+        one._pull_archive()
         archive.save(one.dir)
     want = [("StackCube-Green", 0, "0.5"), ("StackCube-Green", 1, "0.9"), ("StackCube-Green", 2, "0.5")]
     assert _keys(archive.dir.acquisition) == _keys(one.dir.acquisition) == want
-    # an unsharded bench is the archive's only writer: it pulls nothing
-    solo = Bench(config, tmp_path / "solo", archive=tmp_path / "archive")
-    write_rows(solo.dir.acquisition, FIELDS, [_row("StackCube-Green", 0)])
-    solo._pull_shards()
-    assert _keys(solo.dir.acquisition) == [("StackCube-Green", 0, "0.5")]
+
+
+def test_unsharded_benches_whose_lists_differ_share_an_archive_and_no_save_drops_the_others_rows(tmp_path):
+    base = load_bench_config(None, GRID)
+    two = base.model_copy(update={"seeds": [2]})  # another run dir: seed 2 alone
+    late = base.model_copy(update={"seeds": [1], "rules": {"timely": base.rules["timely"]}})  # seed 1's timely only
+    whole, alone, timely = (Bench(c, tmp_path / n, archive=tmp_path / "archive") for c, n in
+                            ((base, "whole"), (two, "two"), (late, "late")))  # fmt: skip
+    archive = whole.archive
+    start = [_row("StackCube-Green", 0), _row("StackCube-Green", 1, rule="offline_bc")]
+    write_rows(archive.dir.acquisition, FIELDS, start)
+    for bench in (whole, alone, timely):  # all three restored the archive as it was
+        archive.restore(bench.dir, FIELDS)
+    assert [b.runs(_row("StackCube-Green", 1)) for b in (whole, alone, timely)] == [True, False, True]
+    assert not timely.runs(_row("StackCube-Green", 1, rule="offline_bc"))  # a rule this bench does not run
+    assert not whole.runs(_row("StackCube-Green", 9)) and not whole.runs(_row("StackCube-Green", 0, budget=300))
+    # the whole grid's run dir finishes seed 0 at budget 200 and reruns seed 1's offline_bc at 0.7 (archived)
+    write_rows(whole.dir.acquisition, FIELDS, [*start[:1], _row("StackCube-Green", 0, budget=200),
+                                               _row("StackCube-Green", 1, rule="offline_bc", success=0.7)])  # fmt: skip
+    for bench, row in ((whole, None), (alone, _row("StackCube-Green", 2)), (timely, _row("StackCube-Green", 1))):
+        if row is not None:  # a cell of its own, beside the stale rows it restored
+            write_rows(bench.dir.acquisition, FIELDS, [*bench.rows(), row])
+        with archive.locked():
+            bench._pull_archive()
+            archive.save(bench.dir)
+    got = sorted((r["task"], int(r["seed"]), r["rule"], int(r["budget"]), r["success_ood"]) for r in archive.rows())
+    assert got == [
+        ("StackCube-Green", 0, "timely", 100, "0.5"),
+        ("StackCube-Green", 0, "timely", 200, "0.5"),
+        ("StackCube-Green", 1, "offline_bc", 100, "0.7"),  # not the stale 0.5 the two other run dirs restored
+        ("StackCube-Green", 1, "timely", 100, "0.5"),
+        ("StackCube-Green", 2, "timely", 100, "0.5"),
+    ]
+    assert sorted(map(tuple, (r.values() for r in timely.rows()))) == sorted(
+        map(tuple, (r.values() for r in archive.rows()))
+    )
 
 
 def test_the_archive_lock_holds_off_another_process_until_released_and_nests_within_one(tmp_path):
