@@ -34,7 +34,11 @@ sweep_tasks:
 - StackCube-Green-Late
 table_tasks: []
 seeds:
+- 0
+- 1
 - 2
+- 3
+- 4
 budgets:
 - 100
 - 200
