@@ -6,7 +6,7 @@
 # Cost, estimated from the camera quickstart (docs/camera.md; one core: collection of 500 actions 35 s, a fine-tune
 # of 600 steps 3 min, 60 evaluation episodes 70 s) and the camera detection benches (a variant's preparation about
 # 5 min): 80 cells x ~5 min + 10 preparations, about 7-8 hours of one core (StackCube-Green-Late's cells at B = 400
-# and 800 cost more: 446-797 s each, measured beside a second shard). Running: docs/camera.md, "The camera grid".
+# and 800 cost more: 396-804 s each, measured beside a second shard). Results: docs/camera.md, "The camera grid".
 # `tdagger bench --config configs/bench_cam.yaml --run-dir runs/bench_cam --archive benchmarks/results/bench_cam`
 name: bench_cam
 sweep_tasks: [PickCube-Yaw, StackCube-Green-Late]
