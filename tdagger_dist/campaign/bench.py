@@ -431,13 +431,14 @@ class Bench:
 
     def runs(self, row: dict[str, Any]) -> bool:
         """Whether a result row is one of this bench's cells: a setting it runs, a rule and budget of its grid."""
-        key = cell_key(row)
-        if not self.mine(key[0], key[1]):
-            return False
-        if key in {c.key for c in self.sweep_cells()}:
-            return True
-        table = [self.config.table_budget] if self.config.table_budget is not None else self.config.budgets
-        return key[3] in table and key in {c.key for c in self.table_cells(key[3])}  # the Table I point's budget
+        return cell_key(row) in self._own_keys()
+
+    def _own_keys(self) -> set[tuple[str, int, str, int]]:
+        """The keys of every cell this bench (shard) runs, the Table I point at each budget it may take."""
+        c = self.config
+        table = [c.table_budget] if c.table_budget is not None else c.budgets
+        cells = [*self.sweep_cells(), *(cell for b in table for cell in self.table_cells(b))]
+        return {cell.key for cell in cells if self.mine(cell.task, cell.seed)}
 
     def _pull_archive(self) -> None:
         """The archive's rows of the cells this bench does not hold, as the archive holds them now, into the run dir.
@@ -450,7 +451,8 @@ class Bench:
         """
         if self.archive is None:
             return
-        ours = [r for r in self.rows() if self.runs(r)]
+        own = self._own_keys()
+        ours = [r for r in self.rows() if cell_key(r) in own]
         held = {cell_key(r) for r in ours}
         theirs = [r for r in self.archive.rows() if cell_key(r) not in held]
         if ours or theirs:

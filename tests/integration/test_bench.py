@@ -245,8 +245,7 @@ def test_a_recomputed_preparation_is_checked_against_the_archive(smoke_bench, ar
     (other / "fingerprints.json").write_text(json.dumps(prints))
     gate_file = other / "prep" / "PickCube-Goal-s0" / "gate.npz"
     with np.load(gate_file) as held:  # ... with another calibration outcome, not the same gate rounded otherwise
-        arrays = {k: held[k] for k in held.files}
-    arrays = {k: v * (1 + 1e-3) if v.dtype.kind == "f" else v for k, v in arrays.items()}
+        arrays = {k: held[k] * (1 + 1e-3) if held[k].dtype.kind == "f" else held[k] for k in held.files}
     np.savez(gate_file, **arrays)
     second = tmp_path / "second"
     shutil.copytree(fresh, second)
